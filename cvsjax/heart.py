@@ -1,0 +1,86 @@
+"""Driver, ventricular free walls, septum and pericardium (MODEL.md sections 3-4)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+SEPTUM_MAX_ITER = 60
+
+
+def driver(tau, params):
+    """Activation e = exp(-B (tau - C)^2) at time `tau` within the beat [s], 0 <= tau < T."""
+    return jnp.exp(-params.B * (tau - params.C) ** 2)
+
+
+def driver_mod(t, params):
+    """Activation at absolute time `t` [s]: the driver of `t mod T`."""
+    return driver(jnp.mod(t, params.period), params)
+
+
+def _wall(params, wall):
+    g = lambda n: getattr(params, f"{n}_{wall}")  # noqa: E731
+    return g("Ees"), g("Vd"), g("V0"), g("lambda"), g("P0")
+
+
+def wall_pressure(volume, e, params, wall):
+    """P = e Ees (V - Vd) + (1 - e) P0 (exp(lambda (V - V0)) - 1) [mmHg] of wall lvf/rvf/spt."""
+    ees, vd, v0, lam, p0 = _wall(params, wall)
+    return e * ees * (volume - vd) + (1.0 - e) * p0 * jnp.expm1(lam * (volume - v0))
+
+
+def wall_stiffness(volume, e, params, wall):
+    """dP/dV of `wall_pressure` [mmHg/ml]."""
+    ees, _, v0, lam, p0 = _wall(params, wall)
+    return e * ees + (1.0 - e) * p0 * lam * jnp.exp(lam * (volume - v0))
+
+
+def _septum_residual(s, v_lv, v_rv, e, params):
+    return (
+        wall_pressure(s, e, params, "spt")
+        - wall_pressure(v_lv - s, e, params, "lvf")
+        + wall_pressure(v_rv + s, e, params, "rvf")
+    )
+
+
+def _septum_slope(s, v_lv, v_rv, e, params):
+    return (
+        wall_stiffness(s, e, params, "spt")
+        + wall_stiffness(v_lv - s, e, params, "lvf")
+        + wall_stiffness(v_rv + s, e, params, "rvf")
+    )
+
+
+def septum_volume(v_lv, v_rv, e, params):
+    """V_spt [ml] solving P_spt(V_spt) = P_lvf(V_lv - V_spt) - P_rvf(V_rv + V_spt).
+
+    Newton to round-off on stopped-gradient inputs, then one Newton step on the live
+    inputs: the value is unchanged and its derivative is the exact implicit one.
+    """
+    args = jax.lax.stop_gradient((v_lv, v_rv, e, params))
+
+    def body(carry):
+        s, _, i = carry
+        ds = _septum_residual(s, *args) / _septum_slope(s, *args)
+        ds = jnp.clip(ds, -10.0, 10.0)
+        return s - ds, ds, i + 1
+
+    def cond(carry):
+        s, ds, i = carry
+        return (jnp.abs(ds) > 1e-13 * (1.0 + jnp.abs(s))) & (i < SEPTUM_MAX_ITER)
+
+    s0 = jnp.asarray(args[3].V0_spt, dtype=jnp.float64)
+    s, _, _ = lax.while_loop(cond, body, (s0, jnp.asarray(jnp.inf), 0))
+    s = jax.lax.stop_gradient(s)
+    return s - _septum_residual(s, v_lv, v_rv, e, params) / _septum_slope(s, v_lv, v_rv, e, params)
+
+
+def ventricles(v_lv, v_rv, e, params):
+    """Pressures of the interacting ventricles [mmHg] and the septal volume [ml]."""
+    v_spt = septum_volume(v_lv, v_rv, e, params)
+    p_pcd = params.P0_pcd * jnp.expm1(params.lambda_pcd * (v_lv + v_rv - params.V0_pcd))
+    p_peri = p_pcd + params.P_th
+    p_lv = wall_pressure(v_lv - v_spt, e, params, "lvf") + p_peri
+    p_rv = wall_pressure(v_rv + v_spt, e, params, "rvf") + p_peri
+    return p_lv, p_rv, v_spt, p_peri

@@ -1,0 +1,324 @@
+"""Model parameters: one flat equinox pytree, presets, validation and JSON io.
+
+Every leaf is a float64 array named by its public flat name (MODEL.md section 8), so
+``params.Ees_lvf`` is the name a user types everywhere (API, CLI ``--set``, JSON keys,
+fits).  A flat tree, rather than one module per chamber, keeps a single spelling of each
+name and needs no name <-> path table; the per-part structure lives in the equations
+(``heart.wall_pressure(v, e, params, "lvf")``).  Two static fields configure the model and
+select a compiled variant: ``mitral`` ("heaviside" or "aperture") and ``rl_form``
+("scaled" or "poiseuille").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import math
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._io import atomic_write_text
+
+MITRAL_MODELS = ("heaviside", "aperture")
+RL_FORMS = ("scaled", "poiseuille")
+
+# name: (unit, lower bound, lower bound inclusive?, description)
+_POS = (0.0, False)
+_ANY = (-math.inf, True)
+_NONNEG = (0.0, True)
+
+
+def _walls():
+    rows = {}
+    for w, what in (("lvf", "LV free wall"), ("rvf", "RV free wall"), ("spt", "septum")):
+        rows[f"Ees_{w}"] = ("mmHg/ml", *_POS, f"end-systolic elastance, {what}")
+        rows[f"Vd_{w}"] = ("ml", *_ANY, f"ESPVR volume at zero pressure, {what}")
+        rows[f"V0_{w}"] = ("ml", *_ANY, f"EDPVR volume at zero pressure, {what}")
+        rows[f"lambda_{w}"] = ("1/ml", *_POS, f"EDPVR stiffness, {what}")
+        rows[f"P0_{w}"] = ("mmHg", *_POS, f"EDPVR pressure scale, {what}")
+    return rows
+
+
+FIELDS: dict[str, tuple[str, float, bool, str]] = {
+    **_walls(),
+    "V0_pcd": ("ml", *_ANY, "pericardium volume at zero pressure"),
+    "lambda_pcd": ("1/ml", *_POS, "pericardium stiffness"),
+    "P0_pcd": ("mmHg", *_POS, "pericardium pressure scale"),
+    "E_ao": ("mmHg/ml", *_POS, "aortic elastance"),
+    "E_vc": ("mmHg/ml", *_POS, "vena cava elastance"),
+    "E_pa": ("mmHg/ml", *_POS, "pulmonary artery elastance"),
+    "E_pu": ("mmHg/ml", *_POS, "pulmonary vein elastance"),
+    "R_sys": ("mmHg s/ml", *_POS, "systemic resistance"),
+    "R_pul": ("mmHg s/ml", *_POS, "pulmonary resistance"),
+    "R_mt": ("mmHg s/ml", *_POS, "mitral resistance (Smith; R_mt0 of the aperture)"),
+    "R_av": ("mmHg s/ml", *_POS, "aortic valve resistance"),
+    "R_tc": ("mmHg s/ml", *_POS, "tricuspid valve resistance"),
+    "R_pv": ("mmHg s/ml", *_POS, "pulmonary valve resistance"),
+    "L_mt": ("mmHg s^2/ml", *_POS, "mitral inertance (Smith; L_mt0 of the aperture)"),
+    "L_av": ("mmHg s^2/ml", *_POS, "aortic valve inertance"),
+    "L_tc": ("mmHg s^2/ml", *_POS, "tricuspid valve inertance"),
+    "L_pv": ("mmHg s^2/ml", *_POS, "pulmonary valve inertance"),
+    "HR": ("bpm", *_POS, "heart rate"),
+    "P_th": ("mmHg", *_ANY, "thoracic pressure"),
+    "B": ("s^-2", *_POS, "driver width"),
+    "C": ("s", *_NONNEG, "driver delay"),
+    "V_total": ("ml", *_POS, "total stressed blood volume"),
+    "Ks": ("1/Pa", *_NONNEG, "mitral static gain"),
+    "Amax": ("cm^2", *_POS, "maximal mitral area"),
+    "omega": ("rad/s", *_POS, "mitral eigenfrequency"),
+    "D": ("-", *_NONNEG, "mitral damping ratio"),
+    "dc": ("cm^2", *_NONNEG, "mitral closure defect (must be < Amax)"),
+    "eps": ("cm^2", *_POS, "regularisation of 1/A"),
+    "mu": ("Pa s", *_POS, "blood viscosity (poiseuille form)"),
+    "rho": ("kg/m^3", *_POS, "blood density (poiseuille form)"),
+    "l_mt": ("m", *_POS, "blood column length (poiseuille form)"),
+}
+NAMES: tuple[str, ...] = tuple(FIELDS)
+UNITS: dict[str, str] = {k: v[0] for k, v in FIELDS.items()}
+
+
+def _as_float_array(x):
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+def _field():
+    return eqx.field(converter=_as_float_array)
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+class Parameters(eqx.Module):
+    """All model parameters (MODEL.md section 8), units in `cvsjax.UNITS`.
+
+    Build with `cvsjax.preset(name)`, `cvsjax.with_values` or `Parameters.from_dict`.
+    Leaves may carry a leading batch axis (cohorts). Raises `ValueError` on construction
+    for a non-finite or out-of-range value, naming the parameter, value and range.
+    """
+
+    Ees_lvf: jax.Array = _field()
+    Vd_lvf: jax.Array = _field()
+    V0_lvf: jax.Array = _field()
+    lambda_lvf: jax.Array = _field()
+    P0_lvf: jax.Array = _field()
+    Ees_rvf: jax.Array = _field()
+    Vd_rvf: jax.Array = _field()
+    V0_rvf: jax.Array = _field()
+    lambda_rvf: jax.Array = _field()
+    P0_rvf: jax.Array = _field()
+    Ees_spt: jax.Array = _field()
+    Vd_spt: jax.Array = _field()
+    V0_spt: jax.Array = _field()
+    lambda_spt: jax.Array = _field()
+    P0_spt: jax.Array = _field()
+    V0_pcd: jax.Array = _field()
+    lambda_pcd: jax.Array = _field()
+    P0_pcd: jax.Array = _field()
+    E_ao: jax.Array = _field()
+    E_vc: jax.Array = _field()
+    E_pa: jax.Array = _field()
+    E_pu: jax.Array = _field()
+    R_sys: jax.Array = _field()
+    R_pul: jax.Array = _field()
+    R_mt: jax.Array = _field()
+    R_av: jax.Array = _field()
+    R_tc: jax.Array = _field()
+    R_pv: jax.Array = _field()
+    L_mt: jax.Array = _field()
+    L_av: jax.Array = _field()
+    L_tc: jax.Array = _field()
+    L_pv: jax.Array = _field()
+    HR: jax.Array = _field()
+    P_th: jax.Array = _field()
+    B: jax.Array = _field()
+    C: jax.Array = _field()
+    V_total: jax.Array = _field()
+    Ks: jax.Array = _field()
+    Amax: jax.Array = _field()
+    omega: jax.Array = _field()
+    D: jax.Array = _field()
+    dc: jax.Array = _field()
+    eps: jax.Array = _field()
+    mu: jax.Array = _field()
+    rho: jax.Array = _field()
+    l_mt: jax.Array = _field()
+    mitral: str = eqx.field(static=True, default="aperture")
+    rl_form: str = eqx.field(static=True, default="scaled")
+
+    def __check_init__(self):
+        if self.mitral not in MITRAL_MODELS:
+            raise ValueError(f"mitral = {self.mitral!r}: expected one of {MITRAL_MODELS}")
+        if self.rl_form not in RL_FORMS:
+            raise ValueError(f"rl_form = {self.rl_form!r}: expected one of {RL_FORMS}")
+        for name, (unit, low, inclusive, _) in FIELDS.items():
+            value = getattr(self, name)
+            if not _is_concrete(value):
+                continue
+            arr = np.asarray(value)
+            bad = ~np.isfinite(arr) | ((arr < low) if inclusive else (arr <= low))
+            if bad.any():
+                v = arr.flat[int(np.argmax(bad.ravel()))]
+                rng = f"{'[' if inclusive else '('}{low:g}, inf)"
+                raise ValueError(
+                    f"parameter {name} = {v!r} [{unit}] is invalid: expected a finite "
+                    f"value in {rng}"
+                )
+        dc, amax = self.dc, self.Amax
+        if _is_concrete(dc) and _is_concrete(amax):
+            dc_a, amax_a = np.broadcast_arrays(np.asarray(dc), np.asarray(amax))
+            bad = dc_a >= amax_a
+            if bad.any():
+                i = int(np.argmax(bad.ravel()))
+                raise ValueError(
+                    f"parameter dc = {dc_a.flat[i]!r} [cm^2] is invalid: expected "
+                    f"0 <= dc < Amax = {amax_a.flat[i]!r}"
+                )
+
+    @property
+    def period(self) -> jax.Array:
+        """Beat period T = 60 / HR [s]."""
+        return 60.0 / self.HR
+
+    def to_dict(self) -> dict[str, Any]:
+        """Flat name -> value (floats, or lists for batched leaves), plus the two options."""
+        out: dict[str, Any] = {}
+        for name in NAMES:
+            arr = np.asarray(getattr(self, name))
+            out[name] = float(arr) if arr.ndim == 0 else arr.tolist()
+        out["mitral"] = self.mitral
+        out["rl_form"] = self.rl_form
+        return out
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any], base: Parameters | None = None) -> Parameters:
+        """Build from flat names; names missing from `values` are taken from `base`."""
+        values = dict(values)
+        options = {k: values.pop(k) for k in ("mitral", "rl_form") if k in values}
+        check_names(values)
+        if base is None:
+            missing = [n for n in NAMES if n not in values]
+            if missing:
+                raise ValueError(f"missing parameters (and no base preset): {', '.join(missing)}")
+            return cls(**values, **options)
+        return dataclasses.replace(base, **values, **options)
+
+
+def suggest(name: str, valid) -> str:
+    """' (did you mean X?)' for the nearest valid name, or ''."""
+    close = difflib.get_close_matches(name, list(valid), n=1, cutoff=0.5)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def check_names(values: Mapping[str, Any]) -> None:
+    """Raise `ValueError` for any name that is not a parameter."""
+    for name in values:
+        if name not in FIELDS:
+            raise ValueError(
+                f"unknown parameter {name!r}{suggest(name, NAMES)}; valid names: "
+                f"{', '.join(NAMES)}"
+            )
+
+
+def with_values(params: Parameters, **values) -> Parameters:
+    """Copy of `params` with flat-named values replaced (validated).
+
+    `mitral=` and `rl_form=` may also be given. Raises `ValueError` for an unknown name
+    or an invalid value.
+    """
+    return Parameters.from_dict(values, base=params)
+
+
+_SMITH_VOLUMES = {
+    "V_pu": 808.4579,
+    "V_lv": 94.6812,
+    "V_ao": 133.3381,
+    "V_vc": 329.7803,
+    "V_rv": 90.7302,
+    "V_pa": 43.0123,
+}
+
+_HEALTHY = {
+    "Ees_lvf": 2.8798, "Vd_lvf": 0.0, "V0_lvf": 0.0, "lambda_lvf": 0.033, "P0_lvf": 0.1203,
+    "Ees_rvf": 0.5850, "Vd_rvf": 0.0, "V0_rvf": 0.0, "lambda_rvf": 0.023, "P0_rvf": 0.2157,
+    "Ees_spt": 48.754, "Vd_spt": 2.0, "V0_spt": 2.0, "lambda_spt": 0.435, "P0_spt": 1.1101,
+    "V0_pcd": 200.0, "lambda_pcd": 0.030, "P0_pcd": 0.5003,
+    "E_ao": 0.6913, "E_vc": 0.0059, "E_pa": 0.3690, "E_pu": 0.0073,
+    "R_sys": 1.0889, "R_pul": 0.1552,
+    "R_mt": 0.0158, "R_av": 0.0180, "R_tc": 0.0237, "R_pv": 0.0055,
+    "L_mt": 7.6968e-5, "L_av": 1.2189e-4, "L_tc": 8.0093e-5, "L_pv": 1.4868e-4,
+    "HR": 60.0, "P_th": -4.0, "B": 80.0, "C": 0.27,
+    "V_total": 1500.0,
+    "Ks": 0.05, "Amax": 1.1, "omega": 30.0, "D": 10.0, "dc": 0.0,
+    "eps": 1e-4, "mu": 0.004, "rho": 1060.0, "l_mt": 0.01,
+}
+
+_PRESETS: dict[str, dict[str, Any]] = {
+    "smith2004": {**_HEALTHY, "HR": 80.0, "C": 0.375, "mitral": "heaviside"},
+    "healthy_heaviside": {**_HEALTHY, "mitral": "heaviside"},
+    "healthy": {**_HEALTHY, "mitral": "aperture"},
+    "imi": {
+        **_HEALTHY,
+        "Ees_lvf": 1.4399, "Vd_lvf": 30.0, "V0_lvf": 20.0, "lambda_lvf": 0.023,
+        "Amax": 1.3, "dc": 0.2, "mitral": "aperture",
+    },
+}
+PRESETS: tuple[str, ...] = tuple(_PRESETS)
+
+
+def preset(name: str) -> Parameters:
+    """The parameter tree of a named preset: smith2004, healthy_heaviside, healthy, imi."""
+    if name not in _PRESETS:
+        raise ValueError(
+            f"unknown preset {name!r}{suggest(name, PRESETS)}; valid presets: {', '.join(PRESETS)}"
+        )
+    return Parameters.from_dict(_PRESETS[name])
+
+
+def initial_state(params: Parameters) -> jax.Array:
+    """Smith's start state scaled to V_total: volumes [ml], flows 0, A = dc, dA = 0."""
+    from .model import STATE_NAMES
+
+    scale = params.V_total / 1500.0
+    y = [
+        _SMITH_VOLUMES[n] * scale if n in _SMITH_VOLUMES else jnp.zeros_like(params.V_total)
+        for n in STATE_NAMES
+    ]
+    y[STATE_NAMES.index("A_mt")] = params.dc * jnp.ones_like(params.V_total)
+    return jnp.stack(y, axis=-1)
+
+
+def load_json(path: str | os.PathLike, base: Parameters | None = None) -> Parameters:
+    """Read parameters from a JSON object of flat name -> value (units of `UNITS`).
+
+    Names not in the file come from `base`. Raises `ValueError` naming the file on a
+    malformed file, an unknown name or an invalid value.
+    """
+    try:
+        with open(path) as f:
+            values = json.load(f)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(values, dict):
+        raise ValueError(f"{path}: expected a JSON object of parameter name -> value")
+    for k, v in values.items():
+        if k in ("mitral", "rl_form"):
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"{path}: parameter {k} = {v!r}: expected a number")
+    try:
+        return Parameters.from_dict(values, base=base)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+
+
+def save_json(params: Parameters, path: str | os.PathLike) -> None:
+    """Write all parameters as a JSON object of flat name -> value (atomically)."""
+    atomic_write_text(path, json.dumps(params.to_dict(), indent=2) + "\n")

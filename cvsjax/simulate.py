@@ -1,0 +1,300 @@
+"""Beat-by-beat integration, periodic steady state and the Solution.
+
+One beat is one `diffrax.diffeqsolve` from tau = 0 to T (the driver restarts every beat):
+- smooth law: a single implicit solve (Kvaerno5 with a full Newton root finder; the
+  closed aperture has R/L ~ 2e6 /s and is stiff);
+- exact law: the same solver, segment by segment between valve events. One event
+  condition, the minimum over the valves of a value that is > 0 while a valve keeps its
+  mode, so the root finder always returns the *earliest* switch of any valve (diffrax
+  reports the first condition in pytree order when several trigger in one step, and
+  the earlier event would be lost). Modes switch, resets apply, and the next segment
+  starts, inside a `lax.while_loop`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import sys
+import time
+from collections.abc import Callable
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jax import lax
+
+from .model import (
+    IDX,
+    SIGNAL_NAMES,
+    STATE_NAMES,
+    VOLUME_IDX,
+    apply_switches,
+    event_conditions,
+    modes_from_state,
+    signals,
+    vector_field,
+)
+from .parameters import Parameters, initial_state
+from .smoothing import Smoothing
+
+VALVE_LAWS = ("smooth", "exact")
+RESULTS = ("converged", "max_beats", "solver_failure")
+MAX_SEGMENTS = 48
+"""Most valve-event segments in one beat (a beat has about 8-12)."""
+
+_STATE_SCALE = np.array(
+    [1.0 if n[0] in "VQ" else 0.01 for n in STATE_NAMES]
+)  # ml, ml/s; cm^2, cm^2/s
+
+
+def state_change(y_old, y_new):
+    """Largest relative change between two states: max |dy| / (|y_old| + scale), with
+    scale 1 ml, 1 ml/s, 0.01 cm^2 and 0.01 cm^2/s by state."""
+    return jnp.max(jnp.abs(y_new - y_old) / (jnp.abs(y_old) + _STATE_SCALE), axis=-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverConfig:
+    """Integrator settings (static: a change compiles a new beat function).
+
+    **Arguments:**
+    - `rtol`, `atol`: step-size controller tolerances.
+    - `max_steps`: steps allowed per solve (per segment for the exact law).
+    - `n_points`: samples of the saved beat, evenly spaced over [0, T] inclusive.
+    """
+
+    rtol: float = 1e-6
+    atol: float = 1e-6
+    max_steps: int = 20_000
+    n_points: int = 1001
+
+    def solver(self):
+        newton = optx.Newton(rtol=1e-3 * self.rtol, atol=1e-3 * self.atol)
+        return diffrax.Kvaerno5(root_finder=newton)
+
+    def controller(self):
+        return diffrax.PIDController(rtol=self.rtol, atol=self.atol)
+
+
+def _smooth_beat(params, smoothing, y0, ts, cfg: SolverConfig, adjoint):
+    period = params.period
+    term = diffrax.ODETerm(lambda t, y, _: vector_field(t, y, params, "smooth", smoothing))
+    sol = diffrax.diffeqsolve(
+        term, cfg.solver(), 0.0, period, 1e-4 * period, y0,
+        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=cfg.controller(),
+        max_steps=cfg.max_steps, throw=False, adjoint=adjoint,
+    )  # fmt: skip
+    ok = sol.result == diffrax.RESULTS.successful
+    return sol.ys[-1], sol.ys, sol.stats["num_steps"], ok, jnp.asarray(1)
+
+
+def _exact_beat(params, y0, ts, cfg: SolverConfig, adjoint):
+    period = params.period
+    term = diffrax.ODETerm(lambda t, y, modes: vector_field(t, y, params, "exact", None, modes))
+    event = diffrax.Event(
+        lambda t, y, args, **_: jnp.min(event_conditions(t, y, params, args)),
+        root_finder=optx.Bisection(rtol=1e-12, atol=1e-9),
+        direction=False,
+    )
+    solver, controller = cfg.solver(), cfg.controller()
+
+    def body(carry):
+        tau, y, modes, trace, steps, segments, ok = carry
+        sol = diffrax.diffeqsolve(
+            term, solver, tau, period, 1e-6 * period, y, args=modes,
+            saveat=diffrax.SaveAt(
+                subs=[diffrax.SubSaveAt(ts=jnp.clip(ts, tau, period)), diffrax.SubSaveAt(t1=True)]
+            ),
+            stepsize_controller=controller, event=event, max_steps=cfg.max_steps,
+            throw=False, adjoint=adjoint,
+        )  # fmt: skip
+        t_end, y_end = sol.ts[1][0], sol.ys[1][0]
+        inside = (ts >= tau) & (ts <= t_end)
+        trace = jnp.where(inside[:, None], sol.ys[0], trace)
+        hit = sol.result == diffrax.RESULTS.event_occurred
+        ok = ok & (hit | (sol.result == diffrax.RESULTS.successful))
+        c = event_conditions(t_end, y_end, params, modes)
+        switch = hit & ((c < 0) | (jnp.arange(c.shape[0]) == jnp.argmin(c)))
+        y_new, modes_new = apply_switches(y_end, modes, switch, params)
+        tau_new = jnp.where(hit, t_end, period)
+        return tau_new, y_new, modes_new, trace, steps + sol.stats["num_steps"], segments + 1, ok
+
+    def cond(carry):
+        tau, *_, segments, ok = carry
+        return (tau < period) & (segments < MAX_SEGMENTS) & ok
+
+    modes0 = modes_from_state(0.0, y0, params)
+    trace0 = jnp.zeros((ts.shape[0], y0.shape[-1]), y0.dtype)
+    carry = (jnp.zeros_like(period), y0, modes0, trace0, jnp.asarray(0), jnp.asarray(0), True)
+    tau, y1, _, trace, steps, segments, ok = lax.while_loop(cond, body, carry)
+    ok = ok & (tau >= period)
+    return y1, trace, steps, ok, segments
+
+
+def beat(params, y0, *, law="smooth", smoothing=None, config=SolverConfig(), adjoint=None):
+    """Integrate one beat from the start-of-beat state `y0` (12,).
+
+    Returns `(y_end, ts, trace, steps, ok, segments)`: the state at t = T, the save times
+    [s], the states there (n_points, 12), the solver steps, a success flag and the number
+    of event segments (1 for the smooth law). Traceable: use inside jit/vmap/jacfwd.
+    """
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    ts = jnp.linspace(0.0, params.period, config.n_points)
+    if law == "smooth":
+        smoothing = Smoothing() if smoothing is None else smoothing
+        y1, trace, steps, ok, seg = _smooth_beat(params, smoothing, y0, ts, config, adjoint)
+    elif law == "exact":
+        y1, trace, steps, ok, seg = _exact_beat(params, y0, ts, config, adjoint)
+    else:
+        raise ValueError(f"valve_law = {law!r}: expected one of {VALVE_LAWS}")
+    return y1, ts, trace, steps, ok, seg
+
+
+@functools.partial(jax.jit, static_argnames=("law", "config"))
+def _beat_jit(params, smoothing, y0, law, config):
+    y1, ts, trace, steps, ok, seg = beat(params, y0, law=law, smoothing=smoothing, config=config)
+    return y1, ts, trace, steps, ok, seg, state_change(y0, y1)
+
+
+@jax.jit
+def _signals_on_grid(params, ts, trace):
+    return jax.vmap(lambda t, y: signals(t, y, params))(ts, trace)
+
+
+@dataclasses.dataclass(frozen=True)
+class Solution:
+    """The last beat of a simulation and how it was reached.
+
+    **Fields:**
+    - `params`, `valve_law`, `smoothing`: what was simulated.
+    - `t`: time within the beat [s] (n_points, from 0 to T inclusive).
+    - `traces`: signal name -> values on `t` (every signal of MODEL.md section 1).
+    - `y_start`, `y_final`: state at the start and end of the last beat (`STATE_NAMES`).
+    - `beats`: beats integrated; `change`: the last beat-to-beat change (`state_change`).
+    - `result`: "converged", "max_beats" or "solver_failure".
+    - `steps_per_beat`: solver steps (accepted and rejected) of the last beat.
+    - `segments_per_beat`: event segments of the last beat (exact law; 1 if smooth).
+    - `change_history`: the change after each beat; `seconds`: wall time.
+    """
+
+    params: Parameters
+    valve_law: str
+    smoothing: Smoothing | None
+    t: np.ndarray
+    traces: dict[str, np.ndarray]
+    y_start: np.ndarray
+    y_final: np.ndarray
+    beats: int
+    change: float
+    result: str
+    steps_per_beat: int
+    segments_per_beat: int
+    change_history: np.ndarray
+    seconds: float
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name == "t":
+            return self.t
+        if name not in self.traces:
+            raise KeyError(f"unknown signal {name!r}; signals: t, {', '.join(SIGNAL_NAMES)}")
+        return self.traces[name]
+
+    @property
+    def converged(self) -> bool:
+        return self.result == "converged"
+
+    @property
+    def total_volume(self) -> float:
+        """Sum of the six chamber volumes at the end of the last beat [ml]."""
+        return float(np.sum(self.y_final[list(VOLUME_IDX)]))
+
+
+def _progress_printer(progress) -> Callable[[int, float], None] | None:
+    if progress is True:
+
+        def show(beat_no, change):
+            sys.stderr.write(f"\r  beat {beat_no:4d}  change {change:.2e}")
+            sys.stderr.flush()
+
+        return show
+    return progress or None
+
+
+def simulate(
+    params: Parameters,
+    *,
+    valve_law: str = "smooth",
+    smoothing: Smoothing | None = None,
+    tol: float = 1e-6,
+    max_beats: int = 300,
+    min_beats: int = 2,
+    rtol: float = 1e-6,
+    atol: float = 1e-6,
+    n_points: int = 1001,
+    y0=None,
+    progress: bool | Callable[[int, float], None] = False,
+    throw: bool = False,
+) -> Solution:
+    """Run beat by beat until the periodic steady state.
+
+    Stops when `state_change` between consecutive start-of-beat states is below `tol`
+    (MODEL.md section 10: 75-100 beats for 1e-6), or after `max_beats`.
+
+    **Arguments:**
+    - `params`: a `Parameters` tree (e.g. `cvsjax.preset("imi")`).
+    - `valve_law`: "smooth" (differentiable surrogates, widths `smoothing`) or "exact".
+    - `tol`: steady-state tolerance; `max_beats`, `min_beats`: beat limits.
+    - `rtol`, `atol`: integrator tolerances; `n_points`: samples of the saved beat.
+    - `y0`: start state (12,) in `STATE_NAMES` order; default Smith's (`initial_state`).
+    - `progress`: True prints the beat and change to stderr; or a callable(beat, change).
+    - `throw`: raise `RuntimeError` unless the result is "converged".
+
+    **Returns:** a `Solution`. Compiled once per (mitral model, R/L form, valve law,
+    tolerances, n_points): new parameter values reuse the compiled beat.
+    """
+    if valve_law not in VALVE_LAWS:
+        raise ValueError(f"valve_law = {valve_law!r}: expected one of {VALVE_LAWS}")
+    if smoothing is None and valve_law == "smooth":
+        smoothing = Smoothing()
+    config = SolverConfig(rtol=rtol, atol=atol, n_points=n_points)
+    y = initial_state(params) if y0 is None else jnp.asarray(y0, dtype=jnp.float64)
+    show = _progress_printer(progress)
+    start = time.perf_counter()
+    history, result = [], "max_beats"
+    for beat_no in range(1, max_beats + 1):
+        y1, ts, trace, steps, ok, seg, change = _beat_jit(params, smoothing, y, valve_law, config)
+        change = float(change)
+        history.append(change)
+        if show:
+            show(beat_no, change)
+        if not bool(ok) or not np.isfinite(change):
+            result = "solver_failure"
+            break
+        y_start, y = y, y1
+        if change < tol and beat_no >= min_beats:
+            result = "converged"
+            break
+    if show and progress is True:
+        sys.stderr.write("\n")
+    if result == "solver_failure":
+        y_start = y
+    sig = _signals_on_grid(params, ts, trace)
+    sol = Solution(
+        params=params, valve_law=valve_law, smoothing=smoothing, t=np.asarray(ts),
+        traces={n: np.asarray(sig[n]) for n in SIGNAL_NAMES},
+        y_start=np.asarray(y_start), y_final=np.asarray(y1), beats=beat_no,
+        change=change, result=result, steps_per_beat=int(steps),
+        segments_per_beat=int(seg), change_history=np.asarray(history),
+        seconds=time.perf_counter() - start,
+    )  # fmt: skip
+    if throw and result != "converged":
+        raise RuntimeError(
+            f"simulate: {result} after {beat_no} beats (last change {change:.2e}, tol {tol:.0e})"
+        )
+    return sol
+
+
+__all__ = ["simulate", "Solution", "SolverConfig", "beat", "state_change", "IDX"]
