@@ -7,6 +7,13 @@ import jax.numpy as jnp
 from jax import lax
 
 SEPTUM_MAX_ITER = 60
+MAX_EXPONENT = 60.0
+"""Cap on lambda (V - V0) in the exponential P-V laws (e^60 mmHg is no heart); keeps the
+vector field finite at the wild trial states of an implicit solver's Newton iterations."""
+
+
+def _exp_arg(x):
+    return jnp.minimum(x, MAX_EXPONENT)
 
 
 def driver(tau, params):
@@ -27,13 +34,13 @@ def _wall(params, wall):
 def wall_pressure(volume, e, params, wall):
     """P = e Ees (V - Vd) + (1 - e) P0 (exp(lambda (V - V0)) - 1) [mmHg] of wall lvf/rvf/spt."""
     ees, vd, v0, lam, p0 = _wall(params, wall)
-    return e * ees * (volume - vd) + (1.0 - e) * p0 * jnp.expm1(lam * (volume - v0))
+    return e * ees * (volume - vd) + (1.0 - e) * p0 * jnp.expm1(_exp_arg(lam * (volume - v0)))
 
 
 def wall_stiffness(volume, e, params, wall):
     """dP/dV of `wall_pressure` [mmHg/ml]."""
     ees, _, v0, lam, p0 = _wall(params, wall)
-    return e * ees + (1.0 - e) * p0 * lam * jnp.exp(lam * (volume - v0))
+    return e * ees + (1.0 - e) * p0 * lam * jnp.exp(_exp_arg(lam * (volume - v0)))
 
 
 def _septum_residual(s, v_lv, v_rv, e, params):
@@ -79,7 +86,7 @@ def septum_volume(v_lv, v_rv, e, params):
 def ventricles(v_lv, v_rv, e, params):
     """Pressures of the interacting ventricles [mmHg] and the septal volume [ml]."""
     v_spt = septum_volume(v_lv, v_rv, e, params)
-    p_pcd = params.P0_pcd * jnp.expm1(params.lambda_pcd * (v_lv + v_rv - params.V0_pcd))
+    p_pcd = params.P0_pcd * jnp.expm1(_exp_arg(params.lambda_pcd * (v_lv + v_rv - params.V0_pcd)))
     p_peri = p_pcd + params.P_th
     p_lv = wall_pressure(v_lv - v_spt, e, params, "lvf") + p_peri
     p_rv = wall_pressure(v_rv + v_spt, e, params, "rvf") + p_peri

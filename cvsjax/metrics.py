@@ -25,16 +25,19 @@ def _trapezoid(t, f):
     return jnp.sum(0.5 * (f[1:] + f[:-1]) * (t[1:] - t[:-1]))
 
 
-def waveform_metrics(t, traces, heart_rate):
+def waveform_metrics(t, traces, heart_rate, mitral_backflow=True):
     """Extrema and integrals of one beat; `traces` maps signal names to arrays on `t` [s].
 
     Differentiable (jax.numpy). Returns EDV, ESV, SV, EF, SV_forward, CO,
     regurgitant_volume, regurgitant_fraction, P_ao_sys, P_ao_dia, P_lv_max, Q_mt_peak.
+    `mitral_backflow=False` (a Heaviside mitral valve): chambers see max(Q_mt, 0), so no
+    volume flows back whatever the sign of the smooth law's Q_mt state.
     """
     v_lv = traces["V_lv"]
     edv, esv = jnp.max(v_lv), jnp.min(v_lv)
     sv_forward = _trapezoid(t, jnp.maximum(traces["Q_av"], 0.0))
-    regurgitant = _trapezoid(t, jnp.maximum(-traces["Q_mt"], 0.0))
+    backflow = jnp.maximum(-traces["Q_mt"], 0.0) if mitral_backflow else 0.0 * traces["Q_mt"]
+    regurgitant = _trapezoid(t, backflow)
     return {
         "EDV": edv,
         "ESV": esv,
@@ -179,7 +182,7 @@ def metrics(solution) -> dict:
     """
     wave = waveform_metrics(
         jnp.asarray(solution.t), {k: jnp.asarray(v) for k, v in solution.traces.items()},
-        solution.params.HR,
+        solution.params.HR, mitral_backflow=solution.params.mitral == "aperture",
     )  # fmt: skip
     out = {k: float(v) for k, v in wave.items()}
     events = event_metrics(

@@ -95,7 +95,7 @@ def vector_field(tau, y, params, law: str, smoothing: Smoothing, modes=None):
             dd_area = gate * accel - (1.0 - gate) * d_area / smoothing.relax
         da = gate * d_area
         r, ell = valves.mitral_resistance_inertance(area, params)
-        dq[0] = (dp - r * flows[0]) / ell + flows[0] * da / (area + params.eps)
+        dq[0] = (dp - r * flows[0]) / ell + flows[0] * da / valves.regularised_area(area, params)
     else:
         da, dd_area = zero, zero
 

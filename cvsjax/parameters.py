@@ -165,7 +165,7 @@ class Parameters(eqx.Module):
             arr = np.asarray(value)
             bad = ~np.isfinite(arr) | ((arr < low) if inclusive else (arr <= low))
             if bad.any():
-                v = arr.flat[int(np.argmax(bad.ravel()))]
+                v = float(arr.flat[int(np.argmax(bad.ravel()))])
                 rng = f"{'[' if inclusive else '('}{low:g}, inf)"
                 raise ValueError(
                     f"parameter {name} = {v!r} [{unit}] is invalid: expected a finite "
@@ -178,8 +178,8 @@ class Parameters(eqx.Module):
             if bad.any():
                 i = int(np.argmax(bad.ravel()))
                 raise ValueError(
-                    f"parameter dc = {dc_a.flat[i]!r} [cm^2] is invalid: expected "
-                    f"0 <= dc < Amax = {amax_a.flat[i]!r}"
+                    f"parameter dc = {float(dc_a.flat[i])!r} [cm^2] is invalid: expected "
+                    f"0 <= dc < Amax = {float(amax_a.flat[i])!r}"
                 )
 
     @property

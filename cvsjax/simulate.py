@@ -56,6 +56,20 @@ def state_change(y_old, y_new):
     return jnp.max(jnp.abs(y_new - y_old) / (jnp.abs(y_old) + _STATE_SCALE), axis=-1)
 
 
+class FiniteNewton(optx.Newton):
+    """`optimistix.Newton` that never returns a non-finite root.
+
+    When Newton diverges inside an implicit stage, diffrax rejects the step; but under
+    forward-mode differentiation the implicit-function tangent is still solved at the
+    returned root, and lineax raises on a non-finite one. Returning 0 there keeps the
+    (discarded) tangent finite.
+    """
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        y = jax.tree.map(lambda v: jnp.where(jnp.isfinite(v), v, 0.0), y)
+        return y, aux, {}
+
+
 @dataclasses.dataclass(frozen=True)
 class SolverConfig:
     """Integrator settings (static: a change compiles a new beat function).
@@ -72,7 +86,7 @@ class SolverConfig:
     n_points: int = 1001
 
     def solver(self):
-        newton = optx.Newton(rtol=1e-3 * self.rtol, atol=1e-3 * self.atol)
+        newton = FiniteNewton(rtol=self.rtol, atol=self.atol)  # tighter never converges at 1e-9
         return diffrax.Kvaerno5(root_finder=newton)
 
     def controller(self):

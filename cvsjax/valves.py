@@ -34,9 +34,15 @@ def smith_flow_seen(q, law, smoothing):
     return positive_part(q, smoothing.flow)
 
 
+def regularised_area(area, params):
+    """A + eps [cm^2], floored at eps / 100 so that trial states of an implicit solver
+    with A < -eps stay finite (the model itself keeps A >= dc >= 0)."""
+    return jnp.maximum(area + params.eps, 0.01 * params.eps)
+
+
 def mitral_resistance_inertance(area, params):
     """R_mt(A) [mmHg s/ml] and L_mt(A) [mmHg s^2/ml] of the aperture model (MODEL.md 7)."""
-    a = area + params.eps
+    a = regularised_area(area, params)
     if params.rl_form == "scaled":
         return params.R_mt * (params.Amax / a) ** 2, params.L_mt * params.Amax / a
     a_si = a * CM2_TO_M2

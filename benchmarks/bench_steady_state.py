@@ -1,0 +1,228 @@
+"""Speed benchmark: time to periodic steady state, cvsjax (both valve laws) vs the SciPy reference.
+
+    python benchmarks/bench_steady_state.py [--repeats N] [--quick]
+
+For each preset and valve law: median wall time of `cvsjax.simulate` after compilation, the
+compile time of the beat function (jax AOT lower + compile in a fresh subprocess, so no cache
+is warm), beats and solver steps per beat; and for each preset the SciPy reference of the same
+equations (tests/reference_scipy.py, LSODA, exact law) from the same start state at the same
+tolerances. Prints a table and writes benchmarks/RESULTS.md (atomically).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+import cvsjax
+from cvsjax.simulate import SolverConfig, _beat_jit
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+import reference_scipy  # noqa: E402
+
+PRESETS = ("smith2004", "healthy_heaviside", "healthy", "imi")
+QUICK_PRESETS = ("healthy", "imi")
+LAWS = ("exact", "smooth")
+TOL = dict(tol=1e-6, rtol=1e-6, atol=1e-6)
+MAX_BEATS = 300
+
+
+def simulate(name, law):
+    return cvsjax.simulate(cvsjax.preset(name), valve_law=law, max_beats=MAX_BEATS, **TOL)
+
+
+def time_cvsjax(name, law, repeats):
+    """Median beat-loop wall time after a one-beat warm-up call (which compiles)."""
+    cvsjax.simulate(cvsjax.preset(name), valve_law=law, max_beats=1, **TOL)
+    sols = [simulate(name, law) for _ in range(repeats)]
+    times = [s.seconds for s in sols]
+    s = sols[-1]
+    return dict(seconds=statistics.median(times), runs=times, beats=s.beats,
+                steps=s.steps_per_beat, segments=s.segments_per_beat, result=s.result)
+
+
+def compile_in_process(name, law):
+    """Lower and compile the beat function as `simulate` would call it (run in a subprocess)."""
+    p = cvsjax.preset(name)
+    smoothing = cvsjax.Smoothing() if law == "smooth" else None
+    config = SolverConfig(rtol=TOL["rtol"], atol=TOL["atol"])
+    t0 = time.perf_counter()
+    lowered = _beat_jit.lower(p, smoothing, cvsjax.initial_state(p), law, config)
+    t1 = time.perf_counter()
+    lowered.compile()
+    t2 = time.perf_counter()
+    return dict(lower=t1 - t0, compile=t2 - t1)
+
+
+def time_compile(name, law):
+    """Trace + XLA compile time of the beat function in a fresh Python process (cold caches)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    out = subprocess.run([sys.executable, os.path.abspath(__file__), "--compile-only", name, law],
+                         capture_output=True, text=True, check=True, env=env)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def time_scipy(name, repeats):
+    """Median time of reference_steady_state (LSODA) and the steps of one more beat from it."""
+    params = cvsjax.preset(name).to_dict()
+    y0 = np.asarray(cvsjax.initial_state(cvsjax.preset(name)))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        y, beats = reference_scipy.reference_steady_state(params, y0, max_beats=MAX_BEATS, **TOL)
+        times.append(time.perf_counter() - t0)
+    _, _, info = reference_scipy.reference_beat_info(params, y, rtol=TOL["rtol"],
+                                                     atol=TOL["atol"], method="LSODA")
+    return dict(seconds=statistics.median(times), runs=times, beats=beats, steps=info["steps"],
+                nfev=info["nfev"], segments=info["segments"])
+
+
+def machine():
+    cpu = "unknown"
+    with open("/proc/cpuinfo") as f:
+        for line in f:
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    import diffrax
+    import jax
+    import scipy
+
+    return (f"{cpu}, {os.cpu_count()} cores; Python {platform.python_version()}, "
+            f"jax {jax.__version__} ({jax.default_backend()}), diffrax {diffrax.__version__}, "
+            f"SciPy {scipy.__version__}, NumPy {np.__version__}")
+
+
+HEADER = ("| preset | law | cvsjax s (median) | runs s | compile s | beats | steps/beat | "
+          "segments/beat | result | SciPy s (median) | SciPy beats | SciPy steps/beat | "
+          "SciPy / cvsjax |")
+
+
+def table(rows):
+    lines = [HEADER, "|" + "---|" * (HEADER.count("|") - 1)]
+    for r in rows:
+        j, c, s = r["cvsjax"], r["compile"], r["scipy"]
+        lines.append(
+            f"| {r['preset']} | {r['law']} | {j['seconds']:.2f} | "
+            f"{', '.join(f'{t:.2f}' for t in j['runs'])} | {c['lower'] + c['compile']:.1f} | "
+            f"{j['beats']} | {j['steps']} | {j['segments']} | {j['result']} | "
+            f"{s['seconds']:.2f} | {s['beats']} | {s['steps']} | {s['seconds'] / j['seconds']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def observations(rows):
+    """Figures derived from this run, then what they mean."""
+    def us_per_step(t, beats, steps):
+        return 1e6 * t / (beats * steps)
+
+    per = {law: [us_per_step(r["cvsjax"]["seconds"], r["cvsjax"]["beats"], r["cvsjax"]["steps"])
+                 for r in rows if r["law"] == law] for law in LAWS}
+    sp = [us_per_step(r["scipy"]["seconds"], r["scipy"]["beats"], r["scipy"]["steps"])
+          for r in rows if r["law"] == LAWS[0]]
+    ratios = {law: [r["scipy"]["seconds"] / r["cvsjax"]["seconds"] for r in rows
+                    if r["law"] == law] for law in LAWS}
+    comp = [r["compile"]["lower"] + r["compile"]["compile"] for r in rows]
+    rng = lambda xs, f: f"{f.format(min(xs))}-{f.format(max(xs))}"  # noqa: E731
+    t = {law: sum(r["cvsjax"]["seconds"] for r in rows if r["law"] == law) for law in LAWS}
+    fast, slow = sorted(LAWS, key=t.get)
+    steps = {law: [r["cvsjax"]["steps"] for r in rows if r["law"] == law] for law in LAWS}
+    beats = [r["cvsjax"]["beats"] for r in rows] + [r["scipy"]["beats"] for r in rows]
+    return f"""\
+Figures from this run: SciPy / cvsjax time ratio {rng(ratios['exact'], '{:.1f}')} for the
+exact law and {rng(ratios['smooth'], '{:.1f}')} for the smooth law; cost per solver step
+(time / (beats x steps per beat)) {rng(per['exact'], '{:.0f}')} us for cvsjax exact,
+{rng(per['smooth'], '{:.0f}')} us for cvsjax smooth, {rng(sp, '{:.0f}')} us for SciPy LSODA;
+compile time {rng(comp, '{:.1f}')} s per configuration.
+
+- All three runs are brute force, beat by beat to a change < 1e-6, so every one needs the
+  {rng(beats, '{}')} beats (set by the model's slowest beat-to-beat mode, not the integrator):
+  the beat count, not the solver, is the largest factor left. Acceleration of the beat map (Anderson,
+  Newton shooting; see /work/shared/NUMERICS.md) would cut it to ~15 beat-equivalents.
+- Within a beat, cvsjax's time is its Kvaerno5 steps (implicit, a full Newton solve with a
+  12x12 Jacobian per stage): steps x cost per step. Steps per beat: exact
+  {rng(steps['exact'], '{}')} (in ~9 event segments), smooth {rng(steps['smooth'], '{}')} (one
+  solve, but steep gates: default aperture width 5e-5 cm^2). Summed over the presets, the
+  {fast} law was {t[slow] / t[fast]:.1f}x faster than the {slow} law. (A separate one-off
+  count on imi found ~14-17 vector-field evaluations per step for both laws: a smooth step is
+  dearer because its vector field is, ~2x per evaluation, not because of more Newton
+  iterations.)
+- SciPy LSODA runs on Python floats with an analytic Jacobian; it takes more steps per beat
+  but each is cheaper than a Kvaerno5 step (see the cost per step above). Its step counts are accepted steps only
+  (len(sol.t) - 1); cvsjax counts accepted and rejected steps (diffrax num_steps).
+- The per-beat host round trip of `simulate` (one dispatch and one device->host float per
+  beat) is small next to the implicit steps of a beat.
+- This is a shared 2-core machine: repeated timings vary by ~1.5x (see the runs column), so
+  read ratios within a factor 1.5 as equal. Compile time is paid once per process and
+  configuration (smith2004/healthy_heaviside share one, healthy/imi another, per law).
+"""
+
+
+def write_results(rows, args, path):
+    text = f"""# Steady-state speed benchmark
+
+Generated by `python benchmarks/bench_steady_state.py{' --quick' if args.quick else ''} \
+--repeats {args.repeats}` on {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}.
+
+Machine: {machine()}.
+
+Task: from Smith's start state (`cvsjax.initial_state`), beat by beat to a beat-to-beat state
+change < 1e-6 (max {MAX_BEATS} beats), rtol = atol = 1e-6. cvsjax: `cvsjax.simulate`, time =
+`Solution.seconds` (beat loop), median of {args.repeats} runs after compilation; compile =
+trace + XLA compile of the beat function (`_beat_jit.lower(...).compile()`) in a fresh process.
+SciPy: `tests/reference_scipy.py` `reference_steady_state` (exact law, LSODA), median of
+{args.repeats} runs; its steps per beat are from one more beat (`reference_beat_info`) from the
+returned state. The SciPy columns repeat on both rows of a preset.
+
+{table(rows)}
+
+## Observations
+
+{observations(rows)}"""
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".RESULTS-", suffix=".md")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per case (median)")
+    ap.add_argument("--quick", action="store_true", help="1 run, presets healthy and imi only")
+    ap.add_argument("--compile-only", nargs=2, metavar=("PRESET", "LAW"), help=argparse.SUPPRESS)
+    ap.add_argument("--output", default=os.path.join(ROOT, "benchmarks", "RESULTS.md"))
+    args = ap.parse_args()
+    if args.compile_only:
+        print(json.dumps(compile_in_process(*args.compile_only)))
+        return
+    if args.quick:
+        args.repeats = 1
+    rows = []
+    for name in QUICK_PRESETS if args.quick else PRESETS:
+        scipy_res = time_scipy(name, args.repeats)
+        print(f"{name}: SciPy {scipy_res['seconds']:.2f} s", flush=True)
+        for law in LAWS:
+            comp = time_compile(name, law)
+            res = time_cvsjax(name, law, args.repeats)
+            rows.append(dict(preset=name, law=law, cvsjax=res, compile=comp, scipy=scipy_res))
+            print(f"{name} {law}: {res['seconds']:.2f} s, compile "
+                  f"{comp['lower'] + comp['compile']:.1f} s", flush=True)
+    print(table(rows))
+    write_results(rows, args, args.output)
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,168 @@
+"""The `cvsjax` command line: simulate and reproduce."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import sys
+
+from ._io import atomic_write_text
+
+
+def _parse_set(items) -> dict:
+    values = {}
+    for item in items or []:
+        name, sep, raw = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected NAME=VALUE")
+        try:
+            values[name.strip()] = float(raw)
+        except ValueError:
+            raise ValueError(f"--set {item!r}: value {raw!r} is not a number") from None
+    return values
+
+
+def _params_from_args(args):
+    import cvsjax
+
+    params = cvsjax.preset(args.preset)
+    if args.params:
+        params = cvsjax.load_json(args.params, base=params)
+    return cvsjax.with_values(params, **_parse_set(args.set))
+
+
+def _json_ready(obj):
+    if isinstance(obj, dict):
+        return {k: _json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def trace_csv(sol) -> str:
+    """The last beat as CSV: `t [s]` then every signal with its unit in brackets."""
+    from .model import SIGNAL_NAMES, SIGNAL_UNITS
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["t [s]"] + [f"{n} [{SIGNAL_UNITS[n]}]" for n in SIGNAL_NAMES])
+    for i, t in enumerate(sol.t):
+        w.writerow([f"{t:.6f}"] + [f"{sol.traces[n][i]:.10g}" for n in SIGNAL_NAMES])
+    return buf.getvalue()
+
+
+def _simulate(params, args, label):
+    import cvsjax
+
+    sys.stderr.write(f"{label}: simulating to steady state ({args.valve_law} law)\n")
+    n_points = int(round(float(params.period) / 1e-3)) + 1  # 1 ms samples
+    sol = cvsjax.simulate(
+        params, valve_law=args.valve_law, tol=args.tol, max_beats=args.max_beats,
+        n_points=n_points, progress=True,
+    )  # fmt: skip
+    sys.stderr.write(
+        f"{label}: {sol.result} after {sol.beats} beats, {sol.steps_per_beat} steps per beat, "
+        f"{sol.seconds:.1f} s\n"
+    )
+    return sol
+
+
+def cmd_simulate(args) -> int:
+    import cvsjax
+    from cvsjax import plotting
+
+    params = _params_from_args(args)
+    sol = _simulate(params, args, args.preset)
+    m = cvsjax.metrics(sol)
+    out = {**m, "beats": sol.beats, "result": sol.result}
+    os.makedirs(args.out, exist_ok=True)
+    atomic_write_text(os.path.join(args.out, "trace.csv"), trace_csv(sol))
+    atomic_write_text(
+        os.path.join(args.out, "metrics.json"), json.dumps(_json_ready(out), indent=2) + "\n"
+    )
+    fig = plotting.single_pv_loop(sol, f"{args.preset} ({args.valve_law} valve law)")
+    plotting.save_figure(fig, os.path.join(args.out, "pv_loop.png"))
+    for k in ("EDV", "ESV", "SV", "EF", "CO", "regurgitant_fraction", "P_ao_sys", "P_ao_dia"):
+        print(f"{k:22s} {m[k]:10.4g} {cvsjax.METRIC_UNITS[k]}")
+    print(f"wrote {args.out}/trace.csv, metrics.json, pv_loop.png")
+    return 0 if sol.result == "converged" else 1
+
+
+REPRODUCE_CASES = ("healthy_heaviside", "healthy", "imi")
+
+
+def cmd_reproduce(args) -> int:
+    import cvsjax
+    from cvsjax import paper, plotting
+
+    sols = {}
+    for case in REPRODUCE_CASES:
+        sols[case] = _simulate(cvsjax.preset(case), args, case)
+    mets = {case: cvsjax.metrics(s) for case, s in sols.items()}
+    rows = paper.comparison_rows(mets, {c: float(s.params.period) for c, s in sols.items()})
+    os.makedirs(args.out, exist_ok=True)
+    out = {c: {**m, "beats": sols[c].beats, "result": sols[c].result} for c, m in mets.items()}
+    atomic_write_text(
+        os.path.join(args.out, "metrics.json"), json.dumps(_json_ready(out), indent=2) + "\n"
+    )
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, ["case", "metric", "paper", "cvsjax", "unit"], lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(os.path.join(args.out, "paper_comparison.csv"), buf.getvalue())
+    plotting.paper_figures(sols, args.out)
+    print(paper.format_table(rows))
+    print(f"wrote {args.out}/metrics.json, paper_comparison.csv, fig04.png ... fig11.png")
+    return 0 if all(s.result == "converged" for s in sols.values()) else 1
+
+
+def _add_solver_args(p, default_law):
+    p.add_argument("--valve-law", choices=("exact", "smooth"), default=default_law,
+                   help=f"valve law (default {default_law})")
+    p.add_argument("--tol", type=float, default=1e-6, help="steady-state tolerance (1e-6)")
+    p.add_argument("--max-beats", type=int, default=300, help="beat limit (300)")
+    p.add_argument("--out", required=True, help="output folder")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .parameters import PRESETS
+
+    parser = argparse.ArgumentParser(
+        prog="cvsjax",
+        description="Differentiable cardiovascular model with mitral valve dynamics "
+        "(Smith 2004, Paeme 2011).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("simulate", help="simulate one preset to periodic steady state",
+                       description="Simulate to steady state; write trace.csv (1 ms), "
+                       "metrics.json and pv_loop.png to --out.")
+    p.add_argument("--preset", required=True, help=f"one of {', '.join(PRESETS)}")
+    p.add_argument("--params", help="JSON file of flat name -> value applied on the preset")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="override one parameter (repeatable), e.g. --set Ks=0.06")
+    _add_solver_args(p, "smooth")
+    p.set_defaults(func=cmd_simulate)
+    r = sub.add_parser("reproduce", help="reproduce Paeme 2011: figures 4-11 and the paper table",
+                       description="Run healthy_heaviside, healthy and imi; write metrics.json, "
+                       "paper_comparison.csv and fig04.png ... fig11.png to --out.")
+    _add_solver_args(r, "exact")
+    r.set_defaults(func=cmd_reproduce)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, OSError) as err:
+        print(f"cvsjax {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

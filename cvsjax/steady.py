@@ -1,0 +1,131 @@
+"""Periodic steady state by Newton shooting, and its derivatives by the implicit function theorem.
+
+The beat map Phi (start-of-beat state -> state one beat later) conserves total volume, so
+it has an eigenvalue 1 along it: the fixed point is sought in 11 reduced coordinates z
+(the state without V_pu, which is V_total minus the other five volumes).
+Derivatives use forward mode through the smooth law's solve; the exact law's event
+times carry no sensitivities there, so only the smooth law is differentiated.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .metrics import waveform_metrics
+from .model import IDX, SIGNAL_NAMES, VOLUME_IDX, signals
+from .parameters import Parameters, with_values
+from .simulate import SolverConfig, beat
+from .smoothing import Smoothing
+
+_ELIMINATED = IDX["V_pu"]
+_KEEP = tuple(i for i in range(12) if i != _ELIMINATED)
+_OTHER_VOLUMES = tuple(i for i in VOLUME_IDX if i != _ELIMINATED)
+
+
+def reduce_state(y):
+    """The 11 coordinates kept by the volume constraint (all but V_pu)."""
+    return y[..., jnp.array(_KEEP)]
+
+
+def full_state(z, v_total):
+    """Rebuild the 12-state from reduced `z`, with V_pu = V_total - the other volumes [ml]."""
+    others = z[..., jnp.array([_KEEP.index(i) for i in _OTHER_VOLUMES])]
+    v_pu = v_total - jnp.sum(others, axis=-1)
+    return jnp.insert(z, _ELIMINATED, v_pu, axis=-1)
+
+
+def _beat_residual_and_trace(z, params, smoothing, config):
+    y0 = full_state(z, params.V_total)
+    y1, ts, trace, steps, ok, _ = beat(
+        params, y0, law="smooth", smoothing=smoothing, config=config,
+        adjoint=diffrax.ForwardMode(),
+    )  # fmt: skip
+    return reduce_state(y1) - z, (ts, trace, ok)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _newton_pieces(params, smoothing, z, config):
+    def fn(zz):
+        res, (_, _, ok) = _beat_residual_and_trace(zz, params, smoothing, config)
+        return res, (res, ok)
+
+    jac, (res, ok) = jax.jacfwd(fn, has_aux=True)(z)
+    return res, jac, ok
+
+
+def periodic_state(
+    params: Parameters,
+    y0,
+    *,
+    smoothing: Smoothing | None = None,
+    config: SolverConfig = SolverConfig(),
+    tol: float = 1e-11,
+    max_iter: int = 12,
+):
+    """Fixed point of the smooth law's beat map by Newton shooting from `y0` (12,).
+
+    Stops when the Newton update is below `tol` relative (or stalls at integrator noise).
+    Returns `(y_star, iterations, converged)`. Start from a few brute-force beats.
+    """
+    smoothing = Smoothing() if smoothing is None else smoothing
+    z = reduce_state(jnp.asarray(y0))
+    scale = jnp.abs(z) + 1.0
+    last = np.inf
+    for it in range(1, max_iter + 1):
+        res, jac, ok = _newton_pieces(params, smoothing, z, config)
+        if not bool(ok):
+            return full_state(z, params.V_total), it, False
+        step = jnp.linalg.solve(jac, -res)
+        z = z + step
+        size = float(jnp.max(jnp.abs(step) / scale))
+        if size < tol or (size > 0.5 * last and size < 1e3 * tol):
+            return full_state(z, params.V_total), it, True
+        last = size
+    return full_state(z, params.V_total), max_iter, False
+
+
+def steady_metric_gradient(
+    params: Parameters,
+    names,
+    y_star,
+    *,
+    metric: str,
+    smoothing: Smoothing | None = None,
+    config: SolverConfig = SolverConfig(),
+):
+    """d metric / d parameter at the periodic steady state `y_star`, by the implicit
+    function theorem: dz*/dtheta = -(dF/dz)^-1 dF/dtheta with F(z) = Phi(z) - z.
+
+    **Arguments:** `names`: flat parameter names; `metric`: a name of
+    `cvsjax.metrics.waveform_metrics`. **Returns:** `(value, {name: derivative})`.
+    """
+    smoothing = Smoothing() if smoothing is None else smoothing
+    names = tuple(names)
+    theta = jnp.stack([jnp.asarray(getattr(params, n), dtype=jnp.float64) for n in names])
+    z_star = reduce_state(jnp.asarray(y_star))
+    value, ((f_z, f_theta), (m_z, m_theta)) = _metric_jacobians(
+        params, smoothing, z_star, theta, names, metric, config
+    )
+    dz_dtheta = -jnp.linalg.solve(f_z, f_theta)
+    grad = m_theta + m_z @ dz_dtheta
+    return float(value), {n: float(g) for n, g in zip(names, grad)}
+
+
+@functools.partial(jax.jit, static_argnames=("names", "metric", "config"))
+def _metric_jacobians(params, smoothing, z, theta, names, metric, config):
+    def fn(z, theta):
+        p = with_values(params, **dict(zip(names, theta)))
+        res, (ts, trace, _) = _beat_residual_and_trace(z, p, smoothing, config)
+        sig = jax.vmap(lambda t, y: signals(t, y, p))(ts, trace)
+        m = waveform_metrics(
+            ts, {k: sig[k] for k in SIGNAL_NAMES}, p.HR, p.mitral == "aperture"
+        )[metric]
+        return (res, m), m
+
+    jacobians, value = jax.jacfwd(fn, argnums=(0, 1), has_aux=True)(z, theta)
+    return value, jacobians

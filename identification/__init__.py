@@ -1,0 +1,1 @@
+"""Fitting and studies built on cvsjax (grows with the identification issues)."""

@@ -1,0 +1,23 @@
+"""The exact law against an independent SciPy solution of the same equations."""
+
+import numpy as np
+import pytest
+from reference_scipy import reference_beat
+
+import cvsjax
+from cvsjax.simulate import SolverConfig, beat
+
+TIGHT = SolverConfig(rtol=1e-10, atol=1e-10)
+SCALE = np.array([1.0] * 10 + [0.01, 0.01])
+
+
+@pytest.mark.parametrize("preset", cvsjax.PRESETS)
+def test_exact_law_matches_scipy_on_one_beat(steady, preset):
+    sol = steady(preset, "exact")
+    p, y0 = sol.params, sol.y_start
+    y1, ts, trace, steps, ok, segments = beat(p, y0, law="exact", config=TIGHT)
+    assert bool(ok) and int(segments) >= 7
+    y1_ref, trace_ref, _ = reference_beat(p.to_dict(), np.asarray(y0), np.asarray(ts))
+    err_end = np.max(np.abs(np.asarray(y1) - y1_ref) / (np.abs(y1_ref) + SCALE))
+    err_trace = np.max(np.abs(np.asarray(trace) - trace_ref) / (np.max(np.abs(trace_ref), 0) + SCALE))
+    assert err_end < 1e-6 and err_trace < 1e-6, (err_end, err_trace)

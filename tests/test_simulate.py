@@ -1,0 +1,113 @@
+import numpy as np
+import pytest
+
+import cvsjax
+from cvsjax.metrics import PV_EVENTS
+from cvsjax.model import VOLUME_IDX
+from cvsjax.simulate import _beat_jit
+
+LAWS = ("exact", "smooth")
+
+
+@pytest.mark.parametrize("preset", cvsjax.PRESETS)
+@pytest.mark.parametrize("law", LAWS)
+def test_steady_state_is_reached_with_every_signal(steady, preset, law):
+    sol = steady(preset, law)
+    assert sol.result == "converged" and sol.change < 1e-6
+    assert 60 <= sol.beats <= 200  # MODEL.md: 75-100 beats to 1e-6
+    assert sol.steps_per_beat > 50
+    for name in cvsjax.SIGNAL_NAMES:
+        assert sol[name].shape == sol.t.shape and np.isfinite(sol[name]).all()
+    assert sol.t[0] == 0.0 and sol.t[-1] == pytest.approx(60 / float(sol.params.HR))
+
+
+@pytest.mark.parametrize("law", LAWS)
+def test_blood_volume_is_conserved_over_100_beats(law):
+    p = cvsjax.preset("imi")
+    sol = cvsjax.simulate(p, valve_law=law, tol=0.0, max_beats=100)
+    assert sol.beats == 100 and sol.result == "max_beats"
+    drift = abs(sol.y_final[list(VOLUME_IDX)].sum() - 1500.0) / 1500.0
+    assert drift < 1e-9
+
+
+def test_status_and_throw():
+    p = cvsjax.preset("healthy")
+    sol = cvsjax.simulate(p, valve_law="exact", max_beats=3)
+    assert sol.result == "max_beats" and sol.beats == 3 and len(sol.change_history) == 3
+    with pytest.raises(RuntimeError, match="max_beats after 3 beats"):
+        cvsjax.simulate(p, valve_law="exact", max_beats=3, throw=True)
+    with pytest.raises(ValueError, match="valve_law"):
+        cvsjax.simulate(p, valve_law="soft")
+    with pytest.raises(KeyError, match="unknown signal"):
+        sol["P_xx"]
+
+
+def test_a_new_parameter_value_does_not_recompile():
+    p = cvsjax.preset("imi")
+    cvsjax.simulate(p, valve_law="exact", max_beats=2)
+    before = _beat_jit._cache_size()
+    cvsjax.simulate(cvsjax.with_values(p, Ks=0.06, Ees_lvf=1.3, HR=70.0), valve_law="exact", max_beats=2)
+    assert _beat_jit._cache_size() == before
+
+
+# Agreement of the smooth law (default widths) with the exact law at steady state.
+VOLUME_METRICS = ("EDV", "ESV", "SV", "SV_forward", "regurgitant_volume")
+PRESSURE_METRICS = ("P_ao_sys", "P_ao_dia", "P_lv_max", "EDP")
+TIME_METRICS = ("t_Q_mt_peak", "t_mv_open", "t_A_max", "t_mv_close")
+
+
+def _disagreement(a, b):
+    vol = max(abs(a[k] - b[k]) for k in VOLUME_METRICS)
+    vol = max(vol, *(abs(a["pv_corners"][e]["V_lv"] - b["pv_corners"][e]["V_lv"]) for e in PV_EVENTS))
+    prs = max(abs(a[k] - b[k]) for k in PRESSURE_METRICS)
+    prs = max(prs, *(abs(a["pv_corners"][e]["P_lv"] - b["pv_corners"][e]["P_lv"]) for e in PV_EVENTS))
+    flow = abs(a["Q_mt_peak"] - b["Q_mt_peak"]) / abs(b["Q_mt_peak"])
+    times = [abs(a[k] - b[k]) for k in TIME_METRICS if np.isfinite(b[k])]
+    return vol, prs, flow, max(times)
+
+
+@pytest.mark.parametrize("preset", cvsjax.PRESETS)
+def test_smooth_law_matches_exact_law(steady, preset):
+    smooth = cvsjax.metrics(steady(preset, "smooth"))
+    exact = cvsjax.metrics(steady(preset, "exact"))
+    vol, prs, flow, dt = _disagreement(smooth, exact)
+    assert vol < 0.2 and prs < 0.2 and flow < 0.005 and dt < 0.002, (vol, prs, flow, dt)
+
+
+def test_disagreement_shrinks_with_the_widths(steady):
+    exact_sol = steady("imi", "exact")
+    exact = cvsjax.metrics(exact_sol)
+    vols = []
+    for factor in (8.0, 2.0, 0.5):
+        sm = cvsjax.Smoothing().scaled(factor)
+        sol = cvsjax.simulate(exact_sol.params, smoothing=sm, y0=exact_sol.y_start, tol=1e-7)
+        assert sol.converged
+        vols.append(_disagreement(cvsjax.metrics(sol), exact)[0])
+    assert vols[0] > vols[1] > vols[2]
+    assert vols[0] / vols[2] > 8  # roughly linear in the width (16x)
+
+
+def _isovolumic_time(sol):
+    """Time [s] the LV is pressurised above P_pu + 2 mmHg with |dV_lv/dt| < 1 ml/s."""
+    dv = np.gradient(sol["V_lv"], sol.t)
+    iso = (np.abs(dv) < 1.0) & (sol["P_lv"] > sol["P_pu"] + 2.0)
+    return iso[:-1].sum() * (sol.t[1] - sol.t[0])
+
+
+def test_paper_findings_hold(steady):
+    healthy, heav, imi = steady("healthy"), steady("healthy_heaviside"), steady("imi")
+    m_h, m_hh, m_imi = (cvsjax.metrics(s) for s in (healthy, heav, imi))
+    # healthy loops within about 1.5 ml of the Heaviside loops at the corners
+    for e in PV_EVENTS:
+        assert abs(m_h["pv_corners"][e]["V_lv"] - m_hh["pv_corners"][e]["V_lv"]) < 1.5
+    # IMI: loop shifted right, ESV above 75 ml
+    assert m_imi["ESV"] > 75 and m_imi["EDV"] > m_h["EDV"] + 30
+    # no isovolumic phases in IMI, while the healthy heart has them
+    assert _isovolumic_time(imi) < 0.002
+    assert _isovolumic_time(healthy) > 0.02
+    # negative transmitral flow in systole (while P_lv > P_pu)
+    systole = imi["P_lv"] > imi["P_pu"] + 5
+    assert imi["Q_mt"][systole].min() < -50 and m_imi["regurgitant_fraction"] > 0.2
+    # the aperture never closes below dc
+    assert imi["A_mt"].min() >= 0.2 - 1e-12 and healthy["A_mt"].min() >= -1e-12
+    assert m_h["regurgitant_fraction"] < m_imi["regurgitant_fraction"]
