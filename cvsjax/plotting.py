@@ -52,16 +52,17 @@ def pv_loops(sol_ref, sol_new, labels, chamber="lv", title=None):
 
 
 def pressures_across_mitral(sol_ref, sol_new, labels, title=None):
-    """P_pu and P_lv over the beat for two solutions."""
-    fig = _pair(
-        sol_ref, sol_new, labels, title or "Pressures across the mitral valve", "pressure [mmHg]",
-        "time in beat [s]",
-        lambda s: [(s.t, s["P_pu"], ": P_pu"), (s.t, s["P_lv"], ": P_lv")],
-    )  # fmt: skip
-    ax = fig.axes[0]
-    for line in ax.lines[1::2]:
-        line.set_alpha(0.55)
-    ax.set_ylim(-5, 40)
+    """P_pu (green) and P_lv (black) over the beat; reference dotted, new solid."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    for sol, label, style in ((sol_ref, labels[0], REFERENCE_STYLE), (sol_new, labels[1], NEW_STYLE)):
+        for name, color in (("P_pu", "tab:green"), ("P_lv", "black")):
+            ax.plot(sol.t, sol[name], label=f"{name}, {label}",
+                    **{**style, "color": color})
+    ax.set(title=title or "Pressures across the mitral valve", xlabel="time in beat [s]",
+           ylabel="pressure [mmHg]", ylim=(-5, 30))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
     return fig
 
 

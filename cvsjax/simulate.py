@@ -56,20 +56,6 @@ def state_change(y_old, y_new):
     return jnp.max(jnp.abs(y_new - y_old) / (jnp.abs(y_old) + _STATE_SCALE), axis=-1)
 
 
-class FiniteNewton(optx.Newton):
-    """`optimistix.Newton` that never returns a non-finite root.
-
-    When Newton diverges inside an implicit stage, diffrax rejects the step; but under
-    forward-mode differentiation the implicit-function tangent is still solved at the
-    returned root, and lineax raises on a non-finite one. Returning 0 there keeps the
-    (discarded) tangent finite.
-    """
-
-    def postprocess(self, fn, y, aux, args, options, state, tags, result):
-        y = jax.tree.map(lambda v: jnp.where(jnp.isfinite(v), v, 0.0), y)
-        return y, aux, {}
-
-
 @dataclasses.dataclass(frozen=True)
 class SolverConfig:
     """Integrator settings (static: a change compiles a new beat function).
@@ -86,7 +72,7 @@ class SolverConfig:
     n_points: int = 1001
 
     def solver(self):
-        newton = FiniteNewton(rtol=self.rtol, atol=self.atol)  # tighter never converges at 1e-9
+        newton = optx.Newton(rtol=self.rtol, atol=self.atol)  # tighter never converges at 1e-9
         return diffrax.Kvaerno5(root_finder=newton)
 
     def controller(self):
@@ -228,9 +214,13 @@ class Solution:
 
 def _progress_printer(progress) -> Callable[[int, float], None] | None:
     if progress is True:
+        tty = sys.stderr.isatty()
 
         def show(beat_no, change):
-            sys.stderr.write(f"\r  beat {beat_no:4d}  change {change:.2e}")
+            if tty:
+                sys.stderr.write(f"\r  beat {beat_no:4d}  change {change:.2e}")
+            elif beat_no % 10 == 1:
+                sys.stderr.write(f"  beat {beat_no:4d}  change {change:.2e}\n")
             sys.stderr.flush()
 
         return show
@@ -291,7 +281,7 @@ def simulate(
         if change < tol and beat_no >= min_beats:
             result = "converged"
             break
-    if show and progress is True:
+    if show and progress is True and sys.stderr.isatty():
         sys.stderr.write("\n")
     if result == "solver_failure":
         y_start = y

@@ -116,16 +116,31 @@ def steady_metric_gradient(
     return float(value), {n: float(g) for n, g in zip(names, grad)}
 
 
+def _residual_and_metrics(z, params, smoothing, config):
+    res, (ts, trace, _) = _beat_residual_and_trace(z, params, smoothing, config)
+    sig = jax.vmap(lambda t, y: signals(t, y, params))(ts, trace)
+    traces = {k: sig[k] for k in SIGNAL_NAMES}
+    return res, waveform_metrics(ts, traces, params.HR, params.mitral == "aperture")
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _steady_metrics(params, smoothing, z, config):
+    return _residual_and_metrics(z, params, smoothing, config)[1]
+
+
+def steady_metrics(params, y_star, *, smoothing=None, config: SolverConfig = SolverConfig()):
+    """`waveform_metrics` (name -> float) of the smooth-law beat from `y_star`."""
+    smoothing = Smoothing() if smoothing is None else smoothing
+    out = _steady_metrics(params, smoothing, reduce_state(jnp.asarray(y_star)), config)
+    return {k: float(v) for k, v in out.items()}
+
+
 @functools.partial(jax.jit, static_argnames=("names", "metric", "config"))
 def _metric_jacobians(params, smoothing, z, theta, names, metric, config):
     def fn(z, theta):
         p = with_values(params, **dict(zip(names, theta)))
-        res, (ts, trace, _) = _beat_residual_and_trace(z, p, smoothing, config)
-        sig = jax.vmap(lambda t, y: signals(t, y, p))(ts, trace)
-        m = waveform_metrics(
-            ts, {k: sig[k] for k in SIGNAL_NAMES}, p.HR, p.mitral == "aperture"
-        )[metric]
-        return (res, m), m
+        res, metrics = _residual_and_metrics(z, p, smoothing, config)
+        return (res, metrics[metric]), metrics[metric]
 
     jacobians, value = jax.jacfwd(fn, argnums=(0, 1), has_aux=True)(z, theta)
     return value, jacobians

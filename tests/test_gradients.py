@@ -5,9 +5,10 @@ import pytest
 
 import cvsjax
 from cvsjax.simulate import SolverConfig
-from cvsjax.steady import periodic_state, steady_metric_gradient
+from cvsjax.steady import periodic_state, steady_metric_gradient, steady_metrics
 
 NAMES = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
+METRICS = ("ESV", "SV_forward")
 CONFIG = SolverConfig(rtol=1e-9, atol=1e-9)
 
 
@@ -25,18 +26,18 @@ def test_newton_fixed_point_is_a_brute_force_steady_state(imi_fixed_point, stead
     assert np.max(np.abs(np.asarray(y_star) - brute) / (np.abs(brute) + 1)) < 2e-5
 
 
-@pytest.mark.parametrize("metric", ["ESV", "SV_forward"])
-def test_steady_state_gradient_matches_central_differences(imi_fixed_point, metric):
+def test_steady_state_gradients_match_central_differences(imi_fixed_point):
     p, y_star = imi_fixed_point
-    value, grad = steady_metric_gradient(p, NAMES, y_star, metric=metric, config=CONFIG)
+    grads = {m: steady_metric_gradient(p, NAMES, y_star, metric=m, config=CONFIG)[1] for m in METRICS}
     for name in NAMES:
         x = float(getattr(p, name))
-        h = 1e-4 * x
+        h = 1e-3 * x  # 1e-4 drowns in the integrator noise of a 1e-9 solve
         vals = []
         for sign in (1, -1):
             q = cvsjax.with_values(p, **{name: x + sign * h})
             yq, _, ok = periodic_state(q, y_star, config=CONFIG)
             assert ok
-            vals.append(steady_metric_gradient(q, (name,), yq, metric=metric, config=CONFIG)[0])
-        fd = (vals[0] - vals[1]) / (2 * h)
-        assert grad[name] == pytest.approx(fd, rel=1e-4, abs=1e-6 * abs(value) / x), name
+            vals.append(steady_metrics(q, yq, config=CONFIG))
+        for m in METRICS:
+            fd = (vals[0][m] - vals[1][m]) / (2 * h)
+            assert grads[m][name] == pytest.approx(fd, rel=1e-4), (m, name)

@@ -1,0 +1,77 @@
+import csv
+import json
+
+import pytest
+
+import cvsjax
+from cvsjax.cli import main
+
+
+def _png(path):
+    data = path.read_bytes()
+    return data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    assert main(["reproduce", "--out", str(out)]) == 0
+    return out
+
+
+def test_reproduce_writes_metrics_table_and_figures(reproduced, capsys):
+    metrics = json.loads((reproduced / "metrics.json").read_text())
+    assert set(metrics) == {"healthy_heaviside", "healthy", "imi"}
+    for case in metrics.values():
+        assert set(cvsjax.METRIC_NAMES) <= set(case) and case["result"] == "converged"
+    with open(reproduced / "paper_comparison.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == ["case", "metric", "paper", "cvsjax", "unit"]
+    keys = {(r["case"], r["metric"]) for r in rows}
+    for k in [("healthy", "t_mv_open"), ("healthy", "t_A_max"), ("healthy", "t_mv_close"),
+              ("healthy", "Q_mt_peak"), ("healthy", "ESV"), ("healthy", "SV"), ("imi", "ESV"),
+              ("imi", "SV"), ("healthy_vs_heaviside", "dV_lv_av_open")]:  # fmt: skip
+        assert k in keys
+    imi_esv = next(r for r in rows if r["case"] == "imi" and r["metric"] == "ESV")
+    assert float(imi_esv["cvsjax"]) == pytest.approx(metrics["imi"]["ESV"])
+    for n in range(4, 12):
+        assert _png(reproduced / f"fig{n:02d}.png")
+
+
+def test_simulate_writes_trace_metrics_and_figure(tmp_path):
+    params = tmp_path / "p.json"
+    params.write_text(json.dumps({"Amax": 1.25}))
+    out = tmp_path / "sim"
+    rc = main(["simulate", "--preset", "imi", "--params", str(params), "--set", "Ks=0.06",
+               "--valve-law", "exact", "--out", str(out)])  # fmt: skip
+    assert rc == 0
+    with open(out / "trace.csv") as f:
+        rows = list(csv.reader(f))
+    assert rows[0][0] == "t [s]" and "P_lv [mmHg]" in rows[0] and "A_mt [cm^2]" in rows[0]
+    assert len(rows[0]) == 1 + len(cvsjax.SIGNAL_NAMES)
+    assert len(rows) == 1 + 1001 and float(rows[2][0]) == pytest.approx(0.001)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["result"] == "converged" and m["beats"] > 50 and set(cvsjax.METRIC_NAMES) <= set(m)
+    assert min(float(r[rows[0].index("A_mt [cm^2]")]) for r in rows[1:]) >= 0.2 - 1e-12
+    assert _png(out / "pv_loop.png")
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [(["--preset", "imii"], "did you mean 'imi'"),
+     (["--preset", "imi", "--set", "Ks=abc"], "not a number"),
+     (["--preset", "imi", "--set", "Kss=0.1"], "did you mean 'Ks'"),
+     (["--preset", "imi", "--set", "Amax=-1"], "Amax = -1.0"),
+     (["--preset", "imi", "--params", "/nonexistent.json"], "nonexistent.json")],
+)  # fmt: skip
+def test_simulate_bad_input_is_a_clear_error(tmp_path, capsys, args, message):
+    assert main(["simulate", *args, "--out", str(tmp_path / "x")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("command", ["simulate", "reproduce"])
+def test_every_subcommand_has_help(command, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([command, "--help"])
+    assert exit_.value.code == 0 and "--out" in capsys.readouterr().out
