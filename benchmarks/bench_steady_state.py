@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import inspect
 import json
 import os
 import platform
@@ -36,20 +37,23 @@ QUICK_PRESETS = ("healthy", "imi")
 LAWS = ("exact", "smooth")
 TOL = dict(tol=1e-6, rtol=1e-6, atol=1e-6)
 MAX_BEATS = 300
+METHOD: dict = {}  # {"method": ...} when cvsjax.simulate has a steady-state method argument
 
 
 def simulate(name, law):
-    return cvsjax.simulate(cvsjax.preset(name), valve_law=law, max_beats=MAX_BEATS, **TOL)
+    return cvsjax.simulate(cvsjax.preset(name), valve_law=law, max_beats=MAX_BEATS, **TOL,
+                           **METHOD)
 
 
 def time_cvsjax(name, law, repeats):
     """Median beat-loop wall time after a one-beat warm-up call (which compiles)."""
-    cvsjax.simulate(cvsjax.preset(name), valve_law=law, max_beats=1, **TOL)
+    cvsjax.simulate(cvsjax.preset(name), valve_law=law, max_beats=1, **TOL, **METHOD)
     sols = [simulate(name, law) for _ in range(repeats)]
     times = [s.seconds for s in sols]
     s = sols[-1]
     return dict(seconds=statistics.median(times), runs=times, beats=s.beats,
-                steps=s.steps_per_beat, segments=s.segments_per_beat, result=s.result)
+                steps=s.steps_per_beat, segments=s.segments_per_beat,
+                result=f"{s.result} ({getattr(s, 'method', 'brute')})")
 
 
 def compile_in_process(name, law):
@@ -88,6 +92,13 @@ def time_scipy(name, repeats):
                 nfev=info["nfev"], segments=info["segments"])
 
 
+def code_version():
+    def git(*a):
+        return subprocess.run(["git", "-C", ROOT, *a], capture_output=True, text=True).stdout
+    dirty = " (cvsjax/ has uncommitted changes)" if git("status", "--porcelain", "cvsjax") else ""
+    return f"commit {git('rev-parse', '--short', 'HEAD').strip() or 'unknown'}{dirty}"
+
+
 def machine():
     cpu = "unknown"
     with open("/proc/cpuinfo") as f:
@@ -122,7 +133,7 @@ def table(rows):
     return "\n".join(lines)
 
 
-def observations(rows):
+def observations(rows, method):
     """Figures derived from this run, then what they mean."""
     def us_per_step(t, beats, steps):
         return 1e6 * t / (beats * steps)
@@ -142,6 +153,16 @@ def observations(rows):
                        if r["law"] == law) for law in LAWS}
     spread["scipy"] = max(max(r["scipy"]["runs"]) / min(r["scipy"]["runs"]) for r in rows)
     beats = [r["cvsjax"]["beats"] for r in rows] + [r["scipy"]["beats"] for r in rows]
+    if method == "brute":
+        beats_note = f"""Both are brute force, beat by beat to a change < 1e-6: {rng(beats, '{}')}
+  beats, set by the model's slowest beat-to-beat mode, not by the integrator. The beat count
+  is the largest factor left: accelerating the beat map (`--method anderson` where cvsjax has
+  it; see /work/shared/NUMERICS.md) needs ~15 beat-equivalents."""
+    else:
+        cb = [r["cvsjax"]["beats"] for r in rows]
+        beats_note = f"""cvsjax used `{method}` ({rng(cb, '{}')} beat-equivalents), SciPy brute
+  force ({rng([r["scipy"]["beats"] for r in rows], '{}')} beats): the ratio mixes the steady-state
+  algorithm with the integrator; run `--method brute` for a like-for-like comparison."""
     return f"""\
 Figures from this run: SciPy / cvsjax time ratio {rng(ratios['exact'], '{:.1f}')} for the
 exact law and {rng(ratios['smooth'], '{:.1f}')} for the smooth law; cost per solver step
@@ -149,10 +170,7 @@ exact law and {rng(ratios['smooth'], '{:.1f}')} for the smooth law; cost per sol
 {rng(per['smooth'], '{:.0f}')} us for cvsjax smooth, {rng(sp, '{:.0f}')} us for SciPy LSODA;
 compile time {rng(comp, '{:.1f}')} s per configuration.
 
-- All three runs are brute force, beat by beat to a change < 1e-6, so every one needs the
-  {rng(beats, '{}')} beats (set by the model's slowest beat-to-beat mode, not the integrator):
-  the beat count, not the solver, is the largest factor left. Acceleration of the beat map (Anderson,
-  Newton shooting; see /work/shared/NUMERICS.md) would cut it to ~15 beat-equivalents.
+- {beats_note}
 - Within a beat, cvsjax's time is its Kvaerno5 steps (implicit, a full Newton solve with a
   12x12 Jacobian per stage): steps x cost per step. Steps per beat: exact
   {rng(steps['exact'], '{}')} (in ~9 event segments), smooth {rng(steps['smooth'], '{}')} (one
@@ -162,8 +180,9 @@ compile time {rng(comp, '{:.1f}')} s per configuration.
   dearer because its vector field is, ~2x per evaluation, not because of more Newton
   iterations.)
 - SciPy LSODA runs on Python floats with an analytic Jacobian; it takes more steps per beat
-  but each is cheaper than a Kvaerno5 step (see the cost per step above). Its step counts are accepted steps only
-  (len(sol.t) - 1); cvsjax counts accepted and rejected steps (diffrax num_steps).
+  but each is cheaper than a Kvaerno5 step (see the cost per step above). Its step counts
+  are accepted steps only (len(sol.t) - 1); cvsjax counts accepted and rejected steps
+  (diffrax num_steps).
 - The per-beat host round trip of `simulate` (one dispatch and one device->host float per
   beat) is small next to the implicit steps of a beat.
 - This is a shared 2-core machine: timings are noisy, ~1.5x in general, so read ratios within
@@ -181,14 +200,15 @@ def write_results(rows, args, path, load):
     text = f"""# Steady-state speed benchmark
 
 Generated by `python benchmarks/bench_steady_state.py{' --quick' if args.quick else ''} \
---repeats {args.repeats}` on {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}.
+--repeats {args.repeats} --method {args.method}` on \
+{datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}, cvsjax at {code_version()}.
 
 Machine: {machine()}. Load average (1 min) at start / end of the run: {load[0]:.1f} / \
 {load[1]:.1f} (other work shares this machine).
 
-Task: from Smith's start state (`cvsjax.initial_state`), beat by beat to a beat-to-beat state
-change < 1e-6 (max {MAX_BEATS} beats), rtol = atol = 1e-6. cvsjax: `cvsjax.simulate`, time =
-`Solution.seconds` (beat loop), median of {args.repeats} runs after compilation; compile =
+Task: from Smith's start state (`cvsjax.initial_state`) to a start-of-beat state that one beat
+changes by < 1e-6 (`state_change`; max {MAX_BEATS} beats), rtol = atol = 1e-6. cvsjax: `cvsjax.simulate`, time =
+`Solution.seconds` (steady-state loop), median of {args.repeats} runs after compilation; compile =
 trace + XLA compile of the beat function (`_beat_jit.lower(...).compile()`) in a fresh process.
 SciPy: `tests/reference_scipy.py` `reference_steady_state` (exact law, LSODA), median of
 {args.repeats} runs; its steps per beat are from one more beat (`reference_beat_info`) from the
@@ -198,7 +218,7 @@ returned state. The SciPy columns repeat on both rows of a preset.
 
 ## Observations
 
-{observations(rows)}"""
+{observations(rows, args.method)}"""
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=".RESULTS-", suffix=".md")
     with os.fdopen(fd, "w") as f:
@@ -211,6 +231,8 @@ def main():
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per case (median)")
     ap.add_argument("--quick", action="store_true", help="1 run, presets healthy and imi only")
     ap.add_argument("--compile-only", nargs=2, metavar=("PRESET", "LAW"), help=argparse.SUPPRESS)
+    ap.add_argument("--method", default="brute", choices=("brute", "anderson"),
+                    help="cvsjax steady-state method, if simulate has one (SciPy is brute force)")
     ap.add_argument("--output", default=os.path.join(ROOT, "benchmarks", "RESULTS.md"))
     args = ap.parse_args()
     if args.compile_only:
@@ -218,6 +240,10 @@ def main():
         return
     if args.quick:
         args.repeats = 1
+    if "method" in inspect.signature(cvsjax.simulate).parameters:
+        METHOD["method"] = args.method
+    elif args.method != "brute":
+        ap.error("this cvsjax.simulate has no method argument: it is brute force only")
     rows, load0 = [], os.getloadavg()[0]
     for name in QUICK_PRESETS if args.quick else PRESETS:
         scipy_res = time_scipy(name, args.repeats)

@@ -19,6 +19,22 @@ VOLUME_IDX = tuple(IDX[n] for n in VOLUMES)
 VALVES = ("mt", "av", "tc", "pv")
 """Valve order of the exact law's modes and events."""
 
+_ELIMINATED = IDX["V_pu"]
+_KEEP = tuple(i for i in range(12) if i != _ELIMINATED)
+_OTHER_VOLUMES = tuple(_KEEP.index(i) for i in VOLUME_IDX if i != _ELIMINATED)
+
+
+def reduce_state(y):
+    """The 11 coordinates left free by the volume constraint: the state without V_pu."""
+    return y[..., jnp.array(_KEEP)]
+
+
+def full_state(z, v_total):
+    """The 12-state from reduced `z`, with V_pu = V_total - the other five volumes [ml]."""
+    v_pu = v_total - jnp.sum(z[..., jnp.array(_OTHER_VOLUMES)], axis=-1)
+    return jnp.insert(z, _ELIMINATED, v_pu, axis=-1)
+
+
 SIGNAL_UNITS = {
     "P_lv": "mmHg", "P_rv": "mmHg", "P_ao": "mmHg", "P_vc": "mmHg", "P_pa": "mmHg",
     "P_pu": "mmHg", "P_peri": "mmHg",

@@ -32,6 +32,8 @@ from .model import (
     STATE_NAMES,
     VOLUME_IDX,
     apply_switches,
+    full_state,
+    reduce_state,
     event_conditions,
     modes_from_state,
     signals,
@@ -173,8 +175,10 @@ class Solution:
     - `t`: time within the beat [s] (n_points, from 0 to T inclusive).
     - `traces`: signal name -> values on `t` (every signal of MODEL.md section 1).
     - `y_start`, `y_final`: state at the start and end of the last beat (`STATE_NAMES`).
-    - `beats`: beats integrated; `change`: the last beat-to-beat change (`state_change`).
-    - `result`: "converged", "max_beats" or "solver_failure".
+    - `beats`: beats integrated (beat-equivalents); `change`: the last beat's
+      `state_change`.
+    - `result`: "converged", "max_beats" or "solver_failure"; `method`: "brute",
+      "anderson" or "anderson+brute" (the acceleration stalled, brute force finished).
     - `steps_per_beat`: solver steps (accepted and rejected) of the last beat.
     - `segments_per_beat`: event segments of the last beat (exact law; 1 if smooth).
     - `change_history`: the change after each beat; `seconds`: wall time.
@@ -190,6 +194,7 @@ class Solution:
     beats: int
     change: float
     result: str
+    method: str
     steps_per_beat: int
     segments_per_beat: int
     change_history: np.ndarray
@@ -227,11 +232,87 @@ def _progress_printer(progress) -> Callable[[int, float], None] | None:
     return progress or None
 
 
+METHODS = ("anderson", "brute")
+
+
+class _BeatMap:
+    """Evaluates the beat map with the compiled beat, counting beats and keeping the last."""
+
+    def __init__(self, params, smoothing, law, config, show, max_beats):
+        self.args = (params, smoothing)
+        self.law, self.config, self.show, self.max_beats = law, config, show, max_beats
+        self.history: list[float] = []
+        self.last = None
+
+    @property
+    def count(self) -> int:
+        return len(self.history)
+
+    def __call__(self, y):
+        """One beat from `y`: returns (y_end, change, ok) and keeps everything in `last`."""
+        out = _beat_jit(*self.args, y, self.law, self.config)
+        change = float(out[-1])
+        ok = bool(out[4]) and np.isfinite(change)
+        self.history.append(change)
+        self.last = (y, out)
+        if self.show:
+            self.show(self.count, change)
+        return out[0], change, ok
+
+
+def _brute_force(beats: _BeatMap, y, tol, min_beats) -> str:
+    while beats.count < beats.max_beats:
+        y1, change, ok = beats(y)
+        if not ok:
+            return "solver_failure"
+        if change < tol and beats.count >= min_beats:
+            return "converged"
+        y = y1
+    return "max_beats"
+
+
+def _anderson(beats: _BeatMap, y, tol, v_total, warmup=4, memory=5, max_evals=40):
+    """Anderson acceleration (type II, `memory` past iterates) of the volume-constrained
+    beat map after `warmup` plain beats. Returns (result, best start state seen)."""
+    best = (np.inf, y)
+    xs, gs = [], []
+    limit = min(beats.max_beats, beats.count + max_evals)
+    scale = None
+    while beats.count < limit:
+        y1, change, ok = beats(y)
+        if not ok:
+            if not xs:
+                return "solver_failure", best[1]
+            xs, gs, y = [], [], best[1]  # restart from the best state
+            continue
+        if change < tol:
+            return "converged", y
+        if change < best[0]:
+            best = (change, y)
+        if beats.count <= warmup:
+            y = y1
+            continue
+        if scale is None:
+            scale = np.abs(np.asarray(reduce_state(y))) + np.asarray(reduce_state(jnp.asarray(_STATE_SCALE)))
+        xs.append(np.asarray(reduce_state(y)) / scale)
+        gs.append(np.asarray(reduce_state(y1)) / scale)
+        xs, gs = xs[-(memory + 1) :], gs[-(memory + 1) :]
+        g_next = gs[-1]
+        if len(xs) > 1:
+            fs = np.stack([g - x for g, x in zip(gs, xs)], axis=1)
+            d_f, d_g = np.diff(fs, axis=1), np.diff(np.stack(gs, axis=1), axis=1)
+            gamma = np.linalg.lstsq(d_f, fs[:, -1], rcond=None)[0]
+            g_next = gs[-1] - d_g @ gamma
+        y = full_state(jnp.asarray(g_next * scale), v_total)
+    return "max_beats", best[1]
+
+
 def simulate(
     params: Parameters,
     *,
     valve_law: str = "smooth",
     smoothing: Smoothing | None = None,
+    method: str = "anderson",
     tol: float = 1e-6,
     max_beats: int = 300,
     min_beats: int = 2,
@@ -242,15 +323,18 @@ def simulate(
     progress: bool | Callable[[int, float], None] = False,
     throw: bool = False,
 ) -> Solution:
-    """Run beat by beat until the periodic steady state.
+    """Simulate to the periodic steady state.
 
-    Stops when `state_change` between consecutive start-of-beat states is below `tol`
-    (MODEL.md section 10: 75-100 beats for 1e-6), or after `max_beats`.
+    The steady state is a start-of-beat state whose beat changes it by less than `tol`
+    (`state_change`). `method="brute"` runs beat by beat (MODEL.md section 10: 75-100
+    beats for 1e-6); `method="anderson"` (default) accelerates the volume-constrained beat
+    map after 4 plain beats (about 15-25 beats) and falls back to brute force from the
+    best state found if it has not converged within 40 beats (`Solution.method` says so).
 
     **Arguments:**
     - `params`: a `Parameters` tree (e.g. `cvsjax.preset("imi")`).
     - `valve_law`: "smooth" (differentiable surrogates, widths `smoothing`) or "exact".
-    - `tol`: steady-state tolerance; `max_beats`, `min_beats`: beat limits.
+    - `tol`: steady-state tolerance; `max_beats`, `min_beats`: beat limits (all methods).
     - `rtol`, `atol`: integrator tolerances; `n_points`: samples of the saved beat.
     - `y0`: start state (12,) in `STATE_NAMES` order; default Smith's (`initial_state`).
     - `progress`: True prints the beat and change to stderr; or a callable(beat, change).
@@ -261,42 +345,39 @@ def simulate(
     """
     if valve_law not in VALVE_LAWS:
         raise ValueError(f"valve_law = {valve_law!r}: expected one of {VALVE_LAWS}")
+    if method not in METHODS:
+        raise ValueError(f"method = {method!r}: expected one of {METHODS}")
     if smoothing is None and valve_law == "smooth":
         smoothing = Smoothing()
     config = SolverConfig(rtol=rtol, atol=atol, n_points=n_points)
     y = initial_state(params) if y0 is None else jnp.asarray(y0, dtype=jnp.float64)
     show = _progress_printer(progress)
     start = time.perf_counter()
-    history, result = [], "max_beats"
-    for beat_no in range(1, max_beats + 1):
-        y1, ts, trace, steps, ok, seg, change = _beat_jit(params, smoothing, y, valve_law, config)
-        change = float(change)
-        history.append(change)
-        if show:
-            show(beat_no, change)
-        if not bool(ok) or not np.isfinite(change):
-            result = "solver_failure"
-            break
-        y_start, y = y, y1
-        if change < tol and beat_no >= min_beats:
-            result = "converged"
-            break
+    beats = _BeatMap(params, smoothing, valve_law, config, show, max_beats)
+    used = method
+    if method == "anderson":
+        result, y_best = _anderson(beats, y, tol, params.V_total)
+        if result == "max_beats" and beats.count < max_beats:
+            used = "anderson+brute"
+            result = _brute_force(beats, y_best, tol, min_beats)
+    else:
+        result = _brute_force(beats, y, tol, min_beats)
     if show and progress is True and sys.stderr.isatty():
         sys.stderr.write("\n")
-    if result == "solver_failure":
-        y_start = y
+    y_start, (y1, ts, trace, steps, ok, seg, change) = beats.last
     sig = _signals_on_grid(params, ts, trace)
     sol = Solution(
         params=params, valve_law=valve_law, smoothing=smoothing, t=np.asarray(ts),
         traces={n: np.asarray(sig[n]) for n in SIGNAL_NAMES},
-        y_start=np.asarray(y_start), y_final=np.asarray(y1), beats=beat_no,
-        change=change, result=result, steps_per_beat=int(steps),
-        segments_per_beat=int(seg), change_history=np.asarray(history),
+        y_start=np.asarray(y_start), y_final=np.asarray(y1), beats=beats.count,
+        change=float(change), result=result, method=used, steps_per_beat=int(steps),
+        segments_per_beat=int(seg), change_history=np.asarray(beats.history),
         seconds=time.perf_counter() - start,
     )  # fmt: skip
     if throw and result != "converged":
         raise RuntimeError(
-            f"simulate: {result} after {beat_no} beats (last change {change:.2e}, tol {tol:.0e})"
+            f"simulate: {result} after {sol.beats} beats (last change {sol.change:.2e}, "
+            f"tol {tol:.0e})"
         )
     return sol
 

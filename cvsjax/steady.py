@@ -1,8 +1,8 @@
 """Periodic steady state by Newton shooting, and its derivatives by the implicit function theorem.
 
 The beat map Phi (start-of-beat state -> state one beat later) conserves total volume, so
-it has an eigenvalue 1 along it: the fixed point is sought in 11 reduced coordinates z
-(the state without V_pu, which is V_total minus the other five volumes).
+it has an eigenvalue 1 along it: the fixed point is sought in the 11 reduced coordinates
+z of `model.reduce_state`.
 Derivatives use forward mode through the smooth law's solve; the exact law's event
 times carry no sensitivities there, so only the smooth law is differentiated.
 """
@@ -17,27 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .metrics import waveform_metrics
-from .model import IDX, SIGNAL_NAMES, VOLUME_IDX, signals
+from .model import SIGNAL_NAMES, full_state, reduce_state, signals
 from .parameters import Parameters, with_values
 from .simulate import SolverConfig, beat
 from .smoothing import Smoothing
-
-_ELIMINATED = IDX["V_pu"]
-_KEEP = tuple(i for i in range(12) if i != _ELIMINATED)
-_OTHER_VOLUMES = tuple(i for i in VOLUME_IDX if i != _ELIMINATED)
-
-
-def reduce_state(y):
-    """The 11 coordinates kept by the volume constraint (all but V_pu)."""
-    return y[..., jnp.array(_KEEP)]
-
-
-def full_state(z, v_total):
-    """Rebuild the 12-state from reduced `z`, with V_pu = V_total - the other volumes [ml]."""
-    others = z[..., jnp.array([_KEEP.index(i) for i in _OTHER_VOLUMES])]
-    v_pu = v_total - jnp.sum(others, axis=-1)
-    return jnp.insert(z, _ELIMINATED, v_pu, axis=-1)
-
 
 def _beat_residual_and_trace(z, params, smoothing, config):
     y0 = full_state(z, params.V_total)

@@ -51,7 +51,7 @@ def test_simulate_writes_trace_metrics_and_figure(tmp_path):
     assert len(rows[0]) == 1 + len(cvsjax.SIGNAL_NAMES)
     assert len(rows) == 1 + 1001 and float(rows[2][0]) == pytest.approx(0.001)
     m = json.loads((out / "metrics.json").read_text())
-    assert m["result"] == "converged" and m["beats"] > 50 and set(cvsjax.METRIC_NAMES) <= set(m)
+    assert m["result"] == "converged" and m["beats"] > 5 and set(cvsjax.METRIC_NAMES) <= set(m)
     assert min(float(r[rows[0].index("A_mt [cm^2]")]) for r in rows[1:]) >= 0.2 - 1e-12
     assert _png(out / "pv_loop.png")
 

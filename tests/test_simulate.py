@@ -14,7 +14,7 @@ LAWS = ("exact", "smooth")
 def test_steady_state_is_reached_with_every_signal(steady, preset, law):
     sol = steady(preset, law)
     assert sol.result == "converged" and sol.change < 1e-6
-    assert 60 <= sol.beats <= 200  # MODEL.md: 75-100 beats to 1e-6
+    assert sol.method == "anderson" and sol.beats <= 40  # brute force: 75-100 beats
     assert sol.steps_per_beat > 50
     for name in cvsjax.SIGNAL_NAMES:
         assert sol[name].shape == sol.t.shape and np.isfinite(sol[name]).all()
@@ -24,7 +24,7 @@ def test_steady_state_is_reached_with_every_signal(steady, preset, law):
 @pytest.mark.parametrize("law", LAWS)
 def test_blood_volume_is_conserved_over_100_beats(law):
     p = cvsjax.preset("imi")
-    sol = cvsjax.simulate(p, valve_law=law, tol=0.0, max_beats=100)
+    sol = cvsjax.simulate(p, valve_law=law, method="brute", tol=0.0, max_beats=100)
     assert sol.beats == 100 and sol.result == "max_beats"
     drift = abs(sol.y_final[list(VOLUME_IDX)].sum() - 1500.0) / 1500.0
     assert drift < 1e-9
@@ -34,6 +34,8 @@ def test_status_and_throw():
     p = cvsjax.preset("healthy")
     sol = cvsjax.simulate(p, valve_law="exact", max_beats=3)
     assert sol.result == "max_beats" and sol.beats == 3 and len(sol.change_history) == 3
+    with pytest.raises(ValueError, match="method"):
+        cvsjax.simulate(p, method="newton")
     with pytest.raises(RuntimeError, match="max_beats after 3 beats"):
         cvsjax.simulate(p, valve_law="exact", max_beats=3, throw=True)
     with pytest.raises(ValueError, match="valve_law"):

@@ -1,0 +1,67 @@
+"""Anderson acceleration gives the brute-force steady state."""
+
+import numpy as np
+import pytest
+
+import cvsjax
+from cvsjax.parameters import NAMES
+
+
+def _compare(p, law, tol):
+    rtol = 1e-6 if law == "exact" else 1e-9  # the smooth law's beat map is noisier
+    kw = dict(valve_law=law, tol=tol, max_beats=600, rtol=rtol, atol=rtol)
+    fast = cvsjax.simulate(p, **kw)
+    brute = cvsjax.simulate(p, method="brute", **kw)
+    assert brute.converged and fast.converged, (fast.result, brute.result)
+    state = np.max(np.abs(fast.y_start - brute.y_start) / (np.abs(brute.y_start) + 1.0))
+    mf, mb = cvsjax.metrics(fast), cvsjax.metrics(brute)
+    worst = max(abs(mf[k] - mb[k]) / (abs(mb[k]) + 1.0)
+                for k in mb if k != "pv_corners" and np.isfinite(mb[k]))  # fmt: skip
+    return fast, brute, state, worst
+
+
+@pytest.mark.parametrize("preset", cvsjax.PRESETS)
+def test_anderson_matches_brute_force_exact_law(preset):
+    fast, brute, state, worst = _compare(cvsjax.preset(preset), "exact", 1e-8)
+    assert fast.method == "anderson" and fast.beats < brute.beats / 5
+    assert state < 1e-6 and worst < 1e-6
+
+
+def _random_imi(seed):
+    rng = np.random.default_rng(seed)
+    base = cvsjax.preset("imi")
+    skip = {"eps", "mu", "rho", "l_mt"}  # regularisation and unused poiseuille constants
+    values = {n: float(getattr(base, n)) * rng.uniform(0.7, 1.3) for n in NAMES if n not in skip}
+    return cvsjax.with_values(base, **values)
+
+
+def _random_sets(n_fast, n_slow):
+    return [pytest.param(s) for s in range(n_fast)] + [
+        pytest.param(s, marks=pytest.mark.slow) for s in range(n_fast, n_slow)
+    ]
+
+
+@pytest.mark.parametrize("seed", _random_sets(4, 50))
+def test_anderson_matches_brute_force_random_imi(seed):
+    fast, brute, state, worst = _compare(_random_imi(seed), "exact", 1e-8)
+    assert state < 1e-6 and worst < 1e-5
+
+
+@pytest.mark.parametrize("preset", ["healthy", "imi"])
+def test_anderson_smooth_law_reaches_the_newton_fixed_point(preset):
+    from cvsjax.simulate import SolverConfig
+    from cvsjax.steady import periodic_state
+
+    p = cvsjax.preset(preset)
+    fast = cvsjax.simulate(p, tol=1e-8, rtol=1e-9, atol=1e-9)
+    assert fast.converged and fast.method == "anderson" and fast.beats <= 25
+    y_star, _, ok = periodic_state(p, fast.y_start, config=SolverConfig(rtol=1e-9, atol=1e-9))
+    assert ok
+    assert np.max(np.abs(fast.y_start - np.asarray(y_star)) / (np.abs(y_star) + 1.0)) < 1e-6
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", cvsjax.PRESETS)
+def test_anderson_matches_brute_force_smooth_law(preset):
+    fast, brute, state, worst = _compare(cvsjax.preset(preset), "smooth", 1e-8)
+    assert state < 1e-6 and worst < 1e-5
