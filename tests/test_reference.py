@@ -21,3 +21,14 @@ def test_exact_law_matches_scipy_on_one_beat(steady, preset):
     err_end = np.max(np.abs(np.asarray(y1) - y1_ref) / (np.abs(y1_ref) + SCALE))
     err_trace = np.max(np.abs(np.asarray(trace) - trace_ref) / (np.max(np.abs(trace_ref), 0) + SCALE))
     assert err_end < 1e-6 and err_trace < 1e-6, (err_end, err_trace)
+
+
+def test_poiseuille_form_matches_scipy(steady):
+    """The paper's eq. 21-22 R/L form (IMI parameters), from the IMI steady state."""
+    p = cvsjax.with_values(cvsjax.preset("imi"), rl_form="poiseuille")
+    y0 = steady("imi", "exact").y_start
+    y1, ts, trace, steps, ok, segments = beat(p, y0, law="exact", config=TIGHT)
+    assert bool(ok)
+    y1_ref, trace_ref, _ = reference_beat(p.to_dict(), np.asarray(y0), np.asarray(ts))
+    err = np.max(np.abs(np.asarray(trace) - trace_ref) / (np.max(np.abs(trace_ref), 0) + SCALE))
+    assert err < 1e-6, err
