@@ -40,8 +40,7 @@ METHOD: dict = {}  # {"method": ...} when cvsjax.simulate has a steady-state met
 
 
 def simulate(name, law):
-    return cvsjax.simulate(cvsjax.preset(name), valve_law=law, max_beats=MAX_BEATS, **TOL,
-                           **METHOD)
+    return cvsjax.simulate(cvsjax.preset(name), valve_law=law, max_beats=MAX_BEATS, **TOL, **METHOD)
 
 
 def time_cvsjax(name, law, repeats):
@@ -50,9 +49,14 @@ def time_cvsjax(name, law, repeats):
     sols = [simulate(name, law) for _ in range(repeats)]
     times = [s.seconds for s in sols]
     s = sols[-1]
-    return dict(seconds=statistics.median(times), runs=times, beats=s.beats,
-                steps=s.steps_per_beat, segments=s.segments_per_beat,
-                result=f"{s.result} ({getattr(s, 'method', 'brute')})")
+    return dict(
+        seconds=statistics.median(times),
+        runs=times,
+        beats=s.beats,
+        steps=s.steps_per_beat,
+        segments=s.segments_per_beat,
+        result=f"{s.result} ({getattr(s, 'method', 'brute')})",
+    )
 
 
 def compile_in_process(name, law):
@@ -71,8 +75,13 @@ def compile_in_process(name, law):
 def time_compile(name, law):
     """Trace + XLA compile time of the beat function in a fresh Python process (cold caches)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
-    out = subprocess.run([sys.executable, os.path.abspath(__file__), "--compile-only", name, law],
-                         capture_output=True, text=True, check=True, env=env)
+    out = subprocess.run(
+        [sys.executable, os.path.abspath(__file__), "--compile-only", name, law],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=env,
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -85,15 +94,23 @@ def time_scipy(name, repeats):
         t0 = time.perf_counter()
         y, beats = reference_scipy.reference_steady_state(params, y0, max_beats=MAX_BEATS, **TOL)
         times.append(time.perf_counter() - t0)
-    _, _, info = reference_scipy.reference_beat_info(params, y, rtol=TOL["rtol"],
-                                                     atol=TOL["atol"], method="LSODA")
-    return dict(seconds=statistics.median(times), runs=times, beats=beats, steps=info["steps"],
-                nfev=info["nfev"], segments=info["segments"])
+    _, _, info = reference_scipy.reference_beat_info(
+        params, y, rtol=TOL["rtol"], atol=TOL["atol"], method="LSODA"
+    )
+    return dict(
+        seconds=statistics.median(times),
+        runs=times,
+        beats=beats,
+        steps=info["steps"],
+        nfev=info["nfev"],
+        segments=info["segments"],
+    )
 
 
 def code_version():
     def git(*a):
         return subprocess.run(["git", "-C", ROOT, *a], capture_output=True, text=True).stdout
+
     dirty = " (cvsjax/ has uncommitted changes)" if git("status", "--porcelain", "cvsjax") else ""
     return f"commit {git('rev-parse', '--short', 'HEAD').strip() or 'unknown'}{dirty}"
 
@@ -109,14 +126,18 @@ def machine():
     import jax
     import scipy
 
-    return (f"{cpu}, {os.cpu_count()} cores; Python {platform.python_version()}, "
-            f"jax {jax.__version__} ({jax.default_backend()}), diffrax {diffrax.__version__}, "
-            f"SciPy {scipy.__version__}, NumPy {np.__version__}")
+    return (
+        f"{cpu}, {os.cpu_count()} cores; Python {platform.python_version()}, "
+        f"jax {jax.__version__} ({jax.default_backend()}), diffrax {diffrax.__version__}, "
+        f"SciPy {scipy.__version__}, NumPy {np.__version__}"
+    )
 
 
-HEADER = ("| preset | law | cvsjax s (median) | runs s | compile s | beats | steps/beat | "
-          "segments/beat | result | SciPy s (median) | SciPy beats | SciPy steps/beat | "
-          "SciPy / cvsjax |")
+HEADER = (
+    "| preset | law | cvsjax s (median) | runs s | compile s | beats | steps/beat | "
+    "segments/beat | result | SciPy s (median) | SciPy beats | SciPy steps/beat | "
+    "SciPy / cvsjax |"
+)
 
 
 def table(rows):
@@ -127,52 +148,69 @@ def table(rows):
             f"| {r['preset']} | {r['law']} | {j['seconds']:.2f} | "
             f"{', '.join(f'{t:.2f}' for t in j['runs'])} | {c['lower'] + c['compile']:.1f} | "
             f"{j['beats']} | {j['steps']} | {j['segments']} | {j['result']} | "
-            f"{s['seconds']:.2f} | {s['beats']} | {s['steps']} | {s['seconds'] / j['seconds']:.2f} |"
+            f"{s['seconds']:.2f} | {s['beats']} | {s['steps']} | "
+            f"{s['seconds'] / j['seconds']:.2f} |"
         )
     return "\n".join(lines)
 
 
 def observations(rows, method):
     """Figures derived from this run, then what they mean."""
+
     def us_per_step(t, beats, steps):
         return 1e6 * t / (beats * steps)
 
-    per = {law: [us_per_step(r["cvsjax"]["seconds"], r["cvsjax"]["beats"], r["cvsjax"]["steps"])
-                 for r in rows if r["law"] == law] for law in LAWS}
-    sp = [us_per_step(r["scipy"]["seconds"], r["scipy"]["beats"], r["scipy"]["steps"])
-          for r in rows if r["law"] == LAWS[0]]
-    ratios = {law: [r["scipy"]["seconds"] / r["cvsjax"]["seconds"] for r in rows
-                    if r["law"] == law] for law in LAWS}
+    per = {
+        law: [
+            us_per_step(r["cvsjax"]["seconds"], r["cvsjax"]["beats"], r["cvsjax"]["steps"])
+            for r in rows
+            if r["law"] == law
+        ]
+        for law in LAWS
+    }
+    sp = [
+        us_per_step(r["scipy"]["seconds"], r["scipy"]["beats"], r["scipy"]["steps"])
+        for r in rows
+        if r["law"] == LAWS[0]
+    ]
+    ratios = {
+        law: [r["scipy"]["seconds"] / r["cvsjax"]["seconds"] for r in rows if r["law"] == law]
+        for law in LAWS
+    }
     comp = [r["compile"]["lower"] + r["compile"]["compile"] for r in rows]
     rng = lambda xs, f: f"{f.format(min(xs))}-{f.format(max(xs))}"  # noqa: E731
     t = {law: sum(r["cvsjax"]["seconds"] for r in rows if r["law"] == law) for law in LAWS}
     fast, slow = sorted(LAWS, key=t.get)
     steps = {law: [r["cvsjax"]["steps"] for r in rows if r["law"] == law] for law in LAWS}
-    spread = {law: max(max(r["cvsjax"]["runs"]) / min(r["cvsjax"]["runs"]) for r in rows
-                       if r["law"] == law) for law in LAWS}
+    spread = {
+        law: max(
+            max(r["cvsjax"]["runs"]) / min(r["cvsjax"]["runs"]) for r in rows if r["law"] == law
+        )
+        for law in LAWS
+    }
     spread["scipy"] = max(max(r["scipy"]["runs"]) / min(r["scipy"]["runs"]) for r in rows)
     beats = [r["cvsjax"]["beats"] for r in rows] + [r["scipy"]["beats"] for r in rows]
     if method == "brute":
-        beats_note = f"""Both are brute force, beat by beat to a change < 1e-6: {rng(beats, '{}')}
+        beats_note = f"""Both are brute force, beat by beat to a change < 1e-6: {rng(beats, "{}")}
   beats, set by the model's slowest beat-to-beat mode, not by the integrator. The beat count
   is the largest factor left: accelerating the beat map (`--method anderson` where cvsjax has
   it; see /work/shared/NUMERICS.md) needs ~15 beat-equivalents."""
     else:
         cb = [r["cvsjax"]["beats"] for r in rows]
-        beats_note = f"""cvsjax used `{method}` ({rng(cb, '{}')} beat-equivalents), SciPy brute
-  force ({rng([r["scipy"]["beats"] for r in rows], '{}')} beats): the ratio mixes the steady-state
+        beats_note = f"""cvsjax used `{method}` ({rng(cb, "{}")} beat-equivalents), SciPy brute
+  force ({rng([r["scipy"]["beats"] for r in rows], "{}")} beats): the ratio mixes the steady-state
   algorithm with the integrator; run `--method brute` for a like-for-like comparison."""
     return f"""\
-Figures from this run: SciPy / cvsjax time ratio {rng(ratios['exact'], '{:.1f}')} for the
-exact law and {rng(ratios['smooth'], '{:.1f}')} for the smooth law; cost per solver step
-(time / (beats x steps per beat)) {rng(per['exact'], '{:.0f}')} us for cvsjax exact,
-{rng(per['smooth'], '{:.0f}')} us for cvsjax smooth, {rng(sp, '{:.0f}')} us for SciPy LSODA;
-compile time {rng(comp, '{:.1f}')} s per configuration.
+Figures from this run: SciPy / cvsjax time ratio {rng(ratios["exact"], "{:.1f}")} for the
+exact law and {rng(ratios["smooth"], "{:.1f}")} for the smooth law; cost per solver step
+(time / (beats x steps per beat)) {rng(per["exact"], "{:.0f}")} us for cvsjax exact,
+{rng(per["smooth"], "{:.0f}")} us for cvsjax smooth, {rng(sp, "{:.0f}")} us for SciPy LSODA;
+compile time {rng(comp, "{:.1f}")} s per configuration.
 
 - {beats_note}
 - Within a beat, cvsjax's time is its Kvaerno5 steps (implicit, a full Newton solve with a
   12x12 Jacobian per stage): steps x cost per step. Steps per beat: exact
-  {rng(steps['exact'], '{}')} (in ~9 event segments), smooth {rng(steps['smooth'], '{}')} (one
+  {rng(steps["exact"], "{}")} (in ~9 event segments), smooth {rng(steps["smooth"], "{}")} (one
   solve, but steep gates: default aperture width 5e-5 cm^2). Summed over the presets, the
   {fast} law was {t[slow] / t[fast]:.1f}x faster than the {slow} law. (A separate one-off
   count on imi found ~14-17 vector-field evaluations per step for both laws: a smooth step is
@@ -186,7 +224,7 @@ compile time {rng(comp, '{:.1f}')} s per configuration.
   beat) is small next to the implicit steps of a beat.
 - This is a shared 2-core machine: timings are noisy, ~1.5x in general, so read ratios within
   a factor 1.5 as equal. Largest max/min over the runs of one case in this run: exact
-  {spread['exact']:.2f}, smooth {spread['smooth']:.2f}, SciPy {spread['scipy']:.2f}. The smooth
+  {spread["exact"]:.2f}, smooth {spread["smooth"]:.2f}, SciPy {spread["scipy"]:.2f}. The smooth
   law is the noisy one: in the full runs made when this benchmark was written (2026-12-14,
   other tests running beside it) its medians moved up to 2x between runs (imi smooth 8.7 s
   vs 17.7 s, both with 88 beats x 434 steps), while exact and SciPy medians stayed within
@@ -198,24 +236,26 @@ compile time {rng(comp, '{:.1f}')} s per configuration.
 def write_results(sections, args, path, load, version):
     text = f"""# Steady-state speed benchmark
 
-Generated by `python benchmarks/bench_steady_state.py{' --quick' if args.quick else ''} \
+Generated by `python benchmarks/bench_steady_state.py{" --quick" if args.quick else ""} \
 --repeats {args.repeats} --method {args.method}` on \
-{datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}, cvsjax at {version}.
+{datetime.datetime.now().strftime("%Y-%m-%d %H:%M")}, cvsjax at {version}.
 
 Machine: {machine()}. Load average (1 min) at start / end of the run: {load[0]:.1f} / \
 {load[1]:.1f} (other work shares this machine).
 
 Task: from Smith's start state (`cvsjax.initial_state`) to a start-of-beat state that one beat
-changes by < 1e-6 (`state_change`; max {MAX_BEATS} beats), rtol = atol = 1e-6. cvsjax: `cvsjax.simulate`, time =
-`Solution.seconds` (steady-state loop), median of {args.repeats} runs after compilation; compile =
-trace + XLA compile of the beat function (`_beat_jit.lower(...).compile()`) in a fresh process.
+changes by < 1e-6 (`state_change`; max {MAX_BEATS} beats), rtol = atol = 1e-6. cvsjax:
+`cvsjax.simulate`, time = `Solution.seconds` (steady-state loop), median of {args.repeats}
+runs after compilation; compile = trace + XLA compile of the beat function
+(`_beat_jit.lower(...).compile()`) in a fresh process.
 SciPy: `tests/reference_scipy.py` `reference_steady_state` (exact law, LSODA), median of
 {args.repeats} runs; its steps per beat are from one more beat (`reference_beat_info`) from the
 returned state. The SciPy columns repeat on every row of a preset.
 
 """ + "\n".join(
         f"## cvsjax steady-state method `{m}`\n\n{table(rows)}\n\n### Observations\n\n"
-        f"{observations(rows, m)}" for m, rows in sections
+        f"{observations(rows, m)}"
+        for m, rows in sections
     )
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=".RESULTS-", suffix=".md")
@@ -230,8 +270,12 @@ def main():
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per case (median)")
     ap.add_argument("--quick", action="store_true", help="1 run, presets healthy and imi only")
     ap.add_argument("--compile-only", nargs=2, metavar=("PRESET", "LAW"), help=argparse.SUPPRESS)
-    ap.add_argument("--method", default="both", choices=("both", "brute", "anderson"),
-                    help="cvsjax steady-state method(s) to time (SciPy is brute force)")
+    ap.add_argument(
+        "--method",
+        default="both",
+        choices=("both", "brute", "anderson"),
+        help="cvsjax steady-state method(s) to time (SciPy is brute force)",
+    )
     ap.add_argument("--output", default=os.path.join(ROOT, "benchmarks", "RESULTS.md"))
     args = ap.parse_args()
     if args.compile_only:
@@ -255,10 +299,19 @@ def main():
         for name in presets:
             for law in LAWS:
                 res = time_cvsjax(name, law, args.repeats)
-                rows.append(dict(preset=name, law=law, cvsjax=res, compile=comp[name, law],
-                                 scipy=scipy_res[name]))
-                print(f"{name} {law} {method}: {res['seconds']:.2f} s, {res['beats']} beats",
-                      flush=True)
+                rows.append(
+                    dict(
+                        preset=name,
+                        law=law,
+                        cvsjax=res,
+                        compile=comp[name, law],
+                        scipy=scipy_res[name],
+                    )
+                )
+                print(
+                    f"{name} {law} {method}: {res['seconds']:.2f} s, {res['beats']} beats",
+                    flush=True,
+                )
         print(table(rows))
         sections.append((method, rows))
     write_results(sections, args, args.output, (load0, os.getloadavg()[0]), code_version())

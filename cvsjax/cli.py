@@ -121,8 +121,12 @@ def cmd_reproduce(args) -> int:
 
 
 def _add_solver_args(p, default_law):
-    p.add_argument("--valve-law", choices=("exact", "smooth"), default=default_law,
-                   help=f"valve law (default {default_law})")
+    p.add_argument(
+        "--valve-law",
+        choices=("exact", "smooth"),
+        default=default_law,
+        help=f"valve law (default {default_law})",
+    )
     p.add_argument("--tol", type=float, default=1e-6, help="steady-state tolerance (1e-6)")
     p.add_argument("--max-beats", type=int, default=300, help="beat limit (300)")
     p.add_argument("--out", required=True, help="output folder")
@@ -137,18 +141,28 @@ def build_parser() -> argparse.ArgumentParser:
         "(Smith 2004, Paeme 2011).",
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("simulate", help="simulate one preset to periodic steady state",
-                       description="Simulate to steady state; write trace.csv (1 ms), "
-                       "metrics.json and pv_loop.png to --out.")
+    p = sub.add_parser(
+        "simulate",
+        help="simulate one preset to periodic steady state",
+        description="Simulate to steady state; write trace.csv (1 ms), "
+        "metrics.json and pv_loop.png to --out.",
+    )
     p.add_argument("--preset", required=True, help=f"one of {', '.join(PRESETS)}")
     p.add_argument("--params", help="JSON file of flat name -> value applied on the preset")
-    p.add_argument("--set", action="append", metavar="NAME=VALUE",
-                   help="override one parameter (repeatable), e.g. --set Ks=0.06")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="NAME=VALUE",
+        help="override one parameter (repeatable), e.g. --set Ks=0.06",
+    )
     _add_solver_args(p, "smooth")
     p.set_defaults(func=cmd_simulate)
-    r = sub.add_parser("reproduce", help="reproduce Paeme 2011: figures 4-11 and the paper table",
-                       description="Run healthy_heaviside, healthy and imi; write metrics.json, "
-                       "paper_comparison.csv and fig04.png ... fig11.png to --out.")
+    r = sub.add_parser(
+        "reproduce",
+        help="reproduce Paeme 2011: figures 4-11 and the paper table",
+        description="Run healthy_heaviside, healthy and imi; write metrics.json, "
+        "paper_comparison.csv and fig04.png ... fig11.png to --out.",
+    )
     _add_solver_args(r, "exact")
     r.set_defaults(func=cmd_reproduce)
     return parser

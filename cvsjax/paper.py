@@ -36,7 +36,10 @@ def comparison_rows(metrics_by_case: dict, periods: dict) -> list[dict]:
         m = metrics_by_case[case]
         ours = open_duration(m, periods[case]) if name == "mv_open_duration" else m[name]
         rows.append(dict(case=case, metric=name, paper=paper, cvsjax=ours, unit=unit))
-    new, ref = metrics_by_case["healthy"]["pv_corners"], metrics_by_case["healthy_heaviside"]["pv_corners"]
+    new, ref = (
+        metrics_by_case["healthy"]["pv_corners"],
+        metrics_by_case["healthy_heaviside"]["pv_corners"],
+    )
     for event, (dp, dv) in zip(PV_EVENTS, PAPER_CORNER_ERRORS):
         for q, paper, unit in (("P_lv", dp, "mmHg"), ("V_lv", dv, "ml")):
             rows.append(dict(

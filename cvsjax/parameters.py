@@ -222,8 +222,7 @@ def check_names(values: Mapping[str, Any]) -> None:
     for name in values:
         if name not in FIELDS:
             raise ValueError(
-                f"unknown parameter {name!r}{suggest(name, NAMES)}; valid names: "
-                f"{', '.join(NAMES)}"
+                f"unknown parameter {name!r}{suggest(name, NAMES)}; valid names: {', '.join(NAMES)}"
             )
 
 
@@ -246,18 +245,52 @@ _SMITH_VOLUMES = {
 }
 
 _HEALTHY = {
-    "Ees_lvf": 2.8798, "Vd_lvf": 0.0, "V0_lvf": 0.0, "lambda_lvf": 0.033, "P0_lvf": 0.1203,
-    "Ees_rvf": 0.5850, "Vd_rvf": 0.0, "V0_rvf": 0.0, "lambda_rvf": 0.023, "P0_rvf": 0.2157,
-    "Ees_spt": 48.754, "Vd_spt": 2.0, "V0_spt": 2.0, "lambda_spt": 0.435, "P0_spt": 1.1101,
-    "V0_pcd": 200.0, "lambda_pcd": 0.030, "P0_pcd": 0.5003,
-    "E_ao": 0.6913, "E_vc": 0.0059, "E_pa": 0.3690, "E_pu": 0.0073,
-    "R_sys": 1.0889, "R_pul": 0.1552,
-    "R_mt": 0.0158, "R_av": 0.0180, "R_tc": 0.0237, "R_pv": 0.0055,
-    "L_mt": 7.6968e-5, "L_av": 1.2189e-4, "L_tc": 8.0093e-5, "L_pv": 1.4868e-4,
-    "HR": 60.0, "P_th": -4.0, "B": 80.0, "C": 0.27,
+    "Ees_lvf": 2.8798,
+    "Vd_lvf": 0.0,
+    "V0_lvf": 0.0,
+    "lambda_lvf": 0.033,
+    "P0_lvf": 0.1203,
+    "Ees_rvf": 0.5850,
+    "Vd_rvf": 0.0,
+    "V0_rvf": 0.0,
+    "lambda_rvf": 0.023,
+    "P0_rvf": 0.2157,
+    "Ees_spt": 48.754,
+    "Vd_spt": 2.0,
+    "V0_spt": 2.0,
+    "lambda_spt": 0.435,
+    "P0_spt": 1.1101,
+    "V0_pcd": 200.0,
+    "lambda_pcd": 0.030,
+    "P0_pcd": 0.5003,
+    "E_ao": 0.6913,
+    "E_vc": 0.0059,
+    "E_pa": 0.3690,
+    "E_pu": 0.0073,
+    "R_sys": 1.0889,
+    "R_pul": 0.1552,
+    "R_mt": 0.0158,
+    "R_av": 0.0180,
+    "R_tc": 0.0237,
+    "R_pv": 0.0055,
+    "L_mt": 7.6968e-5,
+    "L_av": 1.2189e-4,
+    "L_tc": 8.0093e-5,
+    "L_pv": 1.4868e-4,
+    "HR": 60.0,
+    "P_th": -4.0,
+    "B": 80.0,
+    "C": 0.27,
     "V_total": 1500.0,
-    "Ks": 0.05, "Amax": 1.1, "omega": 30.0, "D": 10.0, "dc": 0.0,
-    "eps": 1e-4, "mu": 0.004, "rho": 1060.0, "l_mt": 0.01,
+    "Ks": 0.05,
+    "Amax": 1.1,
+    "omega": 30.0,
+    "D": 10.0,
+    "dc": 0.0,
+    "eps": 1e-4,
+    "mu": 0.004,
+    "rho": 1060.0,
+    "l_mt": 0.01,
 }
 
 _PRESETS: dict[str, dict[str, Any]] = {
@@ -266,8 +299,13 @@ _PRESETS: dict[str, dict[str, Any]] = {
     "healthy": {**_HEALTHY, "mitral": "aperture"},
     "imi": {
         **_HEALTHY,
-        "Ees_lvf": 1.4399, "Vd_lvf": 30.0, "V0_lvf": 20.0, "lambda_lvf": 0.023,
-        "Amax": 1.3, "dc": 0.2, "mitral": "aperture",
+        "Ees_lvf": 1.4399,
+        "Vd_lvf": 30.0,
+        "V0_lvf": 20.0,
+        "lambda_lvf": 0.023,
+        "Amax": 1.3,
+        "dc": 0.2,
+        "mitral": "aperture",
     },
 }
 PRESETS: tuple[str, ...] = tuple(_PRESETS)

@@ -32,7 +32,10 @@ def aperture_trace(sol) -> np.ndarray:
 
 def _pair(sol_ref, sol_new, labels, title, ylabel, xlabel, series):
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
-    for sol, label, style in ((sol_ref, labels[0], REFERENCE_STYLE), (sol_new, labels[1], NEW_STYLE)):
+    for sol, label, style in (
+        (sol_ref, labels[0], REFERENCE_STYLE),
+        (sol_new, labels[1], NEW_STYLE),
+    ):
         for x, y, suffix in series(sol):
             ax.plot(x, y, label=f"{label}{suffix}", **style)
     ax.set(title=title, xlabel=xlabel, ylabel=ylabel)
@@ -54,12 +57,18 @@ def pv_loops(sol_ref, sol_new, labels, chamber="lv", title=None):
 def pressures_across_mitral(sol_ref, sol_new, labels, title=None):
     """P_pu (green) and P_lv (black) over the beat; reference dotted, new solid."""
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
-    for sol, label, style in ((sol_ref, labels[0], REFERENCE_STYLE), (sol_new, labels[1], NEW_STYLE)):
+    for sol, label, style in (
+        (sol_ref, labels[0], REFERENCE_STYLE),
+        (sol_new, labels[1], NEW_STYLE),
+    ):
         for name, color in (("P_pu", "tab:green"), ("P_lv", "black")):
-            ax.plot(sol.t, sol[name], label=f"{name}, {label}",
-                    **{**style, "color": color})
-    ax.set(title=title or "Pressures across the mitral valve", xlabel="time in beat [s]",
-           ylabel="pressure [mmHg]", ylim=(-5, 30))
+            ax.plot(sol.t, sol[name], label=f"{name}, {label}", **{**style, "color": color})
+    ax.set(
+        title=title or "Pressures across the mitral valve",
+        xlabel="time in beat [s]",
+        ylabel="pressure [mmHg]",
+        ylim=(-5, 30),
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

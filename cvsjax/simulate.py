@@ -32,10 +32,10 @@ from .model import (
     STATE_NAMES,
     VOLUME_IDX,
     apply_switches,
-    full_state,
-    reduce_state,
     event_conditions,
+    full_state,
     modes_from_state,
+    reduce_state,
     signals,
     vector_field,
 )
@@ -98,7 +98,8 @@ def _exact_beat(params, y0, ts, cfg: SolverConfig, adjoint):
     term = diffrax.ODETerm(lambda t, y, modes: vector_field(t, y, params, "exact", None, modes))
     event = diffrax.Event(
         lambda t, y, args, **_: jnp.min(event_conditions(t, y, params, args)),
-        root_finder=optx.Bisection(rtol=1e-12, atol=1e-9),
+        root_finder=optx.Bisection(rtol=1e-12, atol=1e-9, flip=True),  # decreasing;
+        # an explicit flip skips the bracket check that batched dead lanes (vmap) would fail
         direction=False,
     )
     solver, controller = cfg.solver(), cfg.controller()
@@ -271,39 +272,64 @@ def _brute_force(beats: _BeatMap, y, tol, min_beats) -> str:
     return "max_beats"
 
 
-def _anderson(beats: _BeatMap, y, tol, v_total, warmup=4, memory=5, max_evals=40):
-    """Anderson acceleration (type II, `memory` past iterates) of the volume-constrained
-    beat map after `warmup` plain beats. Returns (result, best start state seen)."""
+ANDERSON_MEMORY = 5
+ANDERSON_WARMUP = 4
+
+
+def anderson_step(xs, gs, count):
+    """Next iterate of type-II Anderson acceleration.
+
+    `xs`, `gs`: (memory + 1, n) past iterates and their images under the map, newest
+    last, of which the newest `count` are valid (fixed shapes: traceable). Minimises the
+    combined residual g - x over the valid differences (least squares, SVD).
+    """
+    f = gs - xs
+    d_f, d_g = f[1:] - f[:-1], gs[1:] - gs[:-1]
+    valid = jnp.arange(d_f.shape[0]) >= d_f.shape[0] - (count - 1)
+    d_f = jnp.where(valid[:, None], d_f, 0.0)
+    gamma = jnp.linalg.lstsq(d_f.T, f[-1])[0]
+    return gs[-1] - jnp.where(valid, gamma, 0.0) @ d_g
+
+
+def _push(history, row):
+    return jnp.concatenate([history[1:], row[None]], axis=0)
+
+
+def _scaled(y, scale):
+    return reduce_state(y) / scale
+
+
+def state_scale(y0):
+    """Scale of the reduced coordinates for acceleration: |z0| + 1 ml, ml/s, 0.01 cm^2(/s)."""
+    return jnp.abs(reduce_state(y0)) + reduce_state(jnp.asarray(_STATE_SCALE))
+
+
+def _anderson(beats: _BeatMap, y, tol, v_total, max_evals=40):
+    """Anderson acceleration of the volume-constrained beat map after a few plain beats.
+    Returns (result, best start state seen)."""
     best = (np.inf, y)
-    xs, gs = [], []
+    scale = state_scale(y)
+    n = scale.shape[-1]
+    xs = gs = jnp.zeros((ANDERSON_MEMORY + 1, n))
+    count = 0
     limit = min(beats.max_beats, beats.count + max_evals)
-    scale = None
     while beats.count < limit:
         y1, change, ok = beats(y)
         if not ok:
-            if not xs:
+            if count == 0:
                 return "solver_failure", best[1]
-            xs, gs, y = [], [], best[1]  # restart from the best state
+            count, y = 0, best[1]  # restart from the best state
             continue
         if change < tol:
             return "converged", y
         if change < best[0]:
             best = (change, y)
-        if beats.count <= warmup:
+        xs, gs = _push(xs, _scaled(y, scale)), _push(gs, _scaled(y1, scale))
+        count = min(count + 1, ANDERSON_MEMORY + 1)
+        if beats.count <= ANDERSON_WARMUP:
             y = y1
             continue
-        if scale is None:
-            scale = np.abs(np.asarray(reduce_state(y))) + np.asarray(reduce_state(jnp.asarray(_STATE_SCALE)))
-        xs.append(np.asarray(reduce_state(y)) / scale)
-        gs.append(np.asarray(reduce_state(y1)) / scale)
-        xs, gs = xs[-(memory + 1) :], gs[-(memory + 1) :]
-        g_next = gs[-1]
-        if len(xs) > 1:
-            fs = np.stack([g - x for g, x in zip(gs, xs)], axis=1)
-            d_f, d_g = np.diff(fs, axis=1), np.diff(np.stack(gs, axis=1), axis=1)
-            gamma = np.linalg.lstsq(d_f, fs[:, -1], rcond=None)[0]
-            g_next = gs[-1] - d_g @ gamma
-        y = full_state(jnp.asarray(g_next * scale), v_total)
+        y = full_state(anderson_step(xs, gs, count) * scale, v_total)
     return "max_beats", best[1]
 
 

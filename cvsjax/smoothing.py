@@ -31,8 +31,9 @@ class Smoothing(eqx.Module):
 
     def scaled(self, factor: float) -> Smoothing:
         """The same surrogate with every width multiplied by `factor` (relax and offset kept)."""
-        return Smoothing(self.pressure * factor, self.flow * factor, self.area * factor,
-                         self.offset, self.relax)
+        return Smoothing(
+            self.pressure * factor, self.flow * factor, self.area * factor, self.offset, self.relax
+        )
 
 
 def step(x, width):

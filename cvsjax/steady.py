@@ -22,6 +22,7 @@ from .parameters import Parameters, with_values
 from .simulate import SolverConfig, beat
 from .smoothing import Smoothing
 
+
 def _beat_residual_and_trace(z, params, smoothing, config):
     y0 = full_state(z, params.V_total)
     y1, ts, trace, steps, ok, _ = beat(
@@ -127,3 +128,65 @@ def _metric_jacobians(params, smoothing, z, theta, names, metric, config):
 
     jacobians, value = jax.jacfwd(fn, argnums=(0, 1), has_aux=True)(z, theta)
     return value, jacobians
+
+
+def steady_state(
+    params: Parameters,
+    y0=None,
+    *,
+    law: str = "smooth",
+    smoothing: Smoothing | None = None,
+    config: SolverConfig = SolverConfig(n_points=2),
+    tol: float = 1e-6,
+    max_beats: int = 60,
+):
+    """Periodic steady state by Anderson acceleration, traceable: jit it, vmap it.
+
+    The same iteration as `cvsjax.simulate` (4 plain beats, then Anderson on the
+    volume-constrained beat map; after a failed beat, restart from the best state), in a
+    `lax.while_loop` with fixed shapes and no host round trip.
+
+    **Returns:** `(y_start, change, beats, converged)`: the start-of-beat state whose
+    beat changes it by `change` (< `tol` when `converged`) and the beats used.
+    """
+    from .parameters import initial_state
+    from .simulate import (
+        ANDERSON_MEMORY,
+        ANDERSON_WARMUP,
+        _push,
+        _scaled,
+        anderson_step,
+        state_change,
+        state_scale,
+    )
+
+    y0 = initial_state(params) if y0 is None else jnp.asarray(y0)
+    scale = state_scale(y0)
+    hist = jnp.zeros((ANDERSON_MEMORY + 1, scale.shape[-1]))
+    inf = jnp.asarray(jnp.inf)
+
+    def body(carry):
+        k, y, xs, gs, count, _, _, best_y, best_c = carry
+        y1 = beat(params, y, law=law, smoothing=smoothing, config=config)[0]
+        change = state_change(y, y1)
+        ok = jnp.isfinite(change) & jnp.all(jnp.isfinite(y1))
+        done = ok & (change < tol)
+        better = ok & (change < best_c)
+        best_y = jnp.where(better, y, best_y)
+        best_c = jnp.where(better, change, best_c)
+        xs, gs = _push(xs, _scaled(y, scale)), _push(gs, _scaled(y1, scale))
+        count = jnp.minimum(count + 1, ANDERSON_MEMORY + 1)
+        g_next = jnp.where(k + 1 > ANDERSON_WARMUP, anderson_step(xs, gs, count), gs[-1])
+        y_next = full_state(g_next * scale, params.V_total)
+        y_next = jnp.where(ok, y_next, best_y)
+        count = jnp.where(ok, count, 0)
+        y_next = jnp.where(done, y, y_next)
+        return k + 1, y_next, xs, gs, count, change, done, best_y, best_c
+
+    def cond(carry):
+        k, *_, done, _, _ = carry
+        return (~done) & (k < max_beats)
+
+    carry = (0, y0, hist, hist, 0, inf, False, y0, inf)
+    k, y, *_, change, done, _, _ = jax.lax.while_loop(cond, body, carry)
+    return y, change, k, done

@@ -29,7 +29,17 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
 STATE_NAMES = (
-    "V_pu", "Q_mt", "V_lv", "Q_av", "V_ao", "V_vc", "Q_tc", "V_rv", "Q_pv", "V_pa", "A_mt",
+    "V_pu",
+    "Q_mt",
+    "V_lv",
+    "Q_av",
+    "V_ao",
+    "V_vc",
+    "Q_tc",
+    "V_rv",
+    "Q_pv",
+    "V_pa",
+    "A_mt",
     "dA_mt",
 )
 I_VPU, I_QMT, I_VLV, I_QAV, I_VAO, I_VVC, I_QTC, I_VRV, I_QPV, I_VPA, I_A, I_DA = range(12)
@@ -44,7 +54,11 @@ MMHG_S_PER_ML_SI = 1.33322e8  # Pa s/m^3 per mmHg s/ml (also Pa s^2/m^3 per mmHg
 
 # Smith 2004 initial volumes (MODEL.md section 8), sum exactly 1500 ml.
 SMITH_VOLUMES = {
-    "V_lv": 94.6812, "V_ao": 133.3381, "V_vc": 329.7803, "V_rv": 90.7302, "V_pa": 43.0123,
+    "V_lv": 94.6812,
+    "V_ao": 133.3381,
+    "V_vc": 329.7803,
+    "V_rv": 90.7302,
+    "V_pa": 43.0123,
     "V_pu": 808.4579,
 }
 
@@ -112,12 +126,27 @@ class _Model:
 
     def septum(self, V_lv, V_rv, e):
         """V_spt and the free-wall pressures with their slopes; Newton to round-off."""
-        Ees_l, Vd_l, V0_l, lam_l, P0_l = self.Ees_lvf, self.Vd_lvf, self.V0_lvf, self.lam_lvf, \
-            self.P0_lvf
-        Ees_r, Vd_r, V0_r, lam_r, P0_r = self.Ees_rvf, self.Vd_rvf, self.V0_rvf, self.lam_rvf, \
-            self.P0_rvf
-        Ees_s, Vd_s, V0_s, lam_s, P0_s = self.Ees_spt, self.Vd_spt, self.V0_spt, self.lam_spt, \
-            self.P0_spt
+        Ees_l, Vd_l, V0_l, lam_l, P0_l = (
+            self.Ees_lvf,
+            self.Vd_lvf,
+            self.V0_lvf,
+            self.lam_lvf,
+            self.P0_lvf,
+        )
+        Ees_r, Vd_r, V0_r, lam_r, P0_r = (
+            self.Ees_rvf,
+            self.Vd_rvf,
+            self.V0_rvf,
+            self.lam_rvf,
+            self.P0_rvf,
+        )
+        Ees_s, Vd_s, V0_s, lam_s, P0_s = (
+            self.Ees_spt,
+            self.Vd_spt,
+            self.V0_spt,
+            self.lam_spt,
+            self.P0_spt,
+        )
         ie = 1.0 - e
         s = self._s
         for _ in range(self._newton_iters):
@@ -145,12 +174,18 @@ class _Model:
             elif ds < -20.0:
                 ds = -20.0
             s -= ds
+
         # Newton did not meet the round-off test (it should not happen): bracket and polish.
         def resid(x):
             a, b = V_lv - x, V_rv + x
-            return (e * Ees_s * (x - Vd_s) + ie * P0_s * math.expm1(lam_s * (x - V0_s))
-                    - e * Ees_l * (a - Vd_l) - ie * P0_l * math.expm1(lam_l * (a - V0_l))
-                    + e * Ees_r * (b - Vd_r) + ie * P0_r * math.expm1(lam_r * (b - V0_r)))
+            return (
+                e * Ees_s * (x - Vd_s)
+                + ie * P0_s * math.expm1(lam_s * (x - V0_s))
+                - e * Ees_l * (a - Vd_l)
+                - ie * P0_l * math.expm1(lam_l * (a - V0_l))
+                + e * Ees_r * (b - Vd_r)
+                + ie * P0_r * math.expm1(lam_r * (b - V0_r))
+            )
 
         if not math.isfinite(s):
             s = self._s
@@ -178,8 +213,16 @@ class _Model:
         V_lv, V_rv = y[I_VLV], y[I_VRV]
         s, P_lvf, P_rvf = self.septum(V_lv, V_rv, e)[:3]
         P_peri = self.P0_pcd * math.expm1(self.lam_pcd * (V_lv + V_rv - self.V0_pcd)) + self.P_th
-        return (self.E_pu * y[I_VPU] + self.P_th, P_lvf + P_peri, self.E_ao * y[I_VAO],
-                self.E_vc * y[I_VVC], P_rvf + P_peri, self.E_pa * y[I_VPA] + self.P_th, s, e)
+        return (
+            self.E_pu * y[I_VPU] + self.P_th,
+            P_lvf + P_peri,
+            self.E_ao * y[I_VAO],
+            self.E_vc * y[I_VVC],
+            P_rvf + P_peri,
+            self.E_pa * y[I_VPA] + self.P_th,
+            s,
+            e,
+        )
 
     def valve_dps(self, tau, y):
         """Pressure differences dP = P_up - P_down of mt, av, tc, pv.
@@ -201,8 +244,11 @@ class _Model:
         Q_pul = (P_pa - P_pu) / self.R_pul
         dy = [0.0] * 12
         q = {}
-        for v, iq, dP in (("av", I_QAV, P_lv - P_ao), ("tc", I_QTC, P_vc - P_rv),
-                          ("pv", I_QPV, P_rv - P_pa)):
+        for v, iq, dP in (
+            ("av", I_QAV, P_lv - P_ao),
+            ("tc", I_QTC, P_vc - P_rv),
+            ("pv", I_QPV, P_rv - P_pa),
+        ):
             if modes[v]:
                 Q = y[iq]
                 dy[iq] = (dP - self.R[v] * Q) / self.L[v]
@@ -217,8 +263,11 @@ class _Model:
             if modes["ap"]:
                 w2 = self.omega * self.omega
                 dy[I_A] = dA
-                dy[I_DA] = (w2 * (self.Amax - A) * self.Ks * MMHG_PA * dP
-                            - 2.0 * self.D * self.omega * dA - w2 * A)
+                dy[I_DA] = (
+                    w2 * (self.Amax - A) * self.Ks * MMHG_PA * dP
+                    - 2.0 * self.D * self.omega * dA
+                    - w2 * A
+                )
                 dy[I_QMT] = (dP * Ae - self.r_ap * Q / Ae) / self.l_ap + Q * dA / Ae
             else:
                 dy[I_QMT] = (dP * Ae - self.r_ap * Q / Ae) / self.l_ap
@@ -251,8 +300,11 @@ class _Model:
         J = np.zeros((12, 12))
         # d(pressure)/d(state) as sparse dicts
         gP = {
-            "pu": {I_VPU: self.E_pu}, "ao": {I_VAO: self.E_ao}, "vc": {I_VVC: self.E_vc},
-            "pa": {I_VPA: self.E_pa}, "lv": {I_VLV: Plv_l, I_VRV: Plv_r},
+            "pu": {I_VPU: self.E_pu},
+            "ao": {I_VAO: self.E_ao},
+            "vc": {I_VVC: self.E_vc},
+            "pa": {I_VPA: self.E_pa},
+            "lv": {I_VLV: Plv_l, I_VRV: Plv_r},
             "rv": {I_VLV: Prv_l, I_VRV: Prv_r},
         }
 
@@ -264,8 +316,11 @@ class _Model:
 
         # q-derivatives: dq_v/dQ_v
         dq = {}
-        for v, iq, up, dn in (("av", I_QAV, "lv", "ao"), ("tc", I_QTC, "vc", "rv"),
-                              ("pv", I_QPV, "rv", "pa")):
+        for v, iq, up, dn in (
+            ("av", I_QAV, "lv", "ao"),
+            ("tc", I_QTC, "vc", "rv"),
+            ("pv", I_QPV, "rv", "pa"),
+        ):
             if modes[v]:
                 for k, val in gdiff(up, dn).items():
                     J[iq, k] += val / self.L[v]
@@ -276,8 +331,9 @@ class _Model:
         g_mt = gdiff("pu", "lv")
         if self.aperture:
             P_pu = self.E_pu * y[I_VPU] + self.P_th
-            P_peri = self.P0_pcd * math.expm1(self.lam_pcd * (V_lv + V_rv - self.V0_pcd)) \
-                + self.P_th
+            P_peri = (
+                self.P0_pcd * math.expm1(self.lam_pcd * (V_lv + V_rv - self.V0_pcd)) + self.P_th
+            )
             dP = P_pu - (P_lvf + P_peri)
             Q, A, dA = y[I_QMT], y[I_A], y[I_DA]
             Ae = A + self.eps
@@ -285,8 +341,9 @@ class _Model:
             for k, val in g_mt.items():
                 J[I_QMT, k] += val * Ae / self.l_ap
             J[I_QMT, I_QMT] = -self.r_ap / (self.l_ap * Ae) + mv * dA / Ae
-            J[I_QMT, I_A] = dP / self.l_ap + self.r_ap * Q / (self.l_ap * Ae * Ae) \
-                - mv * Q * dA / (Ae * Ae)
+            J[I_QMT, I_A] = (
+                dP / self.l_ap + self.r_ap * Q / (self.l_ap * Ae * Ae) - mv * Q * dA / (Ae * Ae)
+            )
             J[I_QMT, I_DA] = mv * Q / Ae
             if mv:
                 w2 = self.omega * self.omega
@@ -348,16 +405,30 @@ class _Model:
             if modes[v]:  # open -> closed when Q falls to 0
                 out.append((v, "close", (lambda t, y, iq=iq: y[iq]), -1.0, lambda g: g <= 0.0))
             else:  # closed -> open when dP crosses 0 upwards
-                out.append((v, "open", (lambda t, y, i=idx[v]: self.valve_dps(t, y)[i]), 1.0,
-                            lambda g: g > 0.0))
+                out.append(
+                    (
+                        v,
+                        "open",
+                        (lambda t, y, i=idx[v]: self.valve_dps(t, y)[i]),
+                        1.0,
+                        lambda g: g > 0.0,
+                    )
+                )
         if self.aperture:
             if modes["ap"]:  # moving -> frozen when max(dP, A - dc) falls to 0
-                out.append(("ap", "freeze",
-                            lambda t, y: max(self.valve_dps(t, y)[0], y[I_A] - self.dc), -1.0,
-                            lambda g: g <= 0.0))
+                out.append(
+                    (
+                        "ap",
+                        "freeze",
+                        lambda t, y: max(self.valve_dps(t, y)[0], y[I_A] - self.dc),
+                        -1.0,
+                        lambda g: g <= 0.0,
+                    )
+                )
             else:  # frozen -> moving when dP crosses 0 upwards
-                out.append(("ap", "unfreeze", lambda t, y: self.valve_dps(t, y)[0], 1.0,
-                            lambda g: g > 0.0))
+                out.append(
+                    ("ap", "unfreeze", lambda t, y: self.valve_dps(t, y)[0], 1.0, lambda g: g > 0.0)
+                )
         return out
 
 
@@ -388,9 +459,17 @@ def _beat(params, y0, t_eval, rtol, atol, method, max_segments=200):
         evs = m.event_list(modes)
         md = dict(modes)
         kw = {"jac": (lambda tt, yy: m.jac(tt, yy, md))} if use_jac else {}
-        sol = solve_ivp(lambda tt, yy: m.rhs(tt, yy, md), (t, T), y, method=method, rtol=rtol,
-                        atol=atol, events=[_make_event(g, d) for (_, _, g, d, _) in evs],
-                        dense_output=dense, **kw)
+        sol = solve_ivp(
+            lambda tt, yy: m.rhs(tt, yy, md),
+            (t, T),
+            y,
+            method=method,
+            rtol=rtol,
+            atol=atol,
+            events=[_make_event(g, d) for (_, _, g, d, _) in evs],
+            dense_output=dense,
+            **kw,
+        )
         if sol.status < 0:
             raise RuntimeError(f"solve_ivp failed at t = {t}: {sol.message}")
         info["steps"] += len(sol.t) - 1
@@ -445,8 +524,9 @@ def _beat(params, y0, t_eval, rtol, atol, method, max_segments=200):
     return y_star, ys, info
 
 
-def reference_beat(params: dict, y0, t_eval, rtol=1e-10, atol=1e-10,
-                   method="Radau") -> tuple[np.ndarray, np.ndarray, int]:
+def reference_beat(
+    params: dict, y0, t_eval, rtol=1e-10, atol=1e-10, method="Radau"
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Integrate ONE beat (beat-local time tau from 0 to T = 60/HR; the driver is
     exp(-B (tau - C)^2)) of the EXACT law from the start-of-beat state y0 (12,).
 
@@ -470,8 +550,9 @@ def state_change(y0, y1) -> float:
     return float(np.max(np.abs(np.asarray(y1) - y0) / (np.abs(y0) + STATE_SCALE)))
 
 
-def reference_steady_state(params: dict, y0, tol=1e-6, max_beats=300, rtol=1e-6, atol=1e-6,
-                           method="LSODA") -> tuple[np.ndarray, int]:
+def reference_steady_state(
+    params: dict, y0, tol=1e-6, max_beats=300, rtol=1e-6, atol=1e-6, method="LSODA"
+) -> tuple[np.ndarray, int]:
     """Beat by beat until state_change(y0, y1) < tol for one beat (y0 -> y1).
 
     Returns (the start-of-beat state of that last beat, beats used). If max_beats pass without
@@ -484,15 +565,18 @@ def reference_steady_state(params: dict, y0, tol=1e-6, max_beats=300, rtol=1e-6,
             return y, n
         if n < max_beats:
             y = y1
-    warnings.warn(f"steady state not reached in {max_beats} beats "
-                  f"(last change {state_change(y, y1):.3g})", stacklevel=2)
+    warnings.warn(
+        f"steady state not reached in {max_beats} beats (last change {state_change(y, y1):.3g})",
+        stacklevel=2,
+    )
     return y, max_beats
 
 
 def signals(params: dict, tau, y) -> dict:
     """Pressures, V_spt and the driver at beat times tau (1-D) for states y (n, 12)."""
     m = _Model(params)
-    rows = np.array([m.pressures(float(t), row) for t, row in zip(np.atleast_1d(tau),
-                                                                     np.atleast_2d(y))])
+    rows = np.array(
+        [m.pressures(float(t), row) for t, row in zip(np.atleast_1d(tau), np.atleast_2d(y))]
+    )
     names = ("P_pu", "P_lv", "P_ao", "P_vc", "P_rv", "P_pa", "V_spt", "e")
     return {k: rows[:, i] for i, k in enumerate(names)}

@@ -17,14 +17,19 @@ def test_septum_is_solved_to_round_off_with_exact_derivative():
     for v_lv, v_rv, e in [(120.0, 110.0, 0.0029), (60.0, 60.0, 1.0), (90.0, 130.0, 0.4)]:
         s = heart.septum_volume(v_lv, v_rv, e, p)
         lhs = heart.wall_pressure(s, e, p, "spt")
-        rhs = heart.wall_pressure(v_lv - s, e, p, "lvf") - heart.wall_pressure(v_rv + s, e, p, "rvf")
+        rhs = heart.wall_pressure(v_lv - s, e, p, "lvf") - heart.wall_pressure(
+            v_rv + s, e, p, "rvf"
+        )
         assert abs(float(lhs - rhs)) < 1e-12 * (1 + abs(float(lhs)))
         g = jax.grad(heart.septum_volume, argnums=(0, 1, 2))(v_lv, v_rv, e, p)
         h = 1e-5
         fd = [
-            (heart.septum_volume(v_lv + h, v_rv, e, p) - heart.septum_volume(v_lv - h, v_rv, e, p)) / (2 * h),
-            (heart.septum_volume(v_lv, v_rv + h, e, p) - heart.septum_volume(v_lv, v_rv - h, e, p)) / (2 * h),
-            (heart.septum_volume(v_lv, v_rv, e + h, p) - heart.septum_volume(v_lv, v_rv, e - h, p)) / (2 * h),
+            (heart.septum_volume(v_lv + h, v_rv, e, p) - heart.septum_volume(v_lv - h, v_rv, e, p))
+            / (2 * h),
+            (heart.septum_volume(v_lv, v_rv + h, e, p) - heart.septum_volume(v_lv, v_rv - h, e, p))
+            / (2 * h),
+            (heart.septum_volume(v_lv, v_rv, e + h, p) - heart.septum_volume(v_lv, v_rv, e - h, p))
+            / (2 * h),
         ]
         np.testing.assert_allclose(np.array(g), np.array(fd), rtol=1e-6, atol=1e-9)
 

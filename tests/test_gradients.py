@@ -15,7 +15,9 @@ CONFIG = SolverConfig(rtol=1e-9, atol=1e-9)
 @pytest.fixture(scope="module")
 def imi_fixed_point(steady):
     p = cvsjax.preset("imi")
-    y_star, iterations, converged = periodic_state(p, steady("imi", "smooth").y_start, config=CONFIG)
+    y_star, iterations, converged = periodic_state(
+        p, steady("imi", "smooth").y_start, config=CONFIG
+    )
     assert converged
     return p, y_star
 
@@ -28,7 +30,9 @@ def test_newton_fixed_point_is_a_brute_force_steady_state(imi_fixed_point, stead
 
 def test_steady_state_gradients_match_central_differences(imi_fixed_point):
     p, y_star = imi_fixed_point
-    grads = {m: steady_metric_gradient(p, NAMES, y_star, metric=m, config=CONFIG)[1] for m in METRICS}
+    grads = {
+        m: steady_metric_gradient(p, NAMES, y_star, metric=m, config=CONFIG)[1] for m in METRICS
+    }
     for name in NAMES:
         x = float(getattr(p, name))
         h = 1e-3 * x  # 1e-4 drowns in the integrator noise of a 1e-9 solve

@@ -19,7 +19,9 @@ def test_exact_law_matches_scipy_on_one_beat(steady, preset):
     assert bool(ok) and int(segments) >= 7
     y1_ref, trace_ref, _ = reference_beat(p.to_dict(), np.asarray(y0), np.asarray(ts))
     err_end = np.max(np.abs(np.asarray(y1) - y1_ref) / (np.abs(y1_ref) + SCALE))
-    err_trace = np.max(np.abs(np.asarray(trace) - trace_ref) / (np.max(np.abs(trace_ref), 0) + SCALE))
+    err_trace = np.max(
+        np.abs(np.asarray(trace) - trace_ref) / (np.max(np.abs(trace_ref), 0) + SCALE)
+    )
     assert err_end < 1e-6 and err_trace < 1e-6, (err_end, err_trace)
 
 

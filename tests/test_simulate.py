@@ -48,7 +48,9 @@ def test_a_new_parameter_value_does_not_recompile():
     p = cvsjax.preset("imi")
     cvsjax.simulate(p, valve_law="exact", max_beats=2)
     before = _beat_jit._cache_size()
-    cvsjax.simulate(cvsjax.with_values(p, Ks=0.06, Ees_lvf=1.3, HR=70.0), valve_law="exact", max_beats=2)
+    cvsjax.simulate(
+        cvsjax.with_values(p, Ks=0.06, Ees_lvf=1.3, HR=70.0), valve_law="exact", max_beats=2
+    )
     assert _beat_jit._cache_size() == before
 
 
@@ -60,9 +62,13 @@ TIME_METRICS = ("t_Q_mt_peak", "t_mv_open", "t_A_max", "t_mv_close")
 
 def _disagreement(a, b):
     vol = max(abs(a[k] - b[k]) for k in VOLUME_METRICS)
-    vol = max(vol, *(abs(a["pv_corners"][e]["V_lv"] - b["pv_corners"][e]["V_lv"]) for e in PV_EVENTS))
+    vol = max(
+        vol, *(abs(a["pv_corners"][e]["V_lv"] - b["pv_corners"][e]["V_lv"]) for e in PV_EVENTS)
+    )
     prs = max(abs(a[k] - b[k]) for k in PRESSURE_METRICS)
-    prs = max(prs, *(abs(a["pv_corners"][e]["P_lv"] - b["pv_corners"][e]["P_lv"]) for e in PV_EVENTS))
+    prs = max(
+        prs, *(abs(a["pv_corners"][e]["P_lv"] - b["pv_corners"][e]["P_lv"]) for e in PV_EVENTS)
+    )
     flow = abs(a["Q_mt_peak"] - b["Q_mt_peak"]) / abs(b["Q_mt_peak"])
     times = [abs(a[k] - b[k]) for k in TIME_METRICS if np.isfinite(b[k])]
     return vol, prs, flow, max(times)

@@ -65,3 +65,24 @@ def test_anderson_smooth_law_reaches_the_newton_fixed_point(preset):
 def test_anderson_matches_brute_force_smooth_law(preset):
     fast, brute, state, worst = _compare(cvsjax.preset(preset), "smooth", 1e-8)
     assert state < 1e-6 and worst < 1e-5
+
+
+def test_traceable_steady_state_matches_simulate_and_vmaps():
+    import equinox as eqx
+    import jax
+
+    from cvsjax.steady import steady_state
+
+    solve = jax.jit(lambda p: steady_state(p, law="exact", tol=1e-8))
+    base = cvsjax.preset("imi")
+    members = [cvsjax.with_values(base, Ks=ks, Ees_lvf=e) for ks, e in [(0.04, 1.3), (0.06, 1.6)]]
+    looped = [solve(p) for p in members]
+    for p, (y, change, beats, done) in zip(members, looped):
+        ref = cvsjax.simulate(p, valve_law="exact", tol=1e-8)
+        assert bool(done) and float(change) < 1e-8 and int(beats) <= 30
+        assert np.max(np.abs(np.asarray(y) - ref.y_start) / (np.abs(ref.y_start) + 1)) < 1e-6
+    batch = jax.tree.map(lambda *xs: jax.numpy.stack(xs), *members)
+    y_b, change_b, beats_b, done_b = eqx.filter_jit(jax.vmap(solve))(batch)
+    assert bool(done_b.all())
+    for i, (y, *_rest) in enumerate(looped):
+        np.testing.assert_allclose(np.asarray(y_b[i]), np.asarray(y), rtol=1e-9, atol=1e-9)
