@@ -18,8 +18,18 @@ import numpy as np
 
 from .metrics import waveform_metrics
 from .model import SIGNAL_NAMES, full_state, reduce_state, signals
-from .parameters import Parameters, with_values
-from .simulate import SolverConfig, beat
+from .parameters import Parameters, initial_state, with_values
+from .simulate import (
+    ANDERSON_MEMORY,
+    ANDERSON_WARMUP,
+    SolverConfig,
+    _push,
+    _scaled,
+    anderson_step,
+    beat,
+    state_change,
+    state_scale,
+)
 from .smoothing import Smoothing
 
 
@@ -140,27 +150,26 @@ def steady_state(
     tol: float = 1e-6,
     max_beats: int = 60,
 ):
-    """Periodic steady state by Anderson acceleration, traceable: jit it, vmap it.
+    """Periodic steady state by Anderson acceleration, traceable: jit it, vmap it, and
+    (smooth law) differentiate it in forward mode (`jax.jvp`, `jax.jacfwd`).
 
     The same iteration as `cvsjax.simulate` (4 plain beats, then Anderson on the
     volume-constrained beat map; after a failed beat, restart from the best state), in a
-    `lax.while_loop` with fixed shapes and no host round trip.
+    `lax.while_loop` with fixed shapes and no host round trip. Its derivative with respect
+    to `params` is the implicit-function-theorem one at the fixed point,
+    dz*/dtheta = (I - dPhi/dz)^-1 dPhi/dtheta, never a derivative of the iterations; the
+    smoothing widths and `y0` get no derivative.
 
     **Returns:** `(y_start, change, beats, converged)`: the start-of-beat state whose
     beat changes it by `change` (< `tol` when `converged`) and the beats used.
     """
-    from .parameters import initial_state
-    from .simulate import (
-        ANDERSON_MEMORY,
-        ANDERSON_WARMUP,
-        _push,
-        _scaled,
-        anderson_step,
-        state_change,
-        state_scale,
-    )
-
     y0 = initial_state(params) if y0 is None else jnp.asarray(y0)
+    smoothing = Smoothing() if smoothing is None else smoothing
+    return _steady_state(params, y0, smoothing, law, config, tol, max_beats)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4, 5, 6))
+def _steady_state(params, y0, smoothing, law, config, tol, max_beats):
     scale = state_scale(y0)
     hist = jnp.zeros((ANDERSON_MEMORY + 1, scale.shape[-1]))
     inf = jnp.asarray(jnp.inf)
@@ -190,3 +199,32 @@ def steady_state(
     carry = (0, y0, hist, hist, 0, inf, False, y0, inf)
     k, y, *_, change, done, _, _ = jax.lax.while_loop(cond, body, carry)
     return y, change, k, done
+
+
+@_steady_state.defjvp
+def _steady_state_jvp(law, config, tol, max_beats, primals, tangents):
+    if law != "smooth":
+        raise NotImplementedError(
+            "steady_state is differentiable with the smooth law only (the exact law's "
+            "event times carry no sensitivities)"
+        )
+    params, y0, smoothing = primals
+    t_params = tangents[0]
+    out = _steady_state(params, y0, smoothing, law, config, tol, max_beats)
+    y_star, change, beats, done = out
+    z_star = reduce_state(y_star)
+
+    def reduced_map(z, p):
+        y1 = beat(
+            p, full_state(z, p.V_total), law=law, smoothing=smoothing, config=config,
+            adjoint=diffrax.ForwardMode(),
+        )[0]  # fmt: skip
+        return reduce_state(y1)
+
+    jac = jax.jacfwd(reduced_map)(z_star, params)
+    _, rhs = jax.jvp(lambda p: reduced_map(z_star, p), (params,), (t_params,))
+    dz = jnp.linalg.solve(jnp.eye(jac.shape[0]) - jac, rhs)
+    _, dy = jax.jvp(full_state, (z_star, params.V_total), (dz, t_params.V_total))
+    float0 = jax.dtypes.float0
+    return out, (dy, jnp.zeros_like(change), np.zeros(jnp.shape(beats), float0),
+                 np.zeros(jnp.shape(done), float0))  # fmt: skip

@@ -45,3 +45,32 @@ def test_steady_state_gradients_match_central_differences(imi_fixed_point):
         for m in METRICS:
             fd = (vals[0][m] - vals[1][m]) / (2 * h)
             assert grads[m][name] == pytest.approx(fd, rel=1e-4), (m, name)
+
+
+def test_forward_derivative_through_traceable_steady_state(imi_fixed_point):
+    """jax.jacfwd of a loss through steady.steady_state (custom IFT rule) equals the
+    IFT gradient checked against finite differences above."""
+    import diffrax
+    import jax
+    import jax.numpy as jnp
+
+    from cvsjax.metrics import waveform_metrics
+    from cvsjax.model import SIGNAL_NAMES, signals
+    from cvsjax.simulate import beat
+    from cvsjax.steady import steady_state
+
+    p, y_star = imi_fixed_point
+    names = ("Ks", "Ees_lvf")
+
+    def esv(theta):
+        q = cvsjax.with_values(p, **dict(zip(names, theta)))
+        y, *_ = steady_state(q, y_star, config=SolverConfig(rtol=1e-9, atol=1e-9, n_points=2),
+                             tol=1e-9)  # fmt: skip
+        _, ts, trace, *_ = beat(q, y, config=CONFIG, adjoint=diffrax.ForwardMode())
+        sig = jax.vmap(lambda t, yy: signals(t, yy, q))(ts, trace)
+        return waveform_metrics(ts, {k: sig[k] for k in SIGNAL_NAMES}, q.HR)["ESV"]
+
+    theta = jnp.array([float(p.Ks), float(p.Ees_lvf)])
+    grad = jax.jit(jax.jacfwd(esv))(theta)
+    _, ref = steady_metric_gradient(p, names, y_star, metric="ESV", config=CONFIG)
+    np.testing.assert_allclose(np.asarray(grad), [ref[n] for n in names], rtol=1e-5)
