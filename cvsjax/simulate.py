@@ -27,7 +27,6 @@ import optimistix as optx
 from jax import lax
 
 from .model import (
-    IDX,
     SIGNAL_NAMES,
     STATE_NAMES,
     VOLUME_IDX,
@@ -408,4 +407,4 @@ def simulate(
     return sol
 
 
-__all__ = ["simulate", "Solution", "SolverConfig", "beat", "state_change", "IDX"]
+__all__ = ["simulate", "Solution", "SolverConfig", "beat", "state_change"]
