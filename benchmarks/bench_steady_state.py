@@ -249,8 +249,7 @@ def traceable_section(repeats):
     import diffrax
     import jax.numpy as jnp
 
-    from cvsjax.metrics import waveform_metrics
-    from cvsjax.model import SIGNAL_NAMES, signals
+    from cvsjax.metrics import beat_metrics
     from cvsjax.simulate import beat
     from cvsjax.steady import steady_state
 
@@ -260,8 +259,7 @@ def traceable_section(repeats):
         q = cvsjax.with_values(base, **dict(zip(GRAD_NAMES, theta)))
         y, *_ = steady_state(q, tol=1e-6)
         _, ts, trace, *_ = beat(q, y, adjoint=diffrax.ForwardMode())
-        sig = jax.vmap(lambda t, yy: signals(t, yy, q))(ts, trace)
-        return waveform_metrics(ts, {k: sig[k] for k in SIGNAL_NAMES}, q.HR)["ESV"]
+        return beat_metrics(q, ts, trace)["ESV"]
 
     theta = jnp.array([float(getattr(base, n)) for n in GRAD_NAMES])
     fwd, grad = jax.jit(esv), jax.jit(jax.jacfwd(esv))

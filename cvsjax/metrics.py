@@ -54,6 +54,17 @@ def waveform_metrics(t, traces, heart_rate, mitral_backflow=True):
     }
 
 
+def beat_metrics(params, ts, trace):
+    """`waveform_metrics` of a saved beat (times `ts` [s], states `trace` (n, 12)).
+
+    Traceable and differentiable: the one path from a beat to its metrics in JAX.
+    """
+    from .model import signals_on_grid
+
+    sig = signals_on_grid(params, ts, trace)
+    return waveform_metrics(ts, sig, params.HR, mitral_backflow=params.mitral == "aperture")
+
+
 def _longest_run(mask):
     """(first, last) index of the longest cyclic run of True in `mask`, or None."""
     n = len(mask)

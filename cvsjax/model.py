@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from . import valves
@@ -62,6 +63,11 @@ def signals(tau, y, params):
         Q_sys=(p_ao - p_vc) / params.R_sys, Q_pul=(p_pa - p_pu) / params.R_pul,
     )  # fmt: skip
     return s
+
+
+def signals_on_grid(params, ts, trace):
+    """`signals` of a saved beat: times `ts` (n,) [s], states `trace` (n, 12) -> name -> (n,)."""
+    return jax.vmap(lambda t, y: signals(t, y, params))(ts, trace)
 
 
 def pressure_drops(s):

@@ -35,7 +35,7 @@ from .model import (
     full_state,
     modes_from_state,
     reduce_state,
-    signals,
+    signals_on_grid,
     vector_field,
 )
 from .parameters import Parameters, initial_state
@@ -161,9 +161,7 @@ def _beat_jit(params, smoothing, y0, law, config):
     return y1, ts, trace, steps, ok, seg, state_change(y0, y1)
 
 
-@jax.jit
-def _signals_on_grid(params, ts, trace):
-    return jax.vmap(lambda t, y: signals(t, y, params))(ts, trace)
+_signals_on_grid = jax.jit(signals_on_grid)
 
 
 @dataclasses.dataclass(frozen=True)

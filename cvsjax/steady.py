@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .metrics import waveform_metrics
-from .model import SIGNAL_NAMES, full_state, reduce_state, signals
+from .metrics import beat_metrics
+from .model import full_state, reduce_state
 from .parameters import Parameters, initial_state, with_values
 from .simulate import (
     ANDERSON_MEMORY,
@@ -112,9 +112,7 @@ def steady_metric_gradient(
 
 def _residual_and_metrics(z, params, smoothing, config):
     res, (ts, trace, _) = _beat_residual_and_trace(z, params, smoothing, config)
-    sig = jax.vmap(lambda t, y: signals(t, y, params))(ts, trace)
-    traces = {k: sig[k] for k in SIGNAL_NAMES}
-    return res, waveform_metrics(ts, traces, params.HR, params.mitral == "aperture")
+    return res, beat_metrics(params, ts, trace)
 
 
 @functools.partial(jax.jit, static_argnames=("config",))

@@ -54,8 +54,7 @@ def test_forward_derivative_through_traceable_steady_state(imi_fixed_point):
     import jax
     import jax.numpy as jnp
 
-    from cvsjax.metrics import waveform_metrics
-    from cvsjax.model import SIGNAL_NAMES, signals
+    from cvsjax.metrics import beat_metrics
     from cvsjax.simulate import beat
     from cvsjax.steady import steady_state
 
@@ -67,8 +66,7 @@ def test_forward_derivative_through_traceable_steady_state(imi_fixed_point):
         y, *_ = steady_state(q, y_star, config=SolverConfig(rtol=1e-9, atol=1e-9, n_points=2),
                              tol=1e-9)  # fmt: skip
         _, ts, trace, *_ = beat(q, y, config=CONFIG, adjoint=diffrax.ForwardMode())
-        sig = jax.vmap(lambda t, yy: signals(t, yy, q))(ts, trace)
-        return waveform_metrics(ts, {k: sig[k] for k in SIGNAL_NAMES}, q.HR)["ESV"]
+        return beat_metrics(q, ts, trace)["ESV"]
 
     theta = jnp.array([float(p.Ks), float(p.Ees_lvf)])
     grad = jax.jit(jax.jacfwd(esv))(theta)
