@@ -7,6 +7,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)  # before any array exists
 
+from .integrate import SolverConfig as SolverConfig  # noqa: E402
 from .metrics import METRIC_NAMES as METRIC_NAMES  # noqa: E402
 from .metrics import METRIC_UNITS as METRIC_UNITS  # noqa: E402
 from .metrics import metrics as metrics  # noqa: E402
@@ -23,7 +24,6 @@ from .parameters import preset as preset  # noqa: E402
 from .parameters import save_json as save_json  # noqa: E402
 from .parameters import with_values as with_values  # noqa: E402
 from .simulate import Solution as Solution  # noqa: E402
-from .simulate import SolverConfig as SolverConfig  # noqa: E402
 from .simulate import simulate as simulate  # noqa: E402
 from .smoothing import Smoothing as Smoothing  # noqa: E402
 

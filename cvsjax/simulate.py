@@ -1,164 +1,29 @@
-"""Beat-by-beat integration, periodic steady state and the Solution.
+"""Simulation to the periodic steady state, and its Solution.
 
-One beat is one `diffrax.diffeqsolve` from tau = 0 to T (the driver restarts every beat):
-- smooth law: a single implicit solve (Kvaerno5 with a full Newton root finder; the
-  closed aperture has R/L ~ 2e6 /s and is stiff);
-- exact law: the same solver, segment by segment between valve events. One event
-  condition, the minimum over the valves of a value that is > 0 while a valve keeps its
-  mode, so the root finder always returns the *earliest* switch of any valve (diffrax
-  reports the first condition in pytree order when several trigger in one step, and
-  the earlier event would be lost). Modes switch, resets apply, and the next segment
-  starts, inside a `lax.while_loop`.
+`simulate` runs the Anderson iteration of `cvsjax.steady.anderson_loop` as one compiled
+loop (default) or brute force beat by beat, then keeps the last beat on a fine grid.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import sys
 import time
 from collections.abc import Callable
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
-from jax import lax
 
-from .model import (
-    SIGNAL_NAMES,
-    STATE_NAMES,
-    VOLUME_IDX,
-    apply_switches,
-    event_conditions,
-    full_state,
-    modes_from_state,
-    reduce_state,
-    signals_on_grid,
-    vector_field,
-)
+from .integrate import VALVE_LAWS, SolverConfig, _beat_jit, state_change
+from .model import SIGNAL_NAMES, VOLUME_IDX, signals_on_grid
 from .parameters import Parameters, initial_state
 from .smoothing import Smoothing
+from .steady import anderson_loop
 
-VALVE_LAWS = ("smooth", "exact")
 RESULTS = ("converged", "max_beats", "solver_failure")
-MAX_SEGMENTS = 48
-"""Most valve-event segments in one beat (a beat has about 8-12)."""
-
-_STATE_SCALE = np.array(
-    [1.0 if n[0] in "VQ" else 0.01 for n in STATE_NAMES]
-)  # ml, ml/s; cm^2, cm^2/s
-
-
-def state_change(y_old, y_new):
-    """Largest relative change between two states: max |dy| / (|y_old| + scale), with
-    scale 1 ml, 1 ml/s, 0.01 cm^2 and 0.01 cm^2/s by state."""
-    return jnp.max(jnp.abs(y_new - y_old) / (jnp.abs(y_old) + _STATE_SCALE), axis=-1)
-
-
-@dataclasses.dataclass(frozen=True)
-class SolverConfig:
-    """Integrator settings (static: a change compiles a new beat function).
-
-    **Arguments:**
-    - `rtol`, `atol`: step-size controller tolerances.
-    - `max_steps`: steps allowed per solve (per segment for the exact law).
-    - `n_points`: samples of the saved beat, evenly spaced over [0, T] inclusive.
-    """
-
-    rtol: float = 1e-6
-    atol: float = 1e-6
-    max_steps: int = 20_000
-    n_points: int = 1001
-
-    def solver(self):
-        newton = optx.Newton(rtol=self.rtol, atol=self.atol)  # tighter never converges at 1e-9
-        return diffrax.Kvaerno5(root_finder=newton)
-
-    def controller(self):
-        return diffrax.PIDController(rtol=self.rtol, atol=self.atol)
-
-
-def _smooth_beat(params, smoothing, y0, ts, cfg: SolverConfig, adjoint):
-    period = params.period
-    term = diffrax.ODETerm(lambda t, y, _: vector_field(t, y, params, "smooth", smoothing))
-    sol = diffrax.diffeqsolve(
-        term, cfg.solver(), 0.0, period, 1e-4 * period, y0,
-        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=cfg.controller(),
-        max_steps=cfg.max_steps, throw=False, adjoint=adjoint,
-    )  # fmt: skip
-    ok = sol.result == diffrax.RESULTS.successful
-    return sol.ys[-1], sol.ys, sol.stats["num_steps"], ok, jnp.asarray(1)
-
-
-def _exact_beat(params, y0, ts, cfg: SolverConfig, adjoint):
-    period = params.period
-    term = diffrax.ODETerm(lambda t, y, modes: vector_field(t, y, params, "exact", None, modes))
-    event = diffrax.Event(
-        lambda t, y, args, **_: jnp.min(event_conditions(t, y, params, args)),
-        root_finder=optx.Bisection(rtol=1e-12, atol=1e-9, flip=True),  # decreasing;
-        # an explicit flip skips the bracket check that batched dead lanes (vmap) would fail
-        direction=False,
-    )
-    solver, controller = cfg.solver(), cfg.controller()
-
-    def body(carry):
-        tau, y, modes, trace, steps, segments, ok = carry
-        sol = diffrax.diffeqsolve(
-            term, solver, tau, period, 1e-6 * period, y, args=modes,
-            saveat=diffrax.SaveAt(
-                subs=[diffrax.SubSaveAt(ts=jnp.clip(ts, tau, period)), diffrax.SubSaveAt(t1=True)]
-            ),
-            stepsize_controller=controller, event=event, max_steps=cfg.max_steps,
-            throw=False, adjoint=adjoint,
-        )  # fmt: skip
-        t_end, y_end = sol.ts[1][0], sol.ys[1][0]
-        inside = (ts >= tau) & (ts <= t_end)
-        trace = jnp.where(inside[:, None], sol.ys[0], trace)
-        hit = sol.result == diffrax.RESULTS.event_occurred
-        ok = ok & (hit | (sol.result == diffrax.RESULTS.successful))
-        c = event_conditions(t_end, y_end, params, modes)
-        switch = hit & ((c < 0) | (jnp.arange(c.shape[0]) == jnp.argmin(c)))
-        y_new, modes_new = apply_switches(y_end, modes, switch, params)
-        tau_new = jnp.where(hit, t_end, period)
-        return tau_new, y_new, modes_new, trace, steps + sol.stats["num_steps"], segments + 1, ok
-
-    def cond(carry):
-        tau, *_, segments, ok = carry
-        return (tau < period) & (segments < MAX_SEGMENTS) & ok
-
-    modes0 = modes_from_state(0.0, y0, params)
-    trace0 = jnp.zeros((ts.shape[0], y0.shape[-1]), y0.dtype)
-    carry = (jnp.zeros_like(period), y0, modes0, trace0, jnp.asarray(0), jnp.asarray(0), True)
-    tau, y1, _, trace, steps, segments, ok = lax.while_loop(cond, body, carry)
-    ok = ok & (tau >= period)
-    return y1, trace, steps, ok, segments
-
-
-def beat(params, y0, *, law="smooth", smoothing=None, config=SolverConfig(), adjoint=None):
-    """Integrate one beat from the start-of-beat state `y0` (12,).
-
-    Returns `(y_end, ts, trace, steps, ok, segments)`: the state at t = T, the save times
-    [s], the states there (n_points, 12), the solver steps, a success flag and the number
-    of event segments (1 for the smooth law). Traceable: use inside jit/vmap/jacfwd.
-    """
-    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
-    ts = jnp.linspace(0.0, params.period, config.n_points)
-    if law == "smooth":
-        smoothing = Smoothing() if smoothing is None else smoothing
-        y1, trace, steps, ok, seg = _smooth_beat(params, smoothing, y0, ts, config, adjoint)
-    elif law == "exact":
-        y1, trace, steps, ok, seg = _exact_beat(params, y0, ts, config, adjoint)
-    else:
-        raise ValueError(f"valve_law = {law!r}: expected one of {VALVE_LAWS}")
-    return y1, ts, trace, steps, ok, seg
-
-
-@functools.partial(jax.jit, static_argnames=("law", "config"))
-def _beat_jit(params, smoothing, y0, law, config):
-    y1, ts, trace, steps, ok, seg = beat(params, y0, law=law, smoothing=smoothing, config=config)
-    return y1, ts, trace, steps, ok, seg, state_change(y0, y1)
+ANDERSON_MAX_BEATS = 40
+"""Beats the compiled Anderson loop may use before brute force takes over."""
 
 
 _signals_on_grid = jax.jit(signals_on_grid)
@@ -257,6 +122,19 @@ class _BeatMap:
             self.show(self.count, change)
         return out[0], change, ok
 
+    def replay(self, changes, last):
+        """Record beats run elsewhere (the compiled Anderson loop) and its last beat."""
+        for change in changes:
+            self.history.append(float(change))
+            if self.show:
+                self.show(self.count, float(change))
+        y, y1, trace, steps, ok, seg = last
+        ts = jnp.linspace(0.0, self.args[0].period, self.config.n_points)
+        self.last = (y, (y1, ts, trace, steps, ok, seg, state_change(y, y1)))
+
+
+_anderson_jit = jax.jit(anderson_loop, static_argnames=("law", "config", "max_beats"))
+
 
 def _brute_force(beats: _BeatMap, y, tol, min_beats) -> str:
     while beats.count < beats.max_beats:
@@ -267,67 +145,6 @@ def _brute_force(beats: _BeatMap, y, tol, min_beats) -> str:
             return "converged"
         y = y1
     return "max_beats"
-
-
-ANDERSON_MEMORY = 5
-ANDERSON_WARMUP = 4
-
-
-def anderson_step(xs, gs, count):
-    """Next iterate of type-II Anderson acceleration.
-
-    `xs`, `gs`: (memory + 1, n) past iterates and their images under the map, newest
-    last, of which the newest `count` are valid (fixed shapes: traceable). Minimises the
-    combined residual g - x over the valid differences (least squares, SVD).
-    """
-    f = gs - xs
-    d_f, d_g = f[1:] - f[:-1], gs[1:] - gs[:-1]
-    valid = jnp.arange(d_f.shape[0]) >= d_f.shape[0] - (count - 1)
-    d_f = jnp.where(valid[:, None], d_f, 0.0)
-    gamma = jnp.linalg.lstsq(d_f.T, f[-1])[0]
-    return gs[-1] - jnp.where(valid, gamma, 0.0) @ d_g
-
-
-def _push(history, row):
-    return jnp.concatenate([history[1:], row[None]], axis=0)
-
-
-def _scaled(y, scale):
-    return reduce_state(y) / scale
-
-
-def state_scale(y0):
-    """Scale of the reduced coordinates for acceleration: |z0| + 1 ml, ml/s, 0.01 cm^2(/s)."""
-    return jnp.abs(reduce_state(y0)) + reduce_state(jnp.asarray(_STATE_SCALE))
-
-
-def _anderson(beats: _BeatMap, y, tol, v_total, max_evals=40):
-    """Anderson acceleration of the volume-constrained beat map after a few plain beats.
-    Returns (result, best start state seen)."""
-    best = (np.inf, y)
-    scale = state_scale(y)
-    n = scale.shape[-1]
-    xs = gs = jnp.zeros((ANDERSON_MEMORY + 1, n))
-    count = 0
-    limit = min(beats.max_beats, beats.count + max_evals)
-    while beats.count < limit:
-        y1, change, ok = beats(y)
-        if not ok:
-            if count == 0:
-                return "solver_failure", best[1]
-            count, y = 0, best[1]  # restart from the best state
-            continue
-        if change < tol:
-            return "converged", y
-        if change < best[0]:
-            best = (change, y)
-        xs, gs = _push(xs, _scaled(y, scale)), _push(gs, _scaled(y1, scale))
-        count = min(count + 1, ANDERSON_MEMORY + 1)
-        if beats.count <= ANDERSON_WARMUP:
-            y = y1
-            continue
-        y = full_state(anderson_step(xs, gs, count) * scale, v_total)
-    return "max_beats", best[1]
 
 
 def simulate(
@@ -351,8 +168,9 @@ def simulate(
     The steady state is a start-of-beat state whose beat changes it by less than `tol`
     (`state_change`). `method="brute"` runs beat by beat (MODEL.md section 10: 75-100
     beats for 1e-6); `method="anderson"` (default) accelerates the volume-constrained beat
-    map after 4 plain beats (about 15-25 beats) and falls back to brute force from the
-    best state found if it has not converged within 40 beats (`Solution.method` says so).
+    map after 4 plain beats (8-16 beats, one compiled loop: `cvsjax.steady.anderson_loop`)
+    and falls back to brute force from the best state found if it has not converged
+    within 40 beats (`Solution.method` says so).
 
     **Arguments:**
     - `params`: a `Parameters` tree (e.g. `cvsjax.preset("imi")`).
@@ -379,10 +197,21 @@ def simulate(
     beats = _BeatMap(params, smoothing, valve_law, config, show, max_beats)
     used = method
     if method == "anderson":
-        result, y_best = _anderson(beats, y, tol, params.V_total)
-        if result == "max_beats" and beats.count < max_beats:
+        limit = min(max_beats, ANDERSON_MAX_BEATS)
+        y, _, k, done, history, best_y, last = _anderson_jit(
+            params, y, smoothing, valve_law, config, tol, limit
+        )
+        changes = np.asarray(history[: int(k)])
+        beats.replay(changes, last)
+        if bool(done):
+            result = "converged"
+        elif not np.isfinite(changes).any():
+            result = "solver_failure"
+        elif beats.count < max_beats:
             used = "anderson+brute"
-            result = _brute_force(beats, y_best, tol, min_beats)
+            result = _brute_force(beats, best_y, tol, min_beats)
+        else:
+            result = "max_beats"
     else:
         result = _brute_force(beats, y, tol, min_beats)
     if show and progress is True and sys.stderr.isatty():
@@ -405,4 +234,4 @@ def simulate(
     return sol
 
 
-__all__ = ["simulate", "Solution", "SolverConfig", "beat", "state_change"]
+__all__ = ["simulate", "Solution"]

@@ -16,21 +16,34 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .integrate import SolverConfig, beat, state_change, state_scale
 from .metrics import beat_metrics
 from .model import full_state, reduce_state
 from .parameters import Parameters, initial_state, with_values
-from .simulate import (
-    ANDERSON_MEMORY,
-    ANDERSON_WARMUP,
-    SolverConfig,
-    _push,
-    _scaled,
-    anderson_step,
-    beat,
-    state_change,
-    state_scale,
-)
 from .smoothing import Smoothing
+
+ANDERSON_MEMORY = 5
+ANDERSON_WARMUP = 4
+"""Anderson keeps the last 5 iterates and starts after 4 plain beats."""
+
+
+def anderson_step(xs, gs, count):
+    """Next iterate of type-II Anderson acceleration.
+
+    `xs`, `gs`: (memory + 1, n) past iterates and their images under the map, newest
+    last, of which the newest `count` are valid (fixed shapes: traceable). Minimises the
+    combined residual g - x over the valid differences (least squares, SVD).
+    """
+    f = gs - xs
+    d_f, d_g = f[1:] - f[:-1], gs[1:] - gs[:-1]
+    valid = jnp.arange(d_f.shape[0]) >= d_f.shape[0] - (count - 1)
+    d_f = jnp.where(valid[:, None], d_f, 0.0)
+    gamma = jnp.linalg.lstsq(d_f.T, f[-1])[0]
+    return gs[-1] - jnp.where(valid, gamma, 0.0) @ d_g
+
+
+def _push(history, row):
+    return jnp.concatenate([history[1:], row[None]], axis=0)
 
 
 def _beat_residual_and_trace(z, params, smoothing, config):
@@ -151,52 +164,74 @@ def steady_state(
     """Periodic steady state by Anderson acceleration, traceable: jit it, vmap it, and
     (smooth law) differentiate it in forward mode (`jax.jvp`, `jax.jacfwd`).
 
-    The same iteration as `cvsjax.simulate` (4 plain beats, then Anderson on the
-    volume-constrained beat map; after a failed beat, restart from the best state), in a
-    `lax.while_loop` with fixed shapes and no host round trip. Its derivative with respect
-    to `params` is the implicit-function-theorem one at the fixed point,
-    dz*/dtheta = (I - dPhi/dz)^-1 dPhi/dtheta, never a derivative of the iterations; the
-    smoothing widths and `y0` get no derivative.
+    4 plain beats, then type-II Anderson (memory 5) on the volume-constrained beat map;
+    after a failed beat it restarts from the best state seen. One `lax.while_loop` with
+    fixed shapes and no host round trip (`cvsjax.simulate` runs the same loop). Its
+    derivative with respect to `params` is the implicit-function-theorem one at the fixed
+    point, dz*/dtheta = (I - dPhi/dz)^-1 dPhi/dtheta, never a derivative of the
+    iterations; the smoothing widths and `y0` get no derivative.
 
     **Returns:** `(y_start, change, beats, converged)`: the start-of-beat state whose
     beat changes it by `change` (< `tol` when `converged`) and the beats used.
     """
     y0 = initial_state(params) if y0 is None else jnp.asarray(y0)
     smoothing = Smoothing() if smoothing is None else smoothing
-    return _steady_state(params, y0, smoothing, law, config, tol, max_beats)
+    return _steady_state(params, y0, smoothing, law, config, tol, max_beats)[:4]
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4, 5, 6))
-def _steady_state(params, y0, smoothing, law, config, tol, max_beats):
+def anderson_loop(params, y0, smoothing, law, config, tol, max_beats):
+    """The Anderson iteration of `steady_state`, with everything `cvsjax.simulate` reports.
+
+    **Returns:** `(y, change, beats, converged, history, best_y, last)`: `history`
+    (max_beats,) the change after each beat (inf past `beats`), `best_y` the start state
+    of the smallest change, and `last` = `(y_start, y_end, trace, steps, ok, segments)` of
+    the last beat integrated (its start is `y` when converged).
+    """
     scale = state_scale(y0)
     hist = jnp.zeros((ANDERSON_MEMORY + 1, scale.shape[-1]))
     inf = jnp.asarray(jnp.inf)
+    scaled = lambda y: reduce_state(y) / scale  # noqa: E731
+    shapes = jax.eval_shape(lambda y: beat(params, y, law=law, smoothing=smoothing,
+                                           config=config), y0)  # fmt: skip
+    zeros = [jnp.zeros(a.shape, a.dtype) for a in shapes]
+    last0 = (y0, zeros[0], zeros[2], zeros[3], zeros[4], zeros[5])
+    history0 = jnp.full((max_beats,), jnp.inf)
 
     def body(carry):
-        k, y, xs, gs, count, _, _, best_y, best_c = carry
-        y1 = beat(params, y, law=law, smoothing=smoothing, config=config)[0]
+        k, y, xs, gs, count, _, _, best_y, best_c, history, _ = carry
+        y1, _, trace, steps, ok_solve, seg = beat(
+            params, y, law=law, smoothing=smoothing, config=config
+        )
         change = state_change(y, y1)
-        ok = jnp.isfinite(change) & jnp.all(jnp.isfinite(y1))
+        ok = ok_solve & jnp.isfinite(change) & jnp.all(jnp.isfinite(y1))
         done = ok & (change < tol)
         better = ok & (change < best_c)
         best_y = jnp.where(better, y, best_y)
         best_c = jnp.where(better, change, best_c)
-        xs, gs = _push(xs, _scaled(y, scale)), _push(gs, _scaled(y1, scale))
+        xs, gs = _push(xs, scaled(y)), _push(gs, scaled(y1))
         count = jnp.minimum(count + 1, ANDERSON_MEMORY + 1)
         g_next = jnp.where(k + 1 > ANDERSON_WARMUP, anderson_step(xs, gs, count), gs[-1])
         y_next = full_state(g_next * scale, params.V_total)
         y_next = jnp.where(ok, y_next, best_y)
         count = jnp.where(ok, count, 0)
         y_next = jnp.where(done, y, y_next)
-        return k + 1, y_next, xs, gs, count, change, done, best_y, best_c
+        history = history.at[k].set(jnp.where(ok, change, jnp.nan))
+        last = (y, y1, trace, steps, ok_solve, seg)
+        stop = done | (~ok & jnp.isinf(best_c))  # the start state itself fails
+        return k + 1, y_next, xs, gs, count, change, stop, best_y, best_c, history, last
 
     def cond(carry):
-        k, *_, done, _, _ = carry
-        return (~done) & (k < max_beats)
+        k, *_, stop, _, _, _, _ = carry
+        return (~stop) & (k < max_beats)
 
-    carry = (0, y0, hist, hist, 0, inf, False, y0, inf)
-    k, y, *_, change, done, _, _ = jax.lax.while_loop(cond, body, carry)
-    return y, change, k, done
+    carry = (0, y0, hist, hist, 0, inf, False, y0, inf, history0, last0)
+    k, y, *_, change, _, best_y, _, history, last = jax.lax.while_loop(cond, body, carry)
+    return y, change, k, change < tol, history, best_y, last
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4, 5, 6))
+def _steady_state(params, y0, smoothing, law, config, tol, max_beats):
+    return anderson_loop(params, y0, smoothing, law, config, tol, max_beats)[:4]
 
 
 @_steady_state.defjvp

@@ -1,0 +1,140 @@
+"""A lean adaptive Rosenbrock integrator (Rodas4) for small stiff systems.
+
+Why not diffrax here: a Kvaerno5 step through diffrax/optimistix/lineax costs ~190 us on
+this 12-state model, of which the vector field is ~2 us x 15 evaluations; the rest is
+machinery. Rodas4 (Hairer & Wanner, Solving ODEs II, section IV.7; stiffly accurate,
+order 4 with an embedded order-3 error estimate and a continuous order-3 extension) needs
+per step one Jacobian (forward mode, all 12 columns at once), one 12x12 LU factorisation
+and six linear solves, with no Newton iterations. Written as one `lax.while_loop`, it is
+traceable: jit, vmap and forward-mode differentiation (`jax.jvp`, `jax.jacfwd`) go
+through it. Reverse mode does not (use the implicit-function-theorem rules of
+`cvsjax.steady`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+# Rodas4 in the form of Hairer's rodas.f (METH = 1): stage i solves
+# (I / (gamma h) - J) k_i = f(t + c_i h, y + sum_j a_ij k_j) + h d_i f_t + sum_j C_ij k_j / h.
+GAMMA = 0.25
+C = (0.0, 0.386, 0.21, 0.63, 1.0, 1.0)
+D = (0.25, -0.1043, 0.1035, -0.3620000000000023e-01, 0.0, 0.0)
+A = (
+    (),
+    (1.544,),
+    (0.9466785280815826, 0.2557011698983284),
+    (3.314825187068521, 2.896124015972201, 0.9986419139977817),
+    (1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950),
+    (1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950, 1.0),
+)
+CC = (
+    (),
+    (-5.6688,),
+    (-2.430093356833875, -0.2063599157091915),
+    (-0.1073529058151375, -9.594562251023355, -20.47028614809616),
+    (7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160),
+    (8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136,
+     -6.058818238834054),
+)  # fmt: skip
+DENSE = (
+    (10.12623508344586, -7.487995877610167, -34.80091861555747, -7.992771707568823,
+     1.025137723295662),
+    (-0.6762803392801253, 6.087714651680015, 16.43084320892478, 24.76722511418386,
+     -6.594389125716872),
+)  # fmt: skip
+FROZEN_JACOBIAN = False
+SAFETY, GROW, SHRINK = 0.9, 5.0, 1.0 / 6.0
+
+
+def _step(fn, t, y, h):
+    """One Rodas4 step of size `h`: returns (y_new, error estimate, dense coefficients)."""
+    if FROZEN_JACOBIAN:
+        f0 = fn(t, y)
+        _, (f_t, jac) = _value_and_jacobian(fn, lax.stop_gradient(t), lax.stop_gradient(y))
+    else:
+        f0, (f_t, jac) = _value_and_jacobian(fn, t, y)
+    n = y.shape[-1]
+    inverse = jnp.linalg.inv(jnp.eye(n) / (GAMMA * h) - jac)  # 12x12: cheaper than 6 LU solves
+    ks = []
+    for i in range(6):
+        if i == 0:
+            arg_f = f0
+        else:
+            y_i = y + sum(a * k for a, k in zip(A[i], ks))
+            arg_f = fn(t + C[i] * h, y_i)
+        rhs = arg_f + h * D[i] * f_t + sum(c * k for c, k in zip(CC[i], ks)) / h
+        ks.append(inverse @ rhs)
+    y_stage = y + sum(a * k for a, k in zip(A[5], ks[:5]))
+    y_new = y_stage + ks[5]
+    dense = tuple(sum(d * k for d, k in zip(row, ks[:5])) for row in DENSE)
+    return y_new, ks[5], dense
+
+
+def _value_and_jacobian(fn, t, y):
+    """f(t, y), df/dt and df/dy by forward mode, all tangents in one pass."""
+
+    (f_t, jac), f0 = jax.jacfwd(lambda t, y: (fn(t, y),) * 2, argnums=(0, 1), has_aux=True)(t, y)
+    return f0, (f_t, jac)
+
+
+def dense_value(y0, y1, dense, s):
+    """The continuous extension at s = (t - t_n) / h in [0, 1]."""
+    s1 = 1.0 - s
+    return y0 * s1 + s * (y1 + s1 * (dense[0] + s * dense[1]))
+
+
+def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None):
+    """Integrate dy/dt = fn(t, y) from `t0` to `t1` (t1 > t0) with adaptive Rodas4.
+
+    Error control: RMS over the states of the embedded error scaled by
+    atol + rtol max(|y_n|, |y_n+1|); step sizes by Gustafsson's predictive controller
+    (as in rodas.f). `ts` (m,): save times in [t0, t1], filled from the continuous
+    extension. **Returns:** `(y1, ys, steps, ok)`: the state at `t1`, the states at `ts`
+    (m, n), attempted steps (accepted and rejected) and whether `t1` was reached within
+    `max_steps` (a step size that collapses, e.g. on a non-finite state, also fails).
+    """
+    span = t1 - t0
+    h0 = 1e-4 * span if h0 is None else h0
+    h_min = 1e-14 * span
+    ys0 = jnp.where((ts <= t0)[:, None], y0, jnp.zeros((ts.shape[0], y0.shape[-1])))
+
+    def cond(carry):
+        t, _, h, *_, steps = carry
+        return (t < t1) & (steps < max_steps) & (h > h_min)
+
+    def body(carry):
+        t, y, h, ys, h_old, err_old, rejected, steps = carry
+        h = lax.stop_gradient(jnp.minimum(h, t1 - t))
+        y_new, y_err, dense = _step(fn, t, y, h)
+        scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y_new))
+        err = jnp.sqrt(jnp.mean((y_err / scale) ** 2))
+        err = jnp.where(jnp.isfinite(err), err, jnp.inf)
+        accept = err <= 1.0
+        fac = jnp.clip(err**0.25 / SAFETY, SHRINK, GROW)
+        predicted = (h_old / h) * (err**2 / err_old) ** 0.25 / SAFETY
+        fac = jnp.where(
+            accept & (h_old > 0), jnp.maximum(fac, jnp.clip(predicted, SHRINK, GROW)), fac
+        )
+        h_next = jnp.where(accept & rejected, jnp.minimum(h / fac, h), h / fac)
+        t_end = jnp.where(t1 - (t + h) < 1e-12 * span, t1, t + h)
+        inside = accept & (ts > t) & (ts <= t_end)
+        s = jnp.clip((ts - t) / h, 0.0, 1.0)
+        interp = jax.vmap(lambda si: dense_value(y, y_new, dense, si))(s)
+        return (
+            jnp.where(accept, t_end, t),
+            jnp.where(accept, y_new, y),
+            h_next,
+            jnp.where(inside[:, None], interp, ys),
+            jnp.where(accept, h, h_old),
+            jnp.where(accept, jnp.maximum(err, 1e-2), err_old),
+            ~accept,
+            steps + 1,
+        )
+
+    zero = jnp.zeros((), y0.dtype)
+    carry = (zero + t0, y0, zero + h0, ys0, zero, zero + 1.0, False, 0)
+    t, y, _, ys, *_, steps = lax.while_loop(cond, body, carry)
+    return y, ys, steps, t >= t1
