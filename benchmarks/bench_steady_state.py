@@ -26,7 +26,7 @@ import jax
 import numpy as np
 
 import cvsjax
-from cvsjax.simulate import SolverConfig, _beat_jit
+from cvsjax.integrate import SolverConfig, _beat_jit
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
@@ -209,33 +209,28 @@ exact law and {rng(ratios["smooth"], "{:.1f}")} for the smooth law; cost per sol
 compile time {rng(comp, "{:.1f}")} s per configuration.
 
 - {beats_note}
-- Within a beat, cvsjax's time is its Kvaerno5 steps (implicit, a full Newton solve with a
-  12x12 Jacobian per stage): steps x cost per step. Steps per beat: exact
-  {rng(steps["exact"], "{}")} (in ~9 event segments), smooth {rng(steps["smooth"], "{}")} (one
-  solve, but steep gates: default aperture width 5e-5 cm^2). Summed over the presets, the
-  {fast} law was {t[slow] / t[fast]:.1f}x faster than the {slow} law. (A separate one-off
-  count on imi found ~14-17 vector-field evaluations per step for both laws: a smooth step is
-  dearer because its vector field is, ~2x per evaluation, not because of more Newton
-  iterations.)
+- Within a beat, cvsjax's time is its solver steps: exact law Kvaerno5 (diffrax, implicit,
+  a Newton solve per stage, in ~9 event segments), smooth law Rodas4 (`cvsjax.rosenbrock`,
+  one Jacobian and one 12x12 inverse per step, no Newton iterations). Steps per beat: exact
+  {rng(steps["exact"], "{}")}, smooth {rng(steps["smooth"], "{}")} (Rodas4 is order 4 and takes
+  more, cheaper steps; the steep gates, aperture width 5e-5 cm^2, also cost steps). Summed
+  over the presets, the {fast} law was {t[slow] / t[fast]:.1f}x faster than the {slow} law.
+  The per-beat table below compares the integrators at equal tolerance and accuracy.
 - SciPy LSODA runs on Python floats with an analytic Jacobian; it takes more steps per beat
   but each is cheaper than a Kvaerno5 step (see the cost per step above). Its step counts
-  are accepted steps only (len(sol.t) - 1); cvsjax counts accepted and rejected steps
-  (diffrax num_steps).
-- The per-beat host round trip of `simulate` (one dispatch and one device->host float per
-  beat) is small next to the implicit steps of a beat.
+  are accepted steps only (len(sol.t) - 1); cvsjax counts accepted and rejected steps.
+- `anderson` runs as one compiled loop (no host round trip per beat); `brute` dispatches
+  one compiled beat per beat, a round trip that is small next to the steps of a beat.
 - This is a shared 2-core machine: timings are noisy, ~1.5x in general, so read ratios within
   a factor 1.5 as equal. Largest max/min over the runs of one case in this run: exact
-  {spread["exact"]:.2f}, smooth {spread["smooth"]:.2f}, SciPy {spread["scipy"]:.2f}. The smooth
-  law is the noisy one: in the full runs made when this benchmark was written (2026-12-14,
-  other tests running beside it) its medians moved up to 2x between runs (imi smooth 8.7 s
-  vs 17.7 s, both with 88 beats x 434 steps), while exact and SciPy medians stayed within
-  ~5 % (one exact case 30 %). Compile time is paid once per process and
-  configuration (smith2004/healthy_heaviside share one, healthy/imi another, per law).
+  {spread["exact"]:.2f}, smooth {spread["smooth"]:.2f}, SciPy {spread["scipy"]:.2f}. Compile
+  time is paid once per process and configuration.
 """
 
 
 GRAD_NAMES = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
-BATCH_SIZES = (1, 16, 64)
+BATCH_SIZES = (1, 64, 256, 1024)
+INTEGRATOR_CASES = (("exact", "kvaerno5"), ("smooth", "kvaerno5"), ("smooth", "rodas4"))
 
 
 def _timed(fn, *args):
@@ -244,13 +239,94 @@ def _timed(fn, *args):
     return time.perf_counter() - t0, out
 
 
+def per_beat_section(repeats):
+    """One beat from the IMI steady state per (law, integrator, rtol): time, steps, error."""
+    from cvsjax.integrate import beat
+
+    p = cvsjax.preset("imi")
+    y0 = simulate("imi", "exact").y_start
+    lines = [
+        "## One beat: integrators at equal tolerance and at equal accuracy (IMI)",
+        "",
+        "One beat from the IMI steady state, `cvsjax.integrate.beat` jitted, median of "
+        f"{repeats} after compilation. Error: max over the states of |y(T) - y_ref(T)| / "
+        "(|y_ref| + 1) against the same law and integrator at rtol = atol = 1e-10.",
+        "",
+        "| law | integrator | rtol | ms per beat | steps per beat | us per step | error |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for law, integrator in INTEGRATOR_CASES:
+        smoothing = cvsjax.Smoothing() if law == "smooth" else None
+
+        def run(rtol, law=law, integrator=integrator, smoothing=smoothing):
+            cfg = SolverConfig(rtol=rtol, atol=rtol, n_points=2, integrator=integrator)
+            fn = jax.jit(lambda y: beat(p, y, law=law, smoothing=smoothing, config=cfg))
+            return fn
+
+        ref = run(1e-10)(y0)[0]
+        for rtol in (1e-5, 1e-6, 1e-7):
+            fn = run(rtol)
+            _, out = _timed(fn, y0)
+            t = statistics.median(_timed(fn, y0)[0] for _ in range(repeats))
+            steps = int(out[3])
+            err = float(np.max(np.abs(out[0] - ref) / (np.abs(ref) + 1.0)))
+            lines.append(
+                f"| {law} | {integrator} | {rtol:.0e} | {1e3 * t:.1f} | {steps} | "
+                f"{1e6 * t / steps:.0f} | {err:.1e} |"
+            )
+            print(lines[-1], flush=True)
+    lines += [
+        "",
+        "Rodas4 is the smooth law's default: at equal tolerance it is ~1.5-2x faster than",
+        "Kvaerno5 per beat and far more accurate (its error estimate is pessimistic); at equal",
+        "accuracy (Rodas4 at 1e-5 against Kvaerno5 at 1e-6) ~3x. Its forward-mode derivatives",
+        "also match finite differences of the beat map to ~3e-6 at rtol 1e-6, where diffrax's",
+        "Kvaerno5 (`ForwardMode`) is off by ~1 % (one-off check of the 12x12 beat-map Jacobian",
+        "against central differences at rtol 1e-10, 2026-12-14). The exact law stays on",
+        "Kvaerno5: its event handling is diffrax's.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def shooting_section(repeats):
+    """Newton shooting (`steady.periodic_state`) after 4 plain beats, smooth law."""
+    from cvsjax.steady import periodic_state
+
+    lines = [
+        "## Newton shooting (smooth law)",
+        "",
+        "`cvsjax.steady.periodic_state` (Newton on the 11 free states, Jacobian of the beat map",
+        "by `jax.jacfwd` through one Rodas4 beat) from 4 plain beats, stopped at a Newton step",
+        f"< 1e-7 relative; median of {repeats} after compilation. One Newton iteration costs a",
+        "beat with 11 tangents.",
+        "",
+        "| preset | seconds | Newton iterations | converged |",
+        "|---|---|---|---|",
+    ]
+    for name in QUICK_PRESETS:
+        p = cvsjax.preset(name)
+
+        def run(p=p):
+            t0 = time.perf_counter()
+            sol = cvsjax.simulate(p, method="brute", max_beats=4, tol=0.0, n_points=2)
+            y, it, ok = periodic_state(p, sol.y_start, tol=1e-7)
+            jax.block_until_ready(y)
+            return time.perf_counter() - t0, it, ok
+
+        run()
+        runs = [run() for _ in range(repeats)]
+        t = statistics.median(r[0] for r in runs)
+        lines.append(f"| {name} | {t:.2f} | {runs[-1][1]} | {runs[-1][2]} |")
+        print(lines[-1], flush=True)
+    return "\n".join(lines) + "\n"
+
+
 def traceable_section(repeats):
     """Compile, forward and gradient time of `steady.steady_state`, and vmapped throughput."""
-    import diffrax
     import jax.numpy as jnp
 
+    from cvsjax.integrate import beat
     from cvsjax.metrics import beat_metrics
-    from cvsjax.simulate import beat
     from cvsjax.steady import steady_state
 
     base = cvsjax.preset("imi")
@@ -258,7 +334,7 @@ def traceable_section(repeats):
     def esv(theta):
         q = cvsjax.with_values(base, **dict(zip(GRAD_NAMES, theta)))
         y, *_ = steady_state(q, tol=1e-6)
-        _, ts, trace, *_ = beat(q, y, adjoint=diffrax.ForwardMode())
+        _, ts, trace, *_ = beat(q, y)
         return beat_metrics(q, ts, trace)["ESV"]
 
     theta = jnp.array([float(getattr(base, n)) for n in GRAD_NAMES])
@@ -281,14 +357,22 @@ def traceable_section(repeats):
         f"| forward, median of {repeats} | {t_fwd:.2f} |",
         f"| gradient (6 parameters), median of {repeats} | {t_grad:.2f} |",
         f"| gradient / forward | {t_grad / t_fwd:.2f} |",
+        f"| (gradient - forward) / forward | {(t_grad - t_fwd) / t_fwd:.2f} |",
         "",
-        "Vmapped batches (exact law, IMI with Ks, Ees_lvf and dc drawn uniformly within",
-        "+-30 %): `jax.jit(jax.vmap(steady_state))`, one run each after compilation.",
+        "The gradient includes the forward steady state. Its extra cost is one beat with 11",
+        "tangents (dPhi/dz) and one with 6 (dPhi/dtheta), plus the metric beat with 6: forward",
+        "mode through Rodas4 also differentiates the Jacobian inside each step (second",
+        "derivatives of the vector field), so each tangent costs ~0.8 of a beat.",
         "",
-        "| batch | seconds | steady states per second | all converged |",
-        "|---|---|---|---|",
+        "Vmapped batches (smooth law, Rodas4; IMI with Ks, Ees_lvf and dc drawn uniformly",
+        "within +-30 %): `jax.jit(jax.vmap(steady_state))`, one run each after compilation",
+        "(compile time per batch shape in the last column). Every lane of a batch runs until",
+        "the slowest has converged, and each beat until its slowest lane has finished.",
+        "",
+        "| batch | seconds | steady states per second | all converged | compile s |",
+        "|---|---|---|---|---|",
     ]
-    solve = jax.jit(jax.vmap(lambda p: steady_state(p, law="exact")))
+    solve = jax.jit(jax.vmap(lambda p: steady_state(p)))
     rng = np.random.default_rng(0)
     for n in BATCH_SIZES:
         vals = {
@@ -296,9 +380,11 @@ def traceable_section(repeats):
         }
         members = [cvsjax.with_values(base, **{k: v[i] for k, v in vals.items()}) for i in range(n)]
         batch = jax.tree.map(lambda *xs: jnp.stack(xs), *members)
-        _timed(solve, batch)  # compile for this shape
-        t, out = _timed(solve, batch)
-        lines.append(f"| {n} | {t:.2f} | {n / t:.2f} | {bool(np.all(out[3]))} |")
+        t0 = time.perf_counter()
+        compiled = solve.lower(batch).compile()
+        compile_s = time.perf_counter() - t0
+        t, out = _timed(compiled, batch)
+        lines.append(f"| {n} | {t:.2f} | {n / t:.2f} | {bool(np.all(out[3]))} | {compile_s:.1f} |")
         print(lines[-1], flush=True)
     return "\n".join(lines) + "\n"
 
@@ -388,7 +474,9 @@ def main():
                 )
         print(table(rows))
         sections.append((method, rows))
-    extra = "" if args.quick else traceable_section(args.repeats)
+    extra = per_beat_section(args.repeats)
+    if not args.quick:
+        extra += "\n" + shooting_section(args.repeats) + "\n" + traceable_section(args.repeats)
     write_results(sections, args, args.output, (load0, os.getloadavg()[0]), code_version(), extra)
     print(f"wrote {args.output}")
 

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax.simulate import SolverConfig
+from cvsjax.integrate import SolverConfig
 from cvsjax.steady import periodic_state, steady_metric_gradient, steady_metrics
 
 NAMES = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 METRICS = ("ESV", "SV_forward")
-CONFIG = SolverConfig(rtol=1e-9, atol=1e-9)
+CONFIG = SolverConfig(rtol=1e-8, atol=1e-8)
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,7 @@ def test_steady_state_gradients_match_central_differences(imi_fixed_point):
     }
     for name in NAMES:
         x = float(getattr(p, name))
-        h = 1e-3 * x  # 1e-4 drowns in the integrator noise of a 1e-9 solve
+        h = 1e-3 * x  # 1e-4 drowns in the integrator noise of a 1e-8 solve
         vals = []
         for sign in (1, -1):
             q = cvsjax.with_values(p, **{name: x + sign * h})
@@ -54,8 +54,8 @@ def test_forward_derivative_through_traceable_steady_state(imi_fixed_point):
     import jax
     import jax.numpy as jnp
 
+    from cvsjax.integrate import beat
     from cvsjax.metrics import beat_metrics
-    from cvsjax.simulate import beat
     from cvsjax.steady import steady_state
 
     p, y_star = imi_fixed_point
@@ -63,7 +63,7 @@ def test_forward_derivative_through_traceable_steady_state(imi_fixed_point):
 
     def esv(theta):
         q = cvsjax.with_values(p, **dict(zip(names, theta)))
-        y, *_ = steady_state(q, y_star, config=SolverConfig(rtol=1e-9, atol=1e-9, n_points=2),
+        y, *_ = steady_state(q, y_star, config=SolverConfig(rtol=1e-8, atol=1e-8, n_points=2),
                              tol=1e-9)  # fmt: skip
         _, ts, trace, *_ = beat(q, y, config=CONFIG, adjoint=diffrax.ForwardMode())
         return beat_metrics(q, ts, trace)["ESV"]
@@ -72,3 +72,34 @@ def test_forward_derivative_through_traceable_steady_state(imi_fixed_point):
     grad = jax.jit(jax.jacfwd(esv))(theta)
     _, ref = steady_metric_gradient(p, names, y_star, metric="ESV", config=CONFIG)
     np.testing.assert_allclose(np.asarray(grad), [ref[n] for n in names], rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_ift_gradient_equals_the_derivative_of_a_long_brute_force_run(steady):
+    """Forward-mode derivative through 150 plain beats from the steady state (the slowest
+    beat-to-beat mode decays ~0.88 per beat: 150 beats leave ~1e-8 of it) equals the IFT
+    gradient; through 5 beats it does not, so the comparison has teeth."""
+    import jax
+    import jax.numpy as jnp
+
+    from cvsjax.integrate import beat
+    from cvsjax.metrics import beat_metrics
+
+    p = cvsjax.preset("imi")
+    y_star = jnp.asarray(steady("imi", "smooth").y_start)
+    names = ("Ks", "Ees_lvf", "dc")
+    short = SolverConfig(n_points=2)
+
+    def esv_after(theta, n_beats):
+        q = cvsjax.with_values(p, **dict(zip(names, theta)))
+        y = jax.lax.fori_loop(0, n_beats, lambda i, y: beat(q, y, config=short)[0], y_star)
+        _, ts, trace, *_ = beat(q, y)
+        return beat_metrics(q, ts, trace)["ESV"]
+
+    theta = jnp.array([float(getattr(p, n)) for n in names])
+    _, ift = steady_metric_gradient(p, names, y_star, metric="ESV", config=SolverConfig())
+    ift = np.array([ift[n] for n in names])
+    long_run = jax.jit(jax.jacfwd(lambda th: esv_after(th, 150)))(theta)
+    np.testing.assert_allclose(np.asarray(long_run), ift, rtol=1e-4)
+    few = jax.jit(jax.jacfwd(lambda th: esv_after(th, 5)))(theta)
+    assert np.max(np.abs(np.asarray(few) - ift) / np.abs(ift)) > 1e-2

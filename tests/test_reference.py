@@ -5,7 +5,7 @@ import pytest
 from reference_scipy import reference_beat
 
 import cvsjax
-from cvsjax.simulate import SolverConfig, beat
+from cvsjax.integrate import SolverConfig, beat
 
 TIGHT = SolverConfig(rtol=1e-10, atol=1e-10)
 SCALE = np.array([1.0] * 10 + [0.01, 0.01])

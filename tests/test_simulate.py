@@ -2,9 +2,10 @@ import numpy as np
 import pytest
 
 import cvsjax
+from cvsjax.integrate import _beat_jit
 from cvsjax.metrics import PV_EVENTS
 from cvsjax.model import VOLUME_IDX
-from cvsjax.simulate import _beat_jit
+from cvsjax.simulate import _anderson_jit
 
 LAWS = ("exact", "smooth")
 
@@ -44,14 +45,18 @@ def test_status_and_throw():
         sol["P_xx"]
 
 
-def test_a_new_parameter_value_does_not_recompile():
+@pytest.mark.parametrize("method", ["anderson", "brute"])
+def test_a_new_parameter_value_does_not_recompile(method):
     p = cvsjax.preset("imi")
-    cvsjax.simulate(p, valve_law="exact", max_beats=2)
-    before = _beat_jit._cache_size()
+    cvsjax.simulate(p, valve_law="exact", max_beats=2, method=method)
+    before = _beat_jit._cache_size(), _anderson_jit._cache_size()
     cvsjax.simulate(
-        cvsjax.with_values(p, Ks=0.06, Ees_lvf=1.3, HR=70.0), valve_law="exact", max_beats=2
+        cvsjax.with_values(p, Ks=0.06, Ees_lvf=1.3, HR=70.0),
+        valve_law="exact",
+        max_beats=2,
+        method=method,
     )
-    assert _beat_jit._cache_size() == before
+    assert (_beat_jit._cache_size(), _anderson_jit._cache_size()) == before
 
 
 # Agreement of the smooth law (default widths) with the exact law at steady state.

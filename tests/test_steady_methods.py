@@ -8,7 +8,7 @@ from cvsjax.parameters import NAMES
 
 
 def _compare(p, law, tol):
-    rtol = 1e-6 if law == "exact" else 1e-9  # the smooth law's beat map is noisier
+    rtol = 1e-6 if law == "exact" else 1e-8  # the smooth law's beat map is noisier
     kw = dict(valve_law=law, tol=tol, max_beats=600, rtol=rtol, atol=rtol)
     fast = cvsjax.simulate(p, **kw)
     brute = cvsjax.simulate(p, method="brute", **kw)
@@ -49,13 +49,13 @@ def test_anderson_matches_brute_force_random_imi(seed):
 
 @pytest.mark.parametrize("preset", ["healthy", "imi"])
 def test_anderson_smooth_law_reaches_the_newton_fixed_point(preset):
-    from cvsjax.simulate import SolverConfig
+    from cvsjax.integrate import SolverConfig
     from cvsjax.steady import periodic_state
 
     p = cvsjax.preset(preset)
-    fast = cvsjax.simulate(p, tol=1e-8, rtol=1e-9, atol=1e-9)
+    fast = cvsjax.simulate(p, tol=1e-8, rtol=1e-8, atol=1e-8)
     assert fast.converged and fast.method == "anderson" and fast.beats <= 25
-    y_star, _, ok = periodic_state(p, fast.y_start, config=SolverConfig(rtol=1e-9, atol=1e-9))
+    y_star, _, ok = periodic_state(p, fast.y_start, config=SolverConfig(rtol=1e-8, atol=1e-8))
     assert ok
     assert np.max(np.abs(fast.y_start - np.asarray(y_star)) / (np.abs(y_star) + 1.0)) < 1e-6
 
