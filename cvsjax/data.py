@@ -1,0 +1,485 @@
+"""Measured pressure/flow/volume curves: CSV in (converted to model units), beats, CSV out.
+
+CSV: a header row `t [s]` (or `t [ms]`) and `NAME [unit]` columns, NAME from
+`cvsjax.model.SIGNAL_UNITS`, any order. An optional sidecar `FILE.json` beside `FILE.csv`
+gives per-signal noise std (in the column's unit), weights and scalar observations (model
+units). `FILE.truth.json` (true parameters of synthetic data) is never a sidecar.
+Every problem raises `DataError` naming the file and, where it applies, column, line, value.
+"""
+
+from __future__ import annotations
+
+import csv
+import difflib
+import io
+import json
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ._io import atomic_write_text
+from .model import SIGNAL_UNITS
+
+TIME_UNITS = {"s": 1.0, "ms": 1e-3}
+"""Accepted units of the `t` column -> factor to seconds."""
+
+UNIT_FACTORS = {
+    "mmHg": {"mmHg": 1.0, "kPa": 7.500616827, "Pa": 0.007500616827},
+    "ml": {"ml": 1.0, "mL": 1.0, "l": 1000.0, "L": 1000.0},
+    "ml/s": {"ml/s": 1.0, "mL/s": 1.0, "l/min": 1000.0 / 60.0, "L/min": 1000.0 / 60.0},
+    "cm^2": {"cm^2": 1.0, "mm^2": 0.01},
+    "cm^2/s": {"cm^2/s": 1.0},
+    "-": {"-": 1.0},
+}
+"""Model unit -> {accepted CSV unit: factor to the model unit}."""
+
+SCALAR_NAMES = (
+    "EDV", "ESV", "SV", "SV_forward", "EF", "regurgitant_volume", "regurgitant_fraction",
+    "Q_mt_peak", "P_ao_sys", "P_ao_dia", "P_lv_max", "EDP", "t_Q_mt_peak", "t_mv_open",
+    "t_mv_close", "t_A_max", "HR",
+)  # fmt: skip
+"""Sidecar scalars, in model units: ml, mmHg, ml/s, s, HR in beats/min, EF as a fraction."""
+
+SIDECAR_KEYS = ("noise", "weights", "scalars")
+P_RANGE = (-50.0, 400.0)
+"""Pressures a heart can produce [mmHg]."""
+MIN_SAMPLES_PER_BEAT = 20
+FULL_BEAT = 0.95
+"""A trailing part spanning at least this fraction of a period counts as a whole beat."""
+
+_HEADER = re.compile(r"^\s*([^\[\]]*?)\s*\[\s*([^\[\]]*?)\s*\]\s*$")
+
+
+class DataError(ValueError):
+    """Bad measured data; the message names the file and, where it applies, column, row, value."""
+
+
+@dataclass(frozen=True, eq=False)
+class Dataset:
+    """Sampled curves of one record, in model units.
+
+    `t` [s] strictly increasing; `signals` name -> values [mmHg, ml, ml/s, cm^2, cm^2/s, -];
+    `units` name -> unit written in the CSV header; `noise` name -> std [model unit];
+    `weights` name -> weight; `scalars` name -> value [ml, mmHg, ml/s, s, beats/min, -].
+    """
+
+    path: str
+    t: np.ndarray
+    signals: dict[str, np.ndarray]
+    units: dict[str, str]
+    noise: dict[str, float] = field(default_factory=dict)
+    weights: dict[str, float] = field(default_factory=dict)
+    scalars: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Signal names in file order."""
+        return tuple(self.signals)
+
+    @property
+    def n(self) -> int:
+        """Number of samples."""
+        return len(self.t)
+
+    @property
+    def duration(self) -> float:
+        """t[-1] - t[0] [s]."""
+        return float(self.t[-1] - self.t[0])
+
+
+def _error(path, msg: str) -> DataError:
+    return DataError(f"{path}: {msg}")
+
+
+_KINDS = {
+    "s": "time", "mmHg": "pressure", "ml": "volume", "ml/s": "flow", "cm^2": "area",
+    "cm^2/s": "area rate", "-": "dimensionless",
+}  # fmt: skip
+
+
+def _accepted_of(model: str) -> dict[str, float]:
+    return TIME_UNITS if model == "s" else UNIT_FACTORS[model]
+
+
+def _accepted(name: str) -> dict[str, float]:
+    return _accepted_of("s" if name == "t" else SIGNAL_UNITS[name])
+
+
+def _parse_header(path, header: list[str]) -> tuple[list[str], list[str]]:
+    """Column names and units of the header row; every header problem raises DataError."""
+    names, units = [], []
+    valid = ("t", *SIGNAL_UNITS)
+    for j, cell in enumerate(header, start=1):
+        m = _HEADER.match(cell)
+        name, unit = (m.group(1), m.group(2)) if m else (cell.strip(), None)
+        if name not in valid:
+            if not name:
+                raise _error(path, f"column {j} of the header has no name")
+            close = difflib.get_close_matches(name, valid, n=1)
+            hint = f"did you mean '{close[0]}'?" if close else f"expected one of {', '.join(valid)}"
+            if ";" in cell or "\t" in cell:
+                hint = "columns must be separated by commas"
+            raise _error(
+                path, f"unknown column name '{name}' (header cell {cell.strip()!r}); {hint}"
+            )
+        model = "s" if name == "t" else SIGNAL_UNITS[name]
+        if unit is None:
+            raise _error(
+                path, f"column '{name}' has no unit; expected e.g. '{name} [{model}]' in the header"
+            )
+        accepted = _accepted(name)
+        if unit not in accepted:
+            kind = next((k for m, k in _KINDS.items() if unit in _accepted_of(m)), None)
+            what = f"a {kind} unit, not a {_KINDS[model]} one" if kind else "an unknown unit"
+            raise _error(
+                path,
+                f"column '{name}': '{unit}' is {what}; accepted: {', '.join(accepted)}",
+            )
+        if name in names:
+            raise _error(
+                path, f"duplicated column '{name}' (columns {names.index(name) + 1} and {j})"
+            )
+        names.append(name)
+        units.append(unit)
+    if "t" not in names:
+        raise _error(path, "missing time column; expected a 't [s]' or 't [ms]' column")
+    if len(names) == 1:
+        raise _error(path, "no signal columns besides 't'; expected e.g. 'P_lv [mmHg]'")
+    return names, units
+
+
+def _read_rows(path) -> tuple[list[str], list[list[str]], list[int]]:
+    """Header, data rows and their 1-based line numbers of the CSV at `path`."""
+    p = Path(path)
+    if not p.is_file():
+        raise _error(path, "file does not exist" if not p.exists() else "not a file")
+    raw = p.read_bytes()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise _error(
+            path, f"not a CSV: not UTF-8 text (byte {exc.start}); expected comma-separated text"
+        ) from None
+    if "\x00" in text:
+        raise _error(path, "not a CSV: contains NUL bytes (binary file?)")
+    if not text.strip():
+        raise _error(path, "file is empty; expected a header 't [s],...' and data rows")
+    reader = csv.reader(io.StringIO(text, newline=""))
+    header, rows, lines = None, [], []
+    try:
+        for row in reader:
+            if not row or (len(row) == 1 and not row[0].strip()):
+                continue  # blank line
+            if header is None:
+                header = row
+            elif len(row) != len(header):
+                raise _error(
+                    path,
+                    f"not a CSV: line {reader.line_num} has {len(row)} fields, the header "
+                    f"has {len(header)}; expected {len(header)} comma-separated values",
+                )
+            else:
+                rows.append(row)
+                lines.append(reader.line_num)
+    except csv.Error as exc:
+        raise _error(path, f"not a CSV: line {reader.line_num}: {exc}") from None
+    return header, rows, lines
+
+
+def _column(path, name: str, col: int, rows, lines) -> np.ndarray:
+    """Column `col` of `rows` as float64; non-numbers, NaN and infinities raise DataError."""
+    out = np.empty(len(rows))
+    for i, row in enumerate(rows):
+        text = row[col].strip()
+        where = f"column '{name}' line {lines[i]}: value {text!r}"
+        try:
+            v = float(text)
+        except ValueError:
+            raise _error(path, f"{where} is not a number; expected a decimal number") from None
+        if math.isnan(v):
+            raise _error(path, f"{where} is NaN; expected a finite number")
+        if math.isinf(v):
+            raise _error(path, f"{where} is infinite; expected a finite number")
+        out[i] = v
+    return out
+
+
+def _check_time(path, t: np.ndarray, col: int, rows, lines) -> None:
+    """Strictly increasing time, else DataError with the line and the two times."""
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        now, before = rows[i][col].strip(), rows[i - 1][col].strip()
+        if t[i] == t[i - 1]:
+            msg = f"duplicated time t = {now} at line {lines[i]} (also at line {lines[i - 1]})"
+        else:
+            msg = f"time not increasing at line {lines[i]}: t = {now} after t = {before}"
+        raise _error(path, f"{msg}; expected strictly increasing times")
+
+
+def _check_range(path, name: str, unit: str, x: np.ndarray, col: int, rows, lines) -> None:
+    """Pressures within P_RANGE [mmHg]; volumes (but the septal V_spt) and A_mt >= 0."""
+    model = SIGNAL_UNITS[name]
+    if model == "mmHg":
+        lo, hi = P_RANGE
+        bad, what = np.flatnonzero((x < lo) | (x > hi)), f"between {lo:g} and {hi:g} mmHg"
+    elif (model == "ml" and name != "V_spt") or model == "cm^2":
+        bad, what = np.flatnonzero(x < 0), f">= 0 {model}"
+    else:
+        return
+    if bad.size:
+        i = int(bad[0])
+        raise _error(
+            path,
+            f"column '{name}' line {lines[i]}: value {rows[i][col].strip()} {unit}"
+            + (f" (= {x[i]:.6g} {model})" if unit != model else "")
+            + f" is not one a heart produces; expected {what}",
+        )
+
+
+def _number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _load_sidecar(path, names: list[str], factors: dict[str, float]):
+    """noise [model units], weights and scalars of the sidecar JSON at `path`."""
+    p = Path(path)
+    if not p.is_file():
+        raise _error(path, "sidecar file does not exist")
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise _error(path, "sidecar is not UTF-8 text; expected a JSON object") from None
+    except json.JSONDecodeError as exc:
+        raise _error(path, f"sidecar is not valid JSON (line {exc.lineno}): {exc.msg}") from None
+    if not isinstance(doc, dict):
+        raise _error(path, f"sidecar must be a JSON object with keys {', '.join(SIDECAR_KEYS)}")
+    for key in doc:
+        if key not in SIDECAR_KEYS:
+            raise _error(
+                path, f"unknown sidecar key '{key}'; expected only {', '.join(SIDECAR_KEYS)}"
+            )
+        if not isinstance(doc[key], dict):
+            raise _error(path, f"sidecar key '{key}' must be an object {{name: number}}")
+    per_signal = {}
+    for key in ("noise", "weights"):
+        out = {}
+        for name, v in doc.get(key, {}).items():
+            where = f"sidecar '{key}' entry '{name}'"
+            if name not in SIGNAL_UNITS:
+                close = difflib.get_close_matches(name, SIGNAL_UNITS, n=1)
+                hint = f"; did you mean '{close[0]}'?" if close else ""
+                raise _error(path, f"{where}: unknown signal{hint}")
+            if name not in names:
+                raise _error(path, f"{where}: not a column of the CSV ({', '.join(names)})")
+            if not _number(v) or not math.isfinite(v) or v <= 0:
+                raise _error(path, f"{where}: value {v!r}; expected a positive finite number")
+            out[name] = float(v) * (factors[name] if key == "noise" else 1.0)
+        per_signal[key] = out
+    scalars = {}
+    for name, v in doc.get("scalars", {}).items():
+        where = f"sidecar 'scalars' entry '{name}'"
+        if name not in SCALAR_NAMES:
+            raise _error(
+                path, f"{where}: unknown scalar; expected one of {', '.join(SCALAR_NAMES)}"
+            )
+        if not _number(v) or not math.isfinite(v):
+            raise _error(path, f"{where}: value {v!r}; expected a finite number")
+        if name == "HR" and v <= 0:
+            raise _error(path, f"{where}: value {v!r}; expected a heart rate > 0 beats/min")
+        if name in ("EF", "regurgitant_fraction") and not 0 <= v <= 1:
+            raise _error(path, f"{where}: value {v!r}; expected a fraction between 0 and 1")
+        scalars[name] = float(v)
+    return per_signal["noise"], per_signal["weights"], scalars
+
+
+def _default_sidecar(path) -> Path | None:
+    """`FILE.json` beside `FILE.csv` if it exists and is not a `.truth.json`."""
+    p = Path(path).with_suffix(".json")
+    if p.name.endswith(".truth.json") or not p.is_file():
+        return None
+    return p
+
+
+def load_csv(path, sidecar=None) -> Dataset:
+    """Read the CSV at `path` (and its sidecar JSON) into a Dataset in model units.
+
+    `sidecar`: path of the JSON; by default `FILE.json` beside `FILE.csv`, if it exists.
+    """
+    path = os.fspath(path)
+    header, rows, lines = _read_rows(path)
+    if not rows:
+        raise _error(path, "header but no data rows; expected at least one line of values")
+    names, units = _parse_header(path, header)
+    columns = {n: _column(path, n, j, rows, lines) for j, n in enumerate(names)}
+    jt = names.index("t")
+    t = columns.pop("t") * TIME_UNITS[units[jt]]
+    _check_time(path, t, jt, rows, lines)
+    signals, sig_units, factors = {}, {}, {}
+    for j, (name, unit) in enumerate(zip(names, units)):
+        if name == "t":
+            continue
+        factors[name] = UNIT_FACTORS[SIGNAL_UNITS[name]][unit]
+        signals[name] = columns[name] * factors[name]
+        sig_units[name] = unit
+        _check_range(path, name, unit, signals[name], j, rows, lines)
+    noise, weights, scalars = {}, {}, {}
+    if sidecar is not None and Path(sidecar).name.endswith(".truth.json"):
+        raise _error(sidecar, "a .truth.json holds true parameters, not a data sidecar")
+    side = Path(sidecar) if sidecar is not None else _default_sidecar(path)
+    if side is not None:
+        noise, weights, scalars = _load_sidecar(os.fspath(side), list(signals), factors)
+        if "HR" in scalars:
+            _check_samples_per_beat(path, t, scalars["HR"])
+    return Dataset(path, t, signals, sig_units, noise, weights, scalars)
+
+
+def _check_samples_per_beat(path, t: np.ndarray, hr: float) -> None:
+    """At least MIN_SAMPLES_PER_BEAT samples with t in the first period 60/hr [s]."""
+    count = int(np.sum(t < t[0] + 60.0 / hr))
+    if count < MIN_SAMPLES_PER_BEAT:
+        raise _error(
+            path,
+            f"only {count} samples per beat at HR {hr:g} beats/min; "
+            f"expected at least {MIN_SAMPLES_PER_BEAT} (sample faster or check HR)",
+        )
+
+
+def estimate_heart_rate(data: Dataset) -> float:
+    """Heart rate [beats/min] from the autocorrelation of the first pressure (else first) signal.
+
+    The peak is chosen on the biased autocorrelation (which favours the period over its
+    multiples) among lags leaving 1.5 cycles in the record, after its first zero crossing,
+    then located on the correlation coefficient of the overlapping parts (exactly 1 at the
+    period of a periodic signal) with a parabola.
+    """
+    name = next((n for n in data.names if n.startswith("P_")), data.names[0])
+    t = data.t
+    dt = float(np.median(np.diff(t))) if data.n > 1 else 0.0
+    n = int(math.floor(data.duration / dt + 1e-9)) + 1 if dt > 0 else data.n
+    x = np.interp(t[0] + dt * np.arange(n), t, data.signals[name])
+    x = x - x.mean()
+    spectrum = np.fft.rfft(x, 2 * n)
+    ac = np.fft.irfft(spectrum * np.conj(spectrum), 2 * n)[:n]
+    cannot = (
+        f"cannot estimate the heart rate from '{name}' ({data.duration:.3g} s, shorter than "
+        "1.5 cycles or not periodic); give HR [beats/min] in the sidecar scalars"
+    )
+    if n < 4 or ac[0] <= 0:
+        raise _error(data.path, cannot)
+    biased = ac / ac[0]
+    energy = np.concatenate([[0.0], np.cumsum(x * x)])  # energy[i] = sum of x[:i] ** 2
+    lags = np.arange(n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pearson = ac / np.sqrt(energy[n - lags] * (energy[n] - energy[lags]))
+    max_lag = int((n - 1) / 1.5)
+    below = np.flatnonzero(biased[: max_lag + 1] <= 0)
+    if not below.size:
+        raise _error(data.path, cannot)
+    k = np.arange(max(int(below[0]), 1), max_lag)
+    k = k[(biased[k] > biased[k - 1]) & (biased[k] >= biased[k + 1]) & (biased[k] > 0)]
+    if not k.size:
+        raise _error(data.path, cannot)
+    lag = int(k[np.argmax(biased[k])])
+    w = max(2, lag // 10)
+    lo, hi = max(1, lag - w), min(n - 2, lag + w)
+    lag = lo + int(np.argmax(pearson[lo : hi + 1]))
+    a, b, c = pearson[lag - 1], pearson[lag], pearson[lag + 1]
+    shift = 0.5 * (a - c) / (a - 2 * b + c) if a - 2 * b + c < 0 else 0.0
+    return float(60.0 / ((lag + shift) * dt))
+
+
+def split_beats(data: Dataset, hr: float | None = None, average: bool = False):
+    """Beats of period T = 60/hr [s] from t[0], each with time from 0 [s]: list of Dataset.
+
+    `hr` [beats/min]: the argument, else `data.scalars["HR"]`, else `estimate_heart_rate`.
+    Only complete beats are kept (a trailing part spanning >= 0.95 T counts as one).
+    `average=True`: a single Dataset, the beats resampled on the first beat's times and
+    averaged sample-wise.
+    """
+    if hr is None:
+        hr = data.scalars.get("HR")
+    if hr is None:
+        hr = estimate_heart_rate(data)
+    hr = float(hr)
+    if not math.isfinite(hr) or hr <= 0:
+        raise _error(data.path, f"heart rate {hr!r}; expected a positive number of beats/min")
+    period = 60.0 / hr
+    t = data.t
+    _check_samples_per_beat(data.path, t, hr)
+    dt = float(np.median(np.diff(t))) if data.n > 1 else 0.0
+    index = np.floor((t - t[0]) / period + 1e-9).astype(int)
+    beats = []
+    for k in range(int(index[-1]) + 1):
+        idx = np.flatnonzero(index == k)
+        start = t[0] + k * period
+        if k == index[-1] and t[-1] - start + dt < FULL_BEAT * period:
+            break
+        if not idx.size:
+            continue
+        tk = np.maximum(t[idx] - start, 0.0)
+        signals = {n: v[idx].copy() for n, v in data.signals.items()}
+        beats.append(_like(data, tk, signals, hr))
+    if not beats:
+        raise _error(
+            data.path,
+            f"record spans {data.duration + dt:.4g} s, less than one beat of {period:.4g} s "
+            f"at HR {hr:g} beats/min; expected at least {FULL_BEAT:g} of a beat",
+        )
+    if not average:
+        return beats
+    grid = beats[0].t
+    mean = {
+        n: np.mean([np.interp(grid, b.t, b.signals[n]) for b in beats], axis=0) for n in data.names
+    }
+    return _like(data, grid.copy(), mean, hr)
+
+
+def _like(data: Dataset, t: np.ndarray, signals: dict, hr: float) -> Dataset:
+    return Dataset(
+        data.path, t, signals, dict(data.units), dict(data.noise), dict(data.weights),
+        {**data.scalars, "HR": hr},
+    )  # fmt: skip
+
+
+def write_csv(path, t, signals: dict[str, np.ndarray], units: dict[str, str] | None = None):
+    """Write `t` [s] and `signals` (model units) to a CSV that `load_csv` reads back.
+
+    `units`: signal name -> CSV unit (converted from the model unit); default the model unit.
+    10 significant digits; written to a temporary file beside `path`, then renamed over it.
+    """
+    units = dict(units or {})
+    t = np.asarray(t, dtype=np.float64)
+    if t.ndim != 1:
+        raise _error(path, f"t must be 1-D, got shape {t.shape}")
+    t_unit = units.pop("t", "s")
+    if t_unit not in TIME_UNITS:
+        raise _error(path, f"unknown unit '{t_unit}' for 't'; accepted: {', '.join(TIME_UNITS)}")
+    header = [f"t [{t_unit}]"]
+    columns = [t / TIME_UNITS[t_unit]]
+    for name in units:
+        if name not in signals:
+            raise _error(path, f"unit given for '{name}', which is not among the signals")
+    for name, values in signals.items():
+        if name not in SIGNAL_UNITS:
+            raise _error(path, f"unknown signal '{name}'; expected a name of SIGNAL_UNITS")
+        accepted = _accepted(name)
+        unit = units.get(name, SIGNAL_UNITS[name])
+        if unit not in accepted:
+            raise _error(
+                path, f"unknown unit '{unit}' for '{name}'; accepted: {', '.join(accepted)}"
+            )
+        x = np.asarray(values, dtype=np.float64)
+        if x.shape != t.shape:
+            raise _error(path, f"signal '{name}' has shape {x.shape}, t has {t.shape}")
+        header.append(f"{name} [{unit}]")
+        columns.append(x / accepted[unit])
+    table = np.column_stack(columns)
+    if not np.all(np.isfinite(table)):
+        raise _error(path, "values to write are not all finite")
+    lines = [",".join(header)] + [",".join(f"{v:.10g}" for v in row) for row in table]
+    atomic_write_text(path, "\n".join(lines) + "\n")
