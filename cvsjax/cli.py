@@ -1,4 +1,4 @@
-"""The `cvsjax` command line: simulate and reproduce."""
+"""The `cvsjax` command line: simulate, reproduce, synth and fit."""
 
 from __future__ import annotations
 
@@ -120,6 +120,53 @@ def cmd_reproduce(args) -> int:
     return 0 if all(s.result == "converged" for s in sols.values()) else 1
 
 
+def cmd_synth(args) -> int:
+    from identification.synth import write_synthetic
+
+    params = _params_from_args(args)
+    signals = tuple(s.strip() for s in args.signals.split(",") if s.strip())
+    how = "cvsjax synth " + " ".join(sys.argv[2:]) if args.how is None else args.how
+    paths = write_synthetic(
+        args.out, params, how=how, signals=signals, noise=args.noise, rate=args.rate,
+        beats=args.beats, seed=args.seed,
+    )  # fmt: skip
+    print(f"wrote {paths['data']}, {paths['sidecar']} (noise, HR), {paths['truth']}")
+    return 0
+
+
+def cmd_fit(args) -> int:
+    from cvsjax.data import load_csv
+    from identification.fit import fit, plot_fit
+
+    data = load_csv(args.data)
+    params = _params_from_args(args)
+    names = [n.strip() for n in args.fit.split(",") if n.strip()]
+    sys.stderr.write(f"fitting {', '.join(names)} to {', '.join(data.names)} of {args.data}\n")
+    result = fit(
+        data, params, names, start=_parse_set(args.start), solver=args.solver,
+        starts=args.starts, max_iter=args.max_iter, seed=args.seed,
+    )  # fmt: skip
+    os.makedirs(args.out, exist_ok=True)
+    result.save_json(os.path.join(args.out, "fit.json"))
+    plot_fit(result, os.path.join(args.out, "fit.png"))
+    print(result.summary())
+    print(f"wrote {args.out}/fit.json, fit.png")
+    return 0 if result.converged else 1
+
+
+def _add_param_args(p):
+    from .parameters import PRESETS
+
+    p.add_argument("--preset", required=True, help=f"one of {', '.join(PRESETS)}")
+    p.add_argument("--params", help="JSON file of flat name -> value applied on the preset")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="NAME=VALUE",
+        help="override one parameter (repeatable), e.g. --set Ks=0.06",
+    )
+
+
 def _add_solver_args(p, default_law):
     p.add_argument(
         "--valve-law",
@@ -133,7 +180,6 @@ def _add_solver_args(p, default_law):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .parameters import PRESETS
 
     parser = argparse.ArgumentParser(
         prog="cvsjax",
@@ -147,14 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulate to steady state; write trace.csv (1 ms), "
         "metrics.json and pv_loop.png to --out.",
     )
-    p.add_argument("--preset", required=True, help=f"one of {', '.join(PRESETS)}")
-    p.add_argument("--params", help="JSON file of flat name -> value applied on the preset")
-    p.add_argument(
-        "--set",
-        action="append",
-        metavar="NAME=VALUE",
-        help="override one parameter (repeatable), e.g. --set Ks=0.06",
-    )
+    _add_param_args(p)
     _add_solver_args(p, "smooth")
     p.set_defaults(func=cmd_simulate)
     r = sub.add_parser(
@@ -165,6 +204,37 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_solver_args(r, "exact")
     r.set_defaults(func=cmd_reproduce)
+    s = sub.add_parser(
+        "synth",
+        help="write a synthetic patient: data CSV, sidecar and true parameters",
+        description="Sample the steady-state beat (smooth law) of a preset with --set "
+        "changes; write OUT.csv, OUT.json (noise std, HR) and OUT.truth.json.",
+    )
+    _add_param_args(s)
+    s.add_argument("--signals", default="P_lv,P_ao,P_pu,Q_mt", help="comma-separated signals")
+    s.add_argument("--noise", type=float, default=0.0, help="noise std / signal range (0)")
+    s.add_argument("--rate", type=float, default=500.0, help="sampling rate [Hz] (500)")
+    s.add_argument("--beats", type=int, default=1, help="beats to write (1)")
+    s.add_argument("--seed", type=int, default=0, help="noise seed (0)")
+    s.add_argument("--how", help=argparse.SUPPRESS)
+    s.add_argument("--out", required=True, help="output CSV file")
+    s.set_defaults(func=cmd_synth)
+    f = sub.add_parser(
+        "fit",
+        help="fit parameters to a data CSV",
+        description="Fit the named parameters to the curves of DATA.csv through the "
+        "periodic steady state; write fit.json and fit.png to --out.",
+    )
+    f.add_argument("data", help="data CSV (see data/README.md for the format)")
+    _add_param_args(f)
+    f.add_argument("--fit", required=True, help="comma-separated parameters, e.g. Ks,omega,dc")
+    f.add_argument("--start", action="append", metavar="NAME=VALUE", help="start value")
+    f.add_argument("--solver", choices=("lm", "optimistix", "adam", "lbfgs"), default="lm")
+    f.add_argument("--starts", type=int, default=1, help="starting points fitted at once (1)")
+    f.add_argument("--max-iter", type=int, default=60, help="solver iterations (60)")
+    f.add_argument("--seed", type=int, default=0, help="seed of the extra starts (0)")
+    f.add_argument("--out", required=True, help="output folder")
+    f.set_defaults(func=cmd_fit)
     return parser
 
 
@@ -173,7 +243,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, OSError) as err:
+    except (ValueError, OSError, RuntimeError) as err:
         print(f"cvsjax {args.command}: error: {err}", file=sys.stderr)
         return 2
 

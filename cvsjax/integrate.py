@@ -145,9 +145,7 @@ def _exact_beat(params, y0, ts, cfg: SolverConfig, adjoint):
     return y1, trace, steps, ok, segments
 
 
-def beat(
-    params, y0, *, law="smooth", smoothing=None, config=SolverConfig(), adjoint=None, ts=None
-):
+def beat(params, y0, *, law="smooth", smoothing=None, config=SolverConfig(), adjoint=None, ts=None):
     """Integrate one beat from the start-of-beat state `y0` (12,).
 
     Returns `(y_end, ts, trace, steps, ok, segments)`: the state at t = T, the save times

@@ -1,0 +1,134 @@
+"""Identification: fits of shipped synthetic patients recover their true parameters."""
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+import cvsjax
+from cvsjax.data import load_csv
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DATA = os.path.join(ROOT, "data")
+SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
+
+
+def _patient(name):
+    data = load_csv(os.path.join(DATA, f"{name}.csv"))
+    with open(os.path.join(DATA, f"{name}.truth.json")) as f:
+        truth = json.load(f)["parameters"]
+    return data, truth
+
+
+def _start(truth, names, off=0.3):
+    """Every start value 30 % off the truth, alternately above and below."""
+    return {n: truth[n] * (1 + off if i % 2 == 0 else 1 - off) for i, n in enumerate(names)}
+
+
+def test_transform_round_trip_and_bounds():
+    from identification.fit import Transform
+
+    tr = Transform.for_names(("Ks", "dc"))
+    u = tr.to_u([0.05, 0.2])
+    np.testing.assert_allclose(np.asarray(tr.to_theta(u)), [0.05, 0.2], rtol=1e-12)
+    assert tr.to_u([0.05, 0.0])[1] > -10  # dc = 0 starts just inside its bound, finite
+    with pytest.raises(ValueError, match="Ks = -1.0"):
+        tr.to_u([-1.0, 0.2])
+    with pytest.raises(ValueError, match="low < high"):
+        Transform.for_names(("dc",), {"dc": (1.0, 0.5)})
+
+
+def test_bad_fit_requests_are_named():
+    from identification.fit import fit
+
+    data, _ = _patient("imi_a_clean")
+    p = cvsjax.preset("imi")
+    with pytest.raises(ValueError, match="unknown parameter 'Kss'.*Ks"):
+        fit(data, p, ["Kss"])
+    with pytest.raises(ValueError, match="solver = 'newton'"):
+        fit(data, p, ["Ks"], solver="newton")
+    with pytest.raises(ValueError, match="'omega', which is not fitted"):
+        fit(data, p, ["Ks"], start={"omega": 30.0})
+
+
+@pytest.fixture(scope="module")
+def clean_fit():
+    from identification.fit import fit
+
+    data, truth = _patient("imi_a_clean")
+    result = fit(data, cvsjax.preset("imi"), SIX, start=_start(truth, SIX), progress=False)
+    return result, truth
+
+
+def test_clean_fit_recovers_six_parameters_within_1_percent(clean_fit):
+    result, truth = clean_fit
+    assert result.converged
+    for n in SIX:
+        assert result.estimates[n] == pytest.approx(truth[n], rel=0.01), n
+    assert abs(result.estimates["shift"]) < 1e-4  # s; the data start at the beat start
+
+
+def test_fit_result_json_has_the_documented_keys(clean_fit, tmp_path):
+    result, _ = clean_fit
+    path = tmp_path / "fit.json"
+    result.save_json(path)
+    out = json.loads(path.read_text())
+    for key in ("estimates", "stderr", "ci95", "correlation", "rms", "converged", "iterations",
+                "seconds"):  # fmt: skip
+        assert key in out, key
+    for n in SIX:
+        lo, hi = out["ci95"][n]
+        assert lo <= out["estimates"][n] <= hi
+        assert out["correlation"][n][n] == pytest.approx(1.0)
+    assert set(out["rms"]) == {"P_lv", "P_ao", "P_pu", "Q_mt", "A_mt"}
+
+
+def test_fit_figure_is_written(clean_fit, tmp_path):
+    from identification.fit import plot_fit
+
+    result, _ = clean_fit
+    plot_fit(result, tmp_path / "fit.png")
+    assert (tmp_path / "fit.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("patient", ["imi_a_noisy", "imi_b_noisy"])
+def test_noisy_fit_intervals_cover_the_truth(patient):
+    """2 % noise: the 95 % interval holds the truth (allowing one miss in ten over the
+    patients is the issue's criterion; per patient we allow one of six), and a parameter
+    reported to better than +-10 % is within 5 % of the truth."""
+    from identification.fit import fit
+
+    data, truth = _patient(patient)
+    result = fit(data, cvsjax.preset("imi"), SIX, start=_start(truth, SIX), progress=False)
+    assert result.converged
+    inside = [result.ci95[n][0] <= truth[n] <= result.ci95[n][1] for n in SIX]
+    assert sum(inside) >= 5, result.summary()
+    for n in SIX:
+        lo, hi = result.ci95[n]
+        if (hi - lo) / 2 < 0.1 * result.estimates[n]:
+            assert result.estimates[n] == pytest.approx(truth[n], rel=0.05), n
+
+
+@pytest.mark.slow
+def test_pressures_and_flows_identify_dc_over_amax_but_not_each():
+    """Without A_mt the scaled R/L form depends on dc / Amax only (see data/README.md):
+    the ratio is recovered, and the reported Amax-dc correlation is ~1."""
+    from cvsjax.data import Dataset
+    from identification.fit import fit
+
+    data, truth = _patient("imi_a_clean")
+    keep = ("P_lv", "P_ao", "P_pu", "Q_mt")
+    data = Dataset(
+        path=data.path, t=data.t, signals={s: data.signals[s] for s in keep},
+        units={s: data.units[s] for s in keep}, noise={}, weights={}, scalars=data.scalars,
+    )  # fmt: skip
+    result = fit(data, cvsjax.preset("imi"), SIX, start=_start(truth, SIX), progress=False)
+    ratio = result.estimates["dc"] / result.estimates["Amax"]
+    assert ratio == pytest.approx(truth["dc"] / truth["Amax"], rel=1e-3)
+    for n in ("Ks", "omega", "D", "Ees_lvf"):
+        assert result.estimates[n] == pytest.approx(truth[n], rel=1e-3), n
+    assert abs(result.correlation["Amax"]["dc"]) > 0.99
+    assert math.isfinite(result.stderr["Amax"])
