@@ -19,7 +19,6 @@ import platform
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 
 import jax
@@ -31,6 +30,7 @@ from cvsjax.integrate import SolverConfig, _beat_jit
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 import reference_scipy  # noqa: E402
+from _results import update_section  # noqa: E402
 
 PRESETS = ("smith2004", "healthy_heaviside", "healthy", "imi")
 QUICK_PRESETS = ("healthy", "imi")
@@ -417,12 +417,7 @@ returned state. The SciPy columns repeat on every row of a preset.
         )
         + ("\n" + extra if extra else "")
     )
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".RESULTS-", suffix=".md")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(tmp, 0o644)  # mkstemp makes it 0600
-    os.replace(tmp, path)
+    update_section("steady_state", text, path)
 
 
 def main():

@@ -483,3 +483,16 @@ def write_csv(path, t, signals: dict[str, np.ndarray], units: dict[str, str] | N
         raise _error(path, "values to write are not all finite")
     lines = [",".join(header)] + [",".join(f"{v:.10g}" for v in row) for row in table]
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def scalar_dataset(scalars: dict, label: str = "scalar observations") -> Dataset:
+    """A Dataset of scalar observations alone (no curves), e.g. a paper's reported ESV and
+    SV: name -> value in model units (ml, mmHg, ml/s, beats/min; EF as a fraction)."""
+    for name, value in scalars.items():
+        if name not in SCALAR_NAMES:
+            raise DataError(f"{label}: unknown scalar {name!r}; expected one of "
+                            f"{', '.join(SCALAR_NAMES)}")  # fmt: skip
+        if not math.isfinite(float(value)):
+            raise DataError(f"{label}: scalar {name} = {value!r}: expected a finite number")
+    return Dataset(path=label, t=np.zeros(0), signals={}, units={}, noise={}, weights={},
+                   scalars={k: float(v) for k, v in scalars.items()})  # fmt: skip

@@ -27,6 +27,7 @@ import cvsjax
 from cvsjax._io import atomic_write_text
 from cvsjax.data import Dataset
 from cvsjax.integrate import beat
+from cvsjax.metrics import beat_metrics
 from cvsjax.model import signals_on_grid
 from cvsjax.parameters import NAMES, Parameters, initial_state, suggest, with_values
 from cvsjax.smoothing import Smoothing
@@ -39,6 +40,16 @@ fitted in log space. dc may be 0 (a competent valve), so it gets a bounded trans
 SHIFT = "shift"
 """Name of the fitted time shift [s] between the data's time axis and the model's beat."""
 Z95 = 1.959963984540054
+SCALAR_GRID = 1001
+"""Samples of the beat from which scalar observations (EDV, ESV, ...) are computed."""
+SCALAR_FITTABLE = (
+    "EDV", "ESV", "SV", "EF", "SV_forward", "regurgitant_volume", "regurgitant_fraction",
+    "P_ao_sys", "P_ao_dia", "P_lv_max", "Q_mt_peak",
+)  # fmt: skip
+"""Scalar observations with derivatives (`cvsjax.metrics.waveform_metrics`); valve timings
+and EDP are located on the sampled beat and have none, so they cannot be fitted."""
+SCALAR_REL_SIGMA = 0.02
+"""Default sigma of a scalar observation: 2 % of its value."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,12 +110,16 @@ class Problem(eqx.Module):
     signals: tuple[str, ...] = eqx.field(static=True)
     transform: Transform = eqx.field(static=True)
     fit_shift: bool = eqx.field(static=True)
+    scalars: tuple[str, ...] = eqx.field(static=True, default=())
     tol: float = eqx.field(static=True, default=1e-6)
     max_beats: int = eqx.field(static=True, default=40)
 
     def residuals(self, u, args):
-        """Weighted residuals (n_signals * n_samples,) and (steady state, converged)."""
-        y_guess, t, values, sigmas, smoothing = args
+        """Weighted residuals (signals x samples, then scalars) and (steady state, ok).
+
+        `args` = (y_guess, t, values, sigmas, scalar_values, scalar_sigmas, smoothing).
+        """
+        y_guess, t, values, sigmas, scalar_values, scalar_sigmas, smoothing = args
         k = len(self.names)
         theta = self.transform.to_theta(u[:k])
         shift = u[k] if self.fit_shift else 0.0
@@ -113,10 +128,19 @@ class Problem(eqx.Module):
             q, y_guess, smoothing=smoothing, tol=self.tol, max_beats=self.max_beats
         )
         tau = jnp.mod(t - shift, q.period)
-        _, _, trace, *_ = beat(q, y_star, smoothing=smoothing, ts=tau)
-        sig = signals_on_grid(q, tau, trace)
-        model = jnp.stack([sig[s] for s in self.signals])
-        r = ((model - values) / sigmas[:, None]).reshape(-1)
+        grid = jnp.linspace(0.0, q.period, SCALAR_GRID) if self.scalars else tau[:0]
+        _, _, trace, *_ = beat(q, y_star, smoothing=smoothing, ts=jnp.concatenate([tau, grid]))
+        n = tau.shape[0]
+        parts = []
+        if self.signals:
+            sig = signals_on_grid(q, tau, trace[:n])
+            model = jnp.stack([sig[s] for s in self.signals])
+            parts.append(((model - values) / sigmas[:, None]).reshape(-1))
+        if self.scalars:
+            m = beat_metrics(q, grid, trace[n:])
+            model = jnp.stack([m[s] for s in self.scalars])
+            parts.append((model - scalar_values) / scalar_sigmas)
+        r = jnp.concatenate(parts)
         r = jnp.where(ok & jnp.all(jnp.isfinite(r)), r, jnp.nan)
         return r, (y_star, ok)
 
@@ -222,6 +246,7 @@ def fit(
     smoothing: Smoothing | None = None,
     continuation: Sequence[float] = (),
     learning_rate: float = 0.05,
+    scalar_sigma: dict | None = None,
     progress: bool = True,
 ) -> FitResult:
     """Fit `names` (flat parameter names) to the curves of `data`; everything else stays
@@ -238,6 +263,9 @@ def fit(
     - `smoothing`: widths of the smooth valve law; `continuation`: factors (e.g. (8, 2))
       by which the widths are multiplied in preliminary fits, wide to narrow, each
       starting where the last ended, before the final fit at `smoothing`.
+    - `scalar_sigma`: name -> sigma of scalar observations (`data.scalars`, except HR,
+      which sets the heart rate); default 2 % of each value. Fittable: `SCALAR_FITTABLE`.
+      A dataset of scalars alone (no signals) is fitted the same way.
     - `progress`: print a line per iteration to stderr.
     """
     if solver not in SOLVERS:
@@ -254,7 +282,17 @@ def fit(
         params = with_values(params, HR=float(data.scalars["HR"]))
     smoothing = Smoothing() if smoothing is None else smoothing
     transform = Transform.for_names(names, bounds)
-    problem = Problem(params, names, data.names, transform, fit_shift)
+    scalars = tuple(n for n in data.scalars if n != "HR")
+    for n in scalars:
+        if n not in SCALAR_FITTABLE:
+            raise ValueError(
+                f"fit: scalar observation {n!r} of {data.path} cannot be fitted (no derivative);"
+                f" fittable: {', '.join(SCALAR_FITTABLE)}"
+            )
+    if not data.names and not scalars:
+        raise ValueError(f"fit: {data.path} has neither signals nor scalar observations")
+    fit_shift = fit_shift and bool(data.names)
+    problem = Problem(params, names, data.names, transform, fit_shift, scalars)
     u0 = np.concatenate([transform.to_u([start[n] for n in names]), [0.0] if fit_shift else []])
     rng = np.random.default_rng(seed)
     us = np.tile(u0, (starts, 1))
@@ -263,10 +301,16 @@ def fit(
         us[1:, :k] += rng.uniform(np.log(1 - spread), np.log(1 + spread), (starts - 1, k))
     t0 = time.perf_counter()
     y0 = np.asarray(initial_state(params))
+    sigma_of = {**{n: SCALAR_REL_SIGMA * abs(v) for n, v in data.scalars.items()},
+                **(scalar_sigma or {})}  # fmt: skip
     arrays = (
         jnp.asarray(data.t),
-        jnp.asarray(np.stack([data.signals[s] for s in data.names])),
+        jnp.asarray(
+            np.array([data.signals[s] for s in data.names]).reshape(len(data.names), data.n)
+        ),
         jnp.asarray(_sigmas(data)),
+        jnp.asarray([float(data.scalars[n]) for n in scalars]),
+        jnp.asarray([float(sigma_of[n]) for n in scalars]),
     )
     history: list[float] = []
     iterations = 0
@@ -301,7 +345,11 @@ def _show(progress, it, losses, done):
         sys.stderr.flush()
 
 
-_BATCH_AXES = (None, 0, (0, None, None, None, None))  # problem, u, (y_guess, data..., smoothing)
+_BATCH_AXES = (
+    None,
+    0,
+    (0, None, None, None, None, None, None),
+)  # problem, u, (y_guess, data..., smoothing)
 
 
 @eqx.filter_jit
@@ -493,8 +541,7 @@ def _uncertainty(problem, u, y, arrays, smoothing, data):
     )
     r, jac, y_star = np.asarray(r[0]), np.asarray(jac[0]), y_star[0]
     n, p = jac.shape
-    dof = max(n - p, 1)
-    s2 = float(r @ r) / dof
+    s2 = float(r @ r) / (n - p) if n > p else np.nan  # no residual variance: no intervals
     cov_u = s2 * np.linalg.pinv(jac.T @ jac)
     sd_u = np.sqrt(np.maximum(np.diag(cov_u), 0.0))
     labels = list(problem.names) + ([SHIFT] if problem.fit_shift else [])
@@ -517,10 +564,13 @@ def _uncertainty(problem, u, y, arrays, smoothing, data):
     np.fill_diagonal(corr_m, 1.0)
     corr = {a: {b: float(corr_m[i, j]) for j, b in enumerate(labels)} for i, a in enumerate(labels)}
     sig = _sigmas(data)
-    per = r.reshape(len(problem.signals), -1)
+    n_sig = len(problem.signals) * data.n
+    per = r[:n_sig].reshape(len(problem.signals), data.n)
     rms = {
         s: float(np.sqrt(np.mean((per[i] * sig[i]) ** 2))) for i, s in enumerate(problem.signals)
     }
+    off = r[n_sig:] * np.asarray(arrays[4])  # scalars: |model - observed| in their units
+    rms.update({s: float(abs(v)) for s, v in zip(problem.scalars, off)})
     return est, err, ci, corr, rms, y_star
 
 

@@ -1,6 +1,7 @@
 import csv
 import json
 
+import numpy as np
 import pytest
 
 import cvsjax
@@ -75,3 +76,38 @@ def test_every_subcommand_has_help(command, capsys):
     with pytest.raises(SystemExit) as exit_:
         main([command, "--help"])
     assert exit_.value.code == 0 and "--out" in capsys.readouterr().out
+
+
+def test_synth_writes_data_sidecar_and_truth(tmp_path, capsys):
+    from cvsjax.data import load_csv
+
+    out = tmp_path / "p.csv"
+    argv = ["synth", "--preset", "imi", "--set", "dc=0.25", "--signals", "P_lv,Q_mt",
+            "--noise", "0.01", "--rate", "250", "--beats", "2", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    data = load_csv(out)  # reads the sidecar p.json, not p.truth.json
+    assert data.names == ("P_lv", "Q_mt") and data.n == 500 and data.scalars["HR"] == 60.0
+    assert data.noise["P_lv"] == pytest.approx(0.01 * np.ptp(data.signals["P_lv"]), rel=0.05)
+    truth = json.loads((tmp_path / "p.truth.json").read_text())
+    assert truth["parameters"]["dc"] == 0.25 and "synth" in truth["made_by"]
+
+
+def test_fit_command_writes_json_and_figure(tmp_path, capsys):
+    import os
+
+    data = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data", "imi_a_clean.csv")
+    argv = ["fit", data, "--preset", "imi", "--fit", "Ks,omega,D,Amax,dc,Ees_lvf",
+            "--start", "Ks=0.045", "--max-iter", "2", "--out", str(tmp_path)]  # fmt: skip
+    assert main(argv) in (0, 1)  # 2 iterations: converged or not, but no error
+    out = json.loads((tmp_path / "fit.json").read_text())
+    assert set(out["estimates"]) == {"Ks", "omega", "D", "Amax", "dc", "Ees_lvf", "shift"}
+    assert out["iterations"] == 2 and out["start"]["Ks"] == 0.045
+    assert _png(tmp_path / "fit.png")
+    assert "95 % interval" in capsys.readouterr().out
+
+
+def test_fit_command_names_a_missing_file(tmp_path, capsys):
+    argv = ["fit", str(tmp_path / "nope.csv"), "--preset", "imi", "--fit", "Ks",
+            "--out", str(tmp_path)]  # fmt: skip
+    assert main(argv) == 2
+    assert "nope.csv" in capsys.readouterr().err
