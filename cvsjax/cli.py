@@ -135,10 +135,13 @@ def cmd_synth(args) -> int:
 
 
 def cmd_fit(args) -> int:
-    from cvsjax.data import load_csv
+    from cvsjax.data import load_csv, split_beats
     from identification.fit import fit, plot_fit
 
     data = load_csv(args.data)
+    if args.average_beats:
+        data = split_beats(data, average=True)
+        sys.stderr.write(f"averaged the beats of {args.data} into one ({data.n} samples)\n")
     params = _params_from_args(args)
     names = [n.strip() for n in args.fit.split(",") if n.strip()]
     sys.stderr.write(f"fitting {', '.join(names)} to {', '.join(data.names)} of {args.data}\n")
@@ -233,6 +236,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--starts", type=int, default=1, help="starting points fitted at once (1)")
     f.add_argument("--max-iter", type=int, default=60, help="solver iterations (60)")
     f.add_argument("--seed", type=int, default=0, help="seed of the extra starts (0)")
+    f.add_argument(
+        "--average-beats",
+        action="store_true",
+        help="average the data's beats (HR from the sidecar or estimated) into one before "
+        "fitting (default: fit all beats together)",
+    )
     f.add_argument("--out", required=True, help="output folder")
     f.set_defaults(func=cmd_fit)
     return parser
