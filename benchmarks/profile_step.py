@@ -81,7 +81,7 @@ def main():
         "The vector field is ~1.5 us; a step needs 6 of them plus a forward-mode Jacobian",
         "(~7x f) and a 12x12 inverse, ~35-40 us of arithmetic-sized XLA kernels, and the",
         "adaptive loop around it (error norm, controller, dense-output bookkeeping, carry)",
-        "adds about half again. The beat costs steps x that; the smooth law needs ~950 steps",
+        "adds a quarter to a half. The beat costs steps x that; the smooth law needs ~950 steps",
         "per beat at rtol 1e-6 because Rodas4 is order 4 and the aperture gate is steep",
         "(width 5e-5 cm^2). What would cut it further: fewer kernels per step (a vector field",
         "written as one fused expression, an analytic Jacobian), a higher-order Rosenbrock",

@@ -317,7 +317,7 @@ def fit(
     ys = jnp.tile(jnp.asarray(y0), (starts, 1))
     for factor in (*continuation, None):
         sm = smoothing if factor is None else smoothing.scaled(factor)
-        run = {"lm": _run_levenberg_marquardt, "optimistix": _run_lm}.get(solver, _run_optax)
+        run = RUNNERS.get(solver, _run_optax)
         us, ys, losses, its, done = run(
             problem, us, ys, arrays, sm, solver, max_iter, rtol, learning_rate, progress,
             history, iterations,
@@ -335,10 +335,12 @@ def fit(
     )  # fmt: skip
 
 
-def _show(progress, it, losses, done):
+def _record(history, progress, it, losses, done):
+    """Append the best finite loss over the starts to `history`; print a progress line."""
+    finite = np.isfinite(losses)
+    best = float(np.min(losses[finite])) if finite.any() else float("nan")
+    history.append(best)
     if progress:
-        finite = np.isfinite(losses)
-        best = np.min(losses[finite]) if finite.any() else np.nan
         sys.stderr.write(
             f"  iteration {it:3d}  loss {best:.6e}  converged {int(np.sum(done))}/{len(done)}\n"
         )
@@ -418,16 +420,16 @@ def _run_levenberg_marquardt(
         lam = np.where(accept, np.maximum(lam / 3.0, 1e-12), np.minimum(lam * 4.0, 1e12))
         done = done | small | flat | (predicted <= 1e-10 * losses) | (lam >= 1e12)
         it += 1
-        finite = np.isfinite(losses)
-        history.append(float(np.min(losses[finite])) if finite.any() else float("nan"))
-        _show(progress, it, losses, done)
+        _record(history, progress, it, losses, done)
         if done.all():
             break
     converged = np.isfinite(losses) & done & (lam < 1e12)
     return us, ys, losses, it, converged
 
 
-def _run_lm(problem, us, ys, arrays, sm, solver_name, max_iter, rtol, lr, progress, history, it0):
+def _run_optimistix(
+    problem, us, ys, arrays, sm, solver_name, max_iter, rtol, lr, progress, history, it0
+):
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=1e-10)
     tags = frozenset()
     args = lambda y: (y, *arrays, sm)  # noqa: E731
@@ -458,12 +460,7 @@ def _run_lm(problem, us, ys, arrays, sm, solver_name, max_iter, rtol, lr, progre
         done = done | np.asarray(finished)
         it += 1
         losses = np.asarray(0.5 * jnp.sum(state.f_info.residual**2, axis=-1))
-        history.append(
-            float(np.nanmin(np.where(np.isfinite(losses), losses, np.nan)))
-            if np.isfinite(losses).any()
-            else float("nan")
-        )
-        _show(progress, it, losses, done)
+        _record(history, progress, it, losses, done)
         if done.all():
             break
     return np.asarray(us), ys, losses, it, done
@@ -510,11 +507,13 @@ def _run_optax(
         done = done | (np.abs(last - losses) <= rtol * np.abs(losses))
         last = losses
         it += 1
-        history.append(float(np.nanmin(losses)) if np.isfinite(losses).any() else float("nan"))
-        _show(progress, it, losses, done)
+        _record(history, progress, it, losses, done)
         if done.all():
             break
     return np.asarray(us), ys, losses, it, done
+
+
+RUNNERS = {"lm": _run_levenberg_marquardt, "optimistix": _run_optimistix}
 
 
 def _forward_value_and_grad(fn, u, y):

@@ -27,6 +27,11 @@ def _start(truth, names, off=0.3):
     return {n: truth[n] * (1 + off if i % 2 == 0 else 1 - off) for i, n in enumerate(names)}
 
 
+def _true_base(truth, fitted):
+    """The imi preset with the patient's true values of the six parameters not fitted."""
+    return cvsjax.with_values(cvsjax.preset("imi"), **{n: truth[n] for n in SIX if n not in fitted})
+
+
 def test_transform_round_trip_and_bounds():
     from identification.fit import Transform
 
@@ -132,3 +137,49 @@ def test_pressures_and_flows_identify_dc_over_amax_but_not_each():
         assert result.estimates[n] == pytest.approx(truth[n], rel=1e-3), n
     assert abs(result.correlation["Amax"]["dc"]) > 0.99
     assert math.isfinite(result.stderr["Amax"])
+
+
+@pytest.mark.slow
+def test_scalar_observations_alone_recover_two_parameters():
+    """ESV and SV of a simulated patient (exact targets, 2 % sigma) determine Ees_lvf and
+    dc: a fit of scalars alone, from 20 % off, returns the simulated values."""
+    from cvsjax.data import scalar_dataset
+    from identification.fit import fit
+
+    base = cvsjax.preset("imi")
+    truth = {"Ees_lvf": 1.6, "dc": 0.25}
+    sol = cvsjax.simulate(cvsjax.with_values(base, **truth), tol=1e-8)
+    m = cvsjax.metrics(sol)
+    data = scalar_dataset({"ESV": m["ESV"], "SV": m["SV"], "HR": 60.0})
+    start = {"Ees_lvf": 1.6 * 0.8, "dc": 0.25 * 1.2}
+    result = fit(data, base, ("Ees_lvf", "dc"), start=start, progress=False)
+    assert result.converged
+    for n, v in truth.items():
+        assert result.estimates[n] == pytest.approx(v, rel=1e-3), n
+    assert all(math.isnan(result.stderr[n]) for n in truth)  # 2 observations, 2 unknowns
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("solver", ["optimistix", "adam", "lbfgs"])
+def test_other_solvers_lower_the_loss(solver):
+    from identification.fit import fit
+
+    data, truth = _patient("imi_a_clean")
+    names = ("Ks", "Ees_lvf")
+    result = fit(data, _true_base(truth, names), names, start=_start(truth, names, 0.1),
+                 solver=solver, max_iter=4, progress=False)  # fmt: skip
+    losses = [x for x in result.loss_history if math.isfinite(x)]
+    assert len(losses) >= 2 and losses[-1] < 0.5 * losses[0], losses
+
+
+@pytest.mark.slow
+def test_multistart_and_continuation_run_together():
+    from identification.fit import fit
+
+    data, truth = _patient("imi_a_clean")
+    names = ("Ks", "Ees_lvf")
+    result = fit(data, _true_base(truth, names), names, start=_start(truth, names, 0.2), starts=3,
+                 continuation=(4.0,), progress=False)  # fmt: skip
+    assert result.starts == 3 and 0 <= result.best_start < 3 and result.converged
+    for n in names:
+        assert result.estimates[n] == pytest.approx(truth[n], rel=0.02), n
