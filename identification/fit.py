@@ -245,7 +245,7 @@ def fit(
     fit_shift: bool = True,
     smoothing: Smoothing | None = None,
     continuation: Sequence[float] = (),
-    learning_rate: float = 0.05,
+    learning_rate: float = 0.02,
     scalar_sigma: dict | None = None,
     progress: bool = True,
 ) -> FitResult:
@@ -469,7 +469,10 @@ def _run_optimistix(
 def _run_optax(
     problem, us, ys, arrays, sm, solver_name, max_iter, rtol, lr, progress, history, it0
 ):
-    opt = optax.adam(lr) if solver_name == "adam" else optax.lbfgs()
+    # lbfgs: a backtracking line search, which needs values only (optax's default zoom
+    # search differentiates in reverse mode, which the steady state's loops do not allow)
+    search = optax.scale_by_backtracking_linesearch(max_backtracking_steps=15)
+    opt = optax.adam(lr) if solver_name == "adam" else optax.lbfgs(linesearch=search)
 
     def loss_and_aux(u, y):
         r, (y_star, ok) = problem.residuals(u, (y, *arrays, sm))
