@@ -10,6 +10,7 @@ positive ones, a scaled logistic where bounds exist (`DEFAULT_BOUNDS`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import sys
@@ -466,31 +467,42 @@ def _run_optimistix(
     return np.asarray(us), ys, losses, it, done
 
 
+@functools.lru_cache
+def _optax_solver(name, learning_rate):
+    """One optax transformation per (name, rate), so its compiled steps are reused."""
+    if name == "adam":
+        return optax.adam(learning_rate)
+    # a backtracking line search needs values only (optax's default zoom search
+    # differentiates in reverse mode, which the steady state's loops do not allow)
+    return optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(max_backtracking_steps=15))
+
+
+def _loss(problem, u, y, arrays, sm):
+    r, (y_star, ok) = problem.residuals(u, (y, *arrays, sm))
+    return 0.5 * jnp.sum(r**2), (y_star, ok)
+
+
+@eqx.filter_jit
+@eqx.filter_vmap(in_axes=(None, 0, 0, None, None))
+def _optax_value_and_grad(problem, u, y, arrays, sm):
+    """Loss, its gradient by forward mode (the steady state has no reverse mode), aux."""
+    value, aux = _loss(problem, u, y, arrays, sm)
+    grad = jax.jacfwd(lambda v: _loss(problem, v, y, arrays, sm)[0])(u)
+    return value, grad, aux
+
+
+@eqx.filter_jit
+@eqx.filter_vmap(in_axes=(None, None, 0, 0, 0, 0, 0, None, None))
+def _optax_update(opt, problem, u, y, g, value, state, arrays, sm):
+    value_fn = lambda v: _loss(problem, v, y, arrays, sm)[0]  # noqa: E731
+    upd, state = opt.update(g, state, u, value=value, grad=g, value_fn=value_fn)
+    return optax.apply_updates(u, upd), state
+
+
 def _run_optax(
     problem, us, ys, arrays, sm, solver_name, max_iter, rtol, lr, progress, history, it0
 ):
-    # lbfgs: a backtracking line search, which needs values only (optax's default zoom
-    # search differentiates in reverse mode, which the steady state's loops do not allow)
-    search = optax.scale_by_backtracking_linesearch(max_backtracking_steps=15)
-    opt = optax.adam(lr) if solver_name == "adam" else optax.lbfgs(linesearch=search)
-
-    def loss_and_aux(u, y):
-        r, (y_star, ok) = problem.residuals(u, (y, *arrays, sm))
-        return 0.5 * jnp.sum(r**2), (y_star, ok)
-
-    @jax.jit
-    @jax.vmap
-    def value_and_grad(u, y):
-        (value, aux), grad = _forward_value_and_grad(loss_and_aux, u, y)
-        return value, grad, aux
-
-    @jax.jit
-    @jax.vmap
-    def update(u, y, g, value, state):
-        value_fn = lambda v: loss_and_aux(v, y)[0]  # noqa: E731
-        upd, state = opt.update(g, state, u, value=value, grad=g, value_fn=value_fn)
-        return optax.apply_updates(u, upd), state
-
+    opt = _optax_solver(solver_name, lr)
     us = jnp.asarray(us)
     state = jax.vmap(opt.init)(us)
     done = np.zeros(us.shape[0], bool)
@@ -498,12 +510,13 @@ def _run_optax(
     last = np.full(us.shape[0], np.inf)
     losses = last
     for _ in range(max_iter):
-        losses_j, grads, (y_star, ok) = value_and_grad(us, ys)
+        losses_j, grads, (y_star, ok) = _optax_value_and_grad(problem, us, ys, arrays, sm)
         losses = np.asarray(losses_j)
         bad = ~np.isfinite(losses) | ~np.all(np.isfinite(np.asarray(grads)), axis=-1)
         grads = jnp.where(jnp.asarray(bad)[:, None], 0.0, grads)
         ys = jnp.where((ok & ~jnp.asarray(bad))[:, None], y_star, ys)
-        new_us, new_state = update(us, ys, grads, jnp.where(jnp.asarray(bad), 0.0, losses_j), state)
+        value = jnp.where(jnp.asarray(bad), 0.0, losses_j)
+        new_us, new_state = _optax_update(opt, problem, us, ys, grads, value, state, arrays, sm)
         freeze = jnp.asarray(done | bad)
         us = jnp.where(freeze[:, None], us, new_us)
         state = new_state
@@ -517,14 +530,6 @@ def _run_optax(
 
 
 RUNNERS = {"lm": _run_levenberg_marquardt, "optimistix": _run_optimistix}
-
-
-def _forward_value_and_grad(fn, u, y):
-    """Value and gradient of a scalar function of a short vector by forward mode (the
-    steady state has forward-mode derivatives only)."""
-    value, aux = fn(u, y)
-    grad = jax.jacfwd(lambda v: fn(v, y)[0])(u)
-    return (value, aux), grad
 
 
 def _residuals_and_jacobian(problem, u, args):
