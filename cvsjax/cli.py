@@ -183,6 +183,7 @@ def _add_solver_args(p, default_law):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from identification.synth import DEFAULT_SIGNALS
 
     parser = argparse.ArgumentParser(
         prog="cvsjax",
@@ -214,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
         "changes; write OUT.csv, OUT.json (noise std, HR) and OUT.truth.json.",
     )
     _add_param_args(s)
-    s.add_argument("--signals", default="P_lv,P_ao,P_pu,Q_mt", help="comma-separated signals")
+    s.add_argument("--signals", default=",".join(DEFAULT_SIGNALS), help="comma-separated signals")
     s.add_argument("--noise", type=float, default=0.0, help="noise std / signal range (0)")
     s.add_argument("--rate", type=float, default=500.0, help="sampling rate [Hz] (500)")
     s.add_argument("--beats", type=int, default=1, help="beats to write (1)")

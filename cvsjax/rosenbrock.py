@@ -45,17 +45,14 @@ DENSE = (
     (-0.6762803392801253, 6.087714651680015, 16.43084320892478, 24.76722511418386,
      -6.594389125716872),
 )  # fmt: skip
-FROZEN_JACOBIAN = False
 SAFETY, GROW, SHRINK = 0.9, 5.0, 1.0 / 6.0
 
 
 def _step(fn, t, y, h):
     """One Rodas4 step of size `h`: returns (y_new, error estimate, dense coefficients)."""
-    if FROZEN_JACOBIAN:
-        f0 = fn(t, y)
-        _, (f_t, jac) = _value_and_jacobian(fn, lax.stop_gradient(t), lax.stop_gradient(y))
-    else:
-        f0, (f_t, jac) = _value_and_jacobian(fn, t, y)
+    # the Jacobian is differentiated too (forward mode): freezing it in the tangents (a
+    # W-method view) was measured at 0.3-1.6 % gradient error
+    f0, (f_t, jac) = _value_and_jacobian(fn, t, y)
     n = y.shape[-1]
     inverse = jnp.linalg.inv(jnp.eye(n) / (GAMMA * h) - jac)  # 12x12: cheaper than 6 LU solves
     ks = []
@@ -107,6 +104,8 @@ def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None):
 
     def body(carry):
         t, y, h, ys, h_old, err_old, rejected, steps = carry
+        # derivatives are those of the scheme on the chosen step sequence (the controller
+        # is not differentiated)
         h = lax.stop_gradient(jnp.minimum(h, t1 - t))
         y_new, y_err, dense = _step(fn, t, y, h)
         scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y_new))
