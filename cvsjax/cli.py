@@ -1,4 +1,4 @@
-"""The `cvsjax` command line: simulate, reproduce, synth and fit."""
+"""The `cvsjax` command line: simulate, reproduce, synth, fit, sweep."""
 
 from __future__ import annotations
 
@@ -157,6 +157,16 @@ def cmd_fit(args) -> int:
     return 0 if result.converged else 1
 
 
+def cmd_sweep(args) -> int:
+    from identification.cohort import STATUSES, run_sweep
+
+    cohort = run_sweep(args.config, args.out, resume=args.resume)
+    counts = ", ".join(f"{s} {int((cohort['status'] == s).sum())}" for s in STATUSES)
+    print(f"{len(cohort)} members: {counts}")
+    print(f"wrote {args.out}/cohort.csv, cohort.png")
+    return 0
+
+
 def _add_param_args(p):
     from .parameters import PRESETS
 
@@ -245,6 +255,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     f.add_argument("--out", required=True, help="output folder")
     f.set_defaults(func=cmd_fit)
+    w = sub.add_parser(
+        "sweep",
+        help="simulate a virtual cohort described by a TOML config",
+        description="Sample parameter sets from CONFIG.toml, simulate each to steady state "
+        "(vmapped, chunked, sharded over all devices); write cohort.csv and cohort.png to "
+        "--out, checkpointing each chunk.",
+    )
+    w.add_argument("config", help="sweep config (TOML; see the README)")
+    w.add_argument("--out", required=True, help="output folder")
+    w.add_argument("--resume", action="store_true", help="continue a killed run in --out")
+    w.set_defaults(func=cmd_sweep)
     return parser
 
 

@@ -1,0 +1,584 @@
+"""Cohorts: steady states and metrics of many parameter sets in one compiled, vmapped run.
+
+`simulate_cohort` runs the members in fixed-size chunks (one compilation for the whole
+cohort), each chunk one `jax.jit(jax.vmap(...))` of the Anderson steady state of
+`cvsjax.steady.anderson_loop` (smooth law), with the batch axis sharded over every JAX
+device (and every host, after `jax.distributed.initialize()`). Each member gets a status:
+
+- "converged": the steady state was reached (change < `tol`);
+- "max_beats": `max_beats` beats without convergence (metrics of the last beat);
+- "solver_failure": the integrator failed or produced non-finite values (metrics NaN);
+- "invalid_parameters": the values are outside the model's ranges (not simulated;
+  `detail` says which value).
+
+A failing member never takes the batch down. `run_sweep` is `cvsjax sweep`: a TOML
+config, checkpoints per chunk and `--resume`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import os
+import sys
+import tomllib
+from collections.abc import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+from jax.sharding import NamedSharding, PartitionSpec
+
+import cvsjax
+from cvsjax._io import atomic_write, atomic_write_text
+from cvsjax.integrate import SolverConfig
+from cvsjax.metrics import METRIC_NAMES, beat_metrics, event_metrics
+from cvsjax.model import signals_on_grid
+from cvsjax.parameters import NAMES, initial_state, suggest, with_values
+from cvsjax.smoothing import Smoothing
+from cvsjax.steady import anderson_loop
+
+STATUSES = ("converged", "max_beats", "solver_failure", "invalid_parameters")
+COHORT_METRICS = tuple(m for m in METRIC_NAMES if m != "pv_corners")
+"""Metric columns of a cohort table: MODEL.md section 10 except the PV corners."""
+CHUNK_PER_DEVICE = 64
+"""Default members per device in a chunk: past ~64 lanes a CPU gains little throughput."""
+_EVENT_SIGNALS = ("P_pu", "P_lv", "P_ao", "A_mt", "Q_mt", "Q_av", "V_lv")
+
+
+class ConfigError(ValueError):
+    """A sweep configuration that cannot be run; the message names file, key and value."""
+
+
+# --- distributions -----------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Distribution:
+    """A parameter's distribution, sampled by its inverse CDF from unit-cube points.
+
+    `kind`: "uniform" (low, high), "loguniform" (low > 0, high), "normal" (mean, std,
+    optionally truncated to [low, high]) or "lognormal" (median, sigma of log).
+    """
+
+    kind: str
+    args: tuple[tuple[str, float], ...]
+
+    KINDS = {
+        "uniform": (("low", "high"), ()),
+        "loguniform": (("low", "high"), ()),
+        "normal": (("mean", "std"), ("low", "high")),
+        "lognormal": (("median", "sigma"), ()),
+    }
+
+    @classmethod
+    def from_spec(cls, spec, where: str) -> Distribution:
+        """Build from a TOML table such as {dist = "uniform", low = 1, high = 2}."""
+        if not isinstance(spec, Mapping):
+            raise ConfigError(f"{where}: expected a table such as {{ dist = \"uniform\", "
+                              f"low = 1.0, high = 2.0 }}, got {spec!r}")  # fmt: skip
+        kind = spec.get("dist")
+        if kind not in cls.KINDS:
+            raise ConfigError(
+                f"{where}: dist = {kind!r}{suggest(str(kind), cls.KINDS)}: expected one of "
+                f"{', '.join(cls.KINDS)}"
+            )
+        required, optional = cls.KINDS[kind]
+        args = {}
+        for key, value in spec.items():
+            if key == "dist":
+                continue
+            if key not in required + optional:
+                raise ConfigError(f"{where}: unknown key {key!r} for dist = {kind!r}; "
+                                  f"expected {', '.join(required + optional)}")  # fmt: skip
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ConfigError(f"{where}: {key} = {value!r}: expected a number")
+            if not math.isfinite(value):
+                raise ConfigError(f"{where}: {key} = {value!r}: expected a finite number")
+            args[key] = float(value)
+        for key in required:
+            if key not in args:
+                raise ConfigError(f"{where}: dist = {kind!r} needs {key}")
+        lo, hi = args.get("low", -math.inf), args.get("high", math.inf)
+        if "low" in args and "high" in args and not lo < hi:
+            raise ConfigError(f"{where}: low = {lo:g} must be below high = {hi:g}")
+        if kind == "loguniform" and lo <= 0:
+            raise ConfigError(f"{where}: loguniform low = {lo:g}: expected > 0")
+        for key in ("std", "sigma", "median"):
+            if key in args and args[key] <= 0:
+                raise ConfigError(f"{where}: {key} = {args[key]:g}: expected > 0")
+        return cls(kind, tuple(sorted(args.items())))
+
+    def ppf(self, u):
+        """Values at unit-cube coordinates `u` (inverse CDF)."""
+        from scipy import stats
+
+        a = dict(self.args)
+        u = np.asarray(u, float)
+        if self.kind == "uniform":
+            return a["low"] + u * (a["high"] - a["low"])
+        if self.kind == "loguniform":
+            return np.exp(np.log(a["low"]) + u * (np.log(a["high"]) - np.log(a["low"])))
+        if self.kind == "lognormal":
+            return a["median"] * np.exp(a["sigma"] * stats.norm.ppf(u))
+        lo = (a.get("low", -np.inf) - a["mean"]) / a["std"]
+        hi = (a.get("high", np.inf) - a["mean"]) / a["std"]
+        return stats.truncnorm.ppf(u, lo, hi, loc=a["mean"], scale=a["std"])
+
+
+DESIGNS = ("random", "sobol", "lhs")
+
+
+def unit_design(d: int, n: int, design: str = "random", seed: int = 0) -> np.ndarray:
+    """n points in [0, 1)^d: "random" (numpy), "sobol" (scrambled) or "lhs" (scipy.stats.qmc)."""
+    from scipy.stats import qmc
+
+    if design == "random":
+        return np.random.default_rng(seed).random((n, d))
+    if design == "sobol":
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # n need not be a power of 2
+            return qmc.Sobol(d, scramble=True, seed=seed).random(n)
+    if design == "lhs":
+        return qmc.LatinHypercube(d, seed=seed).random(n)
+    raise ValueError(f"design = {design!r}: expected one of {', '.join(DESIGNS)}")
+
+
+# --- the sweep configuration ---------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """A parsed `cvsjax sweep` TOML file (see `load_sweep_config`)."""
+
+    path: str
+    preset: str
+    n: int
+    seed: int
+    parameters: dict[str, Distribution]
+    set_values: dict[str, float]
+    design: str = "random"
+    chunk_size: int | None = None
+    tol: float = 1e-6
+    max_beats: int = 60
+    members_csv: str | None = None
+    text_sha256: str = ""
+
+    def base(self):
+        return with_values(cvsjax.preset(self.preset), **self.set_values)
+
+    def members(self) -> pd.DataFrame:
+        """The sampled parameter sets: one row per member, a column per parameter."""
+        if self.members_csv is not None:
+            return read_members_csv(self.members_csv)
+        names = list(self.parameters)
+        u = unit_design(len(names), self.n, self.design, self.seed)
+        return pd.DataFrame({n: self.parameters[n].ppf(u[:, i]) for i, n in enumerate(names)})
+
+
+_TOP_KEYS = ("preset", "n", "seed", "design", "chunk_size", "tol", "max_beats", "members",
+             "parameters", "set")  # fmt: skip
+
+
+def load_sweep_config(path) -> SweepConfig:
+    """Read and check a sweep config; `ConfigError` names the file, key and value.
+
+    Keys: `preset` (name), `n` (members), `seed`, `design` ("random", "sobol", "lhs"),
+    optional `chunk_size`, `tol`, `max_beats`, `members` (a CSV of parameter sets instead
+    of sampling; columns are parameter names), a `[parameters]` table of distributions
+    (`Distribution`) and a `[set]` table of fixed values replacing the preset's.
+    """
+    path = os.fspath(path)
+    try:
+        with open(path, "rb") as f:
+            raw_bytes = f.read()
+        raw = tomllib.loads(raw_bytes.decode("utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: not valid TOML ({err})") from None
+    for key in raw:
+        if key not in _TOP_KEYS:
+            raise ConfigError(
+                f"{path}: unknown key {key!r}{suggest(key, _TOP_KEYS)}; expected {', '.join(_TOP_KEYS)}"
+            )
+    preset = raw.get("preset")
+    if preset not in cvsjax.PRESETS:
+        raise ConfigError(f"{path}: preset = {preset!r}{suggest(str(preset), cvsjax.PRESETS)}: "
+                          f"expected one of {', '.join(cvsjax.PRESETS)}")  # fmt: skip
+
+    def integer(key, default, low):
+        value = raw.get(key, default)
+        if value is None:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ConfigError(f"{path}: {key} = {value!r}: expected an integer >= {low}")
+        return value
+
+    members_csv = raw.get("members")
+    if members_csv is not None:
+        if not isinstance(members_csv, str):
+            raise ConfigError(f"{path}: members = {members_csv!r}: expected a CSV file name")
+        members_csv = os.path.join(os.path.dirname(os.path.abspath(path)), members_csv)
+    n = integer("n", None if members_csv is None else 0, 1 if members_csv is None else 0)
+    if n is None:
+        raise ConfigError(f"{path}: n (the number of members) is missing")
+    design = raw.get("design", "random")
+    if design not in DESIGNS:
+        raise ConfigError(f"{path}: design = {design!r}: expected one of {', '.join(DESIGNS)}")
+    tol = raw.get("tol", 1e-6)
+    if isinstance(tol, bool) or not isinstance(tol, int | float) or not 0 < tol < 1:
+        raise ConfigError(f"{path}: tol = {tol!r}: expected a number in (0, 1)")
+    params = raw.get("parameters", {})
+    if not isinstance(params, Mapping) or (not params and members_csv is None):
+        raise ConfigError(f"{path}: [parameters] must name at least one parameter to vary")
+    dists = {}
+    for name, spec in params.items():
+        if name not in NAMES:
+            raise ConfigError(
+                f"{path}: [parameters] {name}: unknown parameter{suggest(name, NAMES)}"
+            )
+        dists[name] = Distribution.from_spec(spec, f"{path}: [parameters] {name}")
+    set_values = raw.get("set", {})
+    if not isinstance(set_values, Mapping):
+        raise ConfigError(f"{path}: [set] must be a table of NAME = value")
+    for name, value in set_values.items():
+        if name not in NAMES:
+            raise ConfigError(f"{path}: [set] {name}: unknown parameter{suggest(name, NAMES)}")
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{path}: [set] {name} = {value!r}: expected a number")
+    try:
+        with_values(cvsjax.preset(preset), **set_values)
+    except ValueError as err:
+        raise ConfigError(f"{path}: [set]: {err}") from None
+    return SweepConfig(
+        path=path, preset=preset, n=n, seed=integer("seed", 0, 0), parameters=dists,
+        set_values={k: float(v) for k, v in set_values.items()}, design=design,
+        chunk_size=integer("chunk_size", None, 1), tol=float(tol),
+        max_beats=integer("max_beats", 60, 5), members_csv=members_csv,
+        text_sha256=hashlib.sha256(raw_bytes).hexdigest(),
+    )  # fmt: skip
+
+
+def read_members_csv(path) -> pd.DataFrame:
+    """Parameter sets from a CSV whose columns are parameter names (one row per member)."""
+    try:
+        table = pd.read_csv(path)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: not a CSV of parameter sets ({err})") from None
+    for col in table.columns:
+        if col not in NAMES:
+            raise ConfigError(f"{path}: column {col!r}: unknown parameter{suggest(col, NAMES)}")
+        values = pd.to_numeric(table[col], errors="coerce")
+        bad = np.flatnonzero(values.isna().to_numpy())
+        if bad.size:
+            row = int(bad[0])
+            raise ConfigError(f"{path}: column {col!r}, row {row + 2}: {table[col].iloc[row]!r} "
+                              "is not a number")  # fmt: skip
+        table[col] = values.astype(float)
+    if table.empty:
+        raise ConfigError(f"{path}: no parameter sets (no rows)")
+    return table
+
+
+# --- the compiled chunk --------------------------------------------------------------------
+
+
+@functools.partial(jax.jit, static_argnames=("names", "config", "tol", "max_beats"))
+def _solve_chunk(base, theta, smoothing, names, config, tol, max_beats):
+    def member(row):
+        p = with_values(base, **{n: row[i] for i, n in enumerate(names)})
+        y, change, beats, done, history, _, last = anderson_loop(
+            p, initial_state(p), smoothing, "smooth", config, tol, max_beats
+        )
+        _, y_end, trace, _, ok, _ = last
+        ts = jnp.linspace(0.0, p.period, config.n_points)
+        sig = signals_on_grid(p, ts, trace)
+        failed = jnp.all(~jnp.isfinite(history)) | ~ok
+        return dict(
+            change=change, beats=beats, converged=done, failed=failed, y_start=y,
+            metrics=beat_metrics(p, ts, trace), signals={k: sig[k] for k in _EVENT_SIGNALS},
+        )  # fmt: skip
+
+    return jax.vmap(member)(theta)
+
+
+def _mesh():
+    return jax.sharding.Mesh(np.array(jax.devices()), ("members",))
+
+
+def _sharded(theta: np.ndarray, mesh):
+    """`theta` (chunk, k) as a global array split along the members over `mesh`."""
+    sharding = NamedSharding(mesh, PartitionSpec("members"))
+    return jax.make_array_from_callback(theta.shape, sharding, lambda index: theta[index])
+
+
+def _gather(tree):
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        tree = multihost_utils.process_allgather(tree, tiled=True)
+    return jax.tree.map(np.asarray, tree)
+
+
+def _check_members(base, names, values: np.ndarray):
+    """Host-side validation: (valid mask, detail per member)."""
+    valid = np.ones(len(values), bool)
+    detail = [""] * len(values)
+    for i in range(len(values)):
+        try:
+            with_values(base, **{n: float(v) for n, v in zip(names, values[i])})
+        except ValueError as err:
+            valid[i], detail[i] = False, str(err)
+    return valid, detail
+
+
+def default_chunk_size(n: int) -> int:
+    """`CHUNK_PER_DEVICE` members per device, at most the cohort (a multiple of devices)."""
+    devices = jax.device_count()
+    per = min(CHUNK_PER_DEVICE, math.ceil(n / devices))
+    return max(per, 1) * devices
+
+
+def _run_chunk(base, names, values, smoothing, config, tol, max_beats, chunk_size, mesh):
+    """Rows of the cohort table for `values` (m <= chunk_size members, padded to fixed shape)."""
+    m = len(values)
+    valid, detail = _check_members(base, names, values)
+    base_row = np.array([float(getattr(base, n)) for n in names])
+    theta = np.tile(base_row, (chunk_size, 1))
+    theta[:m][valid] = values[valid]
+    base_np = jax.tree.map(np.asarray, base)
+    sm_np = jax.tree.map(np.asarray, smoothing)
+    out = _gather(_solve_chunk(base_np, _sharded(theta, mesh), sm_np, names, config, tol,
+                               max_beats))  # fmt: skip
+    rows = []
+    for i in range(m):
+        row = {n: float(v) for n, v in zip(names, values[i])}
+        metrics = dict.fromkeys(COHORT_METRICS, math.nan)
+        status, note = "invalid_parameters", detail[i]
+        if valid[i]:
+            if out["failed"][i]:
+                status, note = "solver_failure", "the integrator failed or a state was not finite"
+            else:
+                status = "converged" if out["converged"][i] else "max_beats"
+                metrics.update({k: float(v[i]) for k, v in out["metrics"].items()})
+                metrics.update(_event_metrics(base, row, out, i, config, smoothing))
+                missing = [k for k, v in metrics.items() if not math.isfinite(v)]
+                if status == "max_beats":
+                    note = f"not steady after {int(out['beats'][i])} beats; last beat's metrics"
+                elif missing:
+                    note = "no value (event not found): " + ", ".join(missing)
+        rows.append(
+            dict(row, **metrics, status=status, beats=int(out["beats"][i]) if valid[i] else 0,
+                 change=float(out["change"][i]) if valid[i] else math.nan, detail=note)
+        )  # fmt: skip
+    return rows
+
+
+def _event_metrics(base, row, out, i, config, smoothing):
+    dc = row.get("dc", float(base.dc))
+    hr = row.get("HR", float(base.HR))
+    member = _EventParams(mitral=base.mitral, dc=dc, period=60.0 / hr)
+    ts = np.linspace(0.0, member.period, config.n_points)
+    traces = {k: v[i] for k, v in out["signals"].items()}
+    events = event_metrics(ts, traces, member, "smooth", smoothing)
+    return {k: float(events[k]) for k in COHORT_METRICS if k in events}
+
+
+@dataclasses.dataclass(frozen=True)
+class _EventParams:  # the three values `event_metrics` reads of a member
+    mitral: str
+    dc: float
+    period: float
+
+
+def simulate_cohort(
+    base,
+    members,
+    *,
+    chunk_size: int | None = None,
+    tol: float = 1e-6,
+    max_beats: int = 60,
+    smoothing: Smoothing | None = None,
+    n_points: int = 1001,
+    progress: bool = True,
+    on_chunk=None,
+    skip_chunks=(),
+) -> pd.DataFrame:
+    """Steady states and metrics of a cohort (smooth valve law).
+
+    **Arguments:**
+    - `base`: `Parameters` for everything not varied (e.g. `cvsjax.preset("imi")`).
+    - `members`: a DataFrame (or mapping name -> array) of parameter values, one row per
+      member, columns flat parameter names.
+    - `chunk_size`: members per compiled call (default `default_chunk_size`); the last
+      chunk is padded, so the whole cohort compiles once.
+    - `tol`, `max_beats`: steady-state tolerance and beat limit (Anderson, as `simulate`).
+    - `n_points`: samples of the beat from which the metrics are located.
+    - `on_chunk(index, rows)`: called after each chunk (checkpoints); chunks whose index
+      is in `skip_chunks` are not run (already done).
+
+    **Returns:** a DataFrame: `member`, the parameters, every metric of `COHORT_METRICS`
+    (units `cvsjax.METRIC_UNITS`), `status` (`STATUSES`), `beats`, `change`, `detail`.
+    """
+    table = pd.DataFrame(members)
+    names = tuple(table.columns)
+    for n in names:
+        if n not in NAMES:
+            raise ValueError(f"simulate_cohort: unknown parameter {n!r}{suggest(n, NAMES)}")
+    values = table.to_numpy(dtype=float)
+    smoothing = Smoothing() if smoothing is None else smoothing
+    chunk_size = default_chunk_size(len(values)) if chunk_size is None else int(chunk_size)
+    devices = jax.device_count()
+    chunk_size = math.ceil(chunk_size / devices) * devices
+    config = SolverConfig(n_points=n_points)
+    mesh = _mesh()
+    n_chunks = math.ceil(len(values) / chunk_size)
+    rows: list[dict] = []
+    bar = _progress_bar(len(values), progress)
+    skip = set(skip_chunks)
+    for c in range(n_chunks):
+        lo, hi = c * chunk_size, min((c + 1) * chunk_size, len(values))
+        if c in skip:
+            bar.update(hi - lo)
+            continue
+        chunk_rows = _run_chunk(base, names, values[lo:hi], smoothing, config, tol, max_beats,
+                                chunk_size, mesh)  # fmt: skip
+        for j, r in enumerate(chunk_rows):
+            r["member"] = lo + j
+        rows.extend(chunk_rows)
+        if on_chunk is not None:
+            on_chunk(c, chunk_rows)
+        bar.update(hi - lo)
+        bar.set_postfix(failed=sum(r["status"] != "converged" for r in rows))
+    bar.close()
+    return _ordered(pd.DataFrame(rows), names)
+
+
+def _ordered(df: pd.DataFrame, names) -> pd.DataFrame:
+    cols = ["member", *names, *COHORT_METRICS, "status", "beats", "change", "detail"]
+    if df.empty:
+        return pd.DataFrame(columns=cols)
+    return df[cols].sort_values("member").reset_index(drop=True)
+
+
+def _progress_bar(total, show):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, unit="member", desc="cohort", disable=not show, file=sys.stderr,
+                dynamic_ncols=True, mininterval=1.0)  # fmt: skip
+
+
+# --- cvsjax sweep ------------------------------------------------------------------------
+
+
+STATE_FILE = "sweep_state.json"
+CHUNK_DIR = "chunks"
+
+
+def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) -> pd.DataFrame:
+    """`cvsjax sweep`: sample the config's cohort, simulate it chunk by chunk, write
+    `out/cohort.csv` and `out/cohort.png`.
+
+    Each finished chunk is saved (atomically) to `out/chunks/`; `resume=True` continues
+    a killed run of the same config, running only the chunks not saved, so the final
+    table has every member exactly once and equals an uninterrupted run's.
+    """
+    config = load_sweep_config(config_path)
+    base = config.base()
+    members = config.members()
+    chunk_size = config.chunk_size or default_chunk_size(len(members))
+    chunk_size = math.ceil(chunk_size / jax.device_count()) * jax.device_count()
+    state = {"config_sha256": config.text_sha256, "members": len(members),
+             "chunk_size": chunk_size, "columns": list(members.columns)}  # fmt: skip
+    state_path = os.path.join(out, STATE_FILE)
+    chunk_dir = os.path.join(out, CHUNK_DIR)
+    done: dict[int, pd.DataFrame] = {}
+    if os.path.exists(state_path):
+        if not resume:
+            raise ConfigError(f"{out} holds a sweep already ({state_path}): pass --resume to "
+                              "continue it, or choose another --out")  # fmt: skip
+        with open(state_path) as f:
+            old = json.load(f)
+        if old != state:
+            what = [k for k in state if old.get(k) != state[k]]
+            raise ConfigError(f"{out}: --resume with a different sweep ({', '.join(what)} "
+                              f"changed since {state_path} was written)")  # fmt: skip
+        for name in sorted(os.listdir(chunk_dir)) if os.path.isdir(chunk_dir) else []:
+            if name.startswith("chunk_") and name.endswith(".csv"):
+                done[int(name[6:-4])] = pd.read_csv(os.path.join(chunk_dir, name),
+                                                    keep_default_na=False, na_values=[""])  # fmt: skip
+    elif resume and progress:
+        sys.stderr.write(f"sweep: nothing to resume in {out}; starting\n")
+    os.makedirs(chunk_dir, exist_ok=True)
+    atomic_write_text(state_path, json.dumps(state, indent=2) + "\n")
+    if progress:
+        sys.stderr.write(f"sweep: {len(members)} members of {config.preset}, {chunk_size} per "
+                         f"chunk on {jax.device_count()} device(s); {len(done)} chunk(s) done\n")  # fmt: skip
+
+    def save(index, rows):
+        frame = _ordered(pd.DataFrame(rows), tuple(members.columns))
+        atomic_write(os.path.join(chunk_dir, f"chunk_{index:05d}.csv"),
+                     lambda tmp: frame.to_csv(tmp, index=False))  # fmt: skip
+
+    try:
+        simulate_cohort(
+            base, members, chunk_size=chunk_size, tol=config.tol, max_beats=config.max_beats,
+            progress=progress, on_chunk=save, skip_chunks=tuple(done),
+        )  # fmt: skip
+    except KeyboardInterrupt:
+        n_done = len([n for n in os.listdir(chunk_dir) if n.endswith(".csv")])
+        sys.stderr.write(f"\nsweep: interrupted; {n_done} chunk(s) saved in {chunk_dir}: "
+                         "run again with --resume to finish\n")  # fmt: skip
+        raise
+    frames = [pd.read_csv(os.path.join(chunk_dir, n), keep_default_na=False, na_values=[""])
+              for n in sorted(os.listdir(chunk_dir)) if n.endswith(".csv")]  # fmt: skip
+    cohort = pd.concat(frames).sort_values("member").reset_index(drop=True)
+    if list(cohort["member"]) != list(range(len(members))):
+        raise RuntimeError(f"sweep: {chunk_dir} does not hold every member exactly once")
+    cohort["detail"] = cohort["detail"].fillna("")
+    write_cohort(cohort, out)
+    return cohort
+
+
+def write_cohort(cohort: pd.DataFrame, out) -> None:
+    """`out/cohort.csv` (atomic) and the summary figure `out/cohort.png`."""
+    atomic_write(os.path.join(out, "cohort.csv"), lambda tmp: cohort.to_csv(tmp, index=False))
+    plot_cohort(cohort, os.path.join(out, "cohort.png"))
+
+
+SUMMARY_METRICS = ("EF", "SV_forward", "regurgitant_fraction", "CO", "P_ao_sys", "EDP")
+
+
+def plot_cohort(cohort: pd.DataFrame, path) -> None:
+    """Histograms of the main metrics over the converged members, with status counts."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = cohort[cohort["status"] == "converged"]
+    fig, axes = plt.subplots(2, 3, figsize=(11, 6.2))
+    for ax, m in zip(axes.flat, SUMMARY_METRICS):
+        values = ok[m].to_numpy(dtype=float)
+        values = values[np.isfinite(values)]
+        ax.hist(values, bins=max(5, min(40, int(np.sqrt(max(len(values), 1))) * 2)),
+                color="#3b75af", edgecolor="white")  # fmt: skip
+        ax.set_xlabel(f"{m} [{cvsjax.METRIC_UNITS[m]}]")
+        ax.set_ylabel("members")
+        if len(values):
+            ax.set_title(f"median {np.median(values):.3g}", fontsize=9)
+    counts = ", ".join(f"{s} {int((cohort['status'] == s).sum())}" for s in STATUSES
+                       if (cohort["status"] == s).any())  # fmt: skip
+    fig.suptitle(f"Cohort of {len(cohort)} members: {counts}")
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
