@@ -206,7 +206,8 @@ def load_sweep_config(path) -> SweepConfig:
     for key in raw:
         if key not in _TOP_KEYS:
             raise ConfigError(
-                f"{path}: unknown key {key!r}{suggest(key, _TOP_KEYS)}; expected {', '.join(_TOP_KEYS)}"
+                f"{path}: unknown key {key!r}{suggest(key, _TOP_KEYS)}; "
+                f"expected {', '.join(_TOP_KEYS)}"
             )
     preset = raw.get("preset")
     if preset not in cvsjax.PRESETS:
@@ -501,7 +502,7 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
              "chunk_size": chunk_size, "columns": list(members.columns)}  # fmt: skip
     state_path = os.path.join(out, STATE_FILE)
     chunk_dir = os.path.join(out, CHUNK_DIR)
-    done: dict[int, pd.DataFrame] = {}
+    done: set[int] = set()  # chunks saved by an earlier run
     if os.path.exists(state_path):
         if not resume:
             raise ConfigError(f"{out} holds a sweep already ({state_path}): pass --resume to "
@@ -514,15 +515,16 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
                               f"changed since {state_path} was written)")  # fmt: skip
         for name in sorted(os.listdir(chunk_dir)) if os.path.isdir(chunk_dir) else []:
             if name.startswith("chunk_") and name.endswith(".csv"):
-                done[int(name[6:-4])] = pd.read_csv(os.path.join(chunk_dir, name),
-                                                    keep_default_na=False, na_values=[""])  # fmt: skip
+                done.add(int(name[6:-4]))
     elif resume and progress:
         sys.stderr.write(f"sweep: nothing to resume in {out}; starting\n")
     os.makedirs(chunk_dir, exist_ok=True)
     atomic_write_text(state_path, json.dumps(state, indent=2) + "\n")
     if progress:
-        sys.stderr.write(f"sweep: {len(members)} members of {config.preset}, {chunk_size} per "
-                         f"chunk on {jax.device_count()} device(s); {len(done)} chunk(s) done\n")  # fmt: skip
+        sys.stderr.write(
+            f"sweep: {len(members)} members of {config.preset}, {chunk_size} per chunk on "
+            f"{jax.device_count()} device(s); {len(done)} chunk(s) done\n"
+        )
 
     def save(index, rows):
         frame = _ordered(pd.DataFrame(rows), tuple(members.columns))
