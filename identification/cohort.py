@@ -410,6 +410,7 @@ def simulate_cohort(
     max_beats: int = 60,
     smoothing: Smoothing | None = None,
     n_points: int = 1001,
+    max_steps: int = 20_000,
     progress: bool = True,
     on_chunk=None,
     skip_chunks=(),
@@ -423,7 +424,8 @@ def simulate_cohort(
     - `chunk_size`: members per compiled call (default `default_chunk_size`); the last
       chunk is padded, so the whole cohort compiles once.
     - `tol`, `max_beats`: steady-state tolerance and beat limit (Anderson, as `simulate`).
-    - `n_points`: samples of the beat from which the metrics are located.
+    - `n_points`: samples of the beat from which the metrics are located; `max_steps`:
+      integrator steps allowed per beat (a member that needs more is a solver failure).
     - `on_chunk(index, rows)`: called after each chunk (checkpoints); chunks whose index
       is in `skip_chunks` are not run (already done).
 
@@ -440,7 +442,7 @@ def simulate_cohort(
     chunk_size = default_chunk_size(len(values)) if chunk_size is None else int(chunk_size)
     devices = jax.device_count()
     chunk_size = math.ceil(chunk_size / devices) * devices
-    config = SolverConfig(n_points=n_points)
+    config = SolverConfig(n_points=n_points, max_steps=max_steps)
     mesh = _mesh()
     n_chunks = math.ceil(len(values) / chunk_size)
     rows: list[dict] = []

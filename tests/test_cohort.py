@@ -1,0 +1,226 @@
+"""Cohorts: vmapped results against a loop, statuses, sharding, sweep configs, kill/resume."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import cvsjax
+from identification import cohort
+from identification.cohort import ConfigError, Distribution
+
+MEMBERS = pd.DataFrame(
+    {"Ks": [0.04, 0.06, 0.05, 0.045], "Ees_lvf": [1.3, 1.6, 1.44, 1.2], "dc": [0.1, 0.3, -0.2, 0.2]}
+)  # member 2 has an invalid dc
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = """
+import sys, pandas as pd, cvsjax
+from identification import cohort
+import jax
+members = pd.read_csv(sys.argv[1])
+df = cohort.simulate_cohort(cvsjax.preset("imi"), members, chunk_size=4, progress=False)
+df.to_csv(sys.argv[2], index=False)
+print(jax.device_count())
+"""
+
+
+@pytest.fixture(scope="module")
+def imi_cohort():
+    return cohort.simulate_cohort(cvsjax.preset("imi"), MEMBERS, chunk_size=4, progress=False)
+
+
+def test_cohort_equals_a_loop_of_simulate(imi_cohort):
+    base = cvsjax.preset("imi")
+    assert list(imi_cohort["member"]) == [0, 1, 2, 3]
+    for i in (0, 1, 3):
+        row = imi_cohort.iloc[i]
+        assert row["status"] == "converged"
+        sol = cvsjax.simulate(cvsjax.with_values(base, **MEMBERS.iloc[i].to_dict()))
+        assert sol.converged
+        expected = cvsjax.metrics(sol)
+        for name in cohort.COHORT_METRICS:
+            if name.startswith("t_"):  # located on the sampled beat: 1 ms grid
+                assert abs(row[name] - expected[name]) < 1e-4, name
+            else:
+                assert row[name] == pytest.approx(expected[name], rel=1e-5), name
+        assert row["Ks"] == MEMBERS.iloc[i]["Ks"]
+
+
+def test_invalid_member_is_marked_and_the_rest_go_on(imi_cohort):
+    bad = imi_cohort.iloc[2]
+    assert bad["status"] == "invalid_parameters"
+    assert "dc" in bad["detail"] and "-0.2" in bad["detail"]
+    assert all(math.isnan(bad[m]) for m in cohort.COHORT_METRICS)
+    good = imi_cohort[imi_cohort["status"] == "converged"]
+    assert len(good) == 3
+    assert np.isfinite(good[list(cohort.COHORT_METRICS)].to_numpy(float)).all()
+
+
+def test_solver_failure_is_marked_not_nan():
+    # 900 steps per beat: too few at 60 bpm (~950 needed), enough at 160 bpm
+    members = pd.DataFrame({"HR": [60.0, 160.0]})
+    df = cohort.simulate_cohort(cvsjax.preset("imi"), members, max_steps=900, progress=False)
+    assert list(df["status"]) == ["solver_failure", "converged"]
+    assert df.loc[0, "detail"] and np.isnan(df.loc[0, "EF"])
+    assert np.isfinite(df.loc[1, list(cohort.COHORT_METRICS)].to_numpy(float)).all()
+
+
+def test_two_host_devices_give_the_one_device_results(imi_cohort, tmp_path):
+    members_csv, out = tmp_path / "members.csv", tmp_path / "two.csv"
+    MEMBERS.to_csv(members_csv, index=False)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    run = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(members_csv), str(out)],
+        env=env, cwd=ROOT, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.strip().splitlines()[-1] == "2"  # really sharded over two devices
+    two = pd.read_csv(out, keep_default_na=False, na_values=[""])
+    assert list(two["status"]) == list(imi_cohort["status"])
+    assert list(two["beats"]) == list(imi_cohort["beats"])
+    # Not bitwise: XLA vectorises a 2-lane and a 4-lane batch differently (1e-8 measured),
+    # and the Anderson iteration carries roundoff; far below the steady-state tolerance.
+    a = imi_cohort[list(cohort.COHORT_METRICS)].to_numpy(float)
+    b = two[list(cohort.COHORT_METRICS)].to_numpy(float)
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+
+
+# --- sweep configs ----------------------------------------------------------------------
+
+GOOD = """preset = "imi"
+n = 6
+seed = 3
+chunk_size = 2
+[parameters]
+Ks = { dist = "uniform", low = 0.035, high = 0.065 }
+Ees_lvf = { dist = "normal", mean = 1.44, std = 0.15 }
+dc = { dist = "loguniform", low = 0.05, high = 0.4 }
+"""
+
+
+def _write(tmp_path, text, name="sweep.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_config_samples_its_distributions(tmp_path):
+    config = cohort.load_sweep_config(_write(tmp_path, GOOD))
+    members = config.members()
+    assert list(members.columns) == ["Ks", "Ees_lvf", "dc"] and len(members) == 6
+    assert members["Ks"].between(0.035, 0.065).all() and members["dc"].between(0.05, 0.4).all()
+    again = cohort.load_sweep_config(_write(tmp_path, GOOD, "copy.toml")).members()
+    pd.testing.assert_frame_equal(members, again)  # same seed, same cohort
+
+
+@pytest.mark.parametrize(
+    "spec, check",
+    [
+        ({"dist": "uniform", "low": 2.0, "high": 4.0}, lambda x: (np.mean(x), 3.0, 0.02)),
+        ({"dist": "loguniform", "low": 1.0, "high": 100.0},
+         lambda x: (np.mean(np.log10(x)), 1.0, 0.02)),
+        ({"dist": "normal", "mean": 1.0, "std": 0.5}, lambda x: (np.std(x), 0.5, 0.01)),
+        ({"dist": "normal", "mean": 1.0, "std": 0.5, "low": 0.8},
+         lambda x: (float(np.min(x) >= 0.8), 1.0, 0)),
+        ({"dist": "lognormal", "median": 2.0, "sigma": 0.3}, lambda x: (np.median(x), 2.0, 0.03)),
+    ],
+)  # fmt: skip
+def test_distribution_inverse_cdfs(spec, check):
+    x = Distribution.from_spec(spec, "test").ppf(cohort.unit_design(1, 20000, "sobol")[:, 0])
+    value, expected, tol = check(x)
+    assert abs(value - expected) <= tol
+
+
+BAD_CONFIGS = [
+    ("preset = 'imx'\nn = 4\n[parameters]\nKs = {dist='uniform', low=0.03, high=0.06}", "imx"),
+    ("preset = 'imi'\n[parameters]\nKs = {dist='uniform', low=0.03, high=0.06}", "n "),
+    ("preset = 'imi'\nn = 0\n[parameters]\nKs = {dist='uniform', low=0.03, high=0.06}", "n = 0"),
+    ("preset = 'imi'\nn = 'ten'\n[parameters]\nKs = {dist='uniform', low=1, high=2}", "'ten'"),
+    ("preset = 'imi'\nn = 4\n[parameters]\nKz = {dist='uniform', low=0.03, high=0.06}", "Kz"),
+    ("preset = 'imi'\nn = 4\n[parameters]\nKs = {dist='unifrom', low=0.03, high=0.06}",
+     "unifrom"),
+    ("preset = 'imi'\nn = 4\n[parameters]\nKs = {dist='uniform', low=0.06, high=0.03}", "low"),
+    ("preset = 'imi'\nn = 4\n[parameters]\nKs = {dist='uniform', low=0.03}", "high"),
+    ("preset = 'imi'\nn = 4\n[parameters]\nKs = {dist='loguniform', low=0, high=1}", "low = 0"),
+    ("preset = 'imi'\nn = 4\n[parameters]\nKs = {dist='normal', mean=1, std=-1}", "std"),
+    ("preset = 'imi'\nn = 4\n[parameters]\nKs = {dist='uniform', low='a', high=1}", "'a'"),
+    ("preset = 'imi'\nn = 4\n[parameters]\nKs = {dist='uniform', lo=0.03, high=1}", "'lo'"),
+    ("preset = 'imi'\nn = 4\n[parameters]\nKs = 0.05", "0.05"),
+    ("preset = 'imi'\nn = 4\n[parameters]\n", "[parameters]"),
+    ("preset = 'imi'\nn = 4\nsed = 1\n[parameters]\nKs = {dist='uniform', low=1, high=2}",
+     "sed"),
+    ("preset = 'imi'\nn = 4\ndesign = 'grid'\n[parameters]\nKs = {dist='uniform', low=1, high=2}",
+     "grid"),
+    ("preset = 'imi'\nn = 4\n[parameters]\nKs = {dist='uniform', low=1, high=2}\n[set]\nHR = -5",
+     "HR"),
+    ("preset = 'imi'\nn = 4\n[parameters]\nKs = {dist='uniform', low=1, high=2}\n[set]\nHx = 5",
+     "Hx"),
+    ("preset = 'imi'\nn = = 4", "TOML"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("text, named", BAD_CONFIGS)
+def test_bad_config_names_the_problem(tmp_path, text, named):
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        cohort.load_sweep_config(path)
+    assert str(path) in str(err.value) and named in str(err.value)
+
+
+def test_members_csv_errors_name_row_and_column(tmp_path):
+    (tmp_path / "sets.csv").write_text("Ks,dc\n0.05,0.1\n0.04,abc\n")
+    path = _write(tmp_path, "preset = 'imi'\nmembers = 'sets.csv'\n")
+    with pytest.raises(ConfigError, match=r"column 'dc', row 3: 'abc'"):
+        cohort.load_sweep_config(path).members()
+    (tmp_path / "sets.csv").write_text("Ks,dx\n0.05,0.1\n")
+    with pytest.raises(ConfigError, match=r"column 'dx': unknown parameter"):
+        cohort.load_sweep_config(path).members()
+
+
+def test_sweep_refuses_to_mix_runs(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / cohort.STATE_FILE).write_text(json.dumps({"config_sha256": "other"}))
+    config = _write(tmp_path, GOOD)
+    with pytest.raises(ConfigError, match="--resume"):
+        cohort.run_sweep(config, out, progress=False)
+    with pytest.raises(ConfigError, match="different sweep"):
+        cohort.run_sweep(config, out, resume=True, progress=False)
+
+
+def _sweep(config, out, *extra):
+    cmd = [sys.executable, "-m", "cvsjax.cli", "sweep", str(config), "--out", str(out), *extra]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def test_sweep_killed_then_resumed_equals_an_uninterrupted_run(tmp_path):
+    config = _write(tmp_path, GOOD)  # 6 members, 3 chunks of 2
+    whole = _sweep(config, tmp_path / "whole")
+    killed_dir = tmp_path / "killed"
+    killed = _sweep(config, killed_dir)
+    first = killed_dir / cohort.CHUNK_DIR / "chunk_00000.csv"
+    deadline = time.time() + 400
+    while not first.exists() and killed.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    saved = sorted(os.listdir(killed_dir / cohort.CHUNK_DIR))
+    assert killed.returncode == -signal.SIGKILL and 1 <= len(saved) < 3, saved
+    assert not (killed_dir / "cohort.csv").exists()
+    resumed = _sweep(config, killed_dir, "--resume")
+    for proc in (whole, resumed):
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err.decode()[-2000:]
+    a = (tmp_path / "whole" / "cohort.csv").read_bytes()
+    b = (killed_dir / "cohort.csv").read_bytes()
+    assert a == b
+    table = pd.read_csv(killed_dir / "cohort.csv")
+    assert list(table["member"]) == list(range(6)) and (table["status"] == "converged").all()
+    assert (killed_dir / "cohort.png").stat().st_size > 10_000
