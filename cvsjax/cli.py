@@ -1,4 +1,4 @@
-"""The `cvsjax` command line: simulate, reproduce, synth, fit, sweep."""
+"""The `cvsjax` command line: simulate, reproduce, synth, fit, sweep, sensitivity."""
 
 from __future__ import annotations
 
@@ -167,11 +167,34 @@ def cmd_sweep(args) -> int:
     return 0
 
 
-def _add_param_args(p):
+def _names(text, what):
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if not names:
+        raise ValueError(f"--{what} {text!r}: expected comma-separated names")
+    return names
+
+
+def cmd_sensitivity(args) -> int:
+    from identification import sensitivity
+
+    params = _params_from_args(args)
+    written = sensitivity.run(
+        params, _names(args.params_list, "params"), _names(args.metrics, "metrics"),
+        args.method, args.out, n=args.n, spread=args.spread, seed=args.seed,
+    )  # fmt: skip
+    with open(written["table"]) as f:
+        print(f.read().rstrip())
+    print("wrote " + ", ".join(written.values()))
+    return 0
+
+
+def _add_param_args(p, file_option="--params"):
     from .parameters import PRESETS
 
     p.add_argument("--preset", required=True, help=f"one of {', '.join(PRESETS)}")
-    p.add_argument("--params", help="JSON file of flat name -> value applied on the preset")
+    p.add_argument(
+        file_option, dest="params", help="JSON file of flat name -> value applied on the preset"
+    )
     p.add_argument(
         "--set",
         action="append",
@@ -266,6 +289,37 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--out", required=True, help="output folder")
     w.add_argument("--resume", action="store_true", help="continue a killed run in --out")
     w.set_defaults(func=cmd_sweep)
+    e = sub.add_parser(
+        "sensitivity",
+        help="local, Sobol' or Morris sensitivities of metrics to parameters",
+        description="local: d log(metric) / d log(parameter) at the preset (forward mode "
+        "through the steady state) and waveform sensitivities; sobol / morris: global "
+        "indices over +-SPREAD of each value, a vmapped cohort of design points. Writes "
+        "sensitivity.csv and sensitivity.png (and waveforms.* or cohort.csv) to --out.",
+    )
+    _add_param_args(e, file_option="--param-file")
+    e.add_argument(
+        "--params",
+        dest="params_list",
+        required=True,
+        help="comma-separated parameters, e.g. Ks,omega,D,Amax,dc,Ees_lvf",
+    )
+    e.add_argument(
+        "--metrics",
+        default="ESV,SV,EF,regurgitant_fraction",
+        help="comma-separated metrics (default ESV,SV,EF,regurgitant_fraction)",
+    )
+    e.add_argument("--method", choices=("local", "sobol", "morris"), default="local")
+    e.add_argument(
+        "--n",
+        type=int,
+        default=64,
+        help="sobol: base rows (n (d + 2) runs); morris: trajectories (64)",
+    )
+    e.add_argument("--spread", type=float, default=0.3, help="global ranges +-spread (0.3)")
+    e.add_argument("--seed", type=int, default=0, help="design seed (0)")
+    e.add_argument("--out", required=True, help="output folder")
+    e.set_defaults(func=cmd_sensitivity)
     return parser
 
 

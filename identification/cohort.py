@@ -343,10 +343,11 @@ def _check_members(base, names, values: np.ndarray):
 
 
 def default_chunk_size(n: int) -> int:
-    """`CHUNK_PER_DEVICE` members per device, at most the cohort (a multiple of devices)."""
+    """Members per chunk: at most `CHUNK_PER_DEVICE` per device, the chunks as even as
+    possible (the last one is padded with copies of the base member, wasted work)."""
     devices = jax.device_count()
-    per = min(CHUNK_PER_DEVICE, math.ceil(n / devices))
-    return max(per, 1) * devices
+    chunks = max(1, math.ceil(n / (CHUNK_PER_DEVICE * devices)))
+    return math.ceil(n / (chunks * devices)) * devices
 
 
 def _run_chunk(base, names, values, smoothing, config, tol, max_beats, chunk_size, mesh):
