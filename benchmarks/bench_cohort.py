@@ -1,0 +1,110 @@
+"""Speed benchmark of cohorts: a 1024-member sweep (the issue's example config), after compile.
+
+    python benchmarks/bench_cohort.py [--n 1024] [--scipy-members 3]
+
+Runs `identification.cohort.run_sweep` on the TOML config below (IMI; Ks uniform, Ees_lvf
+normal, dc log-uniform) into a temporary folder, after one warm-up chunk that compiles the
+chunk function; and, as the baseline measured in the same run, SciPy steady states of the
+first few members (tests/reference_scipy.py, LSODA, exact law, rtol 1e-6, brute force),
+extrapolated to the cohort. Writes the "cohort" section of benchmarks/RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+import reference_scipy  # noqa: E402
+from _results import update_section  # noqa: E402
+
+import cvsjax  # noqa: E402
+from identification import cohort  # noqa: E402
+
+CONFIG = """preset = "imi"
+n = {n}
+seed = 0
+[parameters]
+Ks = {{ dist = "uniform", low = 0.035, high = 0.065 }}
+Ees_lvf = {{ dist = "normal", mean = 1.44, std = 0.15 }}
+dc = {{ dist = "loguniform", low = 0.05, high = 0.4 }}
+"""
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=1024)
+    ap.add_argument("--scipy-members", type=int, default=3)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "sweep.toml")
+        with open(path, "w") as f:
+            f.write(CONFIG.format(n=args.n))
+        config = cohort.load_sweep_config(path)
+        members = config.members()
+        chunk = cohort.default_chunk_size(len(members))
+        t0 = time.perf_counter()
+        cohort.simulate_cohort(config.base(), members.iloc[:chunk], chunk_size=chunk,
+                               progress=False)  # fmt: skip
+        warm = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        table = cohort.run_sweep(path, os.path.join(tmp, "out"), progress=True)
+        seconds = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        cohort.simulate_cohort(config.base(), members.iloc[:chunk], chunk_size=chunk,
+                               progress=False)  # fmt: skip
+        chunk_seconds = time.perf_counter() - t0
+    statuses = {s: int((table["status"] == s).sum()) for s in cohort.STATUSES}
+    scipy_times, scipy_beats = [], []
+    base = config.base()
+    for i in range(args.scipy_members):
+        p = cvsjax.with_values(base, **members.iloc[i].to_dict())
+        t0 = time.perf_counter()
+        _, beats = reference_scipy.reference_steady_state(
+            p.to_dict(), np.asarray(cvsjax.initial_state(p)), max_beats=300, tol=1e-6,
+            rtol=1e-6, atol=1e-6,
+        )  # fmt: skip
+        scipy_times.append(time.perf_counter() - t0)
+        scipy_beats.append(beats)
+    per_scipy = statistics.mean(scipy_times)
+    scipy_total = per_scipy * len(members)
+    compile_s = warm - chunk_seconds
+    rows = [
+        ("cvsjax sweep, after compile (incl. checkpoints, CSV, figure)", f"{seconds:.1f}",
+         f"{len(members) / seconds:.1f}"),
+        (f"one chunk of {chunk} again", f"{chunk_seconds:.2f}", f"{chunk / chunk_seconds:.1f}"),
+        ("compile of the chunk function", f"{compile_s:.1f}", ""),
+        (f"SciPy LSODA brute force, {args.scipy_members} members, extrapolated",
+         f"{scipy_total:.0f}", f"{1 / per_scipy:.2f}"),
+    ]  # fmt: skip
+    verdict = "met" if seconds < 60 else f"missed by {seconds / 60:.2f}x"
+    lines = "\n".join(f"| {a} | {b} | {c} |" for a, b, c in rows)
+    text = f"""## Cohorts: a {len(members)}-member sweep (`identification.cohort.run_sweep`)
+
+Run {datetime.date.today().isoformat()} by `python benchmarks/bench_cohort.py` on this
+machine ({os.cpu_count()} cores, CPU, one JAX device). Config: IMI, Ks uniform
+[0.035, 0.065], Ees_lvf normal (1.44, 0.15), dc log-uniform [0.05, 0.4]; smooth law, Anderson
+steady state to 1e-6, Rodas4 rtol 1e-6, metrics from 1001 samples; {chunk} members per chunk.
+
+| what | seconds | members per second |
+|---|---|---|
+{lines}
+
+Ratio SciPy / cvsjax for the cohort: {scipy_total / seconds:.0f}x (SciPy beats per member
+{", ".join(map(str, scipy_beats))}). Statuses: {statuses}.
+Target of issue 5: under 60 s after compile ({verdict}).
+"""
+    print(text)
+    update_section("cohort", text)
+
+
+if __name__ == "__main__":
+    main()
