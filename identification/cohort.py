@@ -494,7 +494,8 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
 
     Each finished chunk is saved (atomically) to `out/chunks/`; `resume=True` continues
     a killed run of the same config, running only the chunks not saved, so the final
-    table has every member exactly once and equals an uninterrupted run's.
+    table has every member exactly once and equals an uninterrupted run's. On several
+    hosts (`jax.distributed`), every process runs this and process 0 writes the files.
     """
     config = load_sweep_config(config_path)
     base = config.base()
@@ -521,8 +522,10 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
                 done.add(int(name[6:-4]))
     elif resume and progress:
         sys.stderr.write(f"sweep: nothing to resume in {out}; starting\n")
-    os.makedirs(chunk_dir, exist_ok=True)
-    atomic_write_text(state_path, json.dumps(state, indent=2) + "\n")
+    writer = jax.process_index() == 0  # on several hosts, process 0 writes the files
+    if writer:
+        os.makedirs(chunk_dir, exist_ok=True)
+        atomic_write_text(state_path, json.dumps(state, indent=2) + "\n")
     if progress:
         sys.stderr.write(
             f"sweep: {len(members)} members of {config.preset}, {chunk_size} per chunk on "
@@ -530,12 +533,14 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
         )
 
     def save(index, rows):
+        if not writer:
+            return
         frame = _ordered(pd.DataFrame(rows), tuple(members.columns))
         atomic_write(os.path.join(chunk_dir, f"chunk_{index:05d}.csv"),
                      lambda tmp: frame.to_csv(tmp, index=False))  # fmt: skip
 
     try:
-        simulate_cohort(
+        ours = simulate_cohort(
             base, members, chunk_size=chunk_size, tol=config.tol, max_beats=config.max_beats,
             progress=progress, on_chunk=save, skip_chunks=tuple(done),
         )  # fmt: skip
@@ -544,6 +549,8 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
         sys.stderr.write(f"\nsweep: interrupted; {n_done} chunk(s) saved in {chunk_dir}: "
                          "run again with --resume to finish\n")  # fmt: skip
         raise
+    if not writer:
+        return ours  # this process's view: the chunks it ran (all of them, gathered)
     frames = [pd.read_csv(os.path.join(chunk_dir, n), keep_default_na=False, na_values=[""])
               for n in sorted(os.listdir(chunk_dir)) if n.endswith(".csv")]  # fmt: skip
     cohort = pd.concat(frames).sort_values("member").reset_index(drop=True)

@@ -118,7 +118,10 @@ class Problem(eqx.Module):
     def residuals(self, u, args):
         """Weighted residuals (signals x samples, then scalars) and (steady state, ok).
 
-        `args` = (y_guess, t, values, sigmas, scalar_values, scalar_sigmas, smoothing).
+        `args` = (y_guess, t, values, sigmas, scalar_values, scalar_sigmas, smoothing);
+        `sigmas` per signal (signals,) or per sample (signals, samples): a sample of
+        infinite sigma has a residual (and Jacobian row) of exactly 0, which pads data
+        to a common length (`identification.cohort_fit`).
         """
         y_guess, t, values, sigmas, scalar_values, scalar_sigmas, smoothing = args
         k = len(self.names)
@@ -136,7 +139,8 @@ class Problem(eqx.Module):
         if self.signals:
             sig = signals_on_grid(q, tau, trace[:n])
             model = jnp.stack([sig[s] for s in self.signals])
-            parts.append(((model - values) / sigmas[:, None]).reshape(-1))
+            per = sigmas if sigmas.ndim == 2 else sigmas[:, None]
+            parts.append(((model - values) / per).reshape(-1))
         if self.scalars:
             m = beat_metrics(q, grid, trace[n:])
             model = jnp.stack([m[s] for s in self.scalars])
@@ -352,7 +356,7 @@ _BATCH_AXES = (
     None,
     0,
     (0, None, None, None, None, None, None),
-)  # problem, u, (y_guess, data..., smoothing)
+)  # problem, u, (y_guess, data..., smoothing): starts that share one dataset
 
 
 @eqx.filter_jit
@@ -367,30 +371,89 @@ def _batched_residuals(problem, u, args):
     return problem.residuals(u, args)
 
 
-def _run_levenberg_marquardt(
-    problem, us, ys, arrays, sm, solver_name, max_iter, rtol, lr, progress, history, it0
-):
-    """Levenberg-Marquardt with Marquardt's diagonal scaling, one start per row of `us`.
+def _residuals(problem, u, args):
+    return problem.residuals(u, args)
 
+
+@functools.cache
+def _batched_calls(axes):
+    """(residuals, residuals and Jacobian), vmapped over `axes` and compiled once per
+    `axes`: `_BATCH_AXES` (starts sharing one dataset) or, e.g., a cohort's, in which
+    every row has its own base parameters and data (`identification.cohort_fit`)."""
+    if axes == _BATCH_AXES:
+        return _batched_residuals, _batched_jacobian
+    return (
+        eqx.filter_jit(eqx.filter_vmap(_residuals, in_axes=axes)),
+        eqx.filter_jit(eqx.filter_vmap(_residuals_and_jacobian, in_axes=axes)),
+    )
+
+
+def _call_rows(fn, axes, problem, us, args, active):
+    """`fn(problem, us, args)`, batched over `axes`, with every inactive row a copy of the
+    first active one (its outputs are the copy's: discard them). Rows of a vmapped loop
+    all wait for the slowest, and a row whose steady state fails would run it to
+    `max_beats` in every call; a copy costs what the active row costs."""
+    n = us.shape[0]
+    if active.all() or not active.any():
+        return fn(problem, jnp.asarray(us), args)
+    idx = np.where(active, np.arange(n), np.flatnonzero(active)[0])
+
+    def rows(tree, axis):
+        return tree if axis is None else jax.tree.map(lambda x: jnp.asarray(x)[idx], tree)
+
+    args = tuple(rows(a, axis) for a, axis in zip(args, axes[2]))
+    return fn(rows(problem, axes[0]), jnp.asarray(us)[idx], args)
+
+
+def _run_levenberg_marquardt(
+    problem, us, ys, arrays, sm, solver_name, max_iter, rtol, lr, progress, history, it0,
+    *, axes=_BATCH_AXES, record=_record, info=None,
+):  # fmt: skip
+    """Levenberg-Marquardt with Marquardt's diagonal scaling, one problem per row of `us`.
+
+    The rows are starts that share one dataset (`axes` = `_BATCH_AXES`: `problem` and
+    `arrays` unbatched) or, with other `axes`, e.g. patients, each with its own base
+    parameters and data (`problem` and `arrays` batched along axis 0 where `axes` says).
     Per iteration: residuals at the trial point (a warm-started steady state); the
-    Jacobian (jax.jacfwd, all columns in one pass) only where the trial was accepted. A
-    trial with a non-finite residual (the steady state failed) is rejected like one that
-    raises the loss. Converged when the step is below `rtol` (u is log-scaled: relative),
-    the loss stops falling (relative change < 1e-12) or the step's predicted reduction is
-    below 1e-10 of the loss.
+    Jacobian (jax.jacfwd, all columns in one pass) only where the trial was accepted. The
+    first Jacobian is taken from the steady state of a first residual call (the same
+    state, found ~5x faster outside forward mode). A trial with a non-finite residual (the
+    steady state failed) is rejected like one that raises the loss; a row whose first
+    steady state fails is abandoned, and a finished row is not computed again (its lane
+    copies an active row's). Converged when the step is below `rtol` (u is log-scaled:
+    relative), the loss stops falling (relative change < 1e-12) or the step's predicted
+    reduction is below 1e-10 of the loss.
+
+    `record(history, progress, it, losses, done)` is called after each iteration. `info`,
+    a dict, receives per row: `first_ok` (first steady state and Jacobian finite),
+    `iterations` (while the row was active: one trial each), `trial_failures` (trials
+    with non-finite residuals), `accepted` (trials), `lam` and `done`.
     """
+    residuals_fn, jacobian_fn = _batched_calls(axes)
     args = lambda ys: (ys, *arrays, sm)  # noqa: E731
     us = np.asarray(us, float)
     n = us.shape[0]
-    r, jac, (y_star, ok) = _batched_jacobian(problem, jnp.asarray(us), args(ys))
-    r, jac = np.asarray(r), np.asarray(jac)
-    ok = np.asarray(ok) & np.isfinite(r).all(axis=1) & np.isfinite(jac).all(axis=(1, 2))
-    ys = jnp.where(jnp.asarray(ok)[:, None], y_star, ys)
+    every = np.ones(n, bool)
+    r0, (y0, ok0) = _call_rows(residuals_fn, axes, problem, us, args(ys), every)
+    r0 = np.asarray(r0)
+    ok = np.asarray(ok0) & np.isfinite(r0).all(axis=1)
+    ys = jnp.where(jnp.asarray(ok)[:, None], y0, ys)
+    if ok.any():
+        r, jac, (y_star, ok_jac) = _call_rows(jacobian_fn, axes, problem, us, args(ys), ok)
+        r, jac = np.asarray(r), np.asarray(jac)
+        ok &= np.asarray(ok_jac) & np.isfinite(r).all(axis=1) & np.isfinite(jac).all(axis=(1, 2))
+        ys = jnp.where(jnp.asarray(ok)[:, None], y_star, ys)
+    else:
+        r, jac = r0, np.full((n, r0.shape[1], us.shape[1]), np.nan)
+    r = np.where(ok[:, None], r, np.nan)  # a failed (or copied) row carries nothing
+    jac = np.where(ok[:, None, None], jac, np.nan)
     losses = np.where(ok, 0.5 * np.sum(np.where(ok[:, None], r, 0.0) ** 2, axis=1), np.inf)
     lam = np.full(n, 1e-3)
-    done = ~ok  # a start whose first steady state fails is abandoned
+    done = ~ok  # a row whose first steady state fails is abandoned
+    counts = {k: np.zeros(n, int) for k in ("iterations", "trial_failures", "accepted")}
     it = it0
     for _ in range(max_iter):
+        active = ~done
         a = np.einsum("bij,bik->bjk", jac, jac)
         g = np.einsum("bij,bi->bj", jac, np.where(np.isfinite(r), r, 0.0))
         diag = np.maximum(np.diagonal(a, axis1=1, axis2=2), 1e-12)
@@ -402,9 +465,14 @@ def _run_levenberg_marquardt(
         # Gauss-Newton's predicted loss reduction of the step: ~0 at a minimum
         predicted = -np.einsum("bj,bj->b", g, step) - 0.5 * np.einsum("bj,bjk,bk->b", step, a, step)
         trial = us + step
-        r_try, (y_try, ok_try) = _batched_residuals(problem, jnp.asarray(trial), args(ys))
-        r_try = np.asarray(r_try)
-        ok_try = np.asarray(ok_try) & np.isfinite(r_try).all(axis=1)
+        if active.any():
+            r_try, (y_try, ok_try) = _call_rows(
+                residuals_fn, axes, problem, trial, args(ys), active
+            )
+            r_try = np.asarray(r_try)
+            ok_try = np.asarray(ok_try) & np.isfinite(r_try).all(axis=1)
+        else:
+            r_try, y_try, ok_try = np.full_like(r, np.nan), ys, np.zeros(n, bool)
         loss_try = np.where(
             ok_try, 0.5 * np.sum(np.where(ok_try[:, None], r_try, 0.0) ** 2, axis=1), np.inf
         )
@@ -414,17 +482,22 @@ def _run_levenberg_marquardt(
         if accept.any():
             ys = jnp.where(jnp.asarray(accept)[:, None], y_try, ys)
             us = np.where(accept[:, None], trial, us)
-            r_new, jac_new, (y2, ok2) = _batched_jacobian(problem, jnp.asarray(us), args(ys))
+            r_new, jac_new, _ = _call_rows(jacobian_fn, axes, problem, us, args(ys), accept)
             r = np.where(accept[:, None], np.asarray(r_new), r)
             jac = np.where(accept[:, None, None], np.asarray(jac_new), jac)
             losses = np.where(accept, loss_try, losses)
         lam = np.where(accept, np.maximum(lam / 3.0, 1e-12), np.minimum(lam * 4.0, 1e12))
+        counts["iterations"] += active
+        counts["trial_failures"] += active & ~ok_try
+        counts["accepted"] += accept
         done = done | small | flat | (predicted <= 1e-10 * losses) | (lam >= 1e12)
         it += 1
-        _record(history, progress, it, losses, done)
+        record(history, progress, it, losses, done)
         if done.all():
             break
     converged = np.isfinite(losses) & done & (lam < 1e12)
+    if info is not None:
+        info.update(counts, first_ok=ok, lam=lam, done=done)
     return us, ys, losses, it, converged
 
 
@@ -547,6 +620,12 @@ def _uncertainty(problem, u, y, arrays, smoothing, data):
         problem, jnp.asarray(u)[None], (jnp.asarray(y)[None], *arrays, smoothing)
     )
     r, jac, y_star = np.asarray(r[0]), np.asarray(jac[0]), y_star[0]
+    return (*_uncertainty_from(problem, u, r, jac, np.asarray(arrays[4]), data), y_star)
+
+
+def _uncertainty_from(problem, u, r, jac, scalar_sigmas, data):
+    """`_uncertainty`'s (estimates, stderr, ci95, correlation, rms) from the residuals `r`
+    at `u` and their Jacobian `jac` (rows: `data`'s samples per signal, then scalars)."""
     n, p = jac.shape
     s2 = float(r @ r) / (n - p) if n > p else np.nan  # no residual variance: no intervals
     cov_u = s2 * np.linalg.pinv(jac.T @ jac)
@@ -576,9 +655,9 @@ def _uncertainty(problem, u, y, arrays, smoothing, data):
     rms = {
         s: float(np.sqrt(np.mean((per[i] * sig[i]) ** 2))) for i, s in enumerate(problem.signals)
     }
-    off = r[n_sig:] * np.asarray(arrays[4])  # scalars: |model - observed| in their units
+    off = r[n_sig:] * np.asarray(scalar_sigmas)  # scalars: |model - observed| in their units
     rms.update({s: float(abs(v)) for s, v in zip(problem.scalars, off)})
-    return est, err, ci, corr, rms, y_star
+    return est, err, ci, corr, rms
 
 
 @eqx.filter_jit
