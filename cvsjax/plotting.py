@@ -4,23 +4,27 @@ from __future__ import annotations
 
 import os
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")  # figures are files; no display needed
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from ._io import atomic_write  # noqa: E402
+from ._io import atomic_write
 
 # The paper's convention: reference red dotted, new model blue solid.
 REFERENCE_STYLE = dict(color="tab:red", linestyle=":", linewidth=2.0)
 NEW_STYLE = dict(color="tab:blue", linestyle="-", linewidth=1.6)
 
 
-def save_figure(fig, path) -> None:
-    """Write `fig` as PNG atomically and close it."""
-    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
-    plt.close(fig)
+def new_figure(nrows=1, ncols=1, **kwargs):
+    """`(figure, axes)` outside pyplot (`fig.subplots` arguments; `figsize` too): the
+    backend is left alone (a notebook's inline figures keep working) and nothing stays open."""
+    fig = Figure(figsize=kwargs.pop("figsize", None))
+    return fig, fig.subplots(nrows, ncols, **kwargs)
+
+
+def save_figure(fig, path, dpi=120) -> None:
+    """Write `fig` as PNG atomically (tight layout)."""
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
 
 
 def aperture_trace(sol) -> np.ndarray:
@@ -31,7 +35,7 @@ def aperture_trace(sol) -> np.ndarray:
 
 
 def _pair(sol_ref, sol_new, labels, title, ylabel, xlabel, series):
-    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    fig, ax = new_figure(figsize=(6.4, 4.6))
     for sol, label, style in (
         (sol_ref, labels[0], REFERENCE_STYLE),
         (sol_new, labels[1], NEW_STYLE),
@@ -56,7 +60,7 @@ def pv_loops(sol_ref, sol_new, labels, chamber="lv", title=None):
 
 def pressures_across_mitral(sol_ref, sol_new, labels, title=None):
     """P_pu (green) and P_lv (black) over the beat; reference dotted, new solid."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    fig, ax = new_figure(figsize=(6.4, 4.6))
     for sol, label, style in (
         (sol_ref, labels[0], REFERENCE_STYLE),
         (sol_new, labels[1], NEW_STYLE),
@@ -95,7 +99,7 @@ def transmitral_flow(sol_ref, sol_new, labels, title=None):
 
 def single_pv_loop(sol, title):
     """LV and RV PV loops of one solution."""
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.4))
+    fig, axes = new_figure(1, 2, figsize=(10, 4.4))
     for ax, ch in zip(axes, ("lv", "rv")):
         ax.plot(sol[f"V_{ch}"], sol[f"P_{ch}"], **NEW_STYLE)
         ax.set(title=f"{ch.upper()} PV loop", xlabel=f"V_{ch} [ml]", ylabel=f"P_{ch} [mmHg]")

@@ -572,13 +572,10 @@ SUMMARY_METRICS = ("EF", "SV_forward", "regurgitant_fraction", "CO", "P_ao_sys",
 
 def plot_cohort(cohort: pd.DataFrame, path) -> None:
     """Histograms of the main metrics over the converged members, with status counts."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from cvsjax.plotting import new_figure, save_figure
 
     ok = cohort[cohort["status"] == "converged"]
-    fig, axes = plt.subplots(2, 3, figsize=(11, 6.2))
+    fig, axes = new_figure(2, 3, figsize=(11, 6.2))
     for ax, m in zip(axes.flat, SUMMARY_METRICS):
         values = ok[m].to_numpy(dtype=float)
         values = values[np.isfinite(values)]
@@ -591,6 +588,4 @@ def plot_cohort(cohort: pd.DataFrame, path) -> None:
     counts = ", ".join(f"{s} {int((cohort['status'] == s).sum())}" for s in STATUSES
                        if (cohort["status"] == s).any())  # fmt: skip
     fig.suptitle(f"Cohort of {len(cohort)} members: {counts}")
-    fig.tight_layout()
-    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)

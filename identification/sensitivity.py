@@ -24,6 +24,7 @@ from cvsjax.integrate import SolverConfig, beat
 from cvsjax.metrics import METRIC_UNITS, beat_metrics
 from cvsjax.model import SIGNAL_UNITS, signals_on_grid
 from cvsjax.parameters import NAMES, suggest, with_values
+from cvsjax.plotting import new_figure, save_figure
 from cvsjax.smoothing import Smoothing
 from cvsjax.steady import steady_state
 
@@ -172,27 +173,11 @@ def morris(params, names, metrics, *, r=20, levels=4, spread=0.3, bounds=None, s
 # --- figures and files ---------------------------------------------------------------------
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path):
-    fig.tight_layout()
-    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
-    _plt().close(fig)
-
-
 def plot_local(table: pd.DataFrame, path) -> None:
     """Heatmap of d log(metric) / d log(parameter)."""
-    plt = _plt()
     values = table.to_numpy(float)
     lim = max(float(np.nanmax(np.abs(values))), 1e-12)
-    fig, ax = plt.subplots(figsize=(1.2 * table.shape[1] + 3, 0.45 * table.shape[0] + 1.8))
+    fig, ax = new_figure(figsize=(1.2 * table.shape[1] + 3, 0.45 * table.shape[0] + 1.8))
     im = ax.imshow(values, cmap="RdBu_r", vmin=-lim, vmax=lim, aspect="auto")
     ax.set_xticks(range(table.shape[1]), table.columns)
     ax.set_yticks(range(table.shape[0]), [f"{m} [{METRIC_UNITS[m]}]" for m in table.index])
@@ -201,14 +186,13 @@ def plot_local(table: pd.DataFrame, path) -> None:
                 color="white" if abs(v) > 0.6 * lim else "black")  # fmt: skip
     fig.colorbar(im, ax=ax, label="d log(metric) / d log(parameter)")
     ax.set_title("Local sensitivities at the steady state")
-    _save(fig, path)
+    save_figure(fig, path, dpi=110)
 
 
 def plot_waveforms(waves: pd.DataFrame, names, path, signals=WAVEFORM_SIGNALS) -> None:
     """theta * d signal / d theta over the beat, a panel per signal."""
-    plt = _plt()
     signals = [s for s in signals if f"{s}:{names[0]}" in waves]
-    fig, axes = plt.subplots(len(signals), 1, figsize=(8, 2.1 * len(signals)), sharex=True)
+    fig, axes = new_figure(len(signals), 1, figsize=(8, 2.1 * len(signals)), sharex=True)
     for ax, s in zip(np.atleast_1d(axes), signals):
         for n in names:
             ax.plot(waves["t"], waves[f"{s}:{n}"], label=n, lw=1.3)
@@ -217,14 +201,13 @@ def plot_waveforms(waves: pd.DataFrame, names, path, signals=WAVEFORM_SIGNALS) -
     np.atleast_1d(axes)[0].legend(ncol=3, fontsize=8, loc="upper right")
     np.atleast_1d(axes)[0].set_title("theta * d signal / d theta (change per 100 % change)")
     np.atleast_1d(axes)[-1].set_xlabel("t [s]")
-    _save(fig, path)
+    save_figure(fig, path, dpi=110)
 
 
 def plot_global(table: pd.DataFrame, method: str, path) -> None:
     """Bars per metric: S1 and ST (Sobol') or mu* (Morris), with 95 % intervals."""
-    plt = _plt()
     metrics = list(dict.fromkeys(table["metric"]))
-    fig, axes = plt.subplots(1, len(metrics), figsize=(3.4 * len(metrics) + 0.5, 3.6),
+    fig, axes = new_figure(1, len(metrics), figsize=(3.4 * len(metrics) + 0.5, 3.6),
                              squeeze=False)  # fmt: skip
     for ax, m in zip(axes[0], metrics):
         t = table[table["metric"] == m]
@@ -245,7 +228,7 @@ def plot_global(table: pd.DataFrame, method: str, path) -> None:
     axes[0][0].legend(fontsize=8)
     fig.suptitle("Sobol' indices (95 % bootstrap)" if method == "sobol"
                  else "Morris screening (95 % bootstrap)")  # fmt: skip
-    _save(fig, path)
+    save_figure(fig, path, dpi=110)
 
 
 def run(params, names, metrics, method, out, *, n=64, spread=0.3, seed=0,
