@@ -1,4 +1,5 @@
-"""The `cvsjax` command line: simulate, reproduce, synth, fit, sweep, sensitivity."""
+"""The `cvsjax` command line: simulate, reproduce, synth, fit, sweep, sensitivity,
+identifiability."""
 
 from __future__ import annotations
 
@@ -188,6 +189,23 @@ def cmd_sensitivity(args) -> int:
     return 0
 
 
+def cmd_identifiability(args) -> int:
+    from identification import identifiability
+
+    params = _params_from_args(args)
+    names, signals = _names(args.params_list, "params"), _names(args.signals, "signals")
+    scalars = _names(args.scalars, "scalars") if args.scalars else ()
+    sys.stderr.write(f"identifiability of {', '.join(names)} from {', '.join(signals + scalars)}"
+                     " (one Jacobian through the steady state; the first compiles)\n")  # fmt: skip
+    result = identifiability.analyse(
+        params, names, signals, scalars=scalars, noise=args.noise, rate=args.rate
+    )
+    paths = identifiability.write(result, args.out)
+    print(result.summary())
+    print("wrote " + ", ".join(paths.values()))
+    return 0
+
+
 def _add_param_args(p, file_option="--params"):
     from .parameters import PRESETS
 
@@ -320,6 +338,27 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="design seed (0)")
     e.add_argument("--out", required=True, help="output folder")
     e.set_defaults(func=cmd_sensitivity)
+    i = sub.add_parser(
+        "identifiability",
+        help="which parameters a set of measured signals can identify (Fisher information)",
+        description="Fisher information of the weighted residuals of noise-free synthetic "
+        "curves at the preset (sigma = NOISE x each signal's range): rank, condition number, "
+        "correlations and a verdict per parameter; writes identifiability.json and "
+        "identifiability.png to --out.",
+    )
+    _add_param_args(i, file_option="--param-file")
+    i.add_argument("--signals", required=True, help="measured signals, e.g. P_lv,P_ao,Q_mt")
+    i.add_argument(
+        "--params",
+        dest="params_list",
+        required=True,
+        help="parameters to identify, e.g. Ks,omega,D,Amax,dc,Ees_lvf",
+    )
+    i.add_argument("--scalars", help="scalar observations too, e.g. ESV,SV")
+    i.add_argument("--noise", type=float, default=0.02, help="noise std / signal range (0.02)")
+    i.add_argument("--rate", type=float, default=500.0, help="sampling rate [Hz] (500)")
+    i.add_argument("--out", required=True, help="output folder")
+    i.set_defaults(func=cmd_identifiability)
     return parser
 
 
