@@ -61,6 +61,7 @@ from identification.fit import (
     Problem,
     Transform,
     _batched_jacobian,
+    _batched_residuals,
     _check_names,
     _finite_or_none,
     _sigmas,
@@ -366,7 +367,8 @@ def sensitivity(
     """dr / d ln(theta) of `names` at `params`, for `signals` sampled at `rate` [Hz] over
     `beats` beats with sigma = `noise` x range, and `scalars` (`fit.SCALAR_FITTABLE`) with
     sigma = 2 % of their value; one forward-mode Jacobian (`fit._batched_jacobian`, with
-    the implicit-function-theorem steady state). Every fitted value must be > 0 (log)."""
+    the implicit-function-theorem steady state) from the steady state of one residual call
+    (`fit._batched_residuals`). Every fitted value must be > 0 (log)."""
     names, signals, scalars = tuple(names), tuple(signals), tuple(scalars)
     _check_names(names)
     if not names:
@@ -421,11 +423,16 @@ def sensitivity(
         jnp.zeros(n_s),  # scalars: observed 0 with sigma 1, so r is the model value
         jnp.ones(n_s),
     ]
-    r, jac, (y_star, ok) = _batched_jacobian(
-        problem, jnp.asarray(u)[None], (initial_state(params)[None], *arrays, smoothing)
+    # the steady state first by a residual call, then the Jacobian from it (as `fit` does:
+    # a cold steady state inside forward mode is several times slower)
+    u1 = jnp.asarray(u)[None]
+    _, (y_star, ok) = _batched_residuals(
+        problem, u1, (initial_state(params)[None], *arrays, smoothing)
     )
+    r, jac, (y_star, ok_jac) = _batched_jacobian(problem, u1, (y_star, *arrays, smoothing))
     r, jac = np.asarray(r[0]), np.asarray(jac[0])
-    if not (bool(ok[0]) and np.isfinite(r).all() and np.isfinite(jac).all()):
+    ok = bool(ok[0]) and bool(ok_jac[0])
+    if not (ok and np.isfinite(r).all() and np.isfinite(jac).all()):
         raise RuntimeError(
             f"identifiability: the steady state did not converge to {STEADY_TOL} "
             f"in {MAX_BEATS} beats"
