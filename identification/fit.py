@@ -253,6 +253,7 @@ def fit(
     learning_rate: float = 0.02,
     scalar_sigma: dict | None = None,
     progress: bool = True,
+    steady_tol: float = 1e-6,
 ) -> FitResult:
     """Fit `names` (flat parameter names) to the curves of `data`; everything else stays
     at `params`.
@@ -272,6 +273,9 @@ def fit(
       which sets the heart rate); default 2 % of each value. Fittable: `SCALAR_FITTABLE`.
       A dataset of scalars alone (no signals) is fitted the same way.
     - `progress`: print a line per iteration to stderr.
+    - `steady_tol`: tolerance of the periodic steady state (its relative change over a
+      beat, `cvsjax.steady.steady_state`); it bounds how closely the estimates can agree
+      (clean data: ~1e-6 relative at 1e-6, ~1e-8 at 1e-8, which cold starts still reach).
     """
     if solver not in SOLVERS:
         raise ValueError(f"fit: solver = {solver!r}: expected one of {', '.join(SOLVERS)}")
@@ -297,7 +301,7 @@ def fit(
     if not data.names and not scalars:
         raise ValueError(f"fit: {data.path} has neither signals nor scalar observations")
     fit_shift = fit_shift and bool(data.names)
-    problem = Problem(params, names, data.names, transform, fit_shift, scalars)
+    problem = Problem(params, names, data.names, transform, fit_shift, scalars, steady_tol)
     u0 = np.concatenate([transform.to_u([start[n] for n in names]), [0.0] if fit_shift else []])
     rng = np.random.default_rng(seed)
     us = np.tile(u0, (starts, 1))
@@ -416,18 +420,20 @@ def _run_levenberg_marquardt(
     parameters and data (`problem` and `arrays` batched along axis 0 where `axes` says).
     Per iteration: residuals at the trial point (a warm-started steady state); the
     Jacobian (jax.jacfwd, all columns in one pass) only where the trial was accepted. The
-    first Jacobian is taken from the steady state of a first residual call (the same
-    state, found ~5x faster outside forward mode). A trial with a non-finite residual (the
-    steady state failed) is rejected like one that raises the loss; a row whose first
-    steady state fails is abandoned, and a finished row is not computed again (its lane
-    copies an active row's). Converged when the step is below `rtol` (u is log-scaled:
-    relative), the loss stops falling (relative change < 1e-12) or the step's predicted
-    reduction is below 1e-10 of the loss.
+    first Jacobian starts from the steady state of a first residual call (the same state:
+    a cold steady state inside the Jacobian's forward mode took 16.5 s, against 1.0 s for
+    the residual and 2.7 s for the Jacobian after it; one start, 2 CPU cores). A trial
+    with a non-finite residual (the steady state failed) is rejected like one that raises
+    the loss; a row whose first steady state fails is abandoned, and a finished row is not
+    computed again (its lane copies an active row's). Converged when the step is below
+    `rtol` (u is log-scaled: relative), the loss stops falling (relative change < 1e-12)
+    or the step's predicted reduction is below 1e-10 of the loss.
 
     `record(history, progress, it, losses, done)` is called after each iteration. `info`,
     a dict, receives per row: `first_ok` (first steady state and Jacobian finite),
     `iterations` (while the row was active: one trial each), `trial_failures` (trials
-    with non-finite residuals), `accepted` (trials), `lam` and `done`.
+    with non-finite residuals), `accepted` (trials), `lam`, `done`, and the residuals `r`
+    and Jacobian `jac` at the returned `us` (NaN for a row whose first steady state failed).
     """
     residuals_fn, jacobian_fn = _batched_calls(axes)
     args = lambda ys: (ys, *arrays, sm)  # noqa: E731
@@ -497,7 +503,7 @@ def _run_levenberg_marquardt(
             break
     converged = np.isfinite(losses) & done & (lam < 1e12)
     if info is not None:
-        info.update(counts, first_ok=ok, lam=lam, done=done)
+        info.update(counts, first_ok=ok, lam=lam, done=done, r=r, jac=jac)
     return us, ys, losses, it, converged
 
 

@@ -1,0 +1,342 @@
+"""Cohort fitting: the same parameters fitted to many patients' datasets at once.
+
+`fit_cohort` runs fit's Levenberg-Marquardt loop (`identification.fit`) with the batch axis
+over patients instead of starts: each patient has its own data arrays and its own base
+parameters (the heart rate of its sidecar, `data.scalars["HR"]`), so each iteration is one
+vmapped call of the residuals and, for the patients whose trial was accepted, one of their
+Jacobian. Datasets of different lengths are padded to the longest with samples of infinite
+sigma, whose residuals and Jacobian rows are exactly 0, so one compilation serves the
+cohort. Each patient gets a `FitResult` (Gauss-Newton uncertainty of its own samples) and
+a status (`STATUSES`):
+
+- "converged": the LM convergence test passed;
+- "max_iter": still iterating after `max_iter` iterations;
+- "failed": the steady state at the start failed, every trial step failed (no periodic
+  steady state or non-finite residuals), or every trial step was rejected until the
+  damping reached its cap (1e12). `CohortFit.details` says which.
+
+A failing patient never takes the others down: the patients are separate lanes of every
+vmapped call and separate rows of the host's LM algebra, and a finished patient is not
+computed again (its lane copies an active patient's inputs and its outputs are discarded).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from collections import Counter
+from collections.abc import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from cvsjax._io import atomic_write
+from cvsjax.data import Dataset
+from cvsjax.parameters import Parameters, initial_state, with_values
+from cvsjax.smoothing import Smoothing
+
+from .fit import (
+    SCALAR_FITTABLE,
+    SCALAR_REL_SIGMA,
+    SHIFT,
+    FitResult,
+    Problem,
+    Transform,
+    _check_names,
+    _run_levenberg_marquardt,
+    _sigmas,
+    _uncertainty_from,
+)
+
+STATUSES = ("converged", "max_iter", "failed")
+PATIENT_AXES = (
+    0,
+    0,
+    (0, 0, 0, 0, 0, 0, None),
+)  # problem (its base: HR), u, (y_guess, t, values, sigmas, scalars, scalar sigmas, smoothing)
+
+
+@dataclasses.dataclass
+class CohortFit:
+    """Per patient (in the order of the datasets): its `FitResult`, status and detail."""
+
+    names: tuple[str, ...]
+    patients: tuple[str, ...]
+    results: list[FitResult]
+    statuses: list[str]
+    details: list[str]
+    iterations: int
+    seconds: float
+
+    def __len__(self) -> int:
+        return len(self.results)
+
+    def table(self) -> pd.DataFrame:
+        """One row per patient: `patient` (the dataset's path), `status`, `converged`,
+        `iterations`, then per fitted parameter (and `shift` [s]) its estimate (column
+        named as the parameter, in its `cvsjax.UNITS` unit), `_stderr`, `_ci95_low`,
+        `_ci95_high`, then `rms_SIGNAL` (model units) and `detail`."""
+        rows = []
+        for patient, res, status, detail in zip(
+            self.patients, self.results, self.statuses, self.details
+        ):
+            row = {"patient": patient, "status": status, "converged": res.converged,
+                   "iterations": res.iterations}  # fmt: skip
+            for n in res.estimates:
+                row[n] = res.estimates[n]
+                row[f"{n}_stderr"] = res.stderr[n]
+                row[f"{n}_ci95_low"], row[f"{n}_ci95_high"] = res.ci95[n]
+            row.update({f"rms_{s}": v for s, v in res.rms.items()})
+            row["detail"] = detail
+            rows.append(row)
+        return pd.DataFrame(rows)
+
+    def save_csv(self, path) -> None:
+        """`table()` as CSV, written atomically."""
+        table = self.table()
+        atomic_write(path, lambda tmp: table.to_csv(tmp, index=False))
+
+    def summary(self) -> str:
+        counts = Counter(self.statuses)
+        lines = [f"{len(self)} patients, {self.iterations} iterations, {self.seconds:.1f} s: "
+                 + ", ".join(f"{s} {counts[s]}" for s in STATUSES)]  # fmt: skip
+        for patient, res, status in zip(self.patients, self.results, self.statuses):
+            est = ", ".join(f"{n} {v:.5g}" for n, v in res.estimates.items())
+            lines.append(f"  {patient}: {status} after {res.iterations} iterations; {est}")
+        return "\n".join(lines)
+
+
+def _per_patient(value, n: int, what: str, kind) -> list:
+    """`value` for every patient: one shared value, or a sequence of `n`."""
+    if value is None or isinstance(value, kind):
+        return [value] * n
+    values = list(value)
+    if len(values) != n:
+        raise ValueError(f"fit_cohort: {len(values)} {what} for {n} datasets")
+    return values
+
+
+def _odd_one(datasets, key, what: str):
+    """ValueError naming the first dataset whose `key` differs from the cohort's usual one."""
+    keys = [key(d) for d in datasets]
+    usual = Counter(keys).most_common(1)[0][0]
+    if keys.count(usual) == 1:
+        usual = keys[0]  # no majority: the first dataset sets the rule
+    for d, k in zip(datasets, keys):
+        if k != usual:
+            ref = datasets[keys.index(usual)]
+            raise ValueError(
+                f"fit_cohort: {d.path} has {what} {', '.join(sorted(k)) or 'none'}; the "
+                f"cohort's (e.g. {ref.path}) are {', '.join(sorted(usual)) or 'none'}"
+            )
+
+
+def _ordered(data: Dataset, signals) -> Dataset:
+    if data.names == tuple(signals):
+        return data
+    return dataclasses.replace(
+        data,
+        signals={s: data.signals[s] for s in signals},
+        units={s: data.units[s] for s in signals if s in data.units},
+    )
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+
+def _padded_arrays(datasets, signals, scalars, scalar_sigma):
+    """Per patient (stacked): t, values, per-sample sigmas (inf past the patient's own
+    samples), scalar values and sigmas; every dataset padded to the longest."""
+    n_pad = max(d.n for d in datasets)
+    ts, values, sigmas, s_values, s_sigmas = [], [], [], [], []
+    for d in datasets:
+        pad = n_pad - d.n
+        ts.append(np.concatenate([d.t, np.full(pad, d.t[-1] if d.n else 0.0)]))
+        v = np.array([d.signals[s] for s in signals]).reshape(len(signals), d.n)
+        values.append(np.pad(v, ((0, 0), (0, pad))))
+        sig = np.repeat(_sigmas(d)[:, None], n_pad, axis=1)
+        sig[:, d.n :] = np.inf
+        sigmas.append(sig)
+        sigma_of = {**{n: SCALAR_REL_SIGMA * abs(v) for n, v in d.scalars.items()},
+                    **(scalar_sigma or {})}  # fmt: skip
+        s_values.append([float(d.scalars[n]) for n in scalars])
+        s_sigmas.append([float(sigma_of[n]) for n in scalars])
+    return tuple(jnp.asarray(np.array(x, float)) for x in (ts, values, sigmas, s_values, s_sigmas))
+
+
+def _own_rows(r, jac, n_signals, n_pad, n):
+    """The residuals and Jacobian rows of a patient's own `n` samples (and its scalars)."""
+    cut = n_signals * n_pad
+    keep = np.concatenate(
+        [(np.arange(n_pad) < n)[None].repeat(n_signals, 0).ravel(), np.ones(len(r) - cut, bool)]
+    )
+    return r[keep], jac[keep]
+
+
+def _record_patients(history, progress, it, losses, done):
+    """Append the patients' losses to `history`; print a progress line."""
+    history.append(np.array(losses, float))
+    if progress:
+        finite = np.isfinite(losses)
+        sys.stderr.write(
+            f"  iteration {it:3d}  loss {float(np.sum(losses[finite])):.6e} (sum over "
+            f"{int(finite.sum())} patients)  done {int(np.sum(done))}/{len(done)}\n"
+        )
+        sys.stderr.flush()
+
+
+def _status(info, converged, i, max_iter):
+    if not info["first_ok"][i]:
+        return "failed", "the steady state (or its Jacobian) at the start failed"
+    if info["trial_failures"][i] == info["iterations"][i] > 0:
+        return "failed", "every trial step failed (no periodic steady state)"
+    if converged[i]:
+        return "converged", ""
+    if not info["done"][i]:
+        return "max_iter", f"not converged in {max_iter} iterations"
+    return "failed", "every trial step was rejected until the damping reached 1e12"
+
+
+def fit_cohort(
+    datasets: Sequence[Dataset],
+    params: Parameters | Sequence[Parameters],
+    names: Sequence[str],
+    *,
+    start: Mapping | Sequence[Mapping] | None = None,
+    max_iter: int = 60,
+    rtol: float = 1e-7,
+    bounds: dict | None = None,
+    fit_shift: bool = True,
+    smoothing: Smoothing | None = None,
+    continuation: Sequence[float] = (),
+    scalar_sigma: dict | None = None,
+    progress: bool = True,
+    steady_tol: float = 1e-6,
+) -> CohortFit:
+    """Fit `names` (flat parameter names) to every patient's `datasets` at once, each
+    patient alone in its result (as `identification.fit.fit` with solver "lm" and one
+    start would fit it), all in one vmapped computation per iteration.
+
+    **Arguments:**
+    - `datasets`: one `Dataset` per patient, all with the same signals (any column order)
+      and the same scalar observations; of any lengths. Each one's sidecar HR (unless HR
+      is fitted) sets that patient's heart rate.
+    - `params`: the base parameters, shared or one per patient (same `mitral`, `rl_form`).
+    - `start`: start values (name -> value), shared or one mapping per patient; default
+      the values in `params`.
+    - `max_iter`, `rtol`, `bounds`, `fit_shift`, `smoothing`, `continuation`,
+      `scalar_sigma`, `steady_tol`: as in `fit`. With `continuation`, a patient failed in
+      one stage is tried again in the next from where it stopped.
+    - `progress`: print a line per iteration to stderr.
+
+    **Returns:** a `CohortFit` (`results`, `statuses`, `details`, `table()`, `save_csv`).
+    Raises ValueError naming the dataset whose signals or scalars differ from the others'.
+    """
+    datasets = list(datasets)
+    if not datasets:
+        raise ValueError("fit_cohort: no datasets")
+    for d in datasets:
+        if not isinstance(d, Dataset):
+            raise ValueError(f"fit_cohort: expected Datasets (cvsjax.data.load_csv), got {d!r}")
+    n_patients = len(datasets)
+    names = tuple(names)
+    _check_names(names)
+    _odd_one(datasets, lambda d: frozenset(d.names), "signals")
+    _odd_one(datasets, lambda d: frozenset(k for k in d.scalars if k != "HR"), "scalars")
+    signals = datasets[0].names
+    datasets = [_ordered(d, signals) for d in datasets]
+    scalars = tuple(n for n in datasets[0].scalars if n != "HR")
+    for n in scalars:
+        if n not in SCALAR_FITTABLE:
+            raise ValueError(
+                f"fit_cohort: scalar observation {n!r} of {datasets[0].path} cannot be fitted "
+                f"(no derivative); fittable: {', '.join(SCALAR_FITTABLE)}"
+            )
+    if not signals and not scalars:
+        raise ValueError(
+            f"fit_cohort: {datasets[0].path} has neither signals nor scalar observations"
+        )
+    params_list = _per_patient(params, n_patients, "parameter sets", Parameters)
+    starts = _per_patient(start, n_patients, "start mappings", Mapping)
+    bases, start_values = [], []
+    for d, p, s in zip(datasets, params_list, starts):
+        if (p.mitral, p.rl_form) != (params_list[0].mitral, params_list[0].rl_form):
+            raise ValueError(
+                f"fit_cohort: the parameters of {d.path} have mitral = {p.mitral!r}, rl_form "
+                f"= {p.rl_form!r}; those of {datasets[0].path}: {params_list[0].mitral!r}, "
+                f"{params_list[0].rl_form!r} (one compiled model serves the cohort)"
+            )
+        for n in s or {}:
+            if n not in names:
+                raise ValueError(f"fit_cohort: start value for {n!r} ({d.path}), which is "
+                                 f"not fitted ({', '.join(names)})")  # fmt: skip
+        start_values.append({**{n: float(getattr(p, n)) for n in names}, **(s or {})})
+        if "HR" not in names and "HR" in d.scalars:
+            p = with_values(p, HR=float(d.scalars["HR"]))
+        bases.append(p)
+    smoothing = Smoothing() if smoothing is None else smoothing
+    transform = Transform.for_names(names, bounds)
+    fit_shift = fit_shift and bool(signals)
+    problem = Problem(_stack(bases), names, signals, transform, fit_shift, scalars, steady_tol)
+    us = np.array(
+        [np.concatenate([transform.to_u([s[n] for n in names]), [0.0] if fit_shift else []])
+         for s in start_values]
+    )  # fmt: skip
+    t0 = time.perf_counter()
+    arrays = _padded_arrays(datasets, signals, scalars, scalar_sigma)
+    ys = jnp.stack([jnp.asarray(initial_state(b)) for b in bases])
+    history: list[np.ndarray] = []
+    per_history = [[] for _ in datasets]
+    iterations = np.zeros(n_patients, int)
+    it = 0
+    for factor in (*continuation, None):
+        sm = smoothing if factor is None else smoothing.scaled(factor)
+        info: dict = {}
+        first = len(history)
+        us, ys, losses, it, converged = _run_levenberg_marquardt(
+            problem, us, ys, arrays, sm, "lm", max_iter, rtol, 0.0, progress, history, it,
+            axes=PATIENT_AXES, record=_record_patients, info=info,
+        )  # fmt: skip
+        iterations += info["iterations"]
+        for i, h in enumerate(per_history):
+            h.extend(float(x[i]) for x in history[first : first + info["iterations"][i]])
+    found = [_status(info, converged, i, max_iter) for i in range(n_patients)]
+    r, jac, y_final = info["r"], info["jac"], np.asarray(ys)  # at the estimates, `smoothing`
+    seconds = time.perf_counter() - t0
+    labels = names + ((SHIFT,) if fit_shift else ())
+    n_pad = max(d.n for d in datasets)
+    results = []
+    for i, d in enumerate(datasets):
+        own = Problem(bases[i], names, signals, transform, fit_shift, scalars, steady_tol)
+        r_i, jac_i = _own_rows(r[i], jac[i], len(signals), n_pad, d.n)
+        if np.isfinite(r_i).all() and np.isfinite(jac_i).all():
+            est, err, ci, corr, rms = _uncertainty_from(
+                own, us[i], r_i, jac_i, np.asarray(arrays[4][i]), d
+            )
+        else:  # the first steady state failed: the start's values; nothing else is known
+            k = len(names)
+            theta = np.asarray(transform.to_theta(jnp.asarray(us[i][:k])))
+            est = {n: float(v) for n, v in zip(names, theta)}
+            if fit_shift:
+                est[SHIFT] = float(us[i][k])
+            err = {n: math.nan for n in labels}
+            ci = {n: [math.nan, math.nan] for n in labels}
+            corr = {a: {b: math.nan for b in labels} for a in labels}
+            rms = {s: math.nan for s in (*signals, *scalars)}
+        status, _ = found[i]
+        results.append(FitResult(
+            names=names, estimates=est, stderr=err, ci95=ci, correlation=corr, rms=rms,
+            converged=status == "converged", iterations=int(iterations[i]), seconds=seconds,
+            loss_history=per_history[i], solver="lm", start=start_values[i], starts=1,
+            best_start=0, params=own.params_at(us[i]), data=d, y_start=y_final[i],
+        ))  # fmt: skip
+    return CohortFit(
+        names=names, patients=tuple(d.path for d in datasets), results=results,
+        statuses=[s for s, _ in found], details=[x for _, x in found], iterations=it,
+        seconds=seconds,
+    )  # fmt: skip
