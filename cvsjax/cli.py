@@ -27,6 +27,14 @@ def _parse_set(items) -> dict:
     return values
 
 
+def _names(text, what):
+    """A comma-separated option value as a tuple of names (`what` names the option)."""
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if not names:
+        raise ValueError(f"--{what} {text!r}: expected comma-separated names")
+    return names
+
+
 def _params_from_args(args):
     import cvsjax
 
@@ -125,7 +133,7 @@ def cmd_synth(args) -> int:
     from identification.synth import write_synthetic
 
     params = _params_from_args(args)
-    signals = tuple(s.strip() for s in args.signals.split(",") if s.strip())
+    signals = _names(args.signals, "signals")
     how = "cvsjax synth " + " ".join(sys.argv[2:]) if args.how is None else args.how
     paths = write_synthetic(
         args.out, params, how=how, signals=signals, noise=args.noise, rate=args.rate,
@@ -144,7 +152,7 @@ def cmd_fit(args) -> int:
         data = split_beats(data, average=True)
         sys.stderr.write(f"averaged the beats of {args.data} into one ({data.n} samples)\n")
     params = _params_from_args(args)
-    names = [n.strip() for n in args.fit.split(",") if n.strip()]
+    names = list(_names(args.fit, "fit"))
     sys.stderr.write(f"fitting {', '.join(names)} to {', '.join(data.names)} of {args.data}\n")
     result = fit(
         data, params, names, start=_parse_set(args.start), solver=args.solver,
@@ -166,13 +174,6 @@ def cmd_sweep(args) -> int:
     print(f"{len(cohort)} members: {counts}")
     print(f"wrote {args.out}/cohort.csv, cohort.png")
     return 0
-
-
-def _names(text, what):
-    names = tuple(n.strip() for n in text.split(",") if n.strip())
-    if not names:
-        raise ValueError(f"--{what} {text!r}: expected comma-separated names")
-    return names
 
 
 def cmd_sensitivity(args) -> int:
@@ -219,6 +220,13 @@ def _add_param_args(p, file_option="--params"):
         metavar="NAME=VALUE",
         help="override one parameter (repeatable), e.g. --set Ks=0.06",
     )
+
+
+def _add_names_arg(p, what):
+    """`--params` as a comma-separated list (`args.params_list`), the JSON file then being
+    `--param-file`."""
+    p.add_argument("--params", dest="params_list", required=True,
+                   help=f"comma-separated {what}, e.g. Ks,omega,D,Amax,dc,Ees_lvf")  # fmt: skip
 
 
 def _add_solver_args(p, default_law):
@@ -316,12 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sensitivity.csv and sensitivity.png (and waveforms.* or cohort.csv) to --out.",
     )
     _add_param_args(e, file_option="--param-file")
-    e.add_argument(
-        "--params",
-        dest="params_list",
-        required=True,
-        help="comma-separated parameters, e.g. Ks,omega,D,Amax,dc,Ees_lvf",
-    )
+    _add_names_arg(e, "parameters")
     e.add_argument(
         "--metrics",
         default="ESV,SV,EF,regurgitant_fraction",
@@ -348,12 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_param_args(i, file_option="--param-file")
     i.add_argument("--signals", required=True, help="measured signals, e.g. P_lv,P_ao,Q_mt")
-    i.add_argument(
-        "--params",
-        dest="params_list",
-        required=True,
-        help="parameters to identify, e.g. Ks,omega,D,Amax,dc,Ees_lvf",
-    )
+    _add_names_arg(i, "parameters to identify")
     i.add_argument("--scalars", help="scalar observations too, e.g. ESV,SV")
     i.add_argument("--noise", type=float, default=0.02, help="noise std / signal range (0.02)")
     i.add_argument("--rate", type=float, default=500.0, help="sampling rate [Hz] (500)")

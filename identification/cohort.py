@@ -38,7 +38,7 @@ from cvsjax._io import atomic_write, atomic_write_text
 from cvsjax.integrate import SolverConfig
 from cvsjax.metrics import METRIC_NAMES, beat_metrics, event_metrics
 from cvsjax.model import signals_on_grid
-from cvsjax.parameters import NAMES, initial_state, suggest, with_values
+from cvsjax.parameters import NAMES, check_names, initial_state, suggest, with_values
 from cvsjax.smoothing import Smoothing
 from cvsjax.steady import anderson_loop
 
@@ -350,6 +350,12 @@ def default_chunk_size(n: int) -> int:
     return math.ceil(n / (chunks * devices)) * devices
 
 
+def _whole_devices(chunk_size: int) -> int:
+    """`chunk_size` rounded up to a multiple of the device count (each device a share)."""
+    devices = jax.device_count()
+    return math.ceil(int(chunk_size) / devices) * devices
+
+
 def _run_chunk(base, names, values, smoothing, config, tol, max_beats, chunk_size, mesh):
     """Rows of the cohort table for `values` (m <= chunk_size members, padded to fixed shape)."""
     m = len(values)
@@ -435,14 +441,10 @@ def simulate_cohort(
     """
     table = pd.DataFrame(members)
     names = tuple(table.columns)
-    for n in names:
-        if n not in NAMES:
-            raise ValueError(f"simulate_cohort: unknown parameter {n!r}{suggest(n, NAMES)}")
+    check_names(dict.fromkeys(names))
     values = table.to_numpy(dtype=float)
     smoothing = Smoothing() if smoothing is None else smoothing
-    chunk_size = default_chunk_size(len(values)) if chunk_size is None else int(chunk_size)
-    devices = jax.device_count()
-    chunk_size = math.ceil(chunk_size / devices) * devices
+    chunk_size = _whole_devices(chunk_size or default_chunk_size(len(values)))
     config = SolverConfig(n_points=n_points, max_steps=max_steps)
     mesh = _mesh()
     n_chunks = math.ceil(len(values) / chunk_size)
@@ -500,8 +502,7 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
     config = load_sweep_config(config_path)
     base = config.base()
     members = config.members()
-    chunk_size = config.chunk_size or default_chunk_size(len(members))
-    chunk_size = math.ceil(chunk_size / jax.device_count()) * jax.device_count()
+    chunk_size = _whole_devices(config.chunk_size or default_chunk_size(len(members)))
     state = {"config_sha256": config.text_sha256, "members": len(members),
              "chunk_size": chunk_size, "columns": list(members.columns)}  # fmt: skip
     state_path = os.path.join(out, STATE_FILE)

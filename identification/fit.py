@@ -30,7 +30,7 @@ from cvsjax.data import Dataset
 from cvsjax.integrate import beat
 from cvsjax.metrics import beat_metrics
 from cvsjax.model import signals_on_grid
-from cvsjax.parameters import NAMES, Parameters, initial_state, suggest, with_values
+from cvsjax.parameters import Parameters, check_names, initial_state, with_values
 from cvsjax.smoothing import Smoothing
 from cvsjax.steady import steady_state
 
@@ -214,9 +214,7 @@ def _finite_or_none(obj):
 
 
 def _check_names(names):
-    for n in names:
-        if n not in NAMES:
-            raise ValueError(f"fit: unknown parameter {n!r}{suggest(n, NAMES)}")
+    check_names(dict.fromkeys(names))
     if len(set(names)) != len(names):
         raise ValueError(f"fit: a parameter is named twice in {', '.join(names)}")
 

@@ -23,7 +23,7 @@ from cvsjax._io import atomic_write
 from cvsjax.integrate import SolverConfig, beat
 from cvsjax.metrics import METRIC_UNITS, beat_metrics
 from cvsjax.model import SIGNAL_UNITS, signals_on_grid
-from cvsjax.parameters import NAMES, suggest, with_values
+from cvsjax.parameters import check_names, suggest, with_values
 from cvsjax.plotting import new_figure, save_figure
 from cvsjax.smoothing import Smoothing
 from cvsjax.steady import steady_state
@@ -46,9 +46,7 @@ def check_request(names, metrics, method):
                          f"{', '.join(METHODS)}")  # fmt: skip
     if not names:
         raise ValueError("no parameters given: name at least one, e.g. Ks,dc")
-    for n in names:
-        if n not in NAMES:
-            raise ValueError(f"unknown parameter {n!r}{suggest(n, NAMES)}")
+    check_names(dict.fromkeys(names))
     valid = DIFFERENTIABLE_METRICS if method == "local" else COHORT_METRICS
     for m in metrics:
         if m not in valid:
@@ -126,6 +124,15 @@ def _outputs(cohort, metrics):
     return np.where((cohort["status"] == "converged").to_numpy()[:, None], y, np.nan)
 
 
+def _tidy(idx, names, metrics, keys, n_used) -> pd.DataFrame:
+    """One row per (metric, parameter) from estimator arrays of shape (parameters, metrics)."""
+    return pd.DataFrame(
+        dict(metric=m, parameter=p, **{k: float(idx[k][i, j]) for k in keys},
+             n_used=int(n_used[i, j]))
+        for j, m in enumerate(metrics) for i, p in enumerate(names)
+    )  # fmt: skip
+
+
 def sobol(params, names, metrics, *, n=64, spread=0.3, bounds=None, seed=0, progress=True,
           chunk_size=None):  # fmt: skip
     """First-order and total Sobol' indices with 95 % bootstrap intervals.
@@ -140,13 +147,9 @@ def sobol(params, names, metrics, *, n=64, spread=0.3, bounds=None, seed=0, prog
     unit = gsa.saltelli_sample(len(names), n, seed)
     cohort = _evaluate(params, names, unit, spread, bounds, progress, chunk_size)
     idx = gsa.sobol_indices(_outputs(cohort, metrics), len(names), seed=seed)
-    rows = []
-    for j, m in enumerate(metrics):
-        for i, p in enumerate(names):
-            rows.append(dict(metric=m, parameter=p, **{k: float(idx[k][i, j]) for k in
-                        ("S1", "S1_low", "S1_high", "ST", "ST_low", "ST_high")},
-                        n_used=int(idx["n_used"][j])))  # fmt: skip
-    return pd.DataFrame(rows), cohort
+    n_used = np.broadcast_to(idx["n_used"], (len(names), len(metrics)))
+    return _tidy(idx, names, metrics, ("S1", "S1_low", "S1_high", "ST", "ST_low", "ST_high"),
+                 n_used), cohort  # fmt: skip
 
 
 def morris(params, names, metrics, *, r=20, levels=4, spread=0.3, bounds=None, seed=0,
@@ -161,13 +164,8 @@ def morris(params, names, metrics, *, r=20, levels=4, spread=0.3, bounds=None, s
     unit = gsa.morris_sample(len(names), r, levels, seed)
     cohort = _evaluate(params, names, unit, spread, bounds, progress, chunk_size)
     idx = gsa.morris_indices(unit, _outputs(cohort, metrics), r, seed=seed)
-    rows = []
-    for j, m in enumerate(metrics):
-        for i, p in enumerate(names):
-            rows.append(dict(metric=m, parameter=p, **{k: float(idx[k][i, j]) for k in
-                        ("mu", "mu_star", "mu_star_low", "mu_star_high", "sigma")},
-                        n_used=int(idx["n_used"][i, j])))  # fmt: skip
-    return pd.DataFrame(rows), cohort
+    keys = ("mu", "mu_star", "mu_star_low", "mu_star_high", "sigma")
+    return _tidy(idx, names, metrics, keys, idx["n_used"]), cohort
 
 
 # --- figures and files ---------------------------------------------------------------------
