@@ -162,7 +162,7 @@ def _padded_arrays(datasets, signals, scalars, scalar_sigma):
         sig = np.repeat(_sigmas(d)[:, None], n_pad, axis=1)
         sig[:, d.n :] = np.inf
         sigmas.append(sig)
-        sigma_of = {**{n: SCALAR_REL_SIGMA * abs(v) for n, v in d.scalars.items()},
+        sigma_of = {**{n: SCALAR_REL_SIGMA * abs(x) for n, x in d.scalars.items()},
                     **(scalar_sigma or {})}  # fmt: skip
         s_values.append([float(d.scalars[n]) for n in scalars])
         s_sigmas.append([float(sigma_of[n]) for n in scalars])

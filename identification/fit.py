@@ -271,9 +271,10 @@ def fit(
       which sets the heart rate); default 2 % of each value. Fittable: `SCALAR_FITTABLE`.
       A dataset of scalars alone (no signals) is fitted the same way.
     - `progress`: print a line per iteration to stderr.
-    - `steady_tol`: tolerance of the periodic steady state (its relative change over a
-      beat, `cvsjax.steady.steady_state`); it bounds how closely the estimates can agree
-      (clean data: ~1e-6 relative at 1e-6, ~1e-8 at 1e-8, which cold starts still reach).
+    - `steady_tol`: tolerance of the periodic steady state (its change over a beat,
+      `cvsjax.steady.steady_state`); it sets the noise floor of the fit (clean data, two
+      parameters: estimates within ~1e-5 of the truth at 1e-6, ~1e-7 at 1e-8; a cold start
+      did not reach 1e-9 within the 40 beats allowed).
     """
     if solver not in SOLVERS:
         raise ValueError(f"fit: solver = {solver!r}: expected one of {', '.join(SOLVERS)}")
@@ -418,14 +419,15 @@ def _run_levenberg_marquardt(
     parameters and data (`problem` and `arrays` batched along axis 0 where `axes` says).
     Per iteration: residuals at the trial point (a warm-started steady state); the
     Jacobian (jax.jacfwd, all columns in one pass) only where the trial was accepted. The
-    first Jacobian starts from the steady state of a first residual call (the same state:
-    a cold steady state inside the Jacobian's forward mode took 16.5 s, against 1.0 s for
-    the residual and 2.7 s for the Jacobian after it; one start, 2 CPU cores). A trial
-    with a non-finite residual (the steady state failed) is rejected like one that raises
-    the loss; a row whose first steady state fails is abandoned, and a finished row is not
-    computed again (its lane copies an active row's). Converged when the step is below
-    `rtol` (u is log-scaled: relative), the loss stops falling (relative change < 1e-12)
-    or the step's predicted reduction is below 1e-10 of the loss.
+    first Jacobian starts from the steady state of a first residual call at the same
+    point (the same state, so the same result): a row whose steady state fails is known
+    before any Jacobian, and the cold start's beats run in the cheaper program (on a busy
+    2-core machine the Jacobian's ran them up to ~15x slower). A trial with a non-finite
+    residual (the steady state failed) is rejected like one that raises the loss; a row
+    whose first steady state fails is abandoned, and a finished row is not computed again
+    (its lane copies an active row's). Converged when the step is below `rtol` (u is
+    log-scaled: relative), the loss stops falling (relative change < 1e-12) or the step's
+    predicted reduction is below 1e-10 of the loss.
 
     `record(history, progress, it, losses, done)` is called after each iteration. `info`,
     a dict, receives per row: `first_ok` (first steady state and Jacobian finite),
@@ -482,7 +484,8 @@ def _run_levenberg_marquardt(
         )
         accept = ~done & ok_try & (loss_try <= losses)
         small = np.max(np.abs(step), axis=1) < rtol
-        flat = accept & (losses - loss_try <= 1e-12 * losses)
+        gain = np.subtract(losses, loss_try, out=np.zeros(n), where=accept)  # no inf - inf
+        flat = accept & (gain <= 1e-12 * losses)
         if accept.any():
             ys = jnp.where(jnp.asarray(accept)[:, None], y_try, ys)
             us = np.where(accept[:, None], trial, us)

@@ -91,6 +91,22 @@ def test_a_failing_patient_fails_alone(fitted):
 
 
 @pytest.mark.slow  # the batched fit compiles and runs for minutes on 2 cores
+def test_a_cohort_of_failures_returns_their_starts(cohort, fitted):
+    """Every patient failing at its start: no Jacobian is taken (the compiled residuals of
+    the cohort above serve), and each gets the start's values and NaN elsewhere."""
+    from identification.cohort_fit import fit_cohort
+
+    base, datasets, _, _ = cohort
+    a = datasets[0]
+    bad = [_dataset(f"bad{i}.csv", a.t, a.signals, a.scalars["HR"]) for i in range(4)]
+    result = fit_cohort(bad, base, NAMES, start=BAD_START, progress=False)
+    assert result.statuses == ["failed"] * 4
+    table = result.table()
+    assert table["Ks"].tolist() == pytest.approx([BAD_START["Ks"]] * 4)
+    assert table["Ks_stderr"].isna().all() and not table["converged"].any()
+
+
+@pytest.mark.slow  # the batched fit compiles and runs for minutes on 2 cores
 def test_cohort_table_and_csv(fitted, tmp_path):
     result, truths = fitted
     table = result.table()
@@ -141,9 +157,9 @@ def test_mismatched_signals_name_the_file(cohort):
 @pytest.mark.slow
 def test_cohort_equals_each_patient_fitted_alone(cohort):
     """Each patient of a cohort (with a failing fourth) gets what `fit` gets alone. The
-    steady state's tolerance bounds how closely two fits agree (~1e-6 relative at the
-    default 1e-6, which rounding differences between the batched and the single program
-    reach), so both use 1e-8."""
+    steady state's tolerance sets the fits' noise floor: at the default 1e-6, rounding
+    differences between the batched and the single program led to estimates up to 9e-7
+    apart; at 1e-8 (used here), up to 9e-8."""
     from identification.cohort_fit import fit_cohort
     from identification.fit import fit
 
