@@ -25,6 +25,7 @@ from jax import lax
 
 from . import rosenbrock
 from .model import (
+    JACOBIAN_PATTERN,
     STATE_NAMES,
     apply_switches,
     event_conditions,
@@ -39,6 +40,7 @@ INTEGRATORS = ("rodas4", "kvaerno5")
 MAX_SEGMENTS = 48
 """Most valve-event segments in one beat (a beat has about 8-12)."""
 
+_SPARSITY = rosenbrock.Sparsity(JACOBIAN_PATTERN)
 _STATE_SCALE = np.array(
     [1.0 if n[0] in "VQ" else 0.01 for n in STATE_NAMES]
 )  # ml, ml/s; cm^2, cm^2/s
@@ -88,7 +90,7 @@ def _smooth_beat(params, smoothing, y0, ts, cfg: SolverConfig, adjoint):
     if cfg.integrator == "rodas4":
         y1, ys, steps, ok = rosenbrock.solve(
             lambda t, y: vector_field(t, y, params, "smooth", smoothing), 0.0, period, y0, ts,
-            rtol=cfg.rtol, atol=cfg.atol, max_steps=cfg.max_steps,
+            rtol=cfg.rtol, atol=cfg.atol, max_steps=cfg.max_steps, sparsity=_SPARSITY,
         )  # fmt: skip
         return y1, ys, steps, ok, jnp.asarray(1)
     term = diffrax.ODETerm(lambda t, y, _: vector_field(t, y, params, "smooth", smoothing))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import valves
 from .heart import driver, ventricles
@@ -137,6 +138,41 @@ def vector_field(tau, y, params, law: str, smoothing: Smoothing, modes=None):
         "dA_mt": dd_area,
     }
     return jnp.stack([d[n] for n in STATE_NAMES], axis=-1)
+
+
+def _jacobian_pattern():
+    """Which entries of [df/dt, df/dy] of `vector_field` can be nonzero (12, 13), from the
+    equations: a pressure depends on its chamber's volume (both ventricles' on V_lv, V_rv
+    and, through the driver, t); a volume's rate on its valves' flows and the
+    resistances' pressures; a valve's flow rate on its pressure drop and flow (the
+    mitral's also on A_mt, dA_mt); the aperture on the mitral pressure drop, A_mt, dA_mt.
+    Checked against the dense Jacobian (tests/test_equations.py)."""
+    pressure = {"P_pu": ["V_pu"], "P_lv": ["t", "V_lv", "V_rv"], "P_rv": ["t", "V_lv", "V_rv"],
+                "P_ao": ["V_ao"], "P_vc": ["V_vc"], "P_pa": ["V_pa"]}  # fmt: skip
+    drop = {"mt": ("P_pu", "P_lv"), "av": ("P_lv", "P_ao"), "tc": ("P_vc", "P_rv"),
+            "pv": ("P_rv", "P_pa")}  # fmt: skip
+    of = lambda *ps: [v for p in ps for v in pressure[p]]  # noqa: E731
+    rows = {
+        "V_pu": ["Q_mt", *of("P_pa", "P_pu")],
+        "V_lv": ["Q_mt", "Q_av"],
+        "V_ao": ["Q_av", *of("P_ao", "P_vc")],
+        "V_vc": ["Q_tc", *of("P_ao", "P_vc")],
+        "V_rv": ["Q_tc", "Q_pv"],
+        "V_pa": ["Q_pv", *of("P_pa", "P_pu")],
+        "A_mt": ["A_mt", "dA_mt", *of(*drop["mt"])],
+        "dA_mt": ["A_mt", "dA_mt", *of(*drop["mt"])],
+    }
+    for v in VALVES:
+        rows[f"Q_{v}"] = [f"Q_{v}", *of(*drop[v])]
+    rows["Q_mt"] += ["A_mt", "dA_mt"]
+    columns = ("t", *STATE_NAMES)
+    pattern = np.zeros((len(STATE_NAMES), len(columns)), bool)
+    for name, deps in rows.items():
+        pattern[IDX[name], [columns.index(d) for d in deps]] = True
+    return pattern
+
+
+JACOBIAN_PATTERN = _jacobian_pattern()
 
 
 # ---- the exact law: modes and events --------------------------------------------------

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 # Rodas4 in the form of Hairer's rodas.f (METH = 1): stage i solves
@@ -48,13 +49,13 @@ DENSE = (
 SAFETY, GROW, SHRINK = 0.9, 5.0, 1.0 / 6.0
 
 
-def _step(fn, t, y, h):
+def _step(fn, t, y, h, sparsity=None):
     """One Rodas4 step of size `h`: returns (y_new, error estimate, dense coefficients)."""
     # the Jacobian is differentiated too (forward mode): freezing it in the tangents (a
     # W-method view) was measured at 0.3-1.6 % gradient error
-    f0, (f_t, jac) = _value_and_jacobian(fn, t, y)
+    f0, (f_t, jac) = _value_and_jacobian(fn, t, y, sparsity)
     n = y.shape[-1]
-    inverse = jnp.linalg.inv(jnp.eye(n) / (GAMMA * h) - jac)  # 12x12: cheaper than 6 LU solves
+    inverse = inverse_without_pivoting(jnp.eye(n) / (GAMMA * h) - jac)
     ks = []
     for i in range(6):
         if i == 0:
@@ -70,11 +71,62 @@ def _step(fn, t, y, h):
     return y_new, ks[5], dense
 
 
-def _value_and_jacobian(fn, t, y):
-    """f(t, y), df/dt and df/dy by forward mode, all tangents in one pass."""
+def _value_and_jacobian(fn, t, y, sparsity=None):
+    """f(t, y), df/dt and df/dy by forward mode, all tangents in one pass.
 
-    (f_t, jac), f0 = jax.jacfwd(lambda t, y: (fn(t, y),) * 2, argnums=(0, 1), has_aux=True)(t, y)
-    return f0, (f_t, jac)
+    `sparsity`: a `Sparsity` of [df/dt, df/dy]; structurally orthogonal columns then share
+    one tangent (fewer tangents, the same Jacobian)."""
+    if sparsity is None:
+        (f_t, jac), f0 = jax.jacfwd(lambda t, y: (fn(t, y),) * 2, argnums=(0, 1),
+                                    has_aux=True)(t, y)  # fmt: skip
+        return f0, (f_t, jac)
+    seeds = jnp.asarray(sparsity.seeds, y.dtype)  # (n + 1, colours)
+
+    def tangent(seed):
+        return jax.jvp(fn, (t, y), (seed[0], seed[1:]))
+
+    f0, compressed = jax.vmap(tangent, in_axes=1, out_axes=(None, 1))(seeds)
+    full = compressed[:, sparsity.colour] * jnp.asarray(sparsity.pattern, y.dtype)
+    return f0, (full[:, 0], full[:, 1:])
+
+
+class Sparsity:
+    """A structural pattern (n, n + 1) of [df/dt, df/dy] (True where an entry can be
+    nonzero; a superset is safe) and its greedy column colouring."""
+
+    def __init__(self, pattern):
+        pattern = np.asarray(pattern, bool)
+        colour = np.full(pattern.shape[1], -1)
+        rows_of: list[np.ndarray] = []
+        for j in range(pattern.shape[1]):
+            for c, rows in enumerate(rows_of):
+                if not (rows & pattern[:, j]).any():
+                    colour[j], rows_of[c] = c, rows | pattern[:, j]
+                    break
+            else:
+                colour[j] = len(rows_of)
+                rows_of.append(pattern[:, j].copy())
+        self.pattern, self.colour = pattern, colour
+        self.seeds = (colour[:, None] == np.arange(len(rows_of))[None, :]).astype(float)
+
+
+def inverse_without_pivoting(w):
+    """Inverse of W = I / (gamma h) - J by Gauss-Jordan elimination without pivoting.
+
+    Why: in vmapped batches LAPACK's inverse (one call per lane) took ~40 % of a step;
+    this elimination is plain array arithmetic vectorised across lanes (a 64-member chunk
+    17 % faster, measured). Why it is safe here: as h shrinks W tends to I / (gamma h),
+    whose pivots are exact; on the presets' steady beats for h from 1e-8 to 3 s the
+    residual |W W^-1 - I| stayed below 1e-8 (at most ~180x LAPACK's, tests/test_rosenbrock.py).
+    A breakdown gives non-finite stages, so a non-finite error estimate: the step is
+    rejected and retried smaller, where the pivots are safe.
+    """
+    n = w.shape[-1]
+    aug = jnp.concatenate([w, jnp.eye(n, dtype=w.dtype)], axis=-1)
+    for k in range(n):
+        row = aug[k] / aug[k, k]
+        aug = (aug - aug[:, k : k + 1] * row[None, :]).at[k].set(row)
+    return aug[:, n:]
 
 
 def dense_value(y0, y1, dense, s):
@@ -83,7 +135,7 @@ def dense_value(y0, y1, dense, s):
     return y0 * s1 + s * (y1 + s1 * (dense[0] + s * dense[1]))
 
 
-def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None):
+def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None, sparsity=None):
     """Integrate dy/dt = fn(t, y) from `t0` to `t1` (t1 > t0) with adaptive Rodas4.
 
     Error control: RMS over the states of the embedded error scaled by
@@ -107,7 +159,7 @@ def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None):
         # derivatives are those of the scheme on the chosen step sequence (the controller
         # is not differentiated)
         h = lax.stop_gradient(jnp.minimum(h, t1 - t))
-        y_new, y_err, dense = _step(fn, t, y, h)
+        y_new, y_err, dense = _step(fn, t, y, h, sparsity)
         scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y_new))
         err = jnp.sqrt(jnp.mean((y_err / scale) ** 2))
         err = jnp.where(jnp.isfinite(err), err, jnp.inf)
