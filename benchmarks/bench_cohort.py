@@ -44,6 +44,7 @@ def main():
     ap.add_argument("--n", type=int, default=1024)
     ap.add_argument("--scipy-members", type=int, default=3)
     args = ap.parse_args()
+    load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "sweep.toml")
         with open(path, "w") as f:
@@ -63,6 +64,8 @@ def main():
                                progress=False)  # fmt: skip
         chunk_seconds = time.perf_counter() - t0
     statuses = {s: int((table["status"] == s).sum()) for s in cohort.STATUSES}
+    retried = int(table["detail"].str.contains("run again").sum())
+    load1 = os.getloadavg()[0]
     scipy_times, scipy_beats = [], []
     base = config.base()
     for i in range(args.scipy_members):
@@ -92,7 +95,11 @@ def main():
 Run {datetime.date.today().isoformat()} by `python benchmarks/bench_cohort.py` on this
 machine ({os.cpu_count()} cores, CPU, one JAX device). Config: IMI, Ks uniform
 [0.035, 0.065], Ees_lvf normal (1.44, 0.15), dc log-uniform [0.05, 0.4]; smooth law, Anderson
-steady state to 1e-6, Rodas4 rtol 1e-6, metrics from 1001 samples; {chunk} members per chunk.
+steady state to 1e-6 from the base's steady state (`cohort.warm_start`), Rodas4 at the cohort
+tolerance rtol = atol = {cohort.COHORT_RTOL:g} (members not steady within
+{cohort.FIRST_PASS_BEATS} beats run again at {cohort.RETRY_RTOL:g}: {retried} here), metrics from
+1001 samples; {chunk} members per chunk. Beats per member: mean {table["beats"].mean():.1f},
+max {table["beats"].max()}. Load average (1 min) at start / end: {load0:.1f} / {load1:.1f}.
 
 | what | seconds | members per second |
 |---|---|---|

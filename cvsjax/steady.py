@@ -179,8 +179,10 @@ def steady_state(
     return _steady_state(params, y0, smoothing, law, config, tol, max_beats)[:4]
 
 
-def anderson_loop(params, y0, smoothing, law, config, tol, max_beats):
+def anderson_loop(params, y0, smoothing, law, config, tol, max_beats, beat_limit=None):
     """The Anderson iteration of `steady_state`, with everything `cvsjax.simulate` reports.
+
+    `beat_limit` (traceable, <= `max_beats`) stops earlier without a new compilation.
 
     **Returns:** `(y, change, beats, converged, history, best_y, last)`: `history`
     (max_beats,) the change after each beat (inf past `beats`), `best_y` the start state
@@ -220,9 +222,11 @@ def anderson_loop(params, y0, smoothing, law, config, tol, max_beats):
         stop = done | (~ok & jnp.isinf(best_c))  # the start state itself fails
         return k + 1, y_next, xs, gs, count, change, stop, best_y, best_c, history, last
 
+    limit = max_beats if beat_limit is None else jnp.minimum(beat_limit, max_beats)
+
     def cond(carry):
         k, *_, stop, _, _, _, _ = carry
-        return (~stop) & (k < max_beats)
+        return (~stop) & (k < limit)
 
     carry = (0, y0, hist, hist, 0, inf, False, y0, inf, history0, last0)
     k, y, *_, change, _, best_y, _, history, last = jax.lax.while_loop(cond, body, carry)

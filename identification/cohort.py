@@ -37,12 +37,22 @@ import cvsjax
 from cvsjax._io import atomic_write, atomic_write_text
 from cvsjax.integrate import SolverConfig
 from cvsjax.metrics import METRIC_NAMES, beat_metrics, event_metrics
-from cvsjax.model import signals_on_grid
+from cvsjax.model import IDX, VOLUME_IDX, signals_on_grid
 from cvsjax.parameters import NAMES, check_names, initial_state, suggest, with_values
 from cvsjax.smoothing import Smoothing
-from cvsjax.steady import anderson_loop
+from cvsjax.steady import anderson_loop, steady_state
 
 STATUSES = ("converged", "max_beats", "solver_failure", "invalid_parameters")
+COHORT_RTOL = 1e-5
+"""Integrator tolerance of cohorts (rtol = atol). Against rtol 1e-8 (IMI members) the
+metrics agree within 1e-5 relative (worst Q_mt_peak, 7e-6; 1e-7 at rtol 1e-6; event
+times within 1e-4 s, below the 1 ms grid) with 1.8x fewer steps per beat than at 1e-6;
+at 3e-5 and above the integrator's noise stalls the steady state (measured). Near
+160 bpm it stalls at 1e-5 too (a change of ~1e-4 after 80 beats; 33 beats at 1e-6):
+members not steady within `FIRST_PASS_BEATS` are run again at `RETRY_RTOL`."""
+RETRY_RTOL = 1e-6
+FIRST_PASS_BEATS = 20
+"""From the warm start a member steadies in 8-15 beats at `COHORT_RTOL` (IMI)."""
 COHORT_METRICS = tuple(m for m in METRIC_NAMES if m != "pv_corners")
 """Metric columns of a cohort table: MODEL.md section 10 except the PV corners."""
 CHUNK_PER_DEVICE = 64
@@ -166,6 +176,7 @@ class SweepConfig:
     design: str = "random"
     chunk_size: int | None = None
     tol: float = 1e-6
+    rtol: float = COHORT_RTOL
     max_beats: int = 60
     members_csv: str | None = None
     text_sha256: str = ""
@@ -182,15 +193,15 @@ class SweepConfig:
         return pd.DataFrame({n: self.parameters[n].ppf(u[:, i]) for i, n in enumerate(names)})
 
 
-_TOP_KEYS = ("preset", "n", "seed", "design", "chunk_size", "tol", "max_beats", "members",
-             "parameters", "set")  # fmt: skip
+_TOP_KEYS = ("preset", "n", "seed", "design", "chunk_size", "tol", "rtol", "max_beats",
+             "members", "parameters", "set")  # fmt: skip
 
 
 def load_sweep_config(path) -> SweepConfig:
     """Read and check a sweep config; `ConfigError` names the file, key and value.
 
     Keys: `preset` (name), `n` (members), `seed`, `design` ("random", "sobol", "lhs"),
-    optional `chunk_size`, `tol`, `max_beats`, `members` (a CSV of parameter sets instead
+    optional `chunk_size`, `tol`, `rtol`, `max_beats`, `members` (a CSV of parameter sets instead
     of sampling; columns are parameter names), a `[parameters]` table of distributions
     (`Distribution`) and a `[set]` table of fixed values replacing the preset's.
     """
@@ -233,9 +244,14 @@ def load_sweep_config(path) -> SweepConfig:
     design = raw.get("design", "random")
     if design not in DESIGNS:
         raise ConfigError(f"{path}: design = {design!r}: expected one of {', '.join(DESIGNS)}")
-    tol = raw.get("tol", 1e-6)
-    if isinstance(tol, bool) or not isinstance(tol, int | float) or not 0 < tol < 1:
-        raise ConfigError(f"{path}: tol = {tol!r}: expected a number in (0, 1)")
+
+    def fraction(key, default):
+        value = raw.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < 1:
+            raise ConfigError(f"{path}: {key} = {value!r}: expected a number in (0, 1)")
+        return float(value)
+
+    tol, rtol = fraction("tol", 1e-6), fraction("rtol", COHORT_RTOL)
     params = raw.get("parameters", {})
     if not isinstance(params, Mapping) or (not params and members_csv is None):
         raise ConfigError(f"{path}: [parameters] must name at least one parameter to vary")
@@ -261,7 +277,7 @@ def load_sweep_config(path) -> SweepConfig:
     return SweepConfig(
         path=path, preset=preset, n=n, seed=integer("seed", 0, 0), parameters=dists,
         set_values={k: float(v) for k, v in set_values.items()}, design=design,
-        chunk_size=integer("chunk_size", None, 1), tol=float(tol),
+        chunk_size=integer("chunk_size", None, 1), tol=tol, rtol=rtol,
         max_beats=integer("max_beats", 60, 5), members_csv=members_csv,
         text_sha256=hashlib.sha256(raw_bytes).hexdigest(),
     )  # fmt: skip
@@ -293,23 +309,37 @@ def read_members_csv(path) -> pd.DataFrame:
 # --- the compiled chunk --------------------------------------------------------------------
 
 
+def warm_start(y_ref, base, params):
+    """A start state for `params` from `y_ref`, a (steady) state of `base`: volumes scaled
+    to `params.V_total`, the aperture shifted with dc, flows as they are."""
+    volume = jnp.zeros(12, bool).at[jnp.array(VOLUME_IDX)].set(True)
+    y = jnp.where(volume, y_ref * (params.V_total / base.V_total), y_ref)
+    return y.at[IDX["A_mt"]].add(params.dc - base.dc)
+
+
 @functools.partial(jax.jit, static_argnames=("names", "config", "tol", "max_beats"))
-def _solve_chunk(base, theta, smoothing, names, config, tol, max_beats):
-    def member(row):
+def _solve_chunk(base, theta, y_ref, starts, given, rtol, beat_limit, smoothing, names, config,
+                 tol, max_beats):  # fmt: skip
+    """The chunk's members, each from `warm_start` or, where `given`, from `starts` (chunk, 12).
+    `rtol` (= atol) and `beat_limit` are traced: a second pass reuses the compilation."""
+    config = dataclasses.replace(config, rtol=rtol, atol=rtol)
+
+    def member(row, start, use_start):
         p = with_values(base, **{n: row[i] for i, n in enumerate(names)})
-        y, change, beats, done, history, _, last = anderson_loop(
-            p, initial_state(p), smoothing, "smooth", config, tol, max_beats
+        y0 = jnp.where(use_start, start, warm_start(y_ref, base, p))
+        y, change, beats, done, history, best_y, last = anderson_loop(
+            p, y0, smoothing, "smooth", config, tol, max_beats, beat_limit
         )
         _, y_end, trace, _, ok, _ = last
         ts = jnp.linspace(0.0, p.period, config.n_points)
         sig = signals_on_grid(p, ts, trace)
         failed = jnp.all(~jnp.isfinite(history)) | ~ok
         return dict(
-            change=change, beats=beats, converged=done, failed=failed, y_start=y,
+            change=change, beats=beats, converged=done, failed=failed, best_y=best_y,
             metrics=beat_metrics(p, ts, trace), signals={k: sig[k] for k in _EVENT_SIGNALS},
         )  # fmt: skip
 
-    return jax.vmap(member)(theta)
+    return jax.vmap(member)(theta, starts, given)
 
 
 def _mesh():
@@ -334,6 +364,11 @@ def _check_members(base, names, values: np.ndarray):
     """Host-side validation: (valid mask, detail per member)."""
     valid = np.ones(len(values), bool)
     detail = [""] * len(values)
+    try:  # all at once (leaves with a member axis); member by member only to find the bad
+        with_values(base, **{n: values[:, i] for i, n in enumerate(names)})
+        return valid, detail
+    except ValueError:
+        pass
     for i in range(len(values)):
         try:
             with_values(base, **{n: float(v) for n, v in zip(names, values[i])})
@@ -356,8 +391,26 @@ def _whole_devices(chunk_size: int) -> int:
     return math.ceil(int(chunk_size) / devices) * devices
 
 
-def _run_chunk(base, names, values, smoothing, config, tol, max_beats, chunk_size, mesh):
-    """Rows of the cohort table for `values` (m <= chunk_size members, padded to fixed shape)."""
+@functools.partial(jax.jit, static_argnames=("config", "tol", "max_beats"))
+def _base_steady_state(base, smoothing, config, tol, max_beats):
+    return steady_state(base, smoothing=smoothing, config=config, tol=tol, max_beats=max_beats)
+
+
+def _reference_state(base, smoothing, config, tol, max_beats):
+    """The members' common start: the base's steady state (Smith's start if that fails).
+    From it a cohort member needs ~11 beats instead of ~13, and the slowest of a chunk
+    (which all its lanes wait for) 12-13 instead of 15-19 (measured, IMI)."""
+    y, _, _, converged = _base_steady_state(base, smoothing, config, tol, max_beats)
+    y = np.asarray(y)
+    return y if bool(converged) and np.isfinite(y).all() else np.asarray(initial_state(base))
+
+
+def _run_chunk(base, names, values, y_ref, smoothing, config, tol, max_beats, chunk_size, mesh):
+    """Rows of the cohort table for `values` (m <= chunk_size members, padded to fixed shape).
+
+    Above `RETRY_RTOL` the chunk runs at most `FIRST_PASS_BEATS` beats; its unconverged
+    members run again, from their best state, at `RETRY_RTOL` with all `max_beats` (their `beats`
+    count both runs)."""
     m = len(values)
     valid, detail = _check_members(base, names, values)
     base_row = np.array([float(getattr(base, n)) for n in names])
@@ -365,8 +418,25 @@ def _run_chunk(base, names, values, smoothing, config, tol, max_beats, chunk_siz
     theta[:m][valid] = values[valid]
     base_np = jax.tree.map(np.asarray, base)
     sm_np = jax.tree.map(np.asarray, smoothing)
-    out = _gather(_solve_chunk(base_np, _sharded(theta, mesh), sm_np, names, config, tol,
-                               max_beats))  # fmt: skip
+
+    def solve(theta, starts, given, rtol, beat_limit):
+        return _gather(_solve_chunk(
+            base_np, _sharded(theta, mesh), y_ref, _sharded(starts, mesh), _sharded(given, mesh),
+            rtol, beat_limit, sm_np, names, config, tol, max_beats,
+        ))  # fmt: skip
+
+    first_rtol = config.rtol
+    retrying = first_rtol > RETRY_RTOL
+    no_starts = np.zeros((chunk_size, len(y_ref))), np.zeros(chunk_size, bool)
+    out = solve(theta, *no_starts, first_rtol, FIRST_PASS_BEATS if retrying else max_beats)
+    retry = np.zeros(chunk_size, bool)
+    retry[:m] = valid & ~out["failed"][:m] & ~out["converged"][:m]
+    if retrying and retry.any():  # from the best state of the first pass
+        again = solve(np.where(retry[:, None], theta, base_row), out["best_y"], retry,
+                      RETRY_RTOL, max_beats)  # fmt: skip
+        first_beats = out["beats"]
+        out = jax.tree.map(lambda a, b: np.where(_lanes(retry, a), b, a), out, again)
+        out["beats"] = np.where(retry, first_beats + out["beats"], out["beats"])
     rows = []
     for i in range(m):
         row = {n: float(v) for n, v in zip(names, values[i])}
@@ -384,11 +454,19 @@ def _run_chunk(base, names, values, smoothing, config, tol, max_beats, chunk_siz
                     note = f"not steady after {int(out['beats'][i])} beats; last beat's metrics"
                 elif missing:
                     note = "no value (event not found): " + ", ".join(missing)
+                if retry[i]:
+                    again = f"run again at rtol {RETRY_RTOL:g} (not steady at {first_rtol:g})"
+                    note = f"{again}; {note}" if note else again
         rows.append(
             dict(row, **metrics, status=status, beats=int(out["beats"][i]) if valid[i] else 0,
                  change=float(out["change"][i]) if valid[i] else math.nan, detail=note)
         )  # fmt: skip
     return rows
+
+
+def _lanes(mask, a):
+    """`mask` (chunk,) shaped to broadcast against `a` (chunk, ...)."""
+    return mask.reshape(mask.shape + (1,) * (a.ndim - 1))
 
 
 def _event_metrics(base, row, out, i, config, smoothing):
@@ -415,6 +493,7 @@ def simulate_cohort(
     chunk_size: int | None = None,
     tol: float = 1e-6,
     max_beats: int = 60,
+    rtol: float = COHORT_RTOL,
     smoothing: Smoothing | None = None,
     n_points: int = 1001,
     max_steps: int = 20_000,
@@ -431,6 +510,8 @@ def simulate_cohort(
     - `chunk_size`: members per compiled call (default `default_chunk_size`); the last
       chunk is padded, so the whole cohort compiles once.
     - `tol`, `max_beats`: steady-state tolerance and beat limit (Anderson, as `simulate`).
+      Every member starts from the base's steady state (`warm_start`).
+    - `rtol`: integrator tolerance (rtol = atol; `COHORT_RTOL` says why 1e-5).
     - `n_points`: samples of the beat from which the metrics are located; `max_steps`:
       integrator steps allowed per beat (a member that needs more is a solver failure).
     - `on_chunk(index, rows)`: called after each chunk (checkpoints); chunks whose index
@@ -445,8 +526,9 @@ def simulate_cohort(
     values = table.to_numpy(dtype=float)
     smoothing = Smoothing() if smoothing is None else smoothing
     chunk_size = _whole_devices(chunk_size or default_chunk_size(len(values)))
-    config = SolverConfig(n_points=n_points, max_steps=max_steps)
+    config = SolverConfig(rtol=rtol, atol=rtol, n_points=n_points, max_steps=max_steps)
     mesh = _mesh()
+    y_ref = None
     n_chunks = math.ceil(len(values) / chunk_size)
     rows: list[dict] = []
     bar = _progress_bar(len(values), progress)
@@ -456,8 +538,11 @@ def simulate_cohort(
         if c in skip:
             bar.update(hi - lo)
             continue
-        chunk_rows = _run_chunk(base, names, values[lo:hi], smoothing, config, tol, max_beats,
-                                chunk_size, mesh)  # fmt: skip
+        if y_ref is None:
+            y_ref = _reference_state(base, smoothing, dataclasses.replace(config, n_points=2),
+                                     tol, max_beats)  # fmt: skip
+        chunk_rows = _run_chunk(base, names, values[lo:hi], y_ref, smoothing, config, tol,
+                                max_beats, chunk_size, mesh)  # fmt: skip
         for j, r in enumerate(chunk_rows):
             r["member"] = lo + j
         rows.extend(chunk_rows)
@@ -543,7 +628,7 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
     try:
         ours = simulate_cohort(
             base, members, chunk_size=chunk_size, tol=config.tol, max_beats=config.max_beats,
-            progress=progress, on_chunk=save, skip_chunks=tuple(done),
+            rtol=config.rtol, progress=progress, on_chunk=save, skip_chunks=tuple(done),
         )  # fmt: skip
     except KeyboardInterrupt:
         n_done = len([n for n in os.listdir(chunk_dir) if n.endswith(".csv")])

@@ -17,8 +17,10 @@ from identification import cohort
 from identification.cohort import ConfigError, Distribution
 
 MEMBERS = pd.DataFrame(
-    {"Ks": [0.04, 0.06, 0.05, 0.045], "Ees_lvf": [1.3, 1.6, 1.44, 1.2], "dc": [0.1, 0.3, -0.2, 0.2]}
-)  # member 2 has an invalid dc
+    {"Ks": [0.04, 0.06, 0.05, 0.045], "Ees_lvf": [1.3, 1.6, 1.44, 1.2],
+     "dc": [0.1, 0.3, -0.2, 0.2], "HR": [60.0, 70.0, 60.0, 160.0]}
+)  # fmt: skip
+# member 2 has an invalid dc; member 3 (160 bpm) does not steady at rtol 1e-5 and runs again
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = """
 import sys, pandas as pd, cvsjax
@@ -39,18 +41,27 @@ def imi_cohort():
 def test_cohort_equals_a_loop_of_simulate(imi_cohort):
     base = cvsjax.preset("imi")
     assert list(imi_cohort["member"]) == [0, 1, 2, 3]
-    for i in (0, 1, 3):
+    for i, rtol in ((0, cohort.COHORT_RTOL), (1, cohort.COHORT_RTOL), (3, cohort.RETRY_RTOL)):
         row = imi_cohort.iloc[i]
         assert row["status"] == "converged"
-        sol = cvsjax.simulate(cvsjax.with_values(base, **MEMBERS.iloc[i].to_dict()))
+        params = cvsjax.with_values(base, **MEMBERS.iloc[i].to_dict())
+        sol = cvsjax.simulate(params, rtol=rtol, atol=rtol)  # from Smith's start, not warm
         assert sol.converged
         expected = cvsjax.metrics(sol)
         for name in cohort.COHORT_METRICS:
-            if name.startswith("t_"):  # located on the sampled beat: 1 ms grid
+            if name.startswith("t_"):  # located on the sampled beat: 1 ms grid at 60 bpm
                 assert abs(row[name] - expected[name]) < 1e-4, name
             else:
                 assert row[name] == pytest.approx(expected[name], rel=1e-5), name
         assert row["Ks"] == MEMBERS.iloc[i]["Ks"]
+
+
+def test_a_member_not_steady_at_the_cohort_tolerance_runs_again(imi_cohort):
+    slow = imi_cohort.iloc[3]
+    assert f"run again at rtol {cohort.RETRY_RTOL:g}" in slow["detail"]
+    assert slow["beats"] > cohort.FIRST_PASS_BEATS  # both runs counted
+    assert "run again" not in imi_cohort.iloc[0]["detail"]
+    assert imi_cohort.iloc[0]["beats"] <= cohort.FIRST_PASS_BEATS
 
 
 def test_invalid_member_is_marked_and_the_rest_go_on(imi_cohort):
@@ -66,7 +77,8 @@ def test_invalid_member_is_marked_and_the_rest_go_on(imi_cohort):
 def test_solver_failure_is_marked_not_nan():
     # 900 steps per beat: too few at 60 bpm (~950 needed), enough at 160 bpm
     members = pd.DataFrame({"HR": [60.0, 160.0]})
-    df = cohort.simulate_cohort(cvsjax.preset("imi"), members, max_steps=900, progress=False)
+    df = cohort.simulate_cohort(cvsjax.preset("imi"), members, max_steps=900, rtol=1e-6,
+                                progress=False)  # fmt: skip
     assert list(df["status"]) == ["solver_failure", "converged"]
     assert df.loc[0, "detail"] and np.isnan(df.loc[0, "EF"])
     assert np.isfinite(df.loc[1, list(cohort.COHORT_METRICS)].to_numpy(float)).all()
@@ -84,12 +96,14 @@ def test_two_host_devices_give_the_one_device_results(imi_cohort, tmp_path):
     assert run.stdout.strip().splitlines()[-1] == "2"  # really sharded over two devices
     two = pd.read_csv(out, keep_default_na=False, na_values=[""])
     assert list(two["status"]) == list(imi_cohort["status"])
-    assert list(two["beats"]) == list(imi_cohort["beats"])
     # Not bitwise: XLA vectorises a 2-lane and a 4-lane batch differently (1e-8 measured),
     # and the Anderson iteration carries roundoff; far below the steady-state tolerance.
-    a = imi_cohort[list(cohort.COHORT_METRICS)].to_numpy(float)
-    b = two[list(cohort.COHORT_METRICS)].to_numpy(float)
-    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6)
+    # A member whose change lands near the tolerance may so stop a beat earlier or later
+    # (seen: 10 against 11 beats; 47 against 49 for the slowly converging 160 bpm member).
+    assert (abs(two["beats"] - imi_cohort["beats"]) <= 3).all()
+    for name in cohort.COHORT_METRICS:  # event times: located on the sampled beat
+        tols = dict(rtol=0, atol=1e-4) if name.startswith("t_") else dict(rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(two[name], imi_cohort[name], err_msg=name, **tols)
 
 
 # --- sweep configs ----------------------------------------------------------------------
