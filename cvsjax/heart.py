@@ -7,6 +7,8 @@ import jax.numpy as jnp
 from jax import lax
 
 SEPTUM_MAX_ITER = 60
+SEPTUM_TOL = 1e-13
+"""Newton on the septal balance stops at a step below 1e-13 relative (60 steps at most)."""
 MAX_EXPONENT = 60.0
 """Cap on lambda (V - V0) in the exponential P-V laws (e^60 mmHg is no heart); keeps the
 vector field finite at the wild trial states of an implicit solver's Newton iterations."""
@@ -75,11 +77,15 @@ def septum_volume(v_lv, v_rv, e, params):
 
     def cond(carry):
         s, ds, i = carry
-        return (jnp.abs(ds) > 1e-13 * (1.0 + jnp.abs(s))) & (i < SEPTUM_MAX_ITER)
+        return (jnp.abs(ds) > SEPTUM_TOL * (1.0 + jnp.abs(s))) & (i < SEPTUM_MAX_ITER)
 
     s0 = jnp.asarray(args[3].V0_spt, dtype=jnp.float64)
-    s, _, _ = lax.while_loop(cond, body, (s0, jnp.asarray(jnp.inf), 0))
-    s = jax.lax.stop_gradient(s)
+    s, ds, _ = lax.while_loop(cond, body, (s0, jnp.asarray(jnp.inf), 0))
+    # not converged (a last step above 1e-6 relative, far from round-off): NaN, so the
+    # integrator rejects the step (a solver failure if no smaller step converges) instead
+    # of going on with a wrong septum
+    converged = jnp.abs(ds) <= 1e-6 * (1.0 + jnp.abs(s))
+    s = jax.lax.stop_gradient(jnp.where(converged, s, jnp.nan))
     return s - _septum_residual(s, v_lv, v_rv, e, params) / _septum_slope(s, v_lv, v_rv, e, params)
 
 

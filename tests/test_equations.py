@@ -111,3 +111,12 @@ def test_switches_reset_flow_and_freeze_aperture():
     assert float(y2[IDX["A_mt"]]) == 0.2 and float(y2[IDX["dA_mt"]]) == 0.0
     assert float(y2[IDX["Q_av"]]) == 0.0
     np.testing.assert_array_equal(m2, [0, 0, 1, 1])
+
+
+def test_a_septum_solve_that_does_not_converge_is_nan_not_wrong(monkeypatch):
+    p = cvsjax.preset("healthy")
+    monkeypatch.setattr(heart, "SEPTUM_MAX_ITER", 1)  # one Newton step from V0_spt: not there
+    s = heart.septum_volume(120.0, 110.0, 0.5, p)
+    assert np.isnan(float(s))
+    monkeypatch.setattr(heart, "SEPTUM_MAX_ITER", 60)
+    assert np.isfinite(float(heart.septum_volume(120.0, 110.0, 0.5, p)))
