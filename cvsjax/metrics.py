@@ -19,6 +19,11 @@ METRIC_UNITS = {
 }  # fmt: skip
 METRIC_NAMES = tuple(METRIC_UNITS)
 PV_EVENTS = ("mv_close", "av_open", "av_close", "mv_open")
+WAVEFORM_METRICS = ("EDV", "ESV", "SV", "EF", "SV_forward", "CO", "regurgitant_volume",
+                    "regurgitant_fraction", "P_ao_sys", "P_ao_dia", "P_lv_max",
+                    "Q_mt_peak")  # fmt: skip
+"""The metrics of `waveform_metrics`: extrema and integrals, always defined and
+differentiable (valve timings and EDP are located events: NaN where one is missing)."""
 
 
 def _trapezoid(t, f):

@@ -21,7 +21,7 @@ import pandas as pd
 
 from cvsjax._io import atomic_write
 from cvsjax.integrate import SolverConfig, beat
-from cvsjax.metrics import METRIC_UNITS, beat_metrics
+from cvsjax.metrics import METRIC_UNITS, WAVEFORM_METRICS, beat_metrics
 from cvsjax.model import SIGNAL_UNITS, signals_on_grid
 from cvsjax.parameters import check_names, suggest, with_values
 from cvsjax.plotting import new_figure, save_figure
@@ -32,9 +32,7 @@ from . import global_sensitivity as gsa
 from .cohort import COHORT_METRICS, simulate_cohort
 
 METHODS = ("local", "sobol", "morris")
-DIFFERENTIABLE_METRICS = ("EDV", "ESV", "SV", "EF", "SV_forward", "CO", "regurgitant_volume",
-                          "regurgitant_fraction", "P_ao_sys", "P_ao_dia", "P_lv_max",
-                          "Q_mt_peak")  # fmt: skip
+DIFFERENTIABLE_METRICS = WAVEFORM_METRICS
 """Metrics with a derivative (extrema and integrals); valve timings and EDP have none."""
 WAVEFORM_SIGNALS = ("P_lv", "P_ao", "V_lv", "Q_mt", "A_mt")
 
