@@ -16,12 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .integrate import VALVE_LAWS, SolverConfig, _beat_jit, state_change
-from .model import SIGNAL_NAMES, VOLUME_IDX, signals_on_grid
+from .model import SIGNAL_NAMES, VOLUME_IDX, VOLUMES, signals_on_grid
 from .parameters import Parameters, initial_state
 from .smoothing import Smoothing
 from .steady import anderson_loop
 
-RESULTS = ("converged", "max_beats", "solver_failure")
+RESULTS = ("converged", "max_beats", "solver_failure", "nonphysical")
 ANDERSON_MAX_BEATS = 40
 """Beats the compiled Anderson loop may use before brute force takes over."""
 
@@ -40,7 +40,9 @@ class Solution:
     - `y_start`, `y_final`: state at the start and end of the last beat (`STATE_NAMES`).
     - `beats`: beats integrated (beat-equivalents); `change`: the last beat's
       `state_change`.
-    - `result`: "converged", "max_beats" or "solver_failure"; `method`: "brute",
+    - `result`: "converged", "max_beats", "solver_failure" or "nonphysical" (a steady
+      state with a chamber volume <= 0 or the aperture outside [0, Amax]; `detail` says
+      which and when); `method`: "brute",
       "anderson" or "anderson+brute" (the acceleration stalled, brute force finished).
     - `steps_per_beat`: solver steps (accepted and rejected) of the last beat.
     - `segments_per_beat`: event segments of the last beat (exact law; 1 if smooth).
@@ -62,6 +64,7 @@ class Solution:
     segments_per_beat: int
     change_history: np.ndarray
     seconds: float
+    detail: str = ""
 
     def __getitem__(self, name: str) -> np.ndarray:
         if name == "t":
@@ -226,6 +229,10 @@ def simulate(
         segments_per_beat=int(seg), change_history=np.asarray(beats.history),
         seconds=time.perf_counter() - start,
     )  # fmt: skip
+    detail = nonphysical(sol)
+    if detail and result == "converged":
+        sol = dataclasses.replace(sol, result="nonphysical", detail=detail)
+        result = sol.result
     if throw and result != "converged":
         raise RuntimeError(
             f"simulate: {result} after {sol.beats} beats (last change {sol.change:.2e}, "
@@ -234,4 +241,21 @@ def simulate(
     return sol
 
 
-__all__ = ["simulate", "Solution"]
+def nonphysical(sol: Solution) -> str:
+    """Why the last beat is not physical ('' if it is): a chamber volume <= 0 ml, or the
+    mitral aperture below 0 or above Amax [cm^2]."""
+    for name in VOLUMES:
+        low = int(np.argmin(sol[name]))
+        if not sol[name][low] > 0:
+            return f"{name} = {sol[name][low]:.4g} ml <= 0 at t = {sol.t[low]:.3f} s"
+    if sol.params.mitral == "aperture":
+        area, amax = sol["A_mt"], float(sol.params.Amax)
+        low, high = int(np.argmin(area)), int(np.argmax(area))
+        if area[low] < 0:
+            return f"A_mt = {area[low]:.4g} cm^2 < 0 at t = {sol.t[low]:.3f} s"
+        if area[high] > amax * (1 + 1e-9):
+            return f"A_mt = {area[high]:.4g} cm^2 > Amax = {amax:.4g} at t = {sol.t[high]:.3f} s"
+    return ""
+
+
+__all__ = ["simulate", "Solution", "nonphysical"]
