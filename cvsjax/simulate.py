@@ -241,21 +241,40 @@ def simulate(
     return sol
 
 
-def nonphysical(sol: Solution) -> str:
-    """Why the last beat is not physical ('' if it is): a chamber volume <= 0 ml, or the
-    mitral aperture below 0 or above Amax [cm^2]."""
+PHYSICAL_SIGNALS = (*VOLUMES, "A_mt")
+"""The signals whose range `nonphysical_detail` checks."""
+
+
+def extremes(t, traces, names=PHYSICAL_SIGNALS, xp=np):
+    """name -> (min, t at min, max, t at max) of sampled signals (`xp`: numpy or jax.numpy)."""
+    out = {}
+    for name in names:
+        x = traces[name]
+        low, high = xp.argmin(x), xp.argmax(x)
+        out[name] = (x[low], t[low], x[high], t[high])
+    return out
+
+
+def nonphysical_detail(ranges, params) -> str:
+    """Why a beat is not physical ('' if it is), from `extremes`: a chamber volume <= 0 ml,
+    or the mitral aperture below 0 or above Amax [cm^2]."""
     for name in VOLUMES:
-        low = int(np.argmin(sol[name]))
-        if not sol[name][low] > 0:
-            return f"{name} = {sol[name][low]:.4g} ml <= 0 at t = {sol.t[low]:.3f} s"
-    if sol.params.mitral == "aperture":
-        area, amax = sol["A_mt"], float(sol.params.Amax)
-        low, high = int(np.argmin(area)), int(np.argmax(area))
-        if area[low] < 0:
-            return f"A_mt = {area[low]:.4g} cm^2 < 0 at t = {sol.t[low]:.3f} s"
-        if area[high] > amax * (1 + 1e-9):
-            return f"A_mt = {area[high]:.4g} cm^2 > Amax = {amax:.4g} at t = {sol.t[high]:.3f} s"
+        low, t_low = (float(v) for v in ranges[name][:2])
+        if not low > 0:
+            return f"{name} = {low:.4g} ml <= 0 at t = {t_low:.3f} s"
+    if params.mitral == "aperture":
+        low, t_low, high, t_high = (float(v) for v in ranges["A_mt"])
+        amax = float(params.Amax)
+        if low < 0:
+            return f"A_mt = {low:.4g} cm^2 < 0 at t = {t_low:.3f} s"
+        if high > amax * (1 + 1e-9):
+            return f"A_mt = {high:.4g} cm^2 > Amax = {amax:.4g} at t = {t_high:.3f} s"
     return ""
 
 
-__all__ = ["simulate", "Solution", "nonphysical"]
+def nonphysical(sol: Solution) -> str:
+    """`nonphysical_detail` of a `Solution`'s last beat."""
+    return nonphysical_detail(extremes(sol.t, sol.traces), sol.params)
+
+
+__all__ = ["simulate", "Solution", "nonphysical", "nonphysical_detail", "extremes"]

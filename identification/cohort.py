@@ -9,7 +9,9 @@ device (and every host, after `jax.distributed.initialize()`). Each member gets 
 - "max_beats": `max_beats` beats without convergence (metrics of the last beat);
 - "solver_failure": the integrator failed or produced non-finite values (metrics NaN);
 - "invalid_parameters": the values are outside the model's ranges (not simulated;
-  `detail` says which value).
+  `detail` says which value);
+- "nonphysical": steady, but a chamber volume <= 0 or the aperture outside [0, Amax] in
+  the beat (`detail` says which and when; metrics of that beat).
 
 A failing member never takes the batch down. `run_sweep` is `cvsjax sweep`: a TOML
 config, checkpoints per chunk and `--resume`.
@@ -39,10 +41,11 @@ from cvsjax.integrate import SolverConfig
 from cvsjax.metrics import METRIC_NAMES, beat_metrics, event_metrics
 from cvsjax.model import IDX, VOLUME_IDX, signals_on_grid
 from cvsjax.parameters import NAMES, check_names, initial_state, suggest, with_values
+from cvsjax.simulate import extremes, nonphysical_detail
 from cvsjax.smoothing import Smoothing
 from cvsjax.steady import anderson_loop, steady_state
 
-STATUSES = ("converged", "max_beats", "solver_failure", "invalid_parameters")
+STATUSES = ("converged", "max_beats", "solver_failure", "invalid_parameters", "nonphysical")
 COHORT_RTOL = 1e-5
 """Integrator tolerance of cohorts (rtol = atol). Against rtol 1e-8 (IMI members) the
 metrics agree within 1e-5 relative (worst Q_mt_peak, 7e-6; 1e-7 at rtol 1e-6; event
@@ -337,6 +340,7 @@ def _solve_chunk(base, theta, y_ref, starts, given, rtol, beat_limit, smoothing,
         return dict(
             change=change, beats=beats, converged=done, failed=failed, best_y=best_y,
             metrics=beat_metrics(p, ts, trace), signals={k: sig[k] for k in _EVENT_SIGNALS},
+            ranges=extremes(ts, sig, xp=jnp),
         )  # fmt: skip
 
     return jax.vmap(member)(theta, starts, given)
@@ -450,8 +454,12 @@ def _run_chunk(base, names, values, y_ref, smoothing, config, tol, max_beats, ch
                 metrics.update({k: float(v[i]) for k, v in out["metrics"].items()})
                 metrics.update(_event_metrics(base, row, out, i, config, smoothing))
                 missing = [k for k, v in metrics.items() if not math.isfinite(v)]
+                ranges = {k: tuple(x[i] for x in v) for k, v in out["ranges"].items()}
+                why = nonphysical_detail(ranges, _member(base, row))
                 if status == "max_beats":
                     note = f"not steady after {int(out['beats'][i])} beats; last beat's metrics"
+                elif why:
+                    status, note = "nonphysical", why
                 elif missing:
                     note = "no value (event not found): " + ", ".join(missing)
                 if retry[i]:
@@ -469,10 +477,15 @@ def _lanes(mask, a):
     return mask.reshape(mask.shape + (1,) * (a.ndim - 1))
 
 
+def _member(base, row):
+    """What `event_metrics` and `nonphysical_detail` read of a member (no validation)."""
+    get = lambda n: row.get(n, float(getattr(base, n)))  # noqa: E731
+    return _MemberView(mitral=base.mitral, dc=get("dc"), period=60.0 / get("HR"),
+                       Amax=get("Amax"))  # fmt: skip
+
+
 def _event_metrics(base, row, out, i, config, smoothing):
-    dc = row.get("dc", float(base.dc))
-    hr = row.get("HR", float(base.HR))
-    member = _EventParams(mitral=base.mitral, dc=dc, period=60.0 / hr)
+    member = _member(base, row)
     ts = np.linspace(0.0, member.period, config.n_points)
     traces = {k: v[i] for k, v in out["signals"].items()}
     events = event_metrics(ts, traces, member, "smooth", smoothing)
@@ -480,10 +493,11 @@ def _event_metrics(base, row, out, i, config, smoothing):
 
 
 @dataclasses.dataclass(frozen=True)
-class _EventParams:  # the three values `event_metrics` reads of a member
+class _MemberView:  # the values `event_metrics` and `nonphysical_detail` read of a member
     mitral: str
     dc: float
     period: float
+    Amax: float
 
 
 def simulate_cohort(

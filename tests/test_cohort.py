@@ -20,7 +20,8 @@ MEMBERS = pd.DataFrame(
     {"Ks": [0.04, 0.06, 0.05, 0.045], "Ees_lvf": [1.3, 1.6, 1.44, 1.2],
      "dc": [0.1, 0.3, -0.2, 0.2], "HR": [60.0, 70.0, 60.0, 160.0]}
 )  # fmt: skip
-# member 2 has an invalid dc; member 3 (160 bpm) does not steady at rtol 1e-5 and runs again
+# member 2 has an invalid dc; member 3 (160 bpm) does not steady at rtol 1e-5 and runs again,
+# and its steady beat has a negative vena cava volume (nonphysical)
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = """
 import sys, pandas as pd, cvsjax
@@ -41,12 +42,14 @@ def imi_cohort():
 def test_cohort_equals_a_loop_of_simulate(imi_cohort):
     base = cvsjax.preset("imi")
     assert list(imi_cohort["member"]) == [0, 1, 2, 3]
-    for i, rtol in ((0, cohort.COHORT_RTOL), (1, cohort.COHORT_RTOL), (3, cohort.RETRY_RTOL)):
+    for i, rtol, status in ((0, cohort.COHORT_RTOL, "converged"),
+                            (1, cohort.COHORT_RTOL, "converged"),
+                            (3, cohort.RETRY_RTOL, "nonphysical")):  # fmt: skip
         row = imi_cohort.iloc[i]
-        assert row["status"] == "converged"
+        assert row["status"] == status
         params = cvsjax.with_values(base, **MEMBERS.iloc[i].to_dict())
         sol = cvsjax.simulate(params, rtol=rtol, atol=rtol)  # from Smith's start, not warm
-        assert sol.converged
+        assert sol.result == status
         expected = cvsjax.metrics(sol)
         for name in cohort.COHORT_METRICS:
             if name.startswith("t_"):  # located on the sampled beat: 1 ms grid at 60 bpm
@@ -59,6 +62,7 @@ def test_cohort_equals_a_loop_of_simulate(imi_cohort):
 def test_a_member_not_steady_at_the_cohort_tolerance_runs_again(imi_cohort):
     slow = imi_cohort.iloc[3]
     assert f"run again at rtol {cohort.RETRY_RTOL:g}" in slow["detail"]
+    assert "V_vc = -" in slow["detail"]  # and why it is nonphysical
     assert slow["beats"] > cohort.FIRST_PASS_BEATS  # both runs counted
     assert "run again" not in imi_cohort.iloc[0]["detail"]
     assert imi_cohort.iloc[0]["beats"] <= cohort.FIRST_PASS_BEATS
@@ -69,19 +73,31 @@ def test_invalid_member_is_marked_and_the_rest_go_on(imi_cohort):
     assert bad["status"] == "invalid_parameters"
     assert "dc" in bad["detail"] and "-0.2" in bad["detail"]
     assert all(math.isnan(bad[m]) for m in cohort.COHORT_METRICS)
-    good = imi_cohort[imi_cohort["status"] == "converged"]
-    assert len(good) == 3
+    good = imi_cohort[imi_cohort["status"] != "invalid_parameters"]
+    assert list(good["status"]) == ["converged", "converged", "nonphysical"]
     assert np.isfinite(good[list(cohort.COHORT_METRICS)].to_numpy(float)).all()
 
 
 def test_solver_failure_is_marked_not_nan():
-    # 900 steps per beat: too few at 60 bpm (~950 needed), enough at 160 bpm
-    members = pd.DataFrame({"HR": [60.0, 160.0]})
+    # 900 steps per beat at rtol 1e-6: too few at 60 bpm (~950 needed), enough at 130 bpm
+    members = pd.DataFrame({"HR": [60.0, 130.0]})
     df = cohort.simulate_cohort(cvsjax.preset("imi"), members, max_steps=900, rtol=1e-6,
                                 progress=False)  # fmt: skip
     assert list(df["status"]) == ["solver_failure", "converged"]
     assert df.loc[0, "detail"] and np.isnan(df.loc[0, "EF"])
     assert np.isfinite(df.loc[1, list(cohort.COHORT_METRICS)].to_numpy(float)).all()
+
+
+def test_a_negative_volume_is_marked_nonphysical():
+    """The property tests' find (test_properties.py): Smith's model at 62.5 % of the blood
+    volume and 75 % of R_tc steadies with a negative vena cava volume."""
+    base = cvsjax.preset("smith2004")
+    members = pd.DataFrame({"V_total": [0.625 * float(base.V_total), float(base.V_total)],
+                            "R_tc": [0.75 * float(base.R_tc), float(base.R_tc)]})  # fmt: skip
+    df = cohort.simulate_cohort(base, members, progress=False)
+    assert list(df["status"]) == ["nonphysical", "converged"]
+    assert df.loc[0, "detail"].startswith("V_vc = -")
+    assert "<= 0" not in df.loc[1, "detail"]
 
 
 def test_two_host_devices_give_the_one_device_results(imi_cohort, tmp_path):
