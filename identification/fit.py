@@ -423,7 +423,8 @@ def _run_levenberg_marquardt(
     point (the same state, so the same result): a row whose steady state fails is known
     before any Jacobian, and the cold start's beats run in the cheaper program (on a busy
     2-core machine the Jacobian's ran them up to ~15x slower). A trial with a non-finite
-    residual (the steady state failed) is rejected like one that raises the loss; a row
+    residual (the steady state failed) is rejected like one that raises the loss, and so is
+    an accepted trial whose Jacobian is not finite; a row
     whose first steady state fails is abandoned, and a finished row is not computed again
     (its lane copies an active row's). Converged when the step is below `rtol` (u is
     log-scaled: relative), the loss stops falling (relative change < 1e-12) or the step's
@@ -432,7 +433,8 @@ def _run_levenberg_marquardt(
     `record(history, progress, it, losses, done)` is called after each iteration. `info`,
     a dict, receives per row: `first_ok` (first steady state and Jacobian finite),
     `iterations` (while the row was active: one trial each), `trial_failures` (trials
-    with non-finite residuals), `accepted` (trials), `lam`, `done`, and the residuals `r`
+    with non-finite residuals), `gradient_failures` (trials rejected for a non-finite
+    Jacobian), `accepted` (trials), `lam`, `done`, and the residuals `r`
     and Jacobian `jac` at the returned `us` (NaN for a row whose first steady state failed).
     """
     residuals_fn, jacobian_fn = _batched_calls(axes)
@@ -456,7 +458,8 @@ def _run_levenberg_marquardt(
     losses = np.where(ok, 0.5 * np.sum(np.where(ok[:, None], r, 0.0) ** 2, axis=1), np.inf)
     lam = np.full(n, 1e-3)
     done = ~ok  # a row whose first steady state fails is abandoned
-    counts = {k: np.zeros(n, int) for k in ("iterations", "trial_failures", "accepted")}
+    counted = ("iterations", "trial_failures", "gradient_failures", "accepted")
+    counts = {k: np.zeros(n, int) for k in counted}
     it = it0
     for _ in range(max_iter):
         active = ~done
@@ -483,21 +486,32 @@ def _run_levenberg_marquardt(
             ok_try, 0.5 * np.sum(np.where(ok_try[:, None], r_try, 0.0) ** 2, axis=1), np.inf
         )
         accept = ~done & ok_try & (loss_try <= losses)
-        small = np.max(np.abs(step), axis=1) < rtol
         gain = np.subtract(losses, loss_try, out=np.zeros(n), where=accept)  # no inf - inf
-        flat = accept & (gain <= 1e-12 * losses)
+        bad_gradient = np.zeros(n, bool)
         if accept.any():
-            ys = jnp.where(jnp.asarray(accept)[:, None], y_try, ys)
-            us = np.where(accept[:, None], trial, us)
-            r_new, jac_new, _ = _call_rows(jacobian_fn, axes, problem, us, args(ys), accept)
-            r = np.where(accept[:, None], np.asarray(r_new), r)
-            jac = np.where(accept[:, None, None], np.asarray(jac_new), jac)
+            y_new = jnp.where(jnp.asarray(accept)[:, None], y_try, ys)
+            u_new = np.where(accept[:, None], trial, us)
+            r_new, jac_new, _ = _call_rows(jacobian_fn, axes, problem, u_new, args(y_new), accept)
+            r_new, jac_new = np.asarray(r_new), np.asarray(jac_new)
+            finite = np.isfinite(r_new).all(axis=1) & np.isfinite(jac_new).all(axis=(1, 2))
+            bad_gradient = accept & ~finite
+            accept &= finite  # a non-finite Jacobian rejects the step: nothing of it is kept
+            ys = jnp.where(jnp.asarray(accept)[:, None], y_new, ys)
+            us = np.where(accept[:, None], u_new, us)
+            r = np.where(accept[:, None], r_new, r)
+            jac = np.where(accept[:, None, None], jac_new, jac)
             losses = np.where(accept, loss_try, losses)
+        small = np.max(np.abs(step), axis=1) < rtol
+        flat = accept & (gain <= 1e-12 * losses)
         lam = np.where(accept, np.maximum(lam / 3.0, 1e-12), np.minimum(lam * 4.0, 1e12))
         counts["iterations"] += active
         counts["trial_failures"] += active & ~ok_try
+        counts["gradient_failures"] += bad_gradient
         counts["accepted"] += accept
-        done = done | small | flat | (predicted <= 1e-10 * losses) | (lam >= 1e12)
+        # a tiny step (or predicted reduction) is convergence only if its trial could be
+        # evaluated: one that fails only because damping shrank it is not
+        stalled = ok_try & ~bad_gradient & (small | (predicted <= 1e-10 * losses))
+        done = done | stalled | flat | (lam >= 1e12)
         it += 1
         record(history, progress, it, losses, done)
         if done.all():

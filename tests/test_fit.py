@@ -183,3 +183,56 @@ def test_multistart_and_continuation_run_together():
     assert result.starts == 3 and 0 <= result.best_start < 3 and result.converged
     for n in names:
         assert result.estimates[n] == pytest.approx(truth[n], rel=0.02), n
+
+
+# --- the LM loop's fault handling, on a toy problem r(u) = u - 1 (no model) ----------------
+
+
+def _toy_lm(monkeypatch, residual_ok, jacobian_ok, max_iter=60):
+    """Run fit's LM loop on r(u) = u - (1, 1) from u = 0, with residuals NaN where
+    `residual_ok(u)` is False and the Jacobian NaN where `jacobian_ok(u)` is False."""
+    import jax.numpy as jnp
+
+    from identification import fit as fit_module
+
+    target = np.ones(2)
+
+    def residuals(problem, us, args):
+        us = np.asarray(us)
+        r = us - target
+        ok = np.array([residual_ok(u) for u in us])
+        return jnp.where(ok[:, None], r, np.nan), (args[0], jnp.asarray(ok))
+
+    def jacobian(problem, us, args):
+        r, (y, ok) = residuals(problem, us, args)
+        good = np.array([jacobian_ok(u) for u in np.asarray(us)])
+        jac = np.where(good[:, None, None], np.eye(2)[None], np.nan)
+        return r, jnp.asarray(jac), (y, ok)
+
+    monkeypatch.setattr(fit_module, "_batched_calls", lambda axes: (residuals, jacobian))
+    info = {}
+    us, ys, losses, _, converged = fit_module._run_levenberg_marquardt(
+        None, np.zeros((1, 2)), jnp.zeros((1, 12)), (), None, "lm", max_iter, 1e-10, None,
+        False, [], 0, record=lambda *a: None, info=info,
+    )  # fmt: skip
+    return us, losses, converged, info
+
+
+def test_lm_reaches_the_toy_minimum(monkeypatch):
+    us, losses, converged, _ = _toy_lm(monkeypatch, lambda u: True, lambda u: True)
+    assert converged[0] and np.allclose(us[0], 1.0) and losses[0] < 1e-20
+
+
+def test_lm_whose_every_trial_fails_is_not_converged(monkeypatch):
+    start = lambda u: bool(np.all(u == 0.0))  # noqa: E731 - only the start evaluates
+    us, losses, converged, info = _toy_lm(monkeypatch, start, lambda u: True)
+    assert not converged[0]
+    assert info["trial_failures"][0] == info["iterations"][0] > 0
+    assert np.all(us[0] == 0.0) and np.isfinite(losses[0])
+
+
+def test_lm_rejects_a_step_whose_jacobian_is_not_finite(monkeypatch):
+    us, losses, converged, info = _toy_lm(monkeypatch, lambda u: True, lambda u: u[0] <= 0.5)
+    assert info["gradient_failures"][0] > 0
+    assert np.isfinite(us).all() and np.isfinite(losses).all()  # nothing poisoned
+    assert us[0, 0] <= 0.5 and not converged[0]  # it never kept a point past the fault
