@@ -143,6 +143,9 @@ def cmd_synth(args) -> int:
     return 0
 
 
+FIT_CHECKPOINT = "fit_checkpoint.npz"
+
+
 def cmd_fit(args) -> int:
     from cvsjax.data import load_csv, split_beats
     from identification.fit import fit, plot_fit
@@ -154,9 +157,14 @@ def cmd_fit(args) -> int:
     params = _params_from_args(args)
     names = list(_names(args.fit, "fit"))
     sys.stderr.write(f"fitting {', '.join(names)} to {', '.join(data.names)} of {args.data}\n")
+    checkpoint = os.path.join(args.out, FIT_CHECKPOINT) if args.solver == "lm" else None
+    if args.resume and (checkpoint is None or not os.path.exists(checkpoint)):
+        raise ValueError(f"--resume: no checkpoint {checkpoint} to resume (it is kept only "
+                         "while an lm fit runs)")  # fmt: skip
     result = fit(
         data, params, names, start=_parse_set(args.start), solver=args.solver,
-        starts=args.starts, max_iter=args.max_iter, seed=args.seed,
+        starts=args.starts, max_iter=args.max_iter, seed=args.seed, checkpoint=checkpoint,
+        resume=args.resume,
     )  # fmt: skip
     os.makedirs(args.out, exist_ok=True)
     result.save_json(os.path.join(args.out, "fit.json"))
@@ -303,6 +311,12 @@ def build_parser() -> argparse.ArgumentParser:
         "fitting (default: fit all beats together)",
     )
     f.add_argument("--out", required=True, help="output folder")
+    f.add_argument(
+        "--resume",
+        action="store_true",
+        help=f"go on from OUT/{FIT_CHECKPOINT}, the state a killed lm fit saved after its last "
+        "iteration (the same command otherwise)",
+    )
     f.set_defaults(func=cmd_fit)
     w = sub.add_parser(
         "sweep",

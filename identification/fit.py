@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -25,7 +27,7 @@ import optax
 import optimistix as optx
 
 import cvsjax
-from cvsjax._io import atomic_write_text
+from cvsjax._io import atomic_write, atomic_write_text
 from cvsjax.data import Dataset
 from cvsjax.integrate import beat
 from cvsjax.metrics import beat_metrics
@@ -252,6 +254,8 @@ def fit(
     scalar_sigma: dict | None = None,
     progress: bool = True,
     steady_tol: float = 1e-6,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
 ) -> FitResult:
     """Fit `names` (flat parameter names) to the curves of `data`; everything else stays
     at `params`.
@@ -275,6 +279,10 @@ def fit(
       `cvsjax.steady.steady_state`); it sets the noise floor of the fit (clean data, two
       parameters: estimates within ~1e-5 of the truth at 1e-6, ~1e-7 at 1e-8; a cold start
       did not reach 1e-9 within the 40 beats allowed).
+    - `checkpoint`: a file (.npz) where the LM loop's state is saved (atomically) after
+      every iteration (solver "lm"); removed when the fit ends. `resume=True` goes on from
+      it (it must come from a fit of the same data, settings and starts) with the same
+      result as a run never stopped; without `resume` an existing checkpoint is replaced.
     """
     if solver not in SOLVERS:
         raise ValueError(f"fit: solver = {solver!r}: expected one of {', '.join(SOLVERS)}")
@@ -323,17 +331,36 @@ def fit(
     history: list[float] = []
     iterations = 0
     ys = jnp.tile(jnp.asarray(y0), (starts, 1))
-    for factor in (*continuation, None):
+    stages = (*continuation, None)
+    saved, key = None, None
+    if checkpoint is not None:
+        if solver != "lm":
+            raise ValueError(f"fit: checkpoint needs solver 'lm', not {solver!r}")
+        key = _fingerprint(problem, u0, us, arrays, stages, solver, max_iter, rtol, smoothing)
+        saved = _load_checkpoint(checkpoint, key) if resume else None
+        if saved is not None and progress:
+            sys.stderr.write(f"resuming from {checkpoint} (iteration {int(saved['it'])})\n")
+    for stage, factor in enumerate(stages):
         sm = smoothing if factor is None else smoothing.scaled(factor)
         run = RUNNERS.get(solver, _run_optax)
+        extra = {}
+        if checkpoint is not None:
+            if saved is not None and stage < int(saved["stage"]):
+                continue  # finished before the stop: the saved stage holds its result
+            if saved is not None and stage == int(saved["stage"]):
+                extra["resume"] = saved
+                history[:] = [float(h) for h in saved["history"]]
+            extra["save"] = functools.partial(_save_checkpoint, checkpoint, key, stage)
         us, ys, losses, its, done = run(
             problem, us, ys, arrays, sm, solver, max_iter, rtol, learning_rate, progress,
-            history, iterations,
+            history, iterations, **extra,
         )  # fmt: skip
         iterations = its
     best = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.inf)))
     result = _uncertainty(problem, us[best], ys[best], arrays, smoothing, data)
     seconds = time.perf_counter() - t0
+    if checkpoint is not None and os.path.exists(checkpoint):
+        os.remove(checkpoint)
     est, err, ci, corr, rms = result[:5]
     return FitResult(
         names=names, estimates=est, stderr=err, ci95=ci, correlation=corr, rms=rms,
@@ -343,10 +370,48 @@ def fit(
     )  # fmt: skip
 
 
+def _fingerprint(*parts) -> str:
+    """A digest of what a fit is (data, settings, starts): a checkpoint of another fit is
+    refused."""
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves(parts):
+        digest.update(np.asarray(leaf).tobytes() if not isinstance(leaf, str) else leaf.encode())
+    digest.update(repr(parts[0].names).encode())
+    return digest.hexdigest()
+
+
+def _save_checkpoint(path, key, stage, state):
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, key=key, stage=stage, **state)
+
+    atomic_write(path, write)
+
+
+def _load_checkpoint(path, key):
+    """The saved LM state of this fit, or None if there is no checkpoint yet."""
+    if not os.path.exists(path):
+        return None
+    try:
+        with np.load(path) as f:
+            state = {k: f[k] for k in f.files}
+    except (OSError, ValueError, EOFError) as err:
+        raise ValueError(f"fit: checkpoint {path} cannot be read ({err}); remove it") from None
+    if str(state.get("key")) != key:
+        raise ValueError(f"fit: checkpoint {path} belongs to another fit (data, parameters or "
+                         "settings differ); remove it or choose another file")  # fmt: skip
+    return state
+
+
+def _best(losses) -> float:
+    """The best finite loss over the starts (NaN if none)."""
+    finite = np.isfinite(losses)
+    return float(np.min(losses[finite])) if finite.any() else float("nan")
+
+
 def _record(history, progress, it, losses, done):
     """Append the best finite loss over the starts to `history`; print a progress line."""
-    finite = np.isfinite(losses)
-    best = float(np.min(losses[finite])) if finite.any() else float("nan")
+    best = _best(losses)
     history.append(best)
     if progress:
         sys.stderr.write(
@@ -408,9 +473,33 @@ def _call_rows(fn, axes, problem, us, args, active):
     return fn(rows(problem, axes[0]), jnp.asarray(us)[idx], args)
 
 
+_LM_COUNTS = ("iterations", "trial_failures", "gradient_failures", "accepted")
+
+
+def _lm_first_point(residuals_fn, jacobian_fn, axes, problem, us, ys, args):
+    """Residuals and Jacobian at the starts: (us, ys, r, jac, losses, ok)."""
+    n = us.shape[0]
+    every = np.ones(n, bool)
+    r0, (y0, ok0) = _call_rows(residuals_fn, axes, problem, us, args(ys), every)
+    r0 = np.asarray(r0)
+    ok = np.asarray(ok0) & np.isfinite(r0).all(axis=1)
+    ys = jnp.where(jnp.asarray(ok)[:, None], y0, ys)
+    if ok.any():
+        r, jac, (y_star, ok_jac) = _call_rows(jacobian_fn, axes, problem, us, args(ys), ok)
+        r, jac = np.asarray(r), np.asarray(jac)
+        ok &= np.asarray(ok_jac) & np.isfinite(r).all(axis=1) & np.isfinite(jac).all(axis=(1, 2))
+        ys = jnp.where(jnp.asarray(ok)[:, None], y_star, ys)
+    else:
+        r, jac = r0, np.full((n, r0.shape[1], us.shape[1]), np.nan)
+    r = np.where(ok[:, None], r, np.nan)  # a failed (or copied) row carries nothing
+    jac = np.where(ok[:, None, None], jac, np.nan)
+    losses = np.where(ok, 0.5 * np.sum(np.where(ok[:, None], r, 0.0) ** 2, axis=1), np.inf)
+    return us, ys, r, jac, losses, ok
+
+
 def _run_levenberg_marquardt(
     problem, us, ys, arrays, sm, solver_name, max_iter, rtol, lr, progress, history, it0,
-    *, axes=_BATCH_AXES, record=_record, info=None,
+    *, axes=_BATCH_AXES, record=_record, info=None, save=None, resume=None,
 ):  # fmt: skip
     """Levenberg-Marquardt with Marquardt's diagonal scaling, one problem per row of `us`.
 
@@ -430,7 +519,9 @@ def _run_levenberg_marquardt(
     log-scaled: relative), the loss stops falling (relative change < 1e-12) or the step's
     predicted reduction is below 1e-10 of the loss.
 
-    `record(history, progress, it, losses, done)` is called after each iteration. `info`,
+    `record(history, progress, it, losses, done)` is called after each iteration, then
+    `save(state)` (a dict of arrays: the whole loop state); `resume=state` goes on from a
+    saved state exactly as the run that saved it would have. `info`,
     a dict, receives per row: `first_ok` (first steady state and Jacobian finite),
     `iterations` (while the row was active: one trial each), `trial_failures` (trials
     with non-finite residuals), `gradient_failures` (trials rejected for a non-finite
@@ -441,27 +532,22 @@ def _run_levenberg_marquardt(
     args = lambda ys: (ys, *arrays, sm)  # noqa: E731
     us = np.asarray(us, float)
     n = us.shape[0]
-    every = np.ones(n, bool)
-    r0, (y0, ok0) = _call_rows(residuals_fn, axes, problem, us, args(ys), every)
-    r0 = np.asarray(r0)
-    ok = np.asarray(ok0) & np.isfinite(r0).all(axis=1)
-    ys = jnp.where(jnp.asarray(ok)[:, None], y0, ys)
-    if ok.any():
-        r, jac, (y_star, ok_jac) = _call_rows(jacobian_fn, axes, problem, us, args(ys), ok)
-        r, jac = np.asarray(r), np.asarray(jac)
-        ok &= np.asarray(ok_jac) & np.isfinite(r).all(axis=1) & np.isfinite(jac).all(axis=(1, 2))
-        ys = jnp.where(jnp.asarray(ok)[:, None], y_star, ys)
+    if resume is not None:  # the saved loop state: the run goes on as if never stopped
+        keys = ("us", "r", "jac", "losses", "lam", "done", "ok")
+        us, r, jac, losses, lam, done, ok = (np.asarray(resume[k]) for k in keys)
+        ys = jnp.asarray(resume["ys"])
+        counts = {k: np.asarray(resume[f"count_{k}"]) for k in _LM_COUNTS}
+        it, left = int(resume["it"]), 0 if done.all() else int(resume["left"])
     else:
-        r, jac = r0, np.full((n, r0.shape[1], us.shape[1]), np.nan)
-    r = np.where(ok[:, None], r, np.nan)  # a failed (or copied) row carries nothing
-    jac = np.where(ok[:, None, None], jac, np.nan)
-    losses = np.where(ok, 0.5 * np.sum(np.where(ok[:, None], r, 0.0) ** 2, axis=1), np.inf)
-    lam = np.full(n, 1e-3)
-    done = ~ok  # a row whose first steady state fails is abandoned
-    counted = ("iterations", "trial_failures", "gradient_failures", "accepted")
-    counts = {k: np.zeros(n, int) for k in counted}
-    it = it0
-    for _ in range(max_iter):
+        us, ys, r, jac, losses, ok = _lm_first_point(
+            residuals_fn, jacobian_fn, axes, problem, us, ys, args
+        )  # fmt: skip
+        lam = np.full(n, 1e-3)
+        done = ~ok  # a row whose first steady state fails is abandoned
+        counts = {k: np.zeros(n, int) for k in _LM_COUNTS}
+        it, left = it0, max_iter
+    for _ in range(left):
+        left -= 1
         active = ~done
         a = np.einsum("bij,bik->bjk", jac, jac)
         g = np.einsum("bij,bi->bj", jac, np.where(np.isfinite(r), r, 0.0))
@@ -513,6 +599,10 @@ def _run_levenberg_marquardt(
         stalled = ok_try & ~bad_gradient & (small | (predicted <= 1e-10 * losses))
         done = done | stalled | flat | (lam >= 1e12)
         it += 1
+        if save is not None:  # before the progress line: a line seen is an iteration saved
+            save(dict(us=us, ys=np.asarray(ys), r=r, jac=jac, losses=losses, lam=lam, done=done,
+                      ok=ok, it=it, left=left, history=np.asarray([*history, _best(losses)]),
+                      **{f"count_{k}": v for k, v in counts.items()}))  # fmt: skip
         record(history, progress, it, losses, done)
         if done.all():
             break

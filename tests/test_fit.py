@@ -188,7 +188,7 @@ def test_multistart_and_continuation_run_together():
 # --- the LM loop's fault handling, on a toy problem r(u) = u - 1 (no model) ----------------
 
 
-def _toy_lm(monkeypatch, residual_ok, jacobian_ok, max_iter=60):
+def _toy_lm(monkeypatch, residual_ok, jacobian_ok, max_iter=60, **loop):
     """Run fit's LM loop on r(u) = u - (1, 1) from u = 0, with residuals NaN where
     `residual_ok(u)` is False and the Jacobian NaN where `jacobian_ok(u)` is False."""
     import jax.numpy as jnp
@@ -213,7 +213,7 @@ def _toy_lm(monkeypatch, residual_ok, jacobian_ok, max_iter=60):
     info = {}
     us, ys, losses, _, converged = fit_module._run_levenberg_marquardt(
         None, np.zeros((1, 2)), jnp.zeros((1, 12)), (), None, "lm", max_iter, 1e-10, None,
-        False, [], 0, record=lambda *a: None, info=info,
+        False, [], 0, record=lambda *a: None, info=info, **loop,
     )  # fmt: skip
     return us, losses, converged, info
 
@@ -236,3 +236,59 @@ def test_lm_rejects_a_step_whose_jacobian_is_not_finite(monkeypatch):
     assert info["gradient_failures"][0] > 0
     assert np.isfinite(us).all() and np.isfinite(losses).all()  # nothing poisoned
     assert us[0, 0] <= 0.5 and not converged[0]  # it never kept a point past the fault
+
+
+def test_lm_resumed_from_any_saved_iteration_ends_as_the_uninterrupted_run(monkeypatch, tmp_path):
+    """The LM state saved after an iteration (to a file and back), picked at random points,
+    continues to the same result, bit for bit, as the run never stopped."""
+    from identification import fit as fit_module
+
+    states = []
+    full = _toy_lm(monkeypatch, lambda u: True, lambda u: u[0] <= 0.9, save=states.append)
+    assert len(states) >= 4
+    path = tmp_path / "ck.npz"
+    for k in np.random.default_rng(0).choice(len(states), 3, replace=False):
+        fit_module._save_checkpoint(path, "key", 0, states[k])
+        saved = fit_module._load_checkpoint(path, "key")
+        resumed = _toy_lm(monkeypatch, lambda u: True, lambda u: u[0] <= 0.9, resume=saved)
+        for a, b in zip(full[:3], resumed[:3]):
+            np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="belongs to another fit"):
+        fit_module._load_checkpoint(path, "other")
+
+
+@pytest.mark.slow  # three fits of ~1 min each (compilation)
+def test_fit_killed_at_a_random_iteration_resumes_to_the_same_result(tmp_path):
+    import json
+    import signal
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cmd = [sys.executable, "-m", "cvsjax.cli", "fit", "data/imi_a_clean.csv", "--preset", "imi",
+           "--fit", "Ks,dc,Ees_lvf", "--start", "Ks=0.05", "--starts", "2"]  # fmt: skip
+    whole = subprocess.run([*cmd, "--out", str(tmp_path / "whole")], cwd=root,
+                           capture_output=True, text=True, timeout=900)  # fmt: skip
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    iterations = whole.stderr.count("  iteration ")
+    assert iterations >= 2
+    stop_after = int(np.random.default_rng().integers(1, iterations))  # a random point
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([*cmd, "--out", str(out)], cwd=root, stderr=subprocess.PIPE,
+                            stdout=subprocess.DEVNULL, text=True)  # fmt: skip
+    seen = 0
+    for line in proc.stderr:
+        seen += line.startswith("  iteration ")
+        if seen == stop_after:
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait(timeout=60)
+    assert (out / "fit_checkpoint.npz").exists() and not (out / "fit.json").exists()
+    again = subprocess.run([*cmd, "--out", str(out), "--resume"], cwd=root,
+                           capture_output=True, text=True, timeout=900)  # fmt: skip
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert f"resuming from {out / 'fit_checkpoint.npz'}" in again.stderr
+    a, b = (json.loads((d / "fit.json").read_text()) for d in (tmp_path / "whole", out))
+    for key in ("estimates", "stderr", "iterations", "converged", "loss_history"):
+        assert a[key] == b[key], key
+    assert not (out / "fit_checkpoint.npz").exists()
