@@ -1,17 +1,19 @@
 """Property tests (hypothesis): random parameter sets either reach a steady state whose
 signals are finite, volumes positive and blood volume conserved, or say why not.
 
-Drawn: every parameter of a preset scaled by a factor in [0.6, 1.4] (20 sets by default,
-~1 min; 500 in the slow suite), and, slow, the valve and ventricle parameters log-uniform
-over [1/4, 4] x the preset. Allowed outcomes: `ValueError` naming a parameter (the set is
-outside the model's ranges), or a `Solution` whose `result` is "converged" (then
-everything finite and physical) or "max_beats" / "solver_failure" / "nonphysical"
-(reported, not NaN or a negative volume passed off as a result).
+Drawn: every parameter of a preset scaled by a factor in [0.6, 1.4]: 12 sets through
+`cvsjax.simulate` (every signal checked) and 4 x 50 through the vmapped cohort (statuses
+and metrics checked) by default, 500 through `simulate` in the slow suite; and, slow, the
+valve and ventricle parameters log-uniform over [1/4, 4] x the preset. Allowed outcomes:
+`ValueError` naming a parameter (the set is outside the model's ranges), or a result
+"converged" (then everything finite and physical) or "max_beats" / "solver_failure" /
+"nonphysical" with a reason (never NaN or a negative volume passed off as a result).
 """
 
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -68,7 +70,7 @@ PRESET = st.sampled_from(cvsjax.PRESETS)
 ALL = _factors(NAMES, 0.6, 1.4)
 
 
-@settings(max_examples=20, **SETTINGS)
+@settings(max_examples=12, **SETTINGS)
 @given(preset=PRESET, factors=ALL)
 def test_random_sets_within_40_percent(preset, factors):
     _check(preset, factors)
@@ -97,3 +99,33 @@ def test_many_random_sets_within_40_percent(preset, factors):
 @given(preset=PRESET, factors=_factors(WIDE, 0.25, 4.0, log=True))
 def test_random_sets_log_uniform_over_a_factor_4(preset, factors):
     _check(preset, factors)
+
+
+def _cohort_check(preset, seed, n=50):
+    """n sets, every parameter times U(0.6, 1.4) (numpy, from hypothesis's seed), in one
+    vmapped cohort: every member has a status, NaN metrics only with a failure status,
+    and a reason whenever it is not converged."""
+    from identification.cohort import COHORT_METRICS, STATUSES, simulate_cohort
+
+    base = cvsjax.preset(preset)
+    factors = np.random.default_rng(seed).uniform(0.6, 1.4, (n, len(NAMES)))
+    values = np.array([float(getattr(base, name)) for name in NAMES]) * factors
+    members = pd.DataFrame(values, columns=list(NAMES))
+    df = simulate_cohort(base, members, chunk_size=n, max_beats=MAX_BEATS, progress=False)
+    assert len(df) == n and set(df["status"]) <= set(STATUSES)
+    for _, row in df.iterrows():
+        waveform = np.array([row[k] for k in WAVEFORM_METRICS], float)
+        if row["status"] in ("converged", "max_beats", "nonphysical"):
+            assert np.isfinite(waveform).all(), row.to_dict()
+        else:  # solver_failure, invalid_parameters: NaN, and a reason
+            assert np.isnan(np.array([row[k] for k in COHORT_METRICS], float)).all()
+        if row["status"] != "converged":
+            assert row["detail"], row.to_dict()
+    return df
+
+
+@pytest.mark.parametrize("preset", cvsjax.PRESETS)
+@settings(max_examples=1, **SETTINGS)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_fifty_random_sets_per_preset_in_one_cohort(preset, seed):
+    _cohort_check(preset, seed)
