@@ -8,8 +8,6 @@ that the table lists every case, so it cannot fall behind.
 """
 
 import os
-import subprocess
-import sys
 
 import pytest
 
@@ -150,17 +148,34 @@ def test_sweep_configs(case, tmp_path):
 
 
 def _run_cli(argv, out):
-    return subprocess.run([sys.executable, "-m", "cvsjax.cli", *argv, "--out", str(out)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)  # fmt: skip
+    """`cvsjax ARGV --out OUT` in this process (as the console script runs it): (status,
+    stderr)."""
+    import contextlib
+    import io
+
+    from cvsjax.cli import main
+
+    err = io.StringIO()
+    cwd = os.getcwd()
+    os.chdir(ROOT)
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            try:
+                status = main([*argv, "--out", str(out)])
+            except SystemExit as exc:  # argparse's usage errors
+                status = exc.code
+    finally:
+        os.chdir(cwd)
+    return status, err.getvalue()
 
 
 @pytest.mark.parametrize("case", CLI, ids=[c[0] for c in CLI])
 def test_command_line(case, tmp_path):
     _, _, argv, needles = case
-    run = _run_cli(argv, tmp_path / "out")
-    assert run.returncode == 2, run.stderr[-2000:]  # a usage error, not a traceback
-    assert "Traceback" not in run.stderr
-    _names_all(run.stderr, needles)
+    status, stderr = _run_cli(argv, tmp_path / "out")
+    assert status == 2, stderr[-2000:]  # a usage error, not a traceback
+    assert "Traceback" not in stderr
+    _names_all(stderr, needles)
     assert not (tmp_path / "out").exists() or not os.listdir(tmp_path / "out")  # no partial output
 
 
@@ -222,12 +237,22 @@ def _message(case, tmp_path):
             (tmp_path / "s.toml").write_text(case[2])
             load_sweep_config(tmp_path / "s.toml")
         else:
-            return _run_cli(case[2], tmp_path / "out").stderr.strip().splitlines()[-1]
+            return _run_cli(case[2], tmp_path / "out")[1].strip().splitlines()[-1]
     except Exception as err:  # noqa: BLE001 - shown as the user would see it
         return f"{type(err).__name__}: {err}".replace(str(tmp_path) + os.sep, "")
     return "no error"
 
 
+DOC_HEAD = """# Bad input: what cvsjax says
+
+Every case below is a test (`tests/test_bad_input.py`): the error type is asserted and
+the message must name the offending file, line, column, key or parameter. Regenerate
+this table with `python tests/test_bad_input.py > docs/bad_input.md` after adding a case.
+Command-line errors exit with status 2 and write no output files.
+
+| case | input | message |
+|---|---|---|"""
+
 if __name__ == "__main__":
-    print("| case | input | message |\n|---|---|---|")
+    print(DOC_HEAD)
     print(_table())
