@@ -10,6 +10,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from .model import VOLUMES
+
 METRIC_UNITS = {
     "EDV": "ml", "ESV": "ml", "SV": "ml", "EF": "-", "SV_forward": "ml", "CO": "l/min",
     "regurgitant_volume": "ml", "regurgitant_fraction": "-",
@@ -186,6 +188,37 @@ def event_metrics(t, traces, params, valve_law="exact", smoothing=None):
         "t_av_open": av_open,
         "t_av_close": av_close,
     }
+
+
+PHYSICAL_SIGNALS = (*VOLUMES, "A_mt")
+"""The signals whose range `nonphysical_detail` checks."""
+
+
+def extremes(t, traces, names=PHYSICAL_SIGNALS, xp=np):
+    """name -> (min, t at min, max, t at max) of sampled signals (`xp`: numpy or jax.numpy)."""
+    out = {}
+    for name in names:
+        x = traces[name]
+        low, high = xp.argmin(x), xp.argmax(x)
+        out[name] = (x[low], t[low], x[high], t[high])
+    return out
+
+
+def nonphysical_detail(ranges, params) -> str:
+    """Why a beat is not physical ('' if it is), from `extremes`: a chamber volume <= 0 ml,
+    or the mitral aperture below 0 or above Amax [cm^2]."""
+    for name in VOLUMES:
+        low, t_low = (float(v) for v in ranges[name][:2])
+        if not low > 0:
+            return f"{name} = {low:.4g} ml <= 0 at t = {t_low:.3f} s"
+    if params.mitral == "aperture":
+        low, t_low, high, t_high = (float(v) for v in ranges["A_mt"])
+        amax = float(params.Amax)
+        if low < 0:
+            return f"A_mt = {low:.4g} cm^2 < 0 at t = {t_low:.3f} s"
+        if high > amax * (1 + 1e-9):
+            return f"A_mt = {high:.4g} cm^2 > Amax = {amax:.4g} at t = {t_high:.3f} s"
+    return ""
 
 
 def metrics(solution) -> dict:

@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .integrate import VALVE_LAWS, SolverConfig, _beat_jit, state_change
-from .model import SIGNAL_NAMES, VOLUME_IDX, VOLUMES, signals_on_grid
+from .metrics import extremes, nonphysical_detail
+from .model import SIGNAL_NAMES, VOLUME_IDX, signals_on_grid
 from .parameters import Parameters, initial_state
 from .smoothing import Smoothing
 from .steady import anderson_loop
@@ -236,40 +237,9 @@ def simulate(
     if throw and result != "converged":
         raise RuntimeError(
             f"simulate: {result} after {sol.beats} beats (last change {sol.change:.2e}, "
-            f"tol {tol:.0e})"
+            f"tol {tol:.0e})" + (f": {sol.detail}" if sol.detail else "")
         )
     return sol
-
-
-PHYSICAL_SIGNALS = (*VOLUMES, "A_mt")
-"""The signals whose range `nonphysical_detail` checks."""
-
-
-def extremes(t, traces, names=PHYSICAL_SIGNALS, xp=np):
-    """name -> (min, t at min, max, t at max) of sampled signals (`xp`: numpy or jax.numpy)."""
-    out = {}
-    for name in names:
-        x = traces[name]
-        low, high = xp.argmin(x), xp.argmax(x)
-        out[name] = (x[low], t[low], x[high], t[high])
-    return out
-
-
-def nonphysical_detail(ranges, params) -> str:
-    """Why a beat is not physical ('' if it is), from `extremes`: a chamber volume <= 0 ml,
-    or the mitral aperture below 0 or above Amax [cm^2]."""
-    for name in VOLUMES:
-        low, t_low = (float(v) for v in ranges[name][:2])
-        if not low > 0:
-            return f"{name} = {low:.4g} ml <= 0 at t = {t_low:.3f} s"
-    if params.mitral == "aperture":
-        low, t_low, high, t_high = (float(v) for v in ranges["A_mt"])
-        amax = float(params.Amax)
-        if low < 0:
-            return f"A_mt = {low:.4g} cm^2 < 0 at t = {t_low:.3f} s"
-        if high > amax * (1 + 1e-9):
-            return f"A_mt = {high:.4g} cm^2 > Amax = {amax:.4g} at t = {t_high:.3f} s"
-    return ""
 
 
 def nonphysical(sol: Solution) -> str:
@@ -277,4 +247,4 @@ def nonphysical(sol: Solution) -> str:
     return nonphysical_detail(extremes(sol.t, sol.traces), sol.params)
 
 
-__all__ = ["simulate", "Solution", "nonphysical", "nonphysical_detail", "extremes"]
+__all__ = ["simulate", "Solution", "nonphysical"]

@@ -38,10 +38,9 @@ from jax.sharding import NamedSharding, PartitionSpec
 import cvsjax
 from cvsjax._io import atomic_write, atomic_write_text
 from cvsjax.integrate import SolverConfig
-from cvsjax.metrics import METRIC_NAMES, beat_metrics, event_metrics
+from cvsjax.metrics import METRIC_NAMES, beat_metrics, event_metrics, extremes, nonphysical_detail
 from cvsjax.model import IDX, VOLUME_IDX, signals_on_grid
 from cvsjax.parameters import NAMES, check_names, initial_state, suggest, with_values
-from cvsjax.simulate import extremes, nonphysical_detail
 from cvsjax.smoothing import Smoothing
 from cvsjax.steady import anderson_loop, steady_state
 
@@ -463,8 +462,8 @@ def _run_chunk(base, names, values, y_ref, smoothing, config, tol, max_beats, ch
                 elif missing:
                     note = "no value (event not found): " + ", ".join(missing)
                 if retry[i]:
-                    again = f"run again at rtol {RETRY_RTOL:g} (not steady at {first_rtol:g})"
-                    note = f"{again}; {note}" if note else again
+                    rerun = f"run again at rtol {RETRY_RTOL:g} (not steady at {first_rtol:g})"
+                    note = f"{rerun}; {note}" if note else rerun
         rows.append(
             dict(row, **metrics, status=status, beats=int(out["beats"][i]) if valid[i] else 0,
                  change=float(out["change"][i]) if valid[i] else math.nan, detail=note)
