@@ -377,6 +377,7 @@ def _fingerprint(*parts) -> str:
     for leaf in jax.tree.leaves(parts):
         digest.update(np.asarray(leaf).tobytes() if not isinstance(leaf, str) else leaf.encode())
     digest.update(repr(parts[0].names).encode())
+    digest.update(f"jax {jax.__version__} cvsjax {cvsjax.__version__}".encode())  # the code too
     return digest.hexdigest()
 
 
