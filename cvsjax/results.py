@@ -1,0 +1,61 @@
+"""One vocabulary of outcomes, in the style of `diffrax.RESULTS` and `optimistix.RESULTS`.
+
+Traced code (the steady state inside `jit`/`vmap`) returns `RESULTS` items; host-side
+results (`Solution.result`, a cohort row's `status`, a fit's `result`) carry the item's
+name, a plain string such as "converged". `classify` is the one rule that turns what the
+steady-state iteration saw into a result, and `nonphysical_range` the one range check of
+a steady beat: `cvsjax.simulate`, cohorts and fits all use them, so the same inputs get
+the same result everywhere. `identification.results.FIT_RESULTS` extends `RESULTS` with
+the ways a fit stops.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+
+class RESULTS(eqx.Enumeration):
+    """Outcome of a steady-state simulation (names are the host-side strings)."""
+
+    converged = "converged: the beat changes its start state by less than tol"
+    max_beats = "not steady within the beat limit (the last beat's values are reported)"
+    solver_failure = (
+        "the integrator failed (step limit, collapsed step size) or a state was not finite"
+    )
+    nonphysical = (
+        "steady, but a chamber volume <= 0 or the mitral aperture outside [0, Amax] in the beat"
+    )
+    invalid_parameters = "a parameter value outside the model's ranges (not simulated)"
+
+
+STEADY_RESULT_NAMES = (
+    "converged", "max_beats", "solver_failure", "nonphysical", "invalid_parameters",
+)  # fmt: skip
+"""Every name of `RESULTS`, in order."""
+
+
+def names_of(item, enumeration=RESULTS, names=STEADY_RESULT_NAMES):
+    """The name (str) of a concrete `enumeration` item, or an array of names for a batch."""
+    out = np.full(np.shape(item._value), "", dtype=object)
+    for name in names:
+        out = np.where(np.asarray(item == getattr(enumeration, name)), name, out)
+    return str(out) if out.ndim == 0 else out.astype(str)
+
+
+def classify(converged, succeeded) -> RESULTS:
+    """The result of a steady-state iteration (traceable, batchable): `converged` if it
+    converged, `solver_failure` if no beat succeeded (the start state itself fails),
+    `max_beats` otherwise."""
+    failed = RESULTS.where(succeeded, RESULTS.max_beats, RESULTS.solver_failure)
+    return RESULTS.where(converged, RESULTS.converged, failed)
+
+
+def with_physical_check(result: RESULTS, physical) -> RESULTS:
+    """`nonphysical` where a converged beat is not `physical` (traceable)."""
+    return RESULTS.where((result == RESULTS.converged) & ~jnp.asarray(physical),
+                         RESULTS.nonphysical, result)  # fmt: skip
+
+
+__all__ = ["RESULTS", "STEADY_RESULT_NAMES", "names_of", "classify", "with_physical_check"]
