@@ -25,7 +25,8 @@ import jax
 import numpy as np
 
 import cvsjax
-from cvsjax.integrate import SolverConfig, _beat_jit
+from cvsjax.integrate import _beat_jit
+from cvsjax.solver import default_solver, with_tolerance
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
@@ -35,18 +36,28 @@ from _results import update_section  # noqa: E402
 PRESETS = ("smith2004", "healthy_heaviside", "healthy", "imi")
 QUICK_PRESETS = ("healthy", "imi")
 LAWS = ("exact", "smooth")
-TOL = dict(tol=1e-6, rtol=1e-6, atol=1e-6)
+TOL = dict(tol=1e-6, rtol=1e-6, atol=1e-6)  # steady state; integrator (both sides)
 MAX_BEATS = 300
+
+
+def solver(law):
+    """The law's integrator at the benchmark's tolerances."""
+    return with_tolerance(default_solver(law), TOL["rtol"], TOL["atol"])
+
+
+def steady_kw(law):
+    return dict(tol=TOL["tol"], solver=solver(law))
 METHOD: dict = {}  # {"method": ...} when cvsjax.simulate has a steady-state method argument
 
 
 def simulate(name, law):
-    return cvsjax.simulate(cvsjax.preset(name), valve_law=law, max_beats=MAX_BEATS, **TOL, **METHOD)
+    return cvsjax.simulate(cvsjax.preset(name), valve_law=law, max_beats=MAX_BEATS,
+                           **steady_kw(law), **METHOD)  # fmt: skip
 
 
 def time_cvsjax(name, law, repeats):
     """Median beat-loop wall time after a one-beat warm-up call (which compiles)."""
-    cvsjax.simulate(cvsjax.preset(name), valve_law=law, max_beats=1, **TOL, **METHOD)
+    cvsjax.simulate(cvsjax.preset(name), valve_law=law, max_beats=1, **steady_kw(law), **METHOD)
     sols = [simulate(name, law) for _ in range(repeats)]
     times = [s.seconds for s in sols]
     s = sols[-1]
@@ -64,9 +75,8 @@ def compile_in_process(name, law):
     """Lower and compile the beat function as `simulate` would call it (run in a subprocess)."""
     p = cvsjax.preset(name)
     smoothing = cvsjax.Smoothing() if law == "smooth" else None
-    config = SolverConfig(rtol=TOL["rtol"], atol=TOL["atol"])
     t0 = time.perf_counter()
-    lowered = _beat_jit.lower(p, smoothing, cvsjax.initial_state(p), law, config)
+    lowered = _beat_jit.lower(p, smoothing, cvsjax.initial_state(p), solver(law), law, 1001)
     t1 = time.perf_counter()
     lowered.compile()
     t2 = time.perf_counter()
@@ -259,17 +269,19 @@ def per_beat_section(repeats):
         smoothing = cvsjax.Smoothing() if law == "smooth" else None
 
         def run(rtol, law=law, integrator=integrator, smoothing=smoothing):
-            cfg = SolverConfig(rtol=rtol, atol=rtol, n_points=2, integrator=integrator)
-            fn = jax.jit(lambda y: beat(p, y, law=law, smoothing=smoothing, config=cfg))
+            kind = cvsjax.Rodas4 if integrator == "rodas4" else cvsjax.Kvaerno5
+            cfg = kind(rtol=rtol, atol=rtol)
+            fn = jax.jit(lambda y: beat(p, y, valve_law=law, smoothing=smoothing, solver=cfg,
+                                        n_points=2))  # fmt: skip
             return fn
 
-        ref = run(1e-10)(y0)[0]
+        ref = run(1e-10)(y0).y_end
         for rtol in (1e-5, 1e-6, 1e-7):
             fn = run(rtol)
             _, out = _timed(fn, y0)
             t = statistics.median(_timed(fn, y0)[0] for _ in range(repeats))
-            steps = int(out[3])
-            err = float(np.max(np.abs(out[0] - ref) / (np.abs(ref) + 1.0)))
+            steps = int(out.steps)
+            err = float(np.max(np.abs(out.y_end - ref) / (np.abs(ref) + 1.0)))
             lines.append(
                 f"| {law} | {integrator} | {rtol:.0e} | {1e3 * t:.1f} | {steps} | "
                 f"{1e6 * t / steps:.0f} | {err:.1e} |"
@@ -333,9 +345,8 @@ def traceable_section(repeats):
 
     def esv(theta):
         q = cvsjax.with_values(base, **dict(zip(GRAD_NAMES, theta)))
-        y, *_ = steady_state(q, tol=1e-6)
-        _, ts, trace, *_ = beat(q, y)
-        return beat_metrics(q, ts, trace)["ESV"]
+        b = beat(q, steady_state(q, tol=1e-6).y_start)
+        return beat_metrics(q, b.ts, b.trace)["ESV"]
 
     theta = jnp.array([float(getattr(base, n)) for n in GRAD_NAMES])
     fwd, grad = jax.jit(esv), jax.jit(jax.jacfwd(esv))
@@ -372,7 +383,7 @@ def traceable_section(repeats):
         "| batch | seconds | steady states per second | all converged | compile s |",
         "|---|---|---|---|---|",
     ]
-    solve = jax.jit(jax.vmap(lambda p: steady_state(p)))
+    solve = jax.jit(jax.vmap(lambda p: steady_state(p)))  # a SteadyState of batched fields
     rng = np.random.default_rng(0)
     for n in BATCH_SIZES:
         vals = {
@@ -384,7 +395,7 @@ def traceable_section(repeats):
         compiled = solve.lower(batch).compile()
         compile_s = time.perf_counter() - t0
         t, out = _timed(compiled, batch)
-        lines.append(f"| {n} | {t:.2f} | {n / t:.2f} | {bool(np.all(out[3]))} | {compile_s:.1f} |")
+        lines.append(f"| {n} | {t:.2f} | {n / t:.2f} | {bool(np.all(out.converged))} | {compile_s:.1f} |")
         print(lines[-1], flush=True)
     return "\n".join(lines) + "\n"
 

@@ -22,7 +22,7 @@ from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
 from cvsjax import rosenbrock  # noqa: E402
-from cvsjax.integrate import SolverConfig, beat  # noqa: E402
+from cvsjax.integrate import beat  # noqa: E402
 from cvsjax.model import vector_field  # noqa: E402
 
 N = 2000
@@ -58,14 +58,13 @@ def main():
         )[0],
     }
     rows = [(name, per_call(f, y0, period)) for name, f in pieces.items()]
-    cfg = SolverConfig(n_points=2)
-    one = jax.jit(lambda y: beat(p, y, smoothing=sm, config=cfg))
-    one(y0)[0].block_until_ready()
+    one = jax.jit(lambda y: beat(p, y, smoothing=sm, n_points=2))
+    one(y0).y_end.block_until_ready()
     t0 = time.perf_counter()
     out = one(y0)
-    out[0].block_until_ready()
+    out.y_end.block_until_ready()
     t_beat = time.perf_counter() - t0
-    steps = int(out[3])
+    steps = int(out.steps)
     rows.append((f"a whole beat / its {steps} steps (adaptive loop)", 1e6 * t_beat / steps))
     lines = [
         "# Profile of a Rodas4 step (smooth law, IMI)",

@@ -13,15 +13,16 @@ One beat is one `diffrax.diffeqsolve` from tau = 0 to T (the driver restarts eve
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 from jax import lax
+from jaxtyping import Array, Bool, Float, Int
 
 from . import rosenbrock
 from .model import (
@@ -34,11 +35,12 @@ from .model import (
     vector_field,
 )
 from .smoothing import Smoothing
+from .solver import VALVE_LAWS, Kvaerno5, Rodas4, Solver, resolve
 
-VALVE_LAWS = ("smooth", "exact")
-INTEGRATORS = ("rodas4", "kvaerno5")
 MAX_SEGMENTS = 48
 """Most valve-event segments in one beat (a beat has about 8-12)."""
+N_POINTS = 1001
+"""Default samples of a saved beat, evenly spaced over [0, T] inclusive."""
 
 _SPARSITY = rosenbrock.Sparsity(JACOBIAN_PATTERN)
 _STATE_SCALE = np.array(
@@ -52,58 +54,47 @@ def state_change(y_old, y_new):
     return jnp.max(jnp.abs(y_new - y_old) / (jnp.abs(y_old) + _STATE_SCALE), axis=-1)
 
 
-@dataclasses.dataclass(frozen=True)
-class SolverConfig:
-    """Integrator settings (static: a change compiles a new beat function).
+class Beat(eqx.Module):
+    """One integrated beat (states in `cvsjax.STATE_NAMES` order).
 
-    **Arguments:**
-    - `rtol`, `atol`: step-size controller tolerances.
-    - `max_steps`: steps allowed per solve (per segment for the exact law).
-    - `n_points`: samples of the saved beat, evenly spaced over [0, T] inclusive.
-    - `integrator`: of the smooth law, "rodas4" (`cvsjax.rosenbrock`, default: 2-3x
-      faster per beat and ~8x in vmapped batches) or "kvaerno5" (diffrax). The exact law
-      always uses diffrax's Kvaerno5 with its event handling.
+    **Fields:** `y_start`, `y_end`: the states at t = 0 and t = T; `ts`: save times [s];
+    `trace`: the states there; `steps`: solver steps (accepted and rejected); `ok`: the
+    integrator reached T; `segments`: event segments (exact law; 1 for the smooth law).
     """
 
-    rtol: float = 1e-6
-    atol: float = 1e-6
-    max_steps: int = 20_000
-    n_points: int = 1001
-    integrator: str = "rodas4"
+    y_start: Float[Array, "... 12"]
+    y_end: Float[Array, "... 12"]
+    ts: Float[Array, "... n"]
+    trace: Float[Array, "... n 12"]
+    steps: Int[Array, "..."]
+    ok: Bool[Array, "..."]
+    segments: Int[Array, "..."]
 
-    def __post_init__(self):
-        if self.integrator not in INTEGRATORS:
-            raise ValueError(
-                f"SolverConfig.integrator = {self.integrator!r}: expected one of {INTEGRATORS}"
-            )
-
-    def solver(self):
-        newton = optx.Newton(rtol=self.rtol, atol=self.atol)  # tighter never converges at 1e-9
-        return diffrax.Kvaerno5(root_finder=newton)
-
-    def controller(self):
-        return diffrax.PIDController(rtol=self.rtol, atol=self.atol)
+    @property
+    def change(self):
+        """`state_change` over the beat."""
+        return state_change(self.y_start, self.y_end)
 
 
-def _smooth_beat(params, smoothing, y0, ts, cfg: SolverConfig, adjoint):
+def _smooth_beat(params, smoothing, y0, ts, solver: Solver, adjoint):
     period = params.period
-    if cfg.integrator == "rodas4":
+    if isinstance(solver, Rodas4):
         y1, ys, steps, ok = rosenbrock.solve(
             lambda t, y: vector_field(t, y, params, "smooth", smoothing), 0.0, period, y0, ts,
-            rtol=cfg.rtol, atol=cfg.atol, max_steps=cfg.max_steps, sparsity=_SPARSITY,
+            rtol=solver.rtol, atol=solver.atol, max_steps=solver.max_steps, sparsity=_SPARSITY,
         )  # fmt: skip
         return y1, ys, steps, ok, jnp.asarray(1)
     term = diffrax.ODETerm(lambda t, y, _: vector_field(t, y, params, "smooth", smoothing))
     sol = diffrax.diffeqsolve(
-        term, cfg.solver(), 0.0, period, 1e-4 * period, y0,
-        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=cfg.controller(),
-        max_steps=cfg.max_steps, throw=False, adjoint=adjoint,
+        term, solver.diffrax_solver(), 0.0, period, 1e-4 * period, y0,
+        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=solver.controller(),
+        max_steps=solver.max_steps, throw=False, adjoint=adjoint,
     )  # fmt: skip
     ok = sol.result == diffrax.RESULTS.successful
     return sol.ys[-1], sol.ys, sol.stats["num_steps"], ok, jnp.asarray(1)
 
 
-def _exact_beat(params, y0, ts, cfg: SolverConfig, adjoint):
+def _exact_beat(params, y0, ts, solver: Kvaerno5, adjoint):
     period = params.period
     term = diffrax.ODETerm(lambda t, y, modes: vector_field(t, y, params, "exact", None, modes))
     event = diffrax.Event(
@@ -112,16 +103,16 @@ def _exact_beat(params, y0, ts, cfg: SolverConfig, adjoint):
         # an explicit flip skips the bracket check that batched dead lanes (vmap) would fail
         direction=False,
     )
-    solver, controller = cfg.solver(), cfg.controller()
+    integrator, controller = solver.diffrax_solver(), solver.controller()
 
     def body(carry):
         tau, y, modes, trace, steps, segments, ok = carry
         sol = diffrax.diffeqsolve(
-            term, solver, tau, period, 1e-6 * period, y, args=modes,
+            term, integrator, tau, period, 1e-6 * period, y, args=modes,
             saveat=diffrax.SaveAt(
                 subs=[diffrax.SubSaveAt(ts=jnp.clip(ts, tau, period)), diffrax.SubSaveAt(t1=True)]
             ),
-            stepsize_controller=controller, event=event, max_steps=cfg.max_steps,
+            stepsize_controller=controller, event=event, max_steps=solver.max_steps,
             throw=False, adjoint=adjoint,
         )  # fmt: skip
         t_end, y_end = sol.ts[1][0], sol.ys[1][0]
@@ -147,34 +138,45 @@ def _exact_beat(params, y0, ts, cfg: SolverConfig, adjoint):
     return y1, trace, steps, ok, segments
 
 
-def beat(params, y0, *, law="smooth", smoothing=None, config=SolverConfig(), adjoint=None, ts=None):
-    """Integrate one beat from the start-of-beat state `y0` (12,).
+def beat(
+    params,
+    y0: Float[Array, "12"],
+    *,
+    valve_law: str = "smooth",
+    smoothing: Smoothing | None = None,
+    solver: Solver | None = None,
+    adjoint=None,
+    ts: Float[Array, " n"] | None = None,
+    n_points: int = N_POINTS,
+) -> Beat:
+    """Integrate one beat from the start-of-beat state `y0`.
 
-    Returns `(y_end, ts, trace, steps, ok, segments)`: the state at t = T, the save times
-    [s], the states there (n_points, 12), the solver steps, a success flag and the number
-    of event segments (1 for the smooth law). Traceable: use inside jit/vmap/jacfwd
-    (forward mode; `adjoint` applies to the diffrax integrators only). `ts`: save times
-    in [0, T] [s] instead of the `config.n_points` grid (any order; smooth law, Rodas4).
+    **Arguments:** `valve_law`: "smooth" or "exact"; `smoothing`: the smooth law's widths;
+    `solver`: `Rodas4` or `Kvaerno5` (default: the law's, `cvsjax.solver.default_solver`);
+    `ts`: save times in [0, T] [s] (any order; smooth law with Rodas4), else `n_points`
+    evenly spaced over [0, T] inclusive.
+
+    **Returns:** a `Beat`. Traceable: use inside jit/vmap/jacfwd (forward mode; `adjoint`
+    applies to the diffrax integrators only).
     """
+    solver = resolve(solver, valve_law)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     if ts is None:
-        ts = jnp.linspace(0.0, params.period, config.n_points)
-    elif law != "smooth" or config.integrator != "rodas4":
-        raise ValueError("beat(ts=...) needs the smooth law with the rodas4 integrator")
-    if law == "smooth":
+        ts = jnp.linspace(0.0, params.period, n_points)
+    elif valve_law != "smooth" or not isinstance(solver, Rodas4):
+        raise ValueError("beat(ts=...) needs the smooth law with the Rodas4 integrator")
+    if valve_law == "smooth":
         smoothing = Smoothing() if smoothing is None else smoothing
-        y1, trace, steps, ok, seg = _smooth_beat(params, smoothing, y0, ts, config, adjoint)
-    elif law == "exact":
-        y1, trace, steps, ok, seg = _exact_beat(params, y0, ts, config, adjoint)
+        y1, trace, steps, ok, seg = _smooth_beat(params, smoothing, y0, ts, solver, adjoint)
     else:
-        raise ValueError(f"valve_law = {law!r}: expected one of {VALVE_LAWS}")
-    return y1, ts, trace, steps, ok, seg
+        y1, trace, steps, ok, seg = _exact_beat(params, y0, ts, solver, adjoint)
+    return Beat(y0, y1, ts, trace, steps, ok, seg)
 
 
-@functools.partial(jax.jit, static_argnames=("law", "config"))
-def _beat_jit(params, smoothing, y0, law, config):
-    y1, ts, trace, steps, ok, seg = beat(params, y0, law=law, smoothing=smoothing, config=config)
-    return y1, ts, trace, steps, ok, seg, state_change(y0, y1)
+@functools.partial(jax.jit, static_argnames=("valve_law", "n_points"))
+def _beat_jit(params, smoothing, y0, solver, valve_law, n_points):
+    return beat(params, y0, valve_law=valve_law, smoothing=smoothing, solver=solver,
+                n_points=n_points)  # fmt: skip
 
 
 def state_scale(y0):
@@ -182,4 +184,4 @@ def state_scale(y0):
     return jnp.abs(reduce_state(y0)) + reduce_state(jnp.asarray(_STATE_SCALE))
 
 
-__all__ = ["SolverConfig", "beat", "state_change", "state_scale", "VALVE_LAWS", "INTEGRATORS"]
+__all__ = ["Beat", "beat", "state_change", "state_scale", "VALVE_LAWS", "N_POINTS"]

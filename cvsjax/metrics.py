@@ -204,9 +204,23 @@ def extremes(t, traces, names=PHYSICAL_SIGNALS, xp=np):
     return out
 
 
+AMAX_SLACK = 1e-9
+"""Relative round-off allowed above Amax before an aperture counts as nonphysical."""
+
+
+def physical(ranges, params):
+    """Whether a beat is physical, from `extremes` (traceable, with `xp=jax.numpy`): every
+    chamber volume > 0 ml and the mitral aperture within [0, Amax] [cm^2]."""
+    ok = jnp.all(jnp.stack([jnp.asarray(ranges[name][0]) > 0 for name in VOLUMES]), axis=0)
+    if params.mitral == "aperture":
+        low, high = jnp.asarray(ranges["A_mt"][0]), jnp.asarray(ranges["A_mt"][2])
+        ok = ok & (low >= 0) & (high <= params.Amax * (1 + AMAX_SLACK))
+    return ok
+
+
 def nonphysical_detail(ranges, params) -> str:
-    """Why a beat is not physical ('' if it is), from `extremes`: a chamber volume <= 0 ml,
-    or the mitral aperture below 0 or above Amax [cm^2]."""
+    """Why a beat is not `physical` ('' if it is), from `extremes`: a chamber volume <= 0
+    ml, or the mitral aperture below 0 or above Amax [cm^2]."""
     for name in VOLUMES:
         low, t_low = (float(v) for v in ranges[name][:2])
         if not low > 0:
@@ -216,9 +230,23 @@ def nonphysical_detail(ranges, params) -> str:
         amax = float(params.Amax)
         if low < 0:
             return f"A_mt = {low:.4g} cm^2 < 0 at t = {t_low:.3f} s"
-        if high > amax * (1 + 1e-9):
+        if high > amax * (1 + AMAX_SLACK):
             return f"A_mt = {high:.4g} cm^2 > Amax = {amax:.4g} at t = {t_high:.3f} s"
     return ""
+
+
+class TracedMetrics(dict):
+    """The metrics of a traced beat: `WAVEFORM_METRICS` only (the others are events
+    located on the host, without derivatives)."""
+
+    def __missing__(self, name):
+        if name in METRIC_UNITS:
+            raise KeyError(
+                f"metric {name!r} is located on the sampled beat on the host and has no "
+                f"derivative: under a trace (jit, vmap, grad) cvsjax.metrics gives only "
+                f"{', '.join(WAVEFORM_METRICS)}"
+            )
+        raise KeyError(f"unknown metric {name!r}; metrics: {', '.join(METRIC_NAMES)}")
 
 
 def metrics(solution) -> dict:
@@ -227,8 +255,14 @@ def metrics(solution) -> dict:
     Returns name -> float (units in `METRIC_UNITS`); `pv_corners` maps each valve event
     (mv_close, av_open, av_close, mv_open) to {"V_lv": ml, "P_lv": mmHg}. Timings are
     times within the beat (t mod T) [s]; NaN where an event does not occur (e.g.
-    t_A_max of a Heaviside mitral valve).
+    t_A_max of a Heaviside mitral valve). Under a trace (a `Solution` of
+    `cvsjax.simulate` inside jit, vmap or grad) it returns the differentiable
+    `WAVEFORM_METRICS` as arrays (a `TracedMetrics`).
     """
+    if solution.is_traced:
+        wave = waveform_metrics(solution.t, solution.traces, solution.params.HR,
+                                mitral_backflow=solution.params.mitral == "aperture")  # fmt: skip
+        return TracedMetrics(wave)
     wave = waveform_metrics(
         jnp.asarray(solution.t), {k: jnp.asarray(v) for k, v in solution.traces.items()},
         solution.params.HR, mitral_backflow=solution.params.mitral == "aperture",

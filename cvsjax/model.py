@@ -15,6 +15,7 @@ STATE_NAMES = (
     "Q_tc", "V_rv", "Q_pv", "V_pa", "A_mt", "dA_mt",
 )  # fmt: skip
 STATE_UNITS = {n: {"V": "ml", "Q": "ml/s", "A": "cm^2", "d": "cm^2/s"}[n[0]] for n in STATE_NAMES}
+N_STATES = len(STATE_NAMES)
 IDX = {n: i for i, n in enumerate(STATE_NAMES)}
 VOLUMES = ("V_pu", "V_lv", "V_ao", "V_vc", "V_rv", "V_pa")
 VOLUME_IDX = tuple(IDX[n] for n in VOLUMES)
@@ -22,7 +23,7 @@ VALVES = ("mt", "av", "tc", "pv")
 """Valve order of the exact law's modes and events."""
 
 _ELIMINATED = IDX["V_pu"]
-_KEEP = tuple(i for i in range(12) if i != _ELIMINATED)
+_KEEP = tuple(i for i in range(N_STATES) if i != _ELIMINATED)
 _OTHER_VOLUMES = tuple(_KEEP.index(i) for i in VOLUME_IDX if i != _ELIMINATED)
 
 

@@ -3,9 +3,9 @@
 Traced code (the steady state inside `jit`/`vmap`) returns `RESULTS` items; host-side
 results (`Solution.result`, a cohort row's `status`, a fit's `result`) carry the item's
 name, a plain string such as "converged". `classify` is the one rule that turns what the
-steady-state iteration saw into a result, and `nonphysical_range` the one range check of
-a steady beat: `cvsjax.simulate`, cohorts and fits all use them, so the same inputs get
-the same result everywhere. `identification.results.FIT_RESULTS` extends `RESULTS` with
+steady-state iteration saw into a result, and `with_physical_check` applies the one range
+check of a steady beat (`cvsjax.metrics.physical`): `cvsjax.simulate`, cohorts and fits
+all use them, so the same inputs get the same result everywhere. `identification.results.FIT_RESULTS` extends `RESULTS` with
 the ways a fit stops.
 """
 
@@ -24,14 +24,14 @@ class RESULTS(eqx.Enumeration):
     solver_failure = (
         "the integrator failed (step limit, collapsed step size) or a state was not finite"
     )
+    invalid_parameters = "a parameter value outside the model's ranges (not simulated)"
     nonphysical = (
         "steady, but a chamber volume <= 0 or the mitral aperture outside [0, Amax] in the beat"
     )
-    invalid_parameters = "a parameter value outside the model's ranges (not simulated)"
 
 
 STEADY_RESULT_NAMES = (
-    "converged", "max_beats", "solver_failure", "nonphysical", "invalid_parameters",
+    "converged", "max_beats", "solver_failure", "invalid_parameters", "nonphysical",
 )  # fmt: skip
 """Every name of `RESULTS`, in order."""
 

@@ -2,37 +2,41 @@
 
 `simulate` runs the Anderson iteration of `cvsjax.steady.anderson_loop` as one compiled
 loop (default) or brute force beat by beat, then keeps the last beat on a fine grid.
+Under a trace (`jax.jit`, `jax.vmap`, `jax.grad`, `jax.jacfwd` of a function that calls
+it) it takes the traceable path instead, `cvsjax.steady.steady_beat`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 from collections.abc import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .integrate import VALVE_LAWS, SolverConfig, _beat_jit, state_change
-from .metrics import extremes, nonphysical_detail
+from .integrate import N_POINTS, Beat, _beat_jit
+from .metrics import extremes, nonphysical_detail, physical
 from .model import SIGNAL_NAMES, VOLUME_IDX, signals_on_grid
 from .parameters import Parameters, initial_state
+from .results import RESULTS, STEADY_RESULT_NAMES, names_of, with_physical_check
 from .smoothing import Smoothing
-from .steady import anderson_loop
+from .solver import Solver, resolve
+from .steady import anderson_loop, steady_beat
 
-RESULTS = ("converged", "max_beats", "solver_failure", "nonphysical")
+RESULT_NAMES = tuple(n for n in STEADY_RESULT_NAMES if n != "invalid_parameters")
+"""The results a `Solution` can have: converged, max_beats, solver_failure, nonphysical."""
 ANDERSON_MAX_BEATS = 40
 """Beats the compiled Anderson loop may use before brute force takes over."""
-
+METHODS = ("anderson", "brute")
 
 _signals_on_grid = jax.jit(signals_on_grid)
 
 
-@dataclasses.dataclass(frozen=True)
-class Solution:
-    """The last beat of a simulation and how it was reached.
+class Solution(eqx.Module):
+    """The last beat of a simulation and how it was reached (a pytree).
 
     **Fields:**
     - `params`, `valve_law`, `smoothing`: what was simulated.
@@ -41,17 +45,20 @@ class Solution:
     - `y_start`, `y_final`: state at the start and end of the last beat (`STATE_NAMES`).
     - `beats`: beats integrated (beat-equivalents); `change`: the last beat's
       `state_change`.
-    - `result`: "converged", "max_beats", "solver_failure" or "nonphysical" (a steady
-      state with a chamber volume <= 0 or the aperture outside [0, Amax]; `detail` says
-      which and when); `method`: "brute",
-      "anderson" or "anderson+brute" (the acceleration stalled, brute force finished).
+    - `status`: the `cvsjax.RESULTS` item; `result` (a property) its name: "converged",
+      "max_beats", "solver_failure" or "nonphysical" (a steady state with a chamber volume
+      <= 0 or the aperture outside [0, Amax]; `detail` says which and when).
+    - `method`: "brute", "anderson" or "anderson+brute" (the acceleration stalled, brute
+      force finished).
     - `steps_per_beat`: solver steps (accepted and rejected) of the last beat.
     - `segments_per_beat`: event segments of the last beat (exact law; 1 if smooth).
     - `change_history`: the change after each beat; `seconds`: wall time.
+
+    Under a trace every array field is traced, `detail` is "" and `seconds` NaN.
     """
 
     params: Parameters
-    valve_law: str
+    valve_law: str = eqx.field(static=True)
     smoothing: Smoothing | None
     t: np.ndarray
     traces: dict[str, np.ndarray]
@@ -59,13 +66,13 @@ class Solution:
     y_final: np.ndarray
     beats: int
     change: float
-    result: str
-    method: str
+    status: RESULTS
+    method: str = eqx.field(static=True)
     steps_per_beat: int
     segments_per_beat: int
     change_history: np.ndarray
-    seconds: float
-    detail: str = ""
+    seconds: float = eqx.field(static=True)
+    detail: str = eqx.field(static=True, default="")
 
     def __getitem__(self, name: str) -> np.ndarray:
         if name == "t":
@@ -75,8 +82,18 @@ class Solution:
         return self.traces[name]
 
     @property
-    def converged(self) -> bool:
-        return self.result == "converged"
+    def is_traced(self) -> bool:
+        """Whether this Solution was made under a trace (its arrays are tracers)."""
+        return isinstance(self.y_start, jax.core.Tracer)
+
+    @property
+    def result(self):
+        """The name of `status` (str); under a trace, the traced `RESULTS` item."""
+        return self.status if self.is_traced else names_of(self.status)
+
+    @property
+    def converged(self):
+        return self.status == RESULTS.converged if self.is_traced else self.result == "converged"
 
     @property
     def total_volume(self) -> float:
@@ -99,45 +116,41 @@ def _progress_printer(progress) -> Callable[[int, float], None] | None:
     return progress or None
 
 
-METHODS = ("anderson", "brute")
-
-
 class _BeatMap:
     """Evaluates the beat map with the compiled beat, counting beats and keeping the last."""
 
-    def __init__(self, params, smoothing, law, config, show, max_beats):
+    def __init__(self, params, smoothing, valve_law, solver, n_points, show, max_beats):
         self.args = (params, smoothing)
-        self.law, self.config, self.show, self.max_beats = law, config, show, max_beats
+        self.valve_law, self.solver, self.n_points = valve_law, solver, n_points
+        self.show, self.max_beats = show, max_beats
         self.history: list[float] = []
-        self.last = None
+        self.last: Beat | None = None
 
     @property
     def count(self) -> int:
         return len(self.history)
 
     def __call__(self, y):
-        """One beat from `y`: returns (y_end, change, ok) and keeps everything in `last`."""
-        out = _beat_jit(*self.args, y, self.law, self.config)
-        change = float(out[-1])
-        ok = bool(out[4]) and np.isfinite(change)
+        """One beat from `y`: returns (y_end, change, ok) and keeps the Beat in `last`."""
+        out = _beat_jit(*self.args, y, self.solver, self.valve_law, self.n_points)
+        change = float(out.change)
+        ok = bool(out.ok) and np.isfinite(change)
         self.history.append(change)
-        self.last = (y, out)
+        self.last = out
         if self.show:
             self.show(self.count, change)
-        return out[0], change, ok
+        return out.y_end, change, ok
 
-    def replay(self, changes, last):
+    def replay(self, changes, last: Beat):
         """Record beats run elsewhere (the compiled Anderson loop) and its last beat."""
         for change in changes:
             self.history.append(float(change))
             if self.show:
                 self.show(self.count, float(change))
-        y, y1, trace, steps, ok, seg = last
-        ts = jnp.linspace(0.0, self.args[0].period, self.config.n_points)
-        self.last = (y, (y1, ts, trace, steps, ok, seg, state_change(y, y1)))
+        self.last = last
 
 
-_anderson_jit = jax.jit(anderson_loop, static_argnames=("law", "config", "max_beats"))
+_anderson_jit = jax.jit(anderson_loop, static_argnames=("valve_law", "max_beats", "n_points"))
 
 
 def _brute_force(beats: _BeatMap, y, tol, min_beats) -> str:
@@ -151,18 +164,21 @@ def _brute_force(beats: _BeatMap, y, tol, min_beats) -> str:
     return "max_beats"
 
 
+def _is_traced(*trees) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
+
+
 def simulate(
     params: Parameters,
     *,
     valve_law: str = "smooth",
     smoothing: Smoothing | None = None,
+    solver: Solver | None = None,
     method: str = "anderson",
     tol: float = 1e-6,
     max_beats: int = 300,
     min_beats: int = 2,
-    rtol: float = 1e-6,
-    atol: float = 1e-6,
-    n_points: int = 1001,
+    n_points: int = N_POINTS,
     y0=None,
     progress: bool | Callable[[int, float], None] = False,
     throw: bool = False,
@@ -179,61 +195,68 @@ def simulate(
     **Arguments:**
     - `params`: a `Parameters` tree (e.g. `cvsjax.preset("imi")`).
     - `valve_law`: "smooth" (differentiable surrogates, widths `smoothing`) or "exact".
+    - `solver`: the integrator and its tolerances, `cvsjax.Rodas4(rtol, atol)` (the smooth
+      law's default) or `cvsjax.Kvaerno5(rtol, atol)` (the exact law's); new tolerances
+      reuse the compilation.
     - `tol`: steady-state tolerance; `max_beats`, `min_beats`: beat limits (all methods).
-    - `rtol`, `atol`: integrator tolerances; `n_points`: samples of the saved beat.
+    - `n_points`: samples of the saved beat.
     - `y0`: start state (12,) in `STATE_NAMES` order; default Smith's (`initial_state`).
     - `progress`: True prints the beat and change to stderr; or a callable(beat, change).
-    - `throw`: raise `RuntimeError` unless the result is "converged".
+    - `throw`: raise `RuntimeError` unless the result is "converged" (under a trace: an
+      `equinox.error_if` runtime error).
 
     **Returns:** a `Solution`. Compiled once per (mitral model, R/L form, valve law,
-    tolerances, n_points): new parameter values reuse the compiled beat.
+    integrator, n_points): new parameter values and tolerances reuse the compiled beat.
+
+    Under a trace (a function of `params` under `jax.jit`, `jax.vmap`, `jax.grad` or
+    `jax.jacfwd`) it runs `cvsjax.steady.steady_beat` (Anderson, no brute-force fallback;
+    `method`, `min_beats` and `progress` do not apply), differentiable with the smooth law.
     """
-    if valve_law not in VALVE_LAWS:
-        raise ValueError(f"valve_law = {valve_law!r}: expected one of {VALVE_LAWS}")
     if method not in METHODS:
         raise ValueError(f"method = {method!r}: expected one of {METHODS}")
+    solver = resolve(solver, valve_law)
     if smoothing is None and valve_law == "smooth":
         smoothing = Smoothing()
-    config = SolverConfig(rtol=rtol, atol=atol, n_points=n_points)
     y = initial_state(params) if y0 is None else jnp.asarray(y0, dtype=jnp.float64)
+    if _is_traced(params, y, smoothing, solver):
+        return _traced_simulate(params, y, valve_law, smoothing, solver, tol, max_beats,
+                                n_points, throw)  # fmt: skip
     show = _progress_printer(progress)
     start = time.perf_counter()
-    beats = _BeatMap(params, smoothing, valve_law, config, show, max_beats)
+    beats = _BeatMap(params, smoothing, valve_law, solver, n_points, show, max_beats)
     used = method
     if method == "anderson":
         limit = min(max_beats, ANDERSON_MAX_BEATS)
-        y, _, k, done, history, best_y, last = _anderson_jit(
-            params, y, smoothing, valve_law, config, tol, limit
-        )
-        changes = np.asarray(history[: int(k)])
-        beats.replay(changes, last)
-        if bool(done):
-            result = "converged"
-        elif not np.isfinite(changes).any():
-            result = "solver_failure"
-        elif beats.count < max_beats:
+        found = _anderson_jit(
+            params, y, valve_law=valve_law, smoothing=smoothing, solver=solver, tol=tol,
+            max_beats=limit, n_points=n_points,
+        )  # fmt: skip
+        changes = np.asarray(found.history[: int(found.beats)])
+        beats.replay(changes, found.last)
+        result = names_of(found.result)
+        if result == "max_beats" and beats.count < max_beats:
             used = "anderson+brute"
-            result = _brute_force(beats, best_y, tol, min_beats)
-        else:
-            result = "max_beats"
+            result = _brute_force(beats, found.best_y, tol, min_beats)
     else:
         result = _brute_force(beats, y, tol, min_beats)
     if show and progress is True and sys.stderr.isatty():
         sys.stderr.write("\n")
-    y_start, (y1, ts, trace, steps, ok, seg, change) = beats.last
-    sig = _signals_on_grid(params, ts, trace)
+    last = beats.last
+    sig = _signals_on_grid(params, last.ts, last.trace)
+    traces = {n: np.asarray(sig[n]) for n in SIGNAL_NAMES}
+    t = np.asarray(last.ts)
+    detail = ""
+    if result == "converged":
+        detail = nonphysical_detail(extremes(t, traces), params)
+        result = "nonphysical" if detail else result
     sol = Solution(
-        params=params, valve_law=valve_law, smoothing=smoothing, t=np.asarray(ts),
-        traces={n: np.asarray(sig[n]) for n in SIGNAL_NAMES},
-        y_start=np.asarray(y_start), y_final=np.asarray(y1), beats=beats.count,
-        change=float(change), result=result, method=used, steps_per_beat=int(steps),
-        segments_per_beat=int(seg), change_history=np.asarray(beats.history),
-        seconds=time.perf_counter() - start,
+        params=params, valve_law=valve_law, smoothing=smoothing, t=t, traces=traces,
+        y_start=np.asarray(last.y_start), y_final=np.asarray(last.y_end), beats=beats.count,
+        change=float(last.change), status=getattr(RESULTS, result), method=used,
+        steps_per_beat=int(last.steps), segments_per_beat=int(last.segments),
+        change_history=np.asarray(beats.history), seconds=time.perf_counter() - start,
+        detail=detail,
     )  # fmt: skip
-    detail = nonphysical(sol)
-    if detail and result == "converged":
-        sol = dataclasses.replace(sol, result="nonphysical", detail=detail)
-        result = sol.result
     if throw and result != "converged":
         raise RuntimeError(
             f"simulate: {result} after {sol.beats} beats (last change {sol.change:.2e}, "
@@ -242,9 +265,26 @@ def simulate(
     return sol
 
 
+def _traced_simulate(params, y0, valve_law, smoothing, solver, tol, max_beats, n_points, throw):
+    steady, last = steady_beat(
+        params, y0, valve_law=valve_law, smoothing=smoothing, solver=solver, tol=tol,
+        max_beats=max_beats, n_points=n_points,
+    )  # fmt: skip
+    sig = signals_on_grid(params, last.ts, last.trace)
+    status = with_physical_check(steady.result, physical(extremes(last.ts, sig, xp=jnp), params))
+    if throw:
+        sig = status.error_if(sig, status != RESULTS.converged)
+    return Solution(
+        params=params, valve_law=valve_law, smoothing=smoothing, t=last.ts, traces=sig,
+        y_start=last.y_start, y_final=last.y_end, beats=steady.beats, change=last.change,
+        status=status, method="anderson", steps_per_beat=last.steps,
+        segments_per_beat=last.segments, change_history=steady.history, seconds=float("nan"),
+    )  # fmt: skip
+
+
 def nonphysical(sol: Solution) -> str:
     """`nonphysical_detail` of a `Solution`'s last beat."""
     return nonphysical_detail(extremes(sol.t, sol.traces), sol.params)
 
 
-__all__ = ["simulate", "Solution", "nonphysical"]
+__all__ = ["simulate", "Solution", "nonphysical", "RESULT_NAMES"]

@@ -12,19 +12,52 @@ from __future__ import annotations
 import functools
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Bool, Float, Int
 
-from .integrate import SolverConfig, beat, state_change, state_scale
+from .integrate import Beat, beat, state_scale
 from .metrics import beat_metrics
 from .model import full_state, reduce_state
 from .parameters import Parameters, initial_state, with_values
+from .results import RESULTS, classify
 from .smoothing import Smoothing
+from .solver import Solver, resolve
 
 ANDERSON_MEMORY = 5
 ANDERSON_WARMUP = 4
 """Anderson keeps the last 5 iterates and starts after 4 plain beats."""
+STEADY_N_POINTS = 2
+"""Samples saved per beat while iterating (only the end state is needed)."""
+
+
+class SteadyState(eqx.Module):
+    """What the steady-state iteration found (states in `cvsjax.STATE_NAMES` order).
+
+    **Fields:**
+    - `y_start`: the start-of-beat state whose beat changes it by `change` (< `tol` when
+      converged); differentiable (smooth law, forward mode) by the implicit function theorem.
+    - `change`: the last beat's `cvsjax.integrate.state_change`; `beats`: beats integrated.
+    - `result`: a `cvsjax.RESULTS` item (converged, max_beats or solver_failure; the
+      nonphysical check needs the sampled beat: `cvsjax.metrics.physical`).
+    - `history`: (max_beats,) the change after each beat (inf past `beats`, NaN for a
+      failed beat); `best_y`: the start state of the smallest change.
+    - `last`: the last beat integrated (`anderson_loop` only; None from `steady_state`).
+    """
+
+    y_start: Float[Array, "... 12"]
+    change: Float[Array, "..."]
+    beats: Int[Array, "..."]
+    result: RESULTS
+    history: Float[Array, "... max_beats"]
+    best_y: Float[Array, "... 12"]
+    last: Beat | None = None
+
+    @property
+    def converged(self) -> Bool[Array, "..."]:
+        return self.result == RESULTS.converged
 
 
 def anderson_step(xs, gs, count):
@@ -46,20 +79,17 @@ def _push(history, row):
     return jnp.concatenate([history[1:], row[None]], axis=0)
 
 
-def _beat_residual_and_trace(z, params, smoothing, config):
-    y0 = full_state(z, params.V_total)
-    y1, ts, trace, steps, ok, _ = beat(
-        params, y0, law="smooth", smoothing=smoothing, config=config,
-        adjoint=diffrax.ForwardMode(),
-    )  # fmt: skip
-    return reduce_state(y1) - z, (ts, trace, ok)
+def _beat_residual_and_trace(z, params, smoothing, solver):
+    out = beat(params, full_state(z, params.V_total), smoothing=smoothing, solver=solver,
+               adjoint=diffrax.ForwardMode())  # fmt: skip
+    return reduce_state(out.y_end) - z, out
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _newton_pieces(params, smoothing, z, config):
+@functools.partial(jax.jit, static_argnames=("n_points",))
+def _newton_pieces(params, smoothing, z, solver, n_points):
     def fn(zz):
-        res, (_, _, ok) = _beat_residual_and_trace(zz, params, smoothing, config)
-        return res, (res, ok)
+        res, out = _beat_residual_and_trace(zz, params, smoothing, solver)
+        return res, (res, out.ok)
 
     jac, (res, ok) = jax.jacfwd(fn, has_aux=True)(z)
     return res, jac, ok
@@ -70,7 +100,7 @@ def periodic_state(
     y0,
     *,
     smoothing: Smoothing | None = None,
-    config: SolverConfig = SolverConfig(),
+    solver: Solver | None = None,
     tol: float = 1e-11,
     max_iter: int = 12,
 ):
@@ -80,11 +110,12 @@ def periodic_state(
     Returns `(y_star, iterations, converged)`. Start from a few brute-force beats.
     """
     smoothing = Smoothing() if smoothing is None else smoothing
+    solver = resolve(solver, "smooth")
     z = reduce_state(jnp.asarray(y0))
     scale = jnp.abs(z) + 1.0
     last = np.inf
     for it in range(1, max_iter + 1):
-        res, jac, ok = _newton_pieces(params, smoothing, z, config)
+        res, jac, ok = _newton_pieces(params, smoothing, z, solver, STEADY_N_POINTS)
         if not bool(ok):
             return full_state(z, params.V_total), it, False
         step = jnp.linalg.solve(jac, -res)
@@ -103,7 +134,7 @@ def steady_metric_gradient(
     *,
     metric: str,
     smoothing: Smoothing | None = None,
-    config: SolverConfig = SolverConfig(),
+    solver: Solver | None = None,
 ):
     """d metric / d parameter at the periodic steady state `y_star`, by the implicit
     function theorem: dz*/dtheta = -(dF/dz)^-1 dF/dtheta with F(z) = Phi(z) - z.
@@ -112,39 +143,41 @@ def steady_metric_gradient(
     `cvsjax.metrics.waveform_metrics`. **Returns:** `(value, {name: derivative})`.
     """
     smoothing = Smoothing() if smoothing is None else smoothing
+    solver = resolve(solver, "smooth")
     names = tuple(names)
     theta = jnp.stack([jnp.asarray(getattr(params, n), dtype=jnp.float64) for n in names])
     z_star = reduce_state(jnp.asarray(y_star))
     value, ((f_z, f_theta), (m_z, m_theta)) = _metric_jacobians(
-        params, smoothing, z_star, theta, names, metric, config
+        params, smoothing, z_star, theta, solver, names, metric
     )
     dz_dtheta = -jnp.linalg.solve(f_z, f_theta)
     grad = m_theta + m_z @ dz_dtheta
     return float(value), {n: float(g) for n, g in zip(names, grad)}
 
 
-def _residual_and_metrics(z, params, smoothing, config):
-    res, (ts, trace, _) = _beat_residual_and_trace(z, params, smoothing, config)
-    return res, beat_metrics(params, ts, trace)
+def _residual_and_metrics(z, params, smoothing, solver):
+    res, out = _beat_residual_and_trace(z, params, smoothing, solver)
+    return res, beat_metrics(params, out.ts, out.trace)
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _steady_metrics(params, smoothing, z, config):
-    return _residual_and_metrics(z, params, smoothing, config)[1]
+@jax.jit
+def _steady_metrics(params, smoothing, z, solver):
+    return _residual_and_metrics(z, params, smoothing, solver)[1]
 
 
-def steady_metrics(params, y_star, *, smoothing=None, config: SolverConfig = SolverConfig()):
+def steady_metrics(params, y_star, *, smoothing=None, solver: Solver | None = None):
     """`waveform_metrics` (name -> float) of the smooth-law beat from `y_star`."""
     smoothing = Smoothing() if smoothing is None else smoothing
-    out = _steady_metrics(params, smoothing, reduce_state(jnp.asarray(y_star)), config)
+    solver = resolve(solver, "smooth")
+    out = _steady_metrics(params, smoothing, reduce_state(jnp.asarray(y_star)), solver)
     return {k: float(v) for k, v in out.items()}
 
 
-@functools.partial(jax.jit, static_argnames=("names", "metric", "config"))
-def _metric_jacobians(params, smoothing, z, theta, names, metric, config):
+@functools.partial(jax.jit, static_argnames=("names", "metric"))
+def _metric_jacobians(params, smoothing, z, theta, solver, names, metric):
     def fn(z, theta):
         p = with_values(params, **dict(zip(names, theta)))
-        res, metrics = _residual_and_metrics(z, p, smoothing, config)
+        res, metrics = _residual_and_metrics(z, p, smoothing, solver)
         return (res, metrics[metric]), metrics[metric]
 
     jacobians, value = jax.jacfwd(fn, argnums=(0, 1), has_aux=True)(z, theta)
@@ -153,14 +186,14 @@ def _metric_jacobians(params, smoothing, z, theta, names, metric, config):
 
 def steady_state(
     params: Parameters,
-    y0=None,
+    y0: Float[Array, "12"] | None = None,
     *,
-    law: str = "smooth",
+    valve_law: str = "smooth",
     smoothing: Smoothing | None = None,
-    config: SolverConfig = SolverConfig(n_points=2),
+    solver: Solver | None = None,
     tol: float = 1e-6,
     max_beats: int = 60,
-):
+) -> SteadyState:
     """Periodic steady state by Anderson acceleration, traceable: jit it, vmap it, and
     (smooth law) differentiate it in forward mode (`jax.jvp`, `jax.jacfwd`).
 
@@ -169,48 +202,52 @@ def steady_state(
     fixed shapes and no host round trip (`cvsjax.simulate` runs the same loop). Its
     derivative with respect to `params` is the implicit-function-theorem one at the fixed
     point, dz*/dtheta = (I - dPhi/dz)^-1 dPhi/dtheta, never a derivative of the
-    iterations; the smoothing widths and `y0` get no derivative.
+    iterations; `y_start` is the only output with a derivative (the smoothing widths,
+    `solver`, `tol` and `y0` get none).
 
-    **Returns:** `(y_start, change, beats, converged)`: the start-of-beat state whose
-    beat changes it by `change` (< `tol` when `converged`) and the beats used.
+    **Arguments:** `y0`: start state (default `cvsjax.initial_state`); `solver`: `Rodas4` or
+    `Kvaerno5` (default the law's); `tol`: steady-state tolerance (a traced value: a new
+    one reuses the compilation); `max_beats`: beat limit (static).
+
+    **Returns:** a `SteadyState` (`last` None).
     """
     y0 = initial_state(params) if y0 is None else jnp.asarray(y0)
     smoothing = Smoothing() if smoothing is None else smoothing
-    return _steady_state(params, y0, smoothing, law, config, tol, max_beats)[:4]
+    solver = resolve(solver, valve_law)
+    tol = jnp.asarray(tol, dtype=jnp.float64)
+    return SteadyState(*_steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats))
 
 
-def anderson_loop(params, y0, smoothing, law, config, tol, max_beats, beat_limit=None):
-    """The Anderson iteration of `steady_state`, with everything `cvsjax.simulate` reports.
+def anderson_loop(
+    params, y0, *, valve_law="smooth", smoothing=None, solver=None, tol=1e-6, max_beats=60,
+    n_points=STEADY_N_POINTS, beat_limit=None,
+) -> SteadyState:  # fmt: skip
+    """The Anderson iteration of `steady_state`, with the last beat integrated (`last`,
+    sampled at `n_points`; its start is `y_start` when converged), not differentiable.
 
     `beat_limit` (traceable, <= `max_beats`) stops earlier without a new compilation.
-
-    **Returns:** `(y, change, beats, converged, history, best_y, last)`: `history`
-    (max_beats,) the change after each beat (inf past `beats`), `best_y` the start state
-    of the smallest change, and `last` = `(y_start, y_end, trace, steps, ok, segments)` of
-    the last beat integrated (its start is `y` when converged).
     """
+    smoothing = Smoothing() if smoothing is None and valve_law == "smooth" else smoothing
+    solver = resolve(solver, valve_law)
+    run = functools.partial(beat, params, valve_law=valve_law, smoothing=smoothing,
+                            solver=solver, n_points=n_points)  # fmt: skip
     scale = state_scale(y0)
     hist = jnp.zeros((ANDERSON_MEMORY + 1, scale.shape[-1]))
     inf = jnp.asarray(jnp.inf)
     scaled = lambda y: reduce_state(y) / scale  # noqa: E731
-    shapes = jax.eval_shape(lambda y: beat(params, y, law=law, smoothing=smoothing,
-                                           config=config), y0)  # fmt: skip
-    zeros = [jnp.zeros(a.shape, a.dtype) for a in shapes]
-    last0 = (y0, zeros[0], zeros[2], zeros[3], zeros[4], zeros[5])
+    last0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(run, y0))
     history0 = jnp.full((max_beats,), jnp.inf)
 
     def body(carry):
         k, y, xs, gs, count, _, _, best_y, best_c, history, _ = carry
-        y1, _, trace, steps, ok_solve, seg = beat(
-            params, y, law=law, smoothing=smoothing, config=config
-        )
-        change = state_change(y, y1)
-        ok = ok_solve & jnp.isfinite(change) & jnp.all(jnp.isfinite(y1))
+        out = run(y)
+        change = out.change
+        ok = out.ok & jnp.isfinite(change) & jnp.all(jnp.isfinite(out.y_end))
         done = ok & (change < tol)
         better = ok & (change < best_c)
         best_y = jnp.where(better, y, best_y)
         best_c = jnp.where(better, change, best_c)
-        xs, gs = _push(xs, scaled(y)), _push(gs, scaled(y1))
+        xs, gs = _push(xs, scaled(y)), _push(gs, scaled(out.y_end))
         count = jnp.minimum(count + 1, ANDERSON_MEMORY + 1)
         g_next = jnp.where(k + 1 > ANDERSON_WARMUP, anderson_step(xs, gs, count), gs[-1])
         y_next = full_state(g_next * scale, params.V_total)
@@ -218,9 +255,8 @@ def anderson_loop(params, y0, smoothing, law, config, tol, max_beats, beat_limit
         count = jnp.where(ok, count, 0)
         y_next = jnp.where(done, y, y_next)
         history = history.at[k].set(jnp.where(ok, change, jnp.nan))
-        last = (y, y1, trace, steps, ok_solve, seg)
         stop = done | (~ok & jnp.isinf(best_c))  # the start state itself fails
-        return k + 1, y_next, xs, gs, count, change, stop, best_y, best_c, history, last
+        return k + 1, y_next, xs, gs, count, change, stop, best_y, best_c, history, out
 
     limit = max_beats if beat_limit is None else jnp.minimum(beat_limit, max_beats)
 
@@ -230,38 +266,119 @@ def anderson_loop(params, y0, smoothing, law, config, tol, max_beats, beat_limit
 
     carry = (0, y0, hist, hist, 0, inf, False, y0, inf, history0, last0)
     k, y, *_, change, _, best_y, _, history, last = jax.lax.while_loop(cond, body, carry)
-    return y, change, k, change < tol, history, best_y, last
+    result = classify(change < tol, jnp.any(jnp.isfinite(history)))
+    return SteadyState(y, change, k, result, history, best_y, last)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4, 5, 6))
-def _steady_state(params, y0, smoothing, law, config, tol, max_beats):
-    return anderson_loop(params, y0, smoothing, law, config, tol, max_beats)[:4]
+@functools.partial(jax.custom_jvp, nondiff_argnums=(5, 6))
+def _steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats):
+    out = anderson_loop(params, y0, valve_law=valve_law, smoothing=smoothing, solver=solver,
+                        tol=tol, max_beats=max_beats)  # fmt: skip
+    return out.y_start, out.change, out.beats, out.result, out.history, out.best_y
 
 
 @_steady_state.defjvp
-def _steady_state_jvp(law, config, tol, max_beats, primals, tangents):
-    if law != "smooth":
+def _steady_state_jvp(valve_law, max_beats, primals, tangents):
+    if valve_law != "smooth":
         raise NotImplementedError(
             "steady_state is differentiable with the smooth law only (the exact law's "
             "event times carry no sensitivities)"
         )
-    params, y0, smoothing = primals
+    params, y0, smoothing, solver, tol = primals
     t_params = tangents[0]
-    out = _steady_state(params, y0, smoothing, law, config, tol, max_beats)
-    y_star, change, beats, done = out
-    z_star = reduce_state(y_star)
+    out = _steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats)
+    z_star = reduce_state(out[0])
 
     def reduced_map(z, p):
         y1 = beat(
-            p, full_state(z, p.V_total), law=law, smoothing=smoothing, config=config,
-            adjoint=diffrax.ForwardMode(),
-        )[0]  # fmt: skip
+            p, full_state(z, p.V_total), valve_law=valve_law, smoothing=smoothing,
+            solver=solver, adjoint=diffrax.ForwardMode(), n_points=STEADY_N_POINTS,
+        ).y_end  # fmt: skip
         return reduce_state(y1)
 
     jac = jax.jacfwd(reduced_map)(z_star, params)
     _, rhs = jax.jvp(lambda p: reduced_map(z_star, p), (params,), (t_params,))
     dz = jnp.linalg.solve(jnp.eye(jac.shape[0]) - jac, rhs)
     _, dy = jax.jvp(full_state, (z_star, params.V_total), (dz, t_params.V_total))
-    float0 = jax.dtypes.float0
-    return out, (dy, jnp.zeros_like(change), np.zeros(jnp.shape(beats), float0),
-                 np.zeros(jnp.shape(done), float0))  # fmt: skip
+    zero = lambda x: np.zeros(jnp.shape(x), jax.dtypes.float0)  # noqa: E731
+    t_result = jax.tree.map(zero, out[3])
+    return out, (dy, jnp.zeros_like(out[1]), zero(out[2]), t_result, jnp.zeros_like(out[4]),
+                 jnp.zeros_like(out[5]))  # fmt: skip
+
+
+def steady_beat(
+    params: Parameters,
+    y0: Float[Array, "12"] | None = None,
+    *,
+    valve_law: str = "smooth",
+    smoothing: Smoothing | None = None,
+    solver: Solver | None = None,
+    tol: float = 1e-6,
+    max_beats: int = 60,
+    n_points: int = 1001,
+) -> tuple[SteadyState, Beat]:
+    """The steady state and its beat sampled at `n_points` over [0, T]: the traceable path
+    from parameters to signals that `cvsjax.simulate` takes under a trace.
+
+    Differentiable (smooth law) in forward and reverse mode (`jax.jacfwd`, `jax.grad`):
+    its derivative rule is linear in the tangents, with the Jacobian of the steady state
+    (implicit function theorem) and of the sampled beat taken in forward mode with respect
+    to the perturbed parameters only. Derivatives flow through `SteadyState.y_start` and
+    the beat's `y_start`, `y_end`, `ts` and `trace`; `y0`, the smoothing, `solver` and
+    `tol` get none.
+    """
+    y0 = initial_state(params) if y0 is None else jnp.asarray(y0)
+    smoothing = Smoothing() if smoothing is None else smoothing
+    solver = resolve(solver, valve_law)
+    tol = jnp.asarray(tol, dtype=jnp.float64)
+    steady, out = _steady_beat(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points)
+    return SteadyState(*steady), out
+
+
+def _sampled_beat(params, y_star, smoothing, solver, valve_law, n_points):
+    return beat(params, y_star, valve_law=valve_law, smoothing=smoothing, solver=solver,
+                n_points=n_points, adjoint=diffrax.ForwardMode())  # fmt: skip
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(5, 6, 7))
+def _steady_beat(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points):
+    steady = _steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats)
+    return steady, _sampled_beat(params, steady[0], smoothing, solver, valve_law, n_points)
+
+
+def _steady_beat_jvp(valve_law, max_beats, n_points, primals, tangents):
+    from jax.custom_derivatives import SymbolicZero
+
+    params, y0, smoothing, solver, tol = primals
+    out = _steady_beat(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points)
+    leaves, treedef = jax.tree.flatten(params)
+    t_leaves = treedef.flatten_up_to(tangents[0])
+    live = [i for i, t in enumerate(t_leaves) if not isinstance(t, SymbolicZero)]
+    y_star = out[0][0]
+
+    def differentiable(values):  # from the fixed point: one beat, then the IFT rule
+        new = list(leaves)
+        for i, v in zip(live, values):
+            new[i] = v
+        p = jax.tree.unflatten(treedef, new)
+        y = _steady_state(p, y_star, smoothing, solver, tol, valve_law, max_beats)[0]
+        b = _sampled_beat(p, y, smoothing, solver, valve_law, n_points)
+        return y, b.y_end, b.ts, b.trace
+
+    if live:
+        jac = jax.jacfwd(differentiable)(tuple(leaves[i] for i in live))
+        d = [sum(jnp.tensordot(j[k], jnp.asarray(t_leaves[i]), axes=jnp.ndim(leaves[i]))
+                 for k, i in enumerate(live)) for j in jac]  # fmt: skip
+    else:
+        d = [jnp.zeros_like(x) for x in (y_star, out[1].y_end, out[1].ts, out[1].trace)]
+    dy, dy_end, d_ts, d_trace = d
+    zero = lambda x: np.zeros(jnp.shape(x), jax.dtypes.float0)  # noqa: E731
+    steady = out[0]
+    t_steady = (dy, jnp.zeros_like(steady[1]), zero(steady[2]), jax.tree.map(zero, steady[3]),
+                jnp.zeros_like(steady[4]), jnp.zeros_like(steady[5]))  # fmt: skip
+    b = out[1]
+    t_beat = Beat(dy, dy_end, d_ts, d_trace, zero(b.steps), zero(b.ok), zero(b.segments))
+    return out, (t_steady, t_beat)
+
+
+_steady_beat.defjvp(_steady_beat_jvp, symbolic_zeros=True)

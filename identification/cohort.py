@@ -37,14 +37,23 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 import cvsjax
 from cvsjax._io import atomic_write, atomic_write_text
-from cvsjax.integrate import SolverConfig
-from cvsjax.metrics import METRIC_NAMES, beat_metrics, event_metrics, extremes, nonphysical_detail
-from cvsjax.model import IDX, VOLUME_IDX, signals_on_grid
+from cvsjax.metrics import (
+    METRIC_NAMES,
+    beat_metrics,
+    event_metrics,
+    extremes,
+    nonphysical_detail,
+    physical,
+)
+from cvsjax.model import IDX, N_STATES, VOLUME_IDX, signals_on_grid
 from cvsjax.parameters import NAMES, check_names, initial_state, suggest, with_values
+from cvsjax.results import STEADY_RESULT_NAMES, names_of, with_physical_check
 from cvsjax.smoothing import Smoothing
+from cvsjax.solver import Rodas4, Solver, resolve, with_tolerance
 from cvsjax.steady import anderson_loop, steady_state
 
-STATUSES = ("converged", "max_beats", "solver_failure", "invalid_parameters", "nonphysical")
+STATUSES = STEADY_RESULT_NAMES
+"""A member's `status`: a name of `cvsjax.RESULTS`."""
 COHORT_RTOL = 1e-5
 """Integrator tolerance of cohorts (rtol = atol). Against rtol 1e-8 (IMI members) the
 metrics agree within 1e-5 relative (worst Q_mt_peak, 7e-6; 1e-7 at rtol 1e-6; event
@@ -311,35 +320,41 @@ def read_members_csv(path) -> pd.DataFrame:
 # --- the compiled chunk --------------------------------------------------------------------
 
 
+def cohort_solver(rtol: float = COHORT_RTOL, max_steps: int = 20_000) -> Rodas4:
+    """The cohorts' integrator: Rodas4 at rtol = atol = `rtol`."""
+    return Rodas4(rtol=rtol, atol=rtol, max_steps=max_steps)
+
+
 def warm_start(y_ref, base, params):
     """A start state for `params` from `y_ref`, a (steady) state of `base`: volumes scaled
     to `params.V_total`, the aperture shifted with dc, flows as they are."""
-    volume = jnp.zeros(12, bool).at[jnp.array(VOLUME_IDX)].set(True)
+    volume = jnp.zeros(N_STATES, bool).at[jnp.array(VOLUME_IDX)].set(True)
     y = jnp.where(volume, y_ref * (params.V_total / base.V_total), y_ref)
     return y.at[IDX["A_mt"]].add(params.dc - base.dc)
 
 
-@functools.partial(jax.jit, static_argnames=("names", "config", "tol", "max_beats"))
-def _solve_chunk(base, theta, y_ref, starts, given, rtol, beat_limit, smoothing, names, config,
-                 tol, max_beats):  # fmt: skip
+@functools.partial(jax.jit, static_argnames=("names", "max_beats", "n_points"))
+def _solve_chunk(base, theta, y_ref, starts, given, solver, tol, beat_limit, smoothing, names,
+                 max_beats, n_points):  # fmt: skip
     """The chunk's members, each from `warm_start` or, where `given`, from `starts` (chunk, 12).
-    `rtol` (= atol) and `beat_limit` are traced: a second pass reuses the compilation."""
-    config = dataclasses.replace(config, rtol=rtol, atol=rtol)
+    `solver` (its tolerances), `tol` and `beat_limit` are traced: a second pass reuses the
+    compilation. Each member's `result` is classified as `cvsjax.simulate` classifies it."""
 
     def member(row, start, use_start):
         p = with_values(base, **{n: row[i] for i, n in enumerate(names)})
         y0 = jnp.where(use_start, start, warm_start(y_ref, base, p))
-        y, change, beats, done, history, best_y, last = anderson_loop(
-            p, y0, smoothing, "smooth", config, tol, max_beats, beat_limit
-        )
-        _, y_end, trace, _, ok, _ = last
-        ts = jnp.linspace(0.0, p.period, config.n_points)
-        sig = signals_on_grid(p, ts, trace)
-        failed = jnp.all(~jnp.isfinite(history)) | ~ok
+        found = anderson_loop(
+            p, y0, smoothing=smoothing, solver=solver, tol=tol, max_beats=max_beats,
+            n_points=n_points, beat_limit=beat_limit,
+        )  # fmt: skip
+        last = found.last
+        sig = signals_on_grid(p, last.ts, last.trace)
+        ranges = extremes(last.ts, sig, xp=jnp)
         return dict(
-            change=change, beats=beats, converged=done, failed=failed, best_y=best_y,
-            metrics=beat_metrics(p, ts, trace), signals={k: sig[k] for k in _EVENT_SIGNALS},
-            ranges=extremes(ts, sig, xp=jnp),
+            change=found.change, beats=found.beats, best_y=found.best_y,
+            result=with_physical_check(found.result, physical(ranges, p)),
+            metrics=beat_metrics(p, last.ts, last.trace),
+            signals={k: sig[k] for k in _EVENT_SIGNALS}, ranges=ranges,
         )  # fmt: skip
 
     return jax.vmap(member)(theta, starts, given)
@@ -394,21 +409,23 @@ def _whole_devices(chunk_size: int) -> int:
     return math.ceil(int(chunk_size) / devices) * devices
 
 
-@functools.partial(jax.jit, static_argnames=("config", "tol", "max_beats"))
-def _base_steady_state(base, smoothing, config, tol, max_beats):
-    return steady_state(base, smoothing=smoothing, config=config, tol=tol, max_beats=max_beats)
+@functools.partial(jax.jit, static_argnames=("max_beats",))
+def _base_steady_state(base, smoothing, solver, tol, max_beats):
+    return steady_state(base, smoothing=smoothing, solver=solver, tol=tol, max_beats=max_beats)
 
 
-def _reference_state(base, smoothing, config, tol, max_beats):
+def _reference_state(base, smoothing, solver, tol, max_beats):
     """The members' common start: the base's steady state (Smith's start if that fails).
     From it a cohort member needs ~11 beats instead of ~13, and the slowest of a chunk
     (which all its lanes wait for) 12-13 instead of 15-19 (measured, IMI)."""
-    y, _, _, converged = _base_steady_state(base, smoothing, config, tol, max_beats)
-    y = np.asarray(y)
-    return y if bool(converged) and np.isfinite(y).all() else np.asarray(initial_state(base))
+    found = _base_steady_state(base, smoothing, solver, tol, max_beats)
+    y = np.asarray(found.y_start)
+    ok = bool(found.converged) and np.isfinite(y).all()
+    return y if ok else np.asarray(initial_state(base))
 
 
-def _run_chunk(base, names, values, y_ref, smoothing, config, tol, max_beats, chunk_size, mesh):
+def _run_chunk(base, names, values, y_ref, smoothing, solver, tol, max_beats, n_points,
+               chunk_size, mesh):  # fmt: skip
     """Rows of the cohort table for `values` (m <= chunk_size members, padded to fixed shape).
 
     Above `RETRY_RTOL` the chunk runs at most `FIRST_PASS_BEATS` beats; its unconverged
@@ -422,43 +439,43 @@ def _run_chunk(base, names, values, y_ref, smoothing, config, tol, max_beats, ch
     base_np = jax.tree.map(np.asarray, base)
     sm_np = jax.tree.map(np.asarray, smoothing)
 
-    def solve(theta, starts, given, rtol, beat_limit):
+    def solve(theta, starts, given, solver, beat_limit):
         return _gather(_solve_chunk(
             base_np, _sharded(theta, mesh), y_ref, _sharded(starts, mesh), _sharded(given, mesh),
-            rtol, beat_limit, sm_np, names, config, tol, max_beats,
+            solver, tol, beat_limit, sm_np, names, max_beats, n_points,
         ))  # fmt: skip
 
-    first_rtol = config.rtol
+    first_rtol = float(solver.rtol)
     retrying = first_rtol > RETRY_RTOL
     no_starts = np.zeros((chunk_size, len(y_ref))), np.zeros(chunk_size, bool)
-    out = solve(theta, *no_starts, first_rtol, FIRST_PASS_BEATS if retrying else max_beats)
+    out = solve(theta, *no_starts, solver, FIRST_PASS_BEATS if retrying else max_beats)
     retry = np.zeros(chunk_size, bool)
-    retry[:m] = valid & ~out["failed"][:m] & ~out["converged"][:m]
+    retry[:m] = valid & (names_of(out["result"])[:m] == "max_beats")
     if retrying and retry.any():  # from the best state of the first pass
         again = solve(np.where(retry[:, None], theta, base_row), out["best_y"], retry,
-                      RETRY_RTOL, max_beats)  # fmt: skip
+                      with_tolerance(solver, RETRY_RTOL), max_beats)  # fmt: skip
         first_beats = out["beats"]
         out = jax.tree.map(lambda a, b: np.where(_lanes(retry, a), b, a), out, again)
         out["beats"] = np.where(retry, first_beats + out["beats"], out["beats"])
+    results = names_of(out["result"])
     rows = []
     for i in range(m):
         row = {n: float(v) for n, v in zip(names, values[i])}
         metrics = dict.fromkeys(COHORT_METRICS, math.nan)
         status, note = "invalid_parameters", detail[i]
         if valid[i]:
-            if out["failed"][i]:
-                status, note = "solver_failure", "the integrator failed or a state was not finite"
+            status = str(results[i])
+            if status == "solver_failure":
+                note = "the integrator failed or a state was not finite"
             else:
-                status = "converged" if out["converged"][i] else "max_beats"
                 metrics.update({k: float(v[i]) for k, v in out["metrics"].items()})
-                metrics.update(_event_metrics(base, row, out, i, config, smoothing))
+                metrics.update(_event_metrics(base, row, out, i, n_points, smoothing))
                 missing = [k for k, v in metrics.items() if not math.isfinite(v)]
-                ranges = {k: tuple(x[i] for x in v) for k, v in out["ranges"].items()}
-                why = nonphysical_detail(ranges, _member(base, row))
                 if status == "max_beats":
                     note = f"not steady after {int(out['beats'][i])} beats; last beat's metrics"
-                elif why:
-                    status, note = "nonphysical", why
+                elif status == "nonphysical":
+                    ranges = {k: tuple(x[i] for x in v) for k, v in out["ranges"].items()}
+                    note = nonphysical_detail(ranges, _member(base, row))
                 elif missing:
                     note = "no value (event not found): " + ", ".join(missing)
                 if retry[i]:
@@ -483,9 +500,9 @@ def _member(base, row):
                        Amax=get("Amax"))  # fmt: skip
 
 
-def _event_metrics(base, row, out, i, config, smoothing):
+def _event_metrics(base, row, out, i, n_points, smoothing):
     member = _member(base, row)
-    ts = np.linspace(0.0, member.period, config.n_points)
+    ts = np.linspace(0.0, member.period, n_points)
     traces = {k: v[i] for k, v in out["signals"].items()}
     events = event_metrics(ts, traces, member, "smooth", smoothing)
     return {k: float(events[k]) for k in COHORT_METRICS if k in events}
@@ -506,10 +523,9 @@ def simulate_cohort(
     chunk_size: int | None = None,
     tol: float = 1e-6,
     max_beats: int = 60,
-    rtol: float = COHORT_RTOL,
+    solver: Solver | None = None,
     smoothing: Smoothing | None = None,
     n_points: int = 1001,
-    max_steps: int = 20_000,
     progress: bool = True,
     on_chunk=None,
     skip_chunks=(),
@@ -524,9 +540,10 @@ def simulate_cohort(
       chunk is padded, so the whole cohort compiles once.
     - `tol`, `max_beats`: steady-state tolerance and beat limit (Anderson, as `simulate`).
       Every member starts from the base's steady state (`warm_start`).
-    - `rtol`: integrator tolerance (rtol = atol; `COHORT_RTOL` says why 1e-5).
-    - `n_points`: samples of the beat from which the metrics are located; `max_steps`:
-      integrator steps allowed per beat (a member that needs more is a solver failure).
+    - `solver`: the integrator, default `cohort_solver()` (Rodas4 at rtol = atol =
+      `COHORT_RTOL`, which says why 1e-5); a member that needs more than its `max_steps`
+      steps in a beat is a solver failure.
+    - `n_points`: samples of the beat from which the metrics are located.
     - `on_chunk(index, rows)`: called after each chunk (checkpoints); chunks whose index
       is in `skip_chunks` are not run (already done).
 
@@ -539,7 +556,7 @@ def simulate_cohort(
     values = table.to_numpy(dtype=float)
     smoothing = Smoothing() if smoothing is None else smoothing
     chunk_size = _whole_devices(chunk_size or default_chunk_size(len(values)))
-    config = SolverConfig(rtol=rtol, atol=rtol, n_points=n_points, max_steps=max_steps)
+    solver = cohort_solver() if solver is None else resolve(solver, "smooth")
     mesh = _mesh()
     y_ref = None
     n_chunks = math.ceil(len(values) / chunk_size)
@@ -552,10 +569,9 @@ def simulate_cohort(
             bar.update(hi - lo)
             continue
         if y_ref is None:
-            y_ref = _reference_state(base, smoothing, dataclasses.replace(config, n_points=2),
-                                     tol, max_beats)  # fmt: skip
-        chunk_rows = _run_chunk(base, names, values[lo:hi], y_ref, smoothing, config, tol,
-                                max_beats, chunk_size, mesh)  # fmt: skip
+            y_ref = _reference_state(base, smoothing, solver, tol, max_beats)
+        chunk_rows = _run_chunk(base, names, values[lo:hi], y_ref, smoothing, solver, tol,
+                                max_beats, n_points, chunk_size, mesh)  # fmt: skip
         for j, r in enumerate(chunk_rows):
             r["member"] = lo + j
         rows.extend(chunk_rows)
@@ -641,7 +657,8 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
     try:
         ours = simulate_cohort(
             base, members, chunk_size=chunk_size, tol=config.tol, max_beats=config.max_beats,
-            rtol=config.rtol, progress=progress, on_chunk=save, skip_chunks=tuple(done),
+            solver=cohort_solver(config.rtol), progress=progress, on_chunk=save,
+            skip_chunks=tuple(done),
         )  # fmt: skip
     except KeyboardInterrupt:
         n_done = len([n for n in os.listdir(chunk_dir) if n.endswith(".csv")])

@@ -130,12 +130,13 @@ class Problem(eqx.Module):
         theta = self.transform.to_theta(u[:k])
         shift = u[k] if self.fit_shift else 0.0
         q = with_values(self.base, **dict(zip(self.names, theta)))
-        y_star, _, _, ok = steady_state(
+        steady = steady_state(
             q, y_guess, smoothing=smoothing, tol=self.tol, max_beats=self.max_beats
         )
+        y_star, ok = steady.y_start, steady.converged
         tau = jnp.mod(t - shift, q.period)
         grid = jnp.linspace(0.0, q.period, SCALAR_GRID) if self.scalars else tau[:0]
-        _, _, trace, *_ = beat(q, y_star, smoothing=smoothing, ts=jnp.concatenate([tau, grid]))
+        trace = beat(q, y_star, smoothing=smoothing, ts=jnp.concatenate([tau, grid])).trace
         n = tau.shape[0]
         parts = []
         if self.signals:
@@ -778,7 +779,7 @@ def _model_curves(problem, u, y, smoothing, ts):
     q = with_values(problem.base, **dict(zip(problem.names, problem.transform.to_theta(u[:k]))))
     shift = u[k] if problem.fit_shift else 0.0
     tau = jnp.mod(ts - shift, q.period)
-    _, _, trace, *_ = beat(q, y, smoothing=smoothing, ts=tau)
+    trace = beat(q, y, smoothing=smoothing, ts=tau).trace
     return signals_on_grid(q, tau, trace)
 
 

@@ -20,12 +20,13 @@ import numpy as np
 import pandas as pd
 
 from cvsjax._io import atomic_write
-from cvsjax.integrate import SolverConfig, beat
+from cvsjax.integrate import beat
 from cvsjax.metrics import METRIC_UNITS, WAVEFORM_METRICS, beat_metrics
 from cvsjax.model import SIGNAL_UNITS, signals_on_grid
 from cvsjax.parameters import check_names, suggest, with_values
 from cvsjax.plotting import new_figure, save_figure
 from cvsjax.smoothing import Smoothing
+from cvsjax.solver import resolve
 from cvsjax.steady import steady_state
 
 from . import global_sensitivity as gsa
@@ -54,24 +55,24 @@ def check_request(names, metrics, method):
 
 
 @functools.partial(jax.jit, static_argnames=("names", "metrics", "signals", "n_points"))
-def _local_jacobian(base, theta, smoothing, names, metrics, signals, n_points):
+def _local_jacobian(base, theta, smoothing, solver, tol, names, metrics, signals, n_points):
     def outputs(theta):
         p = with_values(base, **dict(zip(names, theta)))
-        y_star, _, _, ok = steady_state(p, smoothing=smoothing)
-        config = SolverConfig(n_points=n_points)
-        _, ts, trace, *_ = beat(p, y_star, smoothing=smoothing, config=config)
-        m = beat_metrics(p, ts, trace)
-        sig = signals_on_grid(p, ts, trace)
+        steady = steady_state(p, smoothing=smoothing, solver=solver, tol=tol)
+        b = beat(p, steady.y_start, smoothing=smoothing, solver=solver, n_points=n_points)
+        m = beat_metrics(p, b.ts, b.trace)
+        sig = signals_on_grid(p, b.ts, b.trace)
         out = (jnp.stack([m[k] for k in metrics]), jnp.stack([sig[s] for s in signals]))
-        return out, (out, ok, ts)
+        return out, (out, steady.converged, b.ts)
 
     jac, (values, ok, ts) = jax.jacfwd(outputs, has_aux=True)(theta)
     return values, jac, ok, ts
 
 
 def local(params, names, metrics=DIFFERENTIABLE_METRICS, *, smoothing=None, n_points=501,
-          signals=WAVEFORM_SIGNALS):  # fmt: skip
-    """Local sensitivities at `params` (smooth law, steady state to 1e-6).
+          signals=WAVEFORM_SIGNALS, solver=None, tol=1e-6):  # fmt: skip
+    """Local sensitivities at `params` (smooth law, steady state to `tol`, integrator
+    `solver`, default Rodas4 at 1e-6).
 
     **Returns:** `(table, waveforms)`: `table` a DataFrame indexed by metric with a column
     per parameter, d log(metric) / d log(parameter) (NaN where the metric is 0);
@@ -83,8 +84,9 @@ def local(params, names, metrics=DIFFERENTIABLE_METRICS, *, smoothing=None, n_po
     smoothing = Smoothing() if smoothing is None else smoothing
     theta = jnp.asarray([float(getattr(params, n)) for n in names])
     values, (d_metrics, d_signals), ok, ts = _local_jacobian(
-        params, theta, smoothing, names, metrics, signals, n_points
-    )
+        params, theta, smoothing, resolve(solver, "smooth"), tol, names, metrics, signals,
+        n_points,
+    )  # fmt: skip
     if not bool(ok):
         raise RuntimeError("sensitivity: the steady state did not converge at this point")
     values, theta_np = np.asarray(values[0]), np.asarray(theta)
@@ -110,11 +112,11 @@ def _bounds(params, names, spread, bounds):
     return np.array(out)
 
 
-def _evaluate(params, names, unit, spread, bounds, progress, chunk_size):
+def _evaluate(params, names, unit, spread, bounds, progress, chunk_size, solver, tol):
     b = _bounds(params, names, spread, bounds)
     members = pd.DataFrame(b[:, 0] + unit * (b[:, 1] - b[:, 0]), columns=list(names))
-    cohort = simulate_cohort(params, members, progress=progress, chunk_size=chunk_size)
-    return cohort
+    return simulate_cohort(params, members, progress=progress, chunk_size=chunk_size,
+                           solver=solver, tol=tol)  # fmt: skip
 
 
 def _outputs(cohort, metrics):
@@ -132,8 +134,9 @@ def _tidy(idx, names, metrics, keys, n_used) -> pd.DataFrame:
 
 
 def sobol(params, names, metrics, *, n=64, spread=0.3, bounds=None, seed=0, progress=True,
-          chunk_size=None):  # fmt: skip
-    """First-order and total Sobol' indices with 95 % bootstrap intervals.
+          chunk_size=None, solver=None, tol=1e-6):  # fmt: skip
+    """First-order and total Sobol' indices with 95 % bootstrap intervals (the design points
+    a cohort: `solver`, `tol` as `simulate_cohort`'s).
 
     Parameters uniform on [v (1 - spread), v (1 + spread)] (or `bounds`: name -> (lo, hi));
     n (d + 2) model runs (Saltelli design, `n` base rows). **Returns:** `(table, cohort)`:
@@ -143,7 +146,7 @@ def sobol(params, names, metrics, *, n=64, spread=0.3, bounds=None, seed=0, prog
     names, metrics = tuple(names), tuple(metrics)
     check_request(names, metrics, "sobol")
     unit = gsa.saltelli_sample(len(names), n, seed)
-    cohort = _evaluate(params, names, unit, spread, bounds, progress, chunk_size)
+    cohort = _evaluate(params, names, unit, spread, bounds, progress, chunk_size, solver, tol)
     idx = gsa.sobol_indices(_outputs(cohort, metrics), len(names), seed=seed)
     n_used = np.broadcast_to(idx["n_used"], (len(names), len(metrics)))
     return _tidy(idx, names, metrics, ("S1", "S1_low", "S1_high", "ST", "ST_low", "ST_high"),
@@ -151,16 +154,17 @@ def sobol(params, names, metrics, *, n=64, spread=0.3, bounds=None, seed=0, prog
 
 
 def morris(params, names, metrics, *, r=20, levels=4, spread=0.3, bounds=None, seed=0,
-           progress=True, chunk_size=None):  # fmt: skip
+           progress=True, chunk_size=None, solver=None, tol=1e-6):  # fmt: skip
     """Morris screening: mu, mu* (with 95 % bootstrap interval) and sigma of the elementary
-    effects, per unit of each parameter's range [metric unit], r (d + 1) model runs.
+    effects, per unit of each parameter's range [metric unit], r (d + 1) model runs
+    (`solver`, `tol` as `simulate_cohort`'s).
 
     **Returns:** `(table, cohort)` as `sobol`.
     """
     names, metrics = tuple(names), tuple(metrics)
     check_request(names, metrics, "morris")
     unit = gsa.morris_sample(len(names), r, levels, seed)
-    cohort = _evaluate(params, names, unit, spread, bounds, progress, chunk_size)
+    cohort = _evaluate(params, names, unit, spread, bounds, progress, chunk_size, solver, tol)
     idx = gsa.morris_indices(unit, _outputs(cohort, metrics), r, seed=seed)
     keys = ("mu", "mu_star", "mu_star_low", "mu_star_high", "sigma")
     return _tidy(idx, names, metrics, keys, idx["n_used"]), cohort

@@ -15,17 +15,22 @@ from cvsjax.integrate import beat
 from cvsjax.model import SIGNAL_NAMES, signals_on_grid
 from cvsjax.parameters import Parameters, suggest
 from cvsjax.smoothing import Smoothing
+from cvsjax.solver import Solver, resolve
 from cvsjax.steady import steady_state
 
 DEFAULT_SIGNALS = ("P_lv", "P_ao", "P_pu", "Q_mt")
 
 
+SYNTH_TOL = 1e-8
+"""Steady-state tolerance of synthetic data (below any fit's noise floor)."""
+
+
 @jax.jit
-def _curves(params, smoothing, ts):
-    y_star, change, beats, ok = steady_state(params, smoothing=smoothing, tol=1e-8, max_beats=60)
+def _curves(params, smoothing, ts, solver, tol):
+    steady = steady_state(params, smoothing=smoothing, solver=solver, tol=tol, max_beats=60)
     tau = jnp.mod(ts, params.period)
-    _, _, trace, *_ = beat(params, y_star, smoothing=smoothing, ts=tau)
-    return signals_on_grid(params, tau, trace), ok
+    trace = beat(params, steady.y_start, smoothing=smoothing, solver=solver, ts=tau).trace
+    return signals_on_grid(params, tau, trace), steady.converged
 
 
 def synthesize(
@@ -37,9 +42,12 @@ def synthesize(
     beats: int = 1,
     seed: int = 0,
     smoothing: Smoothing | None = None,
+    solver: Solver | None = None,
+    tol: float = SYNTH_TOL,
 ):
     """Steady-state curves of `params` (smooth law) sampled at `rate` [Hz] over `beats`
     beats, with Gaussian noise of std `noise` x (max - min) of each clean signal.
+    `solver`: the integrator (default Rodas4 at 1e-6); `tol`: steady-state tolerance.
 
     **Returns:** `(t, values, noise_std)`: times [s], signal -> values in model units, and
     signal -> the noise std used [model unit].
@@ -55,7 +63,7 @@ def synthesize(
     smoothing = Smoothing() if smoothing is None else smoothing
     period = float(params.period)
     t = np.arange(int(round(beats * period * rate))) / rate
-    curves, ok = _curves(params, smoothing, jnp.asarray(t))
+    curves, ok = _curves(params, smoothing, jnp.asarray(t), resolve(solver, "smooth"), tol)
     if not bool(ok):
         raise RuntimeError("synth: the model did not reach a periodic steady state")
     rng = np.random.default_rng(seed)

@@ -48,7 +48,7 @@ def test_cohort_equals_a_loop_of_simulate(imi_cohort):
         row = imi_cohort.iloc[i]
         assert row["status"] == status
         params = cvsjax.with_values(base, **MEMBERS.iloc[i].to_dict())
-        sol = cvsjax.simulate(params, rtol=rtol, atol=rtol)  # from Smith's start, not warm
+        sol = cvsjax.simulate(params, solver=cvsjax.Rodas4(rtol=rtol, atol=rtol))  # Smith's start
         assert sol.result == status
         expected = cvsjax.metrics(sol)
         for name in cohort.COHORT_METRICS:
@@ -81,8 +81,8 @@ def test_invalid_member_is_marked_and_the_rest_go_on(imi_cohort):
 def test_solver_failure_is_marked_not_nan():
     # 900 steps per beat at rtol 1e-6: too few at 60 bpm (~950 needed), enough at 130 bpm
     members = pd.DataFrame({"HR": [60.0, 130.0]})
-    df = cohort.simulate_cohort(cvsjax.preset("imi"), members, max_steps=900, rtol=1e-6,
-                                progress=False)  # fmt: skip
+    solver = cvsjax.Rodas4(rtol=1e-6, atol=1e-6, max_steps=900)
+    df = cohort.simulate_cohort(cvsjax.preset("imi"), members, solver=solver, progress=False)
     assert list(df["status"]) == ["solver_failure", "converged"]
     assert df.loc[0, "detail"] and np.isnan(df.loc[0, "EF"])
     assert np.isfinite(df.loc[1, list(cohort.COHORT_METRICS)].to_numpy(float)).all()

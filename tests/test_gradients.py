@@ -4,19 +4,18 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax.integrate import SolverConfig
 from cvsjax.steady import periodic_state, steady_metric_gradient, steady_metrics
 
 NAMES = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 METRICS = ("ESV", "SV_forward")
-CONFIG = SolverConfig(rtol=1e-8, atol=1e-8)
+SOLVER = cvsjax.Rodas4(rtol=1e-8, atol=1e-8)
 
 
 @pytest.fixture(scope="module")
 def imi_fixed_point(steady):
     p = cvsjax.preset("imi")
     y_star, iterations, converged = periodic_state(
-        p, steady("imi", "smooth").y_start, config=CONFIG
+        p, steady("imi", "smooth").y_start, solver=SOLVER
     )
     assert converged
     return p, y_star
@@ -31,7 +30,7 @@ def test_newton_fixed_point_is_a_brute_force_steady_state(imi_fixed_point, stead
 def test_steady_state_gradients_match_central_differences(imi_fixed_point):
     p, y_star = imi_fixed_point
     grads = {
-        m: steady_metric_gradient(p, NAMES, y_star, metric=m, config=CONFIG)[1] for m in METRICS
+        m: steady_metric_gradient(p, NAMES, y_star, metric=m, solver=SOLVER)[1] for m in METRICS
     }
     for name in NAMES:
         x = float(getattr(p, name))
@@ -39,9 +38,9 @@ def test_steady_state_gradients_match_central_differences(imi_fixed_point):
         vals = []
         for sign in (1, -1):
             q = cvsjax.with_values(p, **{name: x + sign * h})
-            yq, _, ok = periodic_state(q, y_star, config=CONFIG)
+            yq, _, ok = periodic_state(q, y_star, solver=SOLVER)
             assert ok
-            vals.append(steady_metrics(q, yq, config=CONFIG))
+            vals.append(steady_metrics(q, yq, solver=SOLVER))
         for m in METRICS:
             fd = (vals[0][m] - vals[1][m]) / (2 * h)
             assert grads[m][name] == pytest.approx(fd, rel=1e-4), (m, name)
@@ -63,14 +62,13 @@ def test_forward_derivative_through_traceable_steady_state(imi_fixed_point):
 
     def esv(theta):
         q = cvsjax.with_values(p, **dict(zip(names, theta)))
-        y, *_ = steady_state(q, y_star, config=SolverConfig(rtol=1e-8, atol=1e-8, n_points=2),
-                             tol=1e-9)  # fmt: skip
-        _, ts, trace, *_ = beat(q, y, config=CONFIG, adjoint=diffrax.ForwardMode())
-        return beat_metrics(q, ts, trace)["ESV"]
+        y = steady_state(q, y_star, solver=SOLVER, tol=1e-9).y_start
+        b = beat(q, y, solver=SOLVER, adjoint=diffrax.ForwardMode())
+        return beat_metrics(q, b.ts, b.trace)["ESV"]
 
     theta = jnp.array([float(p.Ks), float(p.Ees_lvf)])
     grad = jax.jit(jax.jacfwd(esv))(theta)
-    _, ref = steady_metric_gradient(p, names, y_star, metric="ESV", config=CONFIG)
+    _, ref = steady_metric_gradient(p, names, y_star, metric="ESV", solver=SOLVER)
     np.testing.assert_allclose(np.asarray(grad), [ref[n] for n in names], rtol=1e-5)
 
 
@@ -88,16 +86,15 @@ def test_ift_gradient_equals_the_derivative_of_a_long_brute_force_run(steady):
     p = cvsjax.preset("imi")
     y_star = jnp.asarray(steady("imi", "smooth").y_start)
     names = ("Ks", "Ees_lvf", "dc")
-    short = SolverConfig(n_points=2)
 
     def esv_after(theta, n_beats):
         q = cvsjax.with_values(p, **dict(zip(names, theta)))
-        y = jax.lax.fori_loop(0, n_beats, lambda i, y: beat(q, y, config=short)[0], y_star)
-        _, ts, trace, *_ = beat(q, y)
-        return beat_metrics(q, ts, trace)["ESV"]
+        y = jax.lax.fori_loop(0, n_beats, lambda i, y: beat(q, y, n_points=2).y_end, y_star)
+        b = beat(q, y)
+        return beat_metrics(q, b.ts, b.trace)["ESV"]
 
     theta = jnp.array([float(getattr(p, n)) for n in names])
-    _, ift = steady_metric_gradient(p, names, y_star, metric="ESV", config=SolverConfig())
+    _, ift = steady_metric_gradient(p, names, y_star, metric="ESV")
     ift = np.array([ift[n] for n in names])
     long_run = jax.jit(jax.jacfwd(lambda th: esv_after(th, 150)))(theta)
     np.testing.assert_allclose(np.asarray(long_run), ift, rtol=1e-4)

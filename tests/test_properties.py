@@ -22,7 +22,7 @@ import cvsjax
 from cvsjax.metrics import WAVEFORM_METRICS
 from cvsjax.model import VOLUMES
 from cvsjax.parameters import NAMES
-from cvsjax.simulate import RESULTS
+from cvsjax.simulate import RESULT_NAMES
 
 SETTINGS = dict(deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow])  # fmt: skip
@@ -44,7 +44,7 @@ def _check(preset, factors):
         assert any(n in str(err) for n in values), str(err)
         return "invalid"
     sol = cvsjax.simulate(params, max_beats=MAX_BEATS)
-    assert sol.result in RESULTS
+    assert sol.result in RESULT_NAMES
     if sol.result != "converged":
         assert sol.result != "nonphysical" or sol.detail
         return sol.result

@@ -8,7 +8,7 @@ import pytest
 
 import cvsjax
 from cvsjax import rosenbrock
-from cvsjax.integrate import _SPARSITY, SolverConfig, beat
+from cvsjax.integrate import _SPARSITY, beat
 from cvsjax.model import JACOBIAN_PATTERN, vector_field
 from cvsjax.smoothing import Smoothing
 
@@ -24,8 +24,8 @@ def beats():
     out = {}
     for name in cvsjax.PRESETS:
         p, f = _field(name)
-        _, ts, trace, *_ = beat(p, cvsjax.initial_state(p), config=SolverConfig(n_points=201))
-        out[name] = (f, ts, trace)
+        b = beat(p, cvsjax.initial_state(p), n_points=201)
+        out[name] = (f, b.ts, b.trace)
     return out
 
 

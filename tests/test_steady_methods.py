@@ -9,7 +9,8 @@ from cvsjax.parameters import NAMES
 
 def _compare(p, law, tol):
     rtol = 1e-6 if law == "exact" else 1e-8  # the smooth law's beat map is noisier
-    kw = dict(valve_law=law, tol=tol, max_beats=600, rtol=rtol, atol=rtol)
+    integrator = cvsjax.Kvaerno5 if law == "exact" else cvsjax.Rodas4
+    kw = dict(valve_law=law, tol=tol, max_beats=600, solver=integrator(rtol=rtol, atol=rtol))
     fast = cvsjax.simulate(p, **kw)
     brute = cvsjax.simulate(p, method="brute", **kw)
     # steady both ("nonphysical" is steady too: some random sets give a negative V_vc)
@@ -51,13 +52,13 @@ def test_anderson_matches_brute_force_random_imi(seed):
 
 @pytest.mark.parametrize("preset", ["healthy", "imi"])
 def test_anderson_smooth_law_reaches_the_newton_fixed_point(preset):
-    from cvsjax.integrate import SolverConfig
     from cvsjax.steady import periodic_state
 
     p = cvsjax.preset(preset)
-    fast = cvsjax.simulate(p, tol=1e-8, rtol=1e-8, atol=1e-8)
+    tight = cvsjax.Rodas4(rtol=1e-8, atol=1e-8)
+    fast = cvsjax.simulate(p, tol=1e-8, solver=tight)
     assert fast.converged and fast.method == "anderson" and fast.beats <= 25
-    y_star, _, ok = periodic_state(p, fast.y_start, config=SolverConfig(rtol=1e-8, atol=1e-8))
+    y_star, _, ok = periodic_state(p, fast.y_start, solver=tight)
     assert ok
     assert np.max(np.abs(fast.y_start - np.asarray(y_star)) / (np.abs(y_star) + 1.0)) < 1e-6
 
@@ -75,7 +76,11 @@ def test_traceable_steady_state_matches_simulate_and_vmaps():
 
     from cvsjax.steady import steady_state
 
-    solve = jax.jit(lambda p: steady_state(p, law="exact", tol=1e-8))
+    def solve(p):
+        s = steady_state(p, valve_law="exact", tol=1e-8)
+        return s.y_start, s.change, s.beats, s.converged
+
+    solve = jax.jit(solve)
     base = cvsjax.preset("imi")
     members = [cvsjax.with_values(base, Ks=ks, Ees_lvf=e) for ks, e in [(0.04, 1.3), (0.06, 1.6)]]
     looped = [solve(p) for p in members]
