@@ -1,5 +1,9 @@
 import csv
 import json
+import os
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -93,8 +97,6 @@ def test_synth_writes_data_sidecar_and_truth(tmp_path, capsys):
 
 
 def test_fit_command_writes_json_and_figure(tmp_path, capsys):
-    import os
-
     data = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data", "imi_a_clean.csv")
     argv = ["fit", data, "--preset", "imi", "--fit", "Ks,omega,D,Amax,dc,Ees_lvf",
             "--start", "Ks=0.045", "--max-iter", "2", "--out", str(tmp_path)]  # fmt: skip
@@ -111,3 +113,90 @@ def test_fit_command_names_a_missing_file(tmp_path, capsys):
             "--out", str(tmp_path)]  # fmt: skip
     assert main(argv) == 2
     assert "nope.csv" in capsys.readouterr().err
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PLUGIN_COMMANDS = ("synth", "fit", "sweep", "sensitivity", "identifiability")
+
+
+def test_the_parser_and_help_load_no_jax():
+    """`cvsjax --help` answers without JAX, numpy or a model module (JAX alone takes ~1 s
+    to import)."""
+    code = textwrap.dedent("""
+        import contextlib, io, sys
+        from cvsjax.cli import build_parser, main
+        build_parser()
+        for argv in (["--help"], ["fit", "--help"], ["sensitivity", "--help"]):
+            with contextlib.redirect_stdout(io.StringIO()):
+                try:
+                    main(argv)
+                except SystemExit as exit_:
+                    assert exit_.code == 0, argv
+        heavy = ("jax", "numpy", "cvsjax.model", "cvsjax.parameters", "identification.fit",
+                 "identification.synth")
+        loaded = [m for m in heavy if m in sys.modules]
+        assert not loaded, loaded
+    """)
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=120)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+
+
+def test_the_preset_names_of_the_help_are_the_presets():
+    from cvsjax.cli import PRESET_NAMES
+
+    assert PRESET_NAMES == cvsjax.PRESETS
+
+
+def test_identification_commands_come_from_its_plugin():
+    from cvsjax.cli import _plugins, build_parser
+    from identification.cli import register
+
+    assert register in _plugins()
+    choices = build_parser()._subparsers._group_actions[0].choices
+    assert list(choices) == ["simulate", "reproduce", *PLUGIN_COMMANDS]
+
+
+@pytest.mark.parametrize("command", PLUGIN_COMMANDS)
+def test_every_plugin_subcommand_has_help(command, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main([command, "--help"])
+    assert exit_.value.code == 0 and "--out" in capsys.readouterr().out
+
+
+def test_a_plugin_adds_its_commands_with_the_core_error_handling(tmp_path, monkeypatch, capsys):
+    import importlib.metadata
+
+    plugin = textwrap.dedent("""
+        def register(sub, helpers):
+            p = sub.add_parser("demo", help="a demo command")
+            helpers.add_param_args(p)
+            p.set_defaults(func=lambda args: run(args, helpers))
+
+        def run(args, helpers):
+            if args.set:
+                helpers.parse_set(args.set)
+            print("demo", args.preset)
+            return 0
+    """)
+    (tmp_path / "demo_plugin.py").write_text(plugin)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    demo = importlib.metadata.EntryPoint("demo", "demo_plugin:register", "cvsjax.commands")
+    real = importlib.metadata.entry_points
+
+    def entry_points(**kw):
+        return (demo,) if kw.get("group") == "cvsjax.commands" else real(**kw)
+
+    monkeypatch.setattr(importlib.metadata, "entry_points", entry_points)
+    assert main(["demo", "--preset", "imi"]) == 0
+    assert capsys.readouterr().out == "demo imi\n"
+    assert main(["demo", "--preset", "imi", "--set", "Ks"]) == 2
+    err = capsys.readouterr().err
+    assert err == "cvsjax demo: error: --set 'Ks': expected NAME=VALUE\n"
+    # identification's commands come all the same: bundled, found by import when the entry
+    # points do not name them (as in a source tree that is not installed)
+    from cvsjax.cli import build_parser
+
+    choices = build_parser()._subparsers._group_actions[0].choices
+    assert list(choices) == ["simulate", "reproduce", "demo", *PLUGIN_COMMANDS]
