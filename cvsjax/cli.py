@@ -4,10 +4,10 @@
 A plug-in is a `register(subparsers, helpers)` function named by an entry point of the
 group `cvsjax.commands` (pyproject.toml declares identification's). It adds its
 subcommands to `subparsers`, each with `set_defaults(func=...)`; `main` calls
-`func(args)` and turns a ValueError, OSError or RuntimeError into a one-line error and
-exit status 2. `helpers` (`HELPERS`) carries the argument handling all commands share.
-Building the parser imports neither JAX nor a model module: commands import what they
-need when they run.
+`func(args)` with `args.argv` set to the arguments it was given, and turns a
+ValueError, OSError or RuntimeError into a one-line error and exit status 2. `helpers`
+(`HELPERS`) carries the argument handling all commands share. Building the parser
+imports neither JAX nor a model module: commands import what they need when they run.
 """
 
 from __future__ import annotations
@@ -234,8 +234,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = argv
     try:
         return args.func(args)
     except (ValueError, OSError, RuntimeError) as err:

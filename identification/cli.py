@@ -21,7 +21,7 @@ def cmd_synth(args, h) -> int:
 
     params = h.params_from_args(args)
     signals = DEFAULT_SIGNALS if args.signals is None else h.names(args.signals, "signals")
-    how = "cvsjax synth " + " ".join(sys.argv[2:]) if args.how is None else args.how
+    how = "cvsjax " + " ".join(args.argv) if args.how is None else args.how
     paths = write_synthetic(
         args.out, params, how=how, signals=signals, noise=args.noise, rate=args.rate,
         beats=args.beats, seed=args.seed,

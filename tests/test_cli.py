@@ -82,18 +82,20 @@ def test_every_subcommand_has_help(command, capsys):
     assert exit_.value.code == 0 and "--out" in capsys.readouterr().out
 
 
-def test_synth_writes_data_sidecar_and_truth(tmp_path, capsys):
+def test_synth_writes_data_sidecar_and_truth(tmp_path, capsys, monkeypatch):
     from cvsjax.data import load_csv
 
     out = tmp_path / "p.csv"
     argv = ["synth", "--preset", "imi", "--set", "dc=0.25", "--signals", "P_lv,Q_mt",
             "--noise", "0.01", "--rate", "250", "--beats", "2", "--out", str(out)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", ["pytest", "-x", "tests"])  # not the command's
     assert main(argv) == 0
     data = load_csv(out)  # reads the sidecar p.json, not p.truth.json
     assert data.names == ("P_lv", "Q_mt") and data.n == 500 and data.scalars["HR"] == 60.0
     assert data.noise["P_lv"] == pytest.approx(0.01 * np.ptp(data.signals["P_lv"]), rel=0.05)
     truth = json.loads((tmp_path / "p.truth.json").read_text())
     assert truth["parameters"]["dc"] == 0.25 and "synth" in truth["made_by"]
+    assert truth["made_by"] == "cvsjax " + " ".join(argv)  # main's arguments, not sys.argv
 
 
 def test_fit_command_writes_json_and_figure(tmp_path, capsys):
@@ -177,7 +179,7 @@ def test_a_plugin_adds_its_commands_with_the_core_error_handling(tmp_path, monke
         def run(args, helpers):
             if args.set:
                 helpers.parse_set(args.set)
-            print("demo", args.preset)
+            print("demo", args.preset, " ".join(args.argv))
             return 0
     """)
     (tmp_path / "demo_plugin.py").write_text(plugin)
@@ -190,7 +192,7 @@ def test_a_plugin_adds_its_commands_with_the_core_error_handling(tmp_path, monke
 
     monkeypatch.setattr(importlib.metadata, "entry_points", entry_points)
     assert main(["demo", "--preset", "imi"]) == 0
-    assert capsys.readouterr().out == "demo imi\n"
+    assert capsys.readouterr().out == "demo imi demo --preset imi\n"
     assert main(["demo", "--preset", "imi", "--set", "Ks"]) == 2
     err = capsys.readouterr().err
     assert err == "cvsjax demo: error: --set 'Ks': expected NAME=VALUE\n"
