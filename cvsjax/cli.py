@@ -148,13 +148,10 @@ def cmd_reproduce(args) -> int:
     return 0 if all(s.result == "converged" for s in sols.values()) else 1
 
 
-def add_param_args(p, file_option="--params"):
-    """`--preset`, the JSON parameter file `file_option` and `--set NAME=VALUE`
-    (`params_from_args`)."""
+def add_param_args(p):
+    """`--preset`, `--params FILE.json` and `--set NAME=VALUE` (`params_from_args`)."""
     p.add_argument("--preset", required=True, help=f"one of {', '.join(PRESET_NAMES)}")
-    p.add_argument(
-        file_option, dest="params", help="JSON file of flat name -> value applied on the preset"
-    )
+    p.add_argument("--params", help="JSON file of flat name -> value applied on the preset")
     p.add_argument(
         "--set",
         action="append",

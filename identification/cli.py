@@ -73,7 +73,7 @@ def cmd_sensitivity(args, h) -> int:
 
     params = h.params_from_args(args)
     written = sensitivity.run(
-        params, h.names(args.params_list, "params"), h.names(args.metrics, "metrics"),
+        params, h.names(args.names, "names"), h.names(args.metrics, "metrics"),
         args.method, args.out, n=args.n, spread=args.spread, seed=args.seed,
     )  # fmt: skip
     with open(written["table"]) as f:
@@ -86,7 +86,7 @@ def cmd_identifiability(args, h) -> int:
     from identification import identifiability
 
     params = h.params_from_args(args)
-    names, signals = h.names(args.params_list, "params"), h.names(args.signals, "signals")
+    names, signals = h.names(args.names, "names"), h.names(args.signals, "signals")
     scalars = h.names(args.scalars, "scalars") if args.scalars else ()
     sys.stderr.write(f"identifiability of {', '.join(names)} from {', '.join(signals + scalars)}"
                      " (one Jacobian through the steady state; the first compiles)\n")  # fmt: skip
@@ -100,9 +100,8 @@ def cmd_identifiability(args, h) -> int:
 
 
 def _add_names_arg(p, what):
-    """`--params` as a comma-separated list (`args.params_list`), the JSON file then being
-    `--param-file`."""
-    p.add_argument("--params", dest="params_list", required=True,
+    """`--names`: the comma-separated parameters a command studies (`args.names`)."""
+    p.add_argument("--names", required=True,
                    help=f"comma-separated {what}, e.g. Ks,omega,D,Amax,dc,Ees_lvf")  # fmt: skip
 
 
@@ -175,7 +174,7 @@ def register(sub, helpers) -> None:
         "indices over +-SPREAD of each value, a vmapped cohort of design points. Writes "
         "sensitivity.csv and sensitivity.png (and waveforms.* or cohort.csv) to --out.",
     )
-    helpers.add_param_args(e, file_option="--param-file")
+    helpers.add_param_args(e)
     _add_names_arg(e, "parameters")
     e.add_argument(
         "--metrics",
@@ -201,7 +200,7 @@ def register(sub, helpers) -> None:
         "correlations and a verdict per parameter; writes identifiability.json and "
         "identifiability.png to --out.",
     )
-    helpers.add_param_args(i, file_option="--param-file")
+    helpers.add_param_args(i)
     i.add_argument("--signals", required=True, help="measured signals, e.g. P_lv,P_ao,Q_mt")
     _add_names_arg(i, "parameters to identify")
     i.add_argument("--scalars", help="scalar observations too, e.g. ESV,SV")

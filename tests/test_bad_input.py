@@ -107,11 +107,11 @@ CLI = [
     ("cli-fit-unknown", "--fit of an unknown parameter",
      ["fit", "data/imi_a_clean.csv", "--preset", "imi", "--fit", "Ks,omga"], ["omga", "omega"]),
     ("cli-method-unknown", "sensitivity --method that does not exist",
-     ["sensitivity", "--preset", "imi", "--params", "Ks", "--method", "sobl"], ["sobl"]),
+     ["sensitivity", "--preset", "imi", "--names", "Ks", "--method", "sobl"], ["sobl"]),
     ("cli-metric-unknown", "sensitivity --metrics that does not exist",
-     ["sensitivity", "--preset", "imi", "--params", "Ks", "--metrics", "ESVV"], ["ESVV", "ESV"]),
+     ["sensitivity", "--preset", "imi", "--names", "Ks", "--metrics", "ESVV"], ["ESVV", "ESV"]),
     ("cli-signal-unknown", "identifiability --signals that is not a signal",
-     ["identifiability", "--preset", "imi", "--signals", "P_lvv", "--params", "Ks"], ["P_lvv", "P_lv"]),
+     ["identifiability", "--preset", "imi", "--signals", "P_lvv", "--names", "Ks"], ["P_lvv", "P_lv"]),
 ]  # fmt: skip
 
 CASES = [c[0] for c in PARAMS + DATA + CONFIGS + CLI]

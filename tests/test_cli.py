@@ -167,6 +167,17 @@ def test_every_plugin_subcommand_has_help(command, capsys):
     assert exit_.value.code == 0 and "--out" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("command", ["sensitivity", "identifiability"])
+def test_params_is_the_parameter_file_everywhere(command, tmp_path, capsys):
+    signals = ["--signals", "P_lv"] if command == "identifiability" else []
+    argv = [command, "--preset", "imi", "--params", "/nonexistent.json", "--names", "Ks",
+            *signals, "--out", str(tmp_path / "x")]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"cvsjax {command}: error:" in err and "nonexistent.json" in err
+    assert "Traceback" not in err and not (tmp_path / "x").exists()
+
+
 def test_a_plugin_adds_its_commands_with_the_core_error_handling(tmp_path, monkeypatch, capsys):
     import importlib.metadata
 
