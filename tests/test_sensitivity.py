@@ -66,7 +66,7 @@ def test_bad_requests_are_named(names, metrics, method, message):
 
 def test_morris_command_writes_tables_and_figure(tmp_path, capsys):
     out = tmp_path / "morris"
-    argv = ["sensitivity", "--preset", "imi", "--params", "dc,Ees_lvf", "--metrics",
+    argv = ["sensitivity", "--preset", "imi", "--names", "dc,Ees_lvf", "--metrics",
             "EF,t_mv_open", "--method", "morris", "--n", "4", "--out", str(out)]  # fmt: skip
     assert main(argv) == 0
     table = pd.read_csv(out / "sensitivity.csv")
