@@ -14,7 +14,30 @@ import sys as _sys
 import types as _types
 from typing import TYPE_CHECKING
 
-__version__ = "0.1.0"
+
+def _version() -> str:
+    """The installed distribution's version; in a source tree that is not installed, the
+    version its pyproject.toml declares."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("cvsjax")
+    except metadata.PackageNotFoundError:
+        pass
+    try:
+        import tomllib
+
+        root = _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__)))
+        with open(_os.path.join(root, "pyproject.toml"), "rb") as f:
+            project = tomllib.load(f)["project"]
+        if project.get("name") == "cvsjax":
+            return str(project["version"])
+    except (OSError, KeyError, ValueError):
+        pass
+    return "0+unknown"
+
+
+__version__: str = _version()
 
 if "jax" in _sys.modules:
     _sys.modules["jax"].config.update("jax_enable_x64", True)
