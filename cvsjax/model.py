@@ -14,7 +14,6 @@ STATE_NAMES = (
     "V_pu", "Q_mt", "V_lv", "Q_av", "V_ao", "V_vc",
     "Q_tc", "V_rv", "Q_pv", "V_pa", "A_mt", "dA_mt",
 )  # fmt: skip
-STATE_UNITS = {n: {"V": "ml", "Q": "ml/s", "A": "cm^2", "d": "cm^2/s"}[n[0]] for n in STATE_NAMES}
 IDX = {n: i for i, n in enumerate(STATE_NAMES)}
 VOLUMES = ("V_pu", "V_lv", "V_ao", "V_vc", "V_rv", "V_pa")
 VOLUME_IDX = tuple(IDX[n] for n in VOLUMES)
