@@ -1,0 +1,99 @@
+"""Layering: identification is built on cvsjax and never the other way round (the
+import-linter contract of pyproject.toml), and identification uses only the public names of
+the modules it imports (read from the source with `ast`; no JAX, a second or two)."""
+
+import ast
+import glob
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PACKAGES = ("cvsjax", "identification")
+PRIVATE_MODULES_ALLOWED = {"cvsjax._io"}  # atomic file output, shared on purpose
+
+
+def test_cvsjax_never_imports_identification():
+    code = "import sys; from importlinter.cli import lint_imports_command; lint_imports_command()"
+    run = subprocess.run([sys.executable, "-c", code, "--no-cache", "--no-logo"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert run.returncode == 0, run.stdout + run.stderr
+
+
+def _imports(path):
+    """(line, module, name) of each import of `path`: name is None for `import module`;
+    a relative module is made absolute."""
+    package = os.path.basename(os.path.dirname(path))
+    for node in ast.walk(ast.parse(open(path).read(), path)):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield node.lineno, alias.name, None
+        elif isinstance(node, ast.ImportFrom):
+            module = node.module or ""
+            if node.level:
+                module = ".".join(p for p in (package, module) if p)
+            for alias in node.names:
+                yield node.lineno, module, alias.name
+
+
+def _private(name):
+    return name.startswith("_") and not name.endswith("__")
+
+
+def _violations(path):
+    """(package, message) of each import in `path` of a private module (`import cvsjax._x`,
+    `from cvsjax._x import y`, `from cvsjax import _x`) or of a private name of a module
+    (`from identification.fit import _y`, `from .fit import _y`), package being the
+    imported one."""
+    here = os.path.relpath(path, ROOT)
+    out = []
+    for line, module, name in _imports(path):
+        dotted = module.split(".")
+        if dotted[0] not in PACKAGES:
+            continue
+        if name is not None and len(dotted) == 1:  # from a package: a module or a name
+            dotted, name = dotted + [name], None
+        for i in range(1, len(dotted)):
+            prefix = ".".join(dotted[: i + 1])
+            if _private(dotted[i]) and prefix not in PRIVATE_MODULES_ALLOWED:
+                out.append((dotted[0], f"{here}:{line}: private module {prefix}"))
+                break
+        if name is not None and _private(name):
+            out.append((dotted[0], f"{here}:{line}: from {module} import {name}"))
+    return out
+
+
+FILES = sorted(glob.glob(os.path.join(ROOT, "identification", "*.py")))
+
+
+def test_identification_uses_no_private_module_or_name_of_cvsjax():
+    found = [v for path in FILES for package, v in _violations(path) if package == "cvsjax"]
+    assert not found, "\n".join(found)
+
+
+@pytest.mark.xfail(strict=False, reason="cohort_fit.py and identifiability.py still import "
+                   "fit's private helpers (_run_levenberg_marquardt, _sigmas, _batched_jacobian, "
+                   "...); the branch that makes them public is not merged yet")  # fmt: skip
+def test_identification_modules_use_no_private_name_of_each_other():
+    found = [v for path in FILES for package, v in _violations(path) if package != "cvsjax"]
+    assert not found, "\n".join(found)
+
+
+def test_the_checks_see_what_they_forbid(tmp_path):
+    bad = tmp_path / "identification" / "bad.py"
+    bad.parent.mkdir()
+    bad.write_text(
+        "import cvsjax._secret\nfrom cvsjax import _secret\nfrom cvsjax._io import atomic_write\n"
+        "from cvsjax.fit import _helper\nfrom .fit import _lm, fit\n"
+        "from cvsjax import __version__\nimport numpy._core\nfrom identification._x.y import z\n"
+    )
+    found = [(package, v.rsplit("bad.py:", 1)[1]) for package, v in _violations(str(bad))]
+    assert sorted(found) == sorted([
+        ("cvsjax", "1: private module cvsjax._secret"),
+        ("cvsjax", "2: private module cvsjax._secret"),
+        ("cvsjax", "4: from cvsjax.fit import _helper"),
+        ("identification", "5: from identification.fit import _lm"),
+        ("identification", "8: private module identification._x"),
+    ])  # fmt: skip
