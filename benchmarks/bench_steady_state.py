@@ -395,7 +395,8 @@ def traceable_section(repeats):
         compiled = solve.lower(batch).compile()
         compile_s = time.perf_counter() - t0
         t, out = _timed(compiled, batch)
-        lines.append(f"| {n} | {t:.2f} | {n / t:.2f} | {bool(np.all(out.converged))} | {compile_s:.1f} |")
+        done = bool(np.all(out.converged))
+        lines.append(f"| {n} | {t:.2f} | {n / t:.2f} | {done} | {compile_s:.1f} |")
         print(lines[-1], flush=True)
     return "\n".join(lines) + "\n"
 

@@ -5,8 +5,8 @@ results (`Solution.result`, a cohort row's `status`, a fit's `result`) carry the
 name, a plain string such as "converged". `classify` is the one rule that turns what the
 steady-state iteration saw into a result, and `with_physical_check` applies the one range
 check of a steady beat (`cvsjax.metrics.physical`): `cvsjax.simulate`, cohorts and fits
-all use them, so the same inputs get the same result everywhere. `identification.results.FIT_RESULTS` extends `RESULTS` with
-the ways a fit stops.
+all use them, so the same inputs get the same result everywhere.
+`identification.results.FIT_RESULTS` extends `RESULTS` with the ways a fit stops.
 """
 
 from __future__ import annotations
