@@ -1,6 +1,6 @@
 """cvsjax: a differentiable JAX model of the cardiovascular system with mitral valve dynamics.
 
-Smith et al. 2004 closed loop with the Paeme et al. 2011 mitral aperture; see MODEL.md.
+Smith et al. 2004 closed loop with the Paeme et al. 2011 mitral aperture; see docs/model.md.
 
 `import cvsjax` loads no JAX: the public names below (`cvsjax.simulate`, `cvsjax.preset`,
 ...) are loaded, all together, on first use, so that the command line builds its parser

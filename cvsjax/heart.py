@@ -1,4 +1,4 @@
-"""Driver, ventricular free walls, septum and pericardium (MODEL.md sections 3-4)."""
+"""Driver, ventricular free walls, septum and pericardium (docs/model.md sections 3-4)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Clinical metrics of a steady-state beat (MODEL.md section 10), names and units exact.
+"""Clinical metrics of a steady-state beat (docs/model.md section 10), names and units exact.
 
 `waveform_metrics` (extrema and integrals) is written in `jax.numpy` and is
 differentiable; `event_metrics` (valve timings, EDP, PV corners) locates valve events
@@ -250,7 +250,7 @@ class TracedMetrics(dict):
 
 
 def metrics(solution) -> dict:
-    """Every metric of MODEL.md section 10 of a `Solution`'s last beat.
+    """Every metric of docs/model.md section 10 of a `Solution`'s last beat.
 
     Returns name -> float (units in `METRIC_UNITS`); `pv_corners` maps each valve event
     (mv_close, av_open, av_close, mv_open) to {"V_lv": ml, "P_lv": mmHg}. Timings are

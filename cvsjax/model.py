@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from . import valves
 from .heart import driver, ventricles
@@ -26,12 +27,12 @@ _KEEP = tuple(i for i in range(N_STATES) if i != _ELIMINATED)
 _OTHER_VOLUMES = tuple(_KEEP.index(i) for i in VOLUME_IDX if i != _ELIMINATED)
 
 
-def reduce_state(y):
+def reduce_state(y: Float[Array, "... 12"]) -> Float[Array, "... 11"]:
     """The 11 coordinates left free by the volume constraint: the state without V_pu."""
     return y[..., jnp.array(_KEEP)]
 
 
-def full_state(z, v_total):
+def full_state(z: Float[Array, "... 11"], v_total) -> Float[Array, "... 12"]:
     """The 12-state from reduced `z`, with V_pu = V_total - the other five volumes [ml]."""
     v_pu = v_total - jnp.sum(z[..., jnp.array(_OTHER_VOLUMES)], axis=-1)
     return jnp.insert(z, _ELIMINATED, v_pu, axis=-1)
@@ -49,8 +50,8 @@ SIGNAL_UNITS = {
 SIGNAL_NAMES = tuple(SIGNAL_UNITS)
 
 
-def signals(tau, y, params):
-    """Every signal of MODEL.md section 1 at beat time `tau` [s] and state `y` (12,)."""
+def signals(tau, y: Float[Array, "... 12"], params) -> dict[str, Float[Array, "..."]]:
+    """Every signal of docs/model.md section 1 at beat time `tau` [s] and state `y` (12,)."""
     s = {n: y[..., i] for n, i in IDX.items()}
     e = driver(tau, params)
     p_lv, p_rv, v_spt, p_peri = ventricles(s["V_lv"], s["V_rv"], e, params)
@@ -66,7 +67,9 @@ def signals(tau, y, params):
     return s
 
 
-def signals_on_grid(params, ts, trace):
+def signals_on_grid(
+    params, ts: Float[Array, " n"], trace: Float[Array, "n 12"]
+) -> dict[str, Float[Array, " n"]]:
     """`signals` of a saved beat: times `ts` (n,) [s], states `trace` (n, 12) -> name -> (n,)."""
     return jax.vmap(lambda t, y: signals(t, y, params))(ts, trace)
 
@@ -79,7 +82,9 @@ def pressure_drops(s):
     )  # fmt: skip
 
 
-def vector_field(tau, y, params, law: str, smoothing: Smoothing, modes=None):
+def vector_field(
+    tau, y: Float[Array, "12"], params, law: str, smoothing: Smoothing, modes=None
+) -> Float[Array, "12"]:
     """dy/dt of the closed loop (12,).
 
     **Arguments:**
@@ -209,7 +214,7 @@ def event_conditions(tau, y, params, modes):
 
 def apply_switches(y, modes, switch, params):
     """Flip the modes where `switch`; a closing Smith valve sets Q to 0, a freezing
-    aperture sets A = dc and dA = 0 (MODEL.md section 7)."""
+    aperture sets A = dc and dA = 0 (docs/model.md section 7)."""
     closing = switch & (modes > 0.5)
     flow_idx = [IDX["Q_mt"], IDX["Q_av"], IDX["Q_tc"], IDX["Q_pv"]]
     for k, i in enumerate(flow_idx):

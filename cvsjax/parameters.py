@@ -1,6 +1,6 @@
 """Model parameters: one flat equinox pytree, presets, validation and JSON io.
 
-Every leaf is a float64 array named by its public flat name (MODEL.md section 8), so
+Every leaf is a float64 array named by its public flat name (docs/model.md section 8), so
 ``params.Ees_lvf`` is the name a user types everywhere (API, CLI ``--set``, JSON keys,
 fits).  A flat tree, rather than one module per chamber, keeps a single spelling of each
 name and needs no name <-> path table; the per-part structure lives in the equations
@@ -23,6 +23,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from ._io import atomic_write_text
 
@@ -97,7 +98,7 @@ def _is_concrete(x) -> bool:
 
 
 class Parameters(eqx.Module):
-    """All model parameters (MODEL.md section 8), units in `cvsjax.UNITS`.
+    """All model parameters (docs/model.md section 8), units in `cvsjax.UNITS`.
 
     Build with `cvsjax.preset(name)`, `cvsjax.with_values` or `Parameters.from_dict`.
     Leaves may carry a leading batch axis (cohorts). Raises `ValueError` on construction
@@ -320,7 +321,7 @@ def preset(name: str) -> Parameters:
     return Parameters.from_dict(_PRESETS[name])
 
 
-def initial_state(params: Parameters) -> jax.Array:
+def initial_state(params: Parameters) -> Float[Array, "... 12"]:
     """Smith's start state scaled to V_total: volumes [ml], flows 0, A = dc, dA = 0."""
     from .model import STATE_NAMES
 

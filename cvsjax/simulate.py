@@ -41,7 +41,7 @@ class Solution(eqx.Module):
     **Fields:**
     - `params`, `valve_law`, `smoothing`: what was simulated.
     - `t`: time within the beat [s] (n_points, from 0 to T inclusive).
-    - `traces`: signal name -> values on `t` (every signal of MODEL.md section 1).
+    - `traces`: signal name -> values on `t` (every signal of docs/model.md section 1).
     - `y_start`, `y_final`: state at the start and end of the last beat (`STATE_NAMES`).
     - `beats`: beats integrated (beat-equivalents); `change`: the last beat's
       `state_change`.
@@ -186,7 +186,7 @@ def simulate(
     """Simulate to the periodic steady state.
 
     The steady state is a start-of-beat state whose beat changes it by less than `tol`
-    (`state_change`). `method="brute"` runs beat by beat (MODEL.md section 10: 75-100
+    (`state_change`). `method="brute"` runs beat by beat (docs/model.md section 10: 75-100
     beats for 1e-6); `method="anderson"` (default) accelerates the volume-constrained beat
     map after 4 plain beats (8-16 beats, one compiled loop: `cvsjax.steady.anderson_loop`)
     and falls back to brute force from the best state found if it has not converged

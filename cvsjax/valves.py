@@ -41,7 +41,8 @@ def regularised_area(area, params):
 
 
 def mitral_resistance_inertance(area, params):
-    """R_mt(A) [mmHg s/ml] and L_mt(A) [mmHg s^2/ml] of the aperture model (MODEL.md 7)."""
+    """R_mt(A) [mmHg s/ml] and L_mt(A) [mmHg s^2/ml] of the aperture model (docs/model.md
+    section 7.4)."""
     a = regularised_area(area, params)
     if params.rl_form == "scaled":
         return params.R_mt * (params.Amax / a) ** 2, params.L_mt * params.Amax / a

@@ -65,7 +65,7 @@ RETRY_RTOL = 1e-6
 FIRST_PASS_BEATS = 20
 """From the warm start a member steadies in 8-15 beats at `COHORT_RTOL` (IMI)."""
 COHORT_METRICS = tuple(m for m in METRIC_NAMES if m != "pv_corners")
-"""Metric columns of a cohort table: MODEL.md section 10 except the PV corners."""
+"""Metric columns of a cohort table: docs/model.md section 10 except the PV corners."""
 CHUNK_PER_DEVICE = 64
 """Default members per device in a chunk: past ~64 lanes a CPU gains little throughput."""
 _EVENT_SIGNALS = ("P_pu", "P_lv", "P_ao", "A_mt", "Q_mt", "Q_av", "V_lv")

@@ -2,7 +2,7 @@
 
     python -m identification.paper_study [--out DIR]
 
-The paper does not state R_sys, R_pul or the stressed volume V_total (MODEL.md sections 8
+The paper does not state R_sys, R_pul or the stressed volume V_total (docs/model.md sections 8
 and 10), and its Ks unit is ambiguous. This fits R_sys, V_total and Ks of the `healthy`
 preset to the paper's healthy scalar results (ESV, SV, peak transmitral flow; 2 % sigma
 each) through `identification.fit.fit` on scalar observations alone, then simulates healthy

@@ -1,7 +1,8 @@
-"""Independent NumPy/SciPy reference of the model in MODEL.md (exact valve law).
+"""Independent NumPy/SciPy reference of the specified model (exact valve law).
 
 Test oracle and speed baseline for cvsjax. It does not import cvsjax and shares no code with it:
-it is written from MODEL.md sections 1-8 and 10 alone.
+it is written from the specification's sections 1-8 and 10 alone (MODEL.md, whose numbering
+docs/model.md keeps).
 
 The exact law has hard switches. Each valve carries a mode (Smith valves: open/closed; the
 Paeme mitral aperture: moving/frozen); between mode changes the right-hand side is smooth and is

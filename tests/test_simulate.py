@@ -124,3 +124,23 @@ def test_paper_findings_hold(steady):
     # the aperture never closes below dc
     assert imi["A_mt"].min() >= 0.2 - 1e-12 and healthy["A_mt"].min() >= -1e-12
     assert m_h["regurgitant_fraction"] < m_imi["regurgitant_fraction"]
+
+
+def test_a_new_tolerance_does_not_recompile():
+    """Tolerances are array leaves of the solver (and tol a traced value): changing them
+    reuses the compiled Anderson loop and beat."""
+    p = cvsjax.preset("imi")
+    cvsjax.simulate(p, max_beats=2, solver=cvsjax.Rodas4(rtol=1e-6, atol=1e-6))
+    cvsjax.simulate(p, max_beats=2, method="brute", solver=cvsjax.Rodas4(rtol=1e-6, atol=1e-6))
+    before = _beat_jit._cache_size(), _anderson_jit._cache_size()
+    loose = cvsjax.simulate(p, max_beats=2, tol=1e-3, solver=cvsjax.Rodas4(rtol=1e-4, atol=1e-5))
+    brute = cvsjax.simulate(p, max_beats=2, method="brute", solver=cvsjax.Rodas4(rtol=1e-4))
+    assert (_beat_jit._cache_size(), _anderson_jit._cache_size()) == before
+    tight = cvsjax.simulate(p, max_beats=2, solver=cvsjax.Rodas4(rtol=1e-6, atol=1e-6))
+    assert loose.steps_per_beat < tight.steps_per_beat  # the new tolerance took effect
+    assert brute.steps_per_beat < tight.steps_per_beat
+
+
+def test_the_exact_law_refuses_rodas4():
+    with pytest.raises(ValueError, match="Kvaerno5"):
+        cvsjax.simulate(cvsjax.preset("imi"), valve_law="exact", solver=cvsjax.Rodas4())

@@ -1,0 +1,60 @@
+"""One failure vocabulary: the same parameter set gets the same result from `simulate`,
+from `simulate` under a trace (the traceable path of fits and gradients), from a cohort and
+from a fit's steady state, for a converged, a failed and a nonphysical beat."""
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+
+import cvsjax
+from cvsjax.results import RESULTS, STEADY_RESULT_NAMES, classify, names_of
+from identification import cohort
+
+# 900 steps per beat at rtol 1e-6: too few at 60 bpm (~950 needed), enough at 130 bpm; at
+# 160 bpm the IMI ventricle steadies with a negative vena cava volume (test_cohort.py)
+SOLVER = cvsjax.Rodas4(rtol=1e-6, atol=1e-6, max_steps=900)
+CASES = {60.0: "solver_failure", 130.0: "converged", 160.0: "nonphysical"}
+
+
+@pytest.fixture(scope="module")
+def members():
+    base = cvsjax.preset("imi")
+    return base, [cvsjax.with_values(base, HR=hr) for hr in CASES]
+
+
+def test_simulate_and_its_traced_path_agree(members):
+    _, params = members
+    traced = jax.jit(lambda p: cvsjax.simulate(p, solver=SOLVER, max_beats=60).status)
+    for p, expected in zip(params, CASES.values()):
+        sol = cvsjax.simulate(p, solver=SOLVER)
+        assert sol.result == expected, (float(p.HR), sol.result, sol.detail)
+        assert names_of(traced(p)) == expected
+        assert bool(sol.detail) == (expected == "nonphysical")
+
+
+def test_a_cohort_classifies_as_simulate(members):
+    base, _ = members
+    df = cohort.simulate_cohort(base, pd.DataFrame({"HR": list(CASES)}), solver=SOLVER,
+                                chunk_size=3, progress=False)  # fmt: skip
+    assert list(df["status"]) == list(CASES.values())
+    assert df.loc[2, "detail"].startswith("V_vc = -")
+
+
+def test_a_fits_steady_state_classifies_as_simulate(members):
+    """The fit's residuals go through `cvsjax.steady.steady_state` (no beat sampled): it
+    agrees with simulate wherever the range check is not needed."""
+    from cvsjax.steady import steady_state
+
+    _, params = members
+    for p, expected in zip(params, CASES.values()):
+        got = names_of(jax.jit(lambda q: steady_state(q, solver=SOLVER).result)(p))
+        assert got == ("converged" if expected == "nonphysical" else expected)
+
+
+def test_the_vocabulary():
+    assert len(RESULTS) == len(STEADY_RESULT_NAMES)
+    for name in STEADY_RESULT_NAMES:
+        assert names_of(getattr(RESULTS, name)) == name and RESULTS[getattr(RESULTS, name)]
+    batch = jax.vmap(classify)(np.array([True, False, False]), np.array([True, True, False]))
+    assert list(names_of(batch)) == ["converged", "max_beats", "solver_failure"]
