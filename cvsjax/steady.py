@@ -279,15 +279,24 @@ def _steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats):
 
 @_steady_state.defjvp
 def _steady_state_jvp(valve_law, max_beats, primals, tangents):
+    params, y0, smoothing, solver, tol = primals
+    out = _steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats)
+    dy = _ift_tangent(params, tangents[0], out[0], smoothing, solver, valve_law)
+    zero = lambda x: np.zeros(jnp.shape(x), jax.dtypes.float0)  # noqa: E731
+    t_result = jax.tree.map(zero, out[3])
+    return out, (dy, jnp.zeros_like(out[1]), zero(out[2]), t_result, jnp.zeros_like(out[4]),
+                 jnp.zeros_like(out[5]))  # fmt: skip
+
+
+def _ift_tangent(params, t_params, y_star, smoothing, solver, valve_law):
+    """dy*/dtheta . t_params at the fixed point `y_star`, by the implicit function theorem:
+    dz* = (I - dPhi/dz)^-1 dPhi/dtheta . t in the reduced coordinates."""
     if valve_law != "smooth":
         raise NotImplementedError(
             "steady_state is differentiable with the smooth law only (the exact law's "
             "event times carry no sensitivities)"
         )
-    params, y0, smoothing, solver, tol = primals
-    t_params = tangents[0]
-    out = _steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats)
-    z_star = reduce_state(out[0])
+    z_star = reduce_state(y_star)
 
     def reduced_map(z, p):
         y1 = beat(
@@ -299,11 +308,20 @@ def _steady_state_jvp(valve_law, max_beats, primals, tangents):
     jac = jax.jacfwd(reduced_map)(z_star, params)
     _, rhs = jax.jvp(lambda p: reduced_map(z_star, p), (params,), (t_params,))
     dz = jnp.linalg.solve(jnp.eye(jac.shape[0]) - jac, rhs)
-    _, dy = jax.jvp(full_state, (z_star, params.V_total), (dz, t_params.V_total))
-    zero = lambda x: np.zeros(jnp.shape(x), jax.dtypes.float0)  # noqa: E731
-    t_result = jax.tree.map(zero, out[3])
-    return out, (dy, jnp.zeros_like(out[1]), zero(out[2]), t_result, jnp.zeros_like(out[4]),
-                 jnp.zeros_like(out[5]))  # fmt: skip
+    return jax.jvp(full_state, (z_star, params.V_total), (dz, t_params.V_total))[1]
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
+def _at_fixed_point(params, y_star, smoothing, solver, valve_law):
+    """`y_star` (a fixed point of the beat map of `params`), with the derivative of the
+    fixed point with respect to `params` (no iteration is run or differentiated)."""
+    return y_star
+
+
+@_at_fixed_point.defjvp
+def _at_fixed_point_jvp(valve_law, primals, tangents):
+    params, y_star, smoothing, solver = primals
+    return y_star, _ift_tangent(params, tangents[0], y_star, smoothing, solver, valve_law)
 
 
 def steady_beat(
@@ -340,10 +358,34 @@ def _sampled_beat(params, y_star, smoothing, solver, valve_law, n_points):
                 n_points=n_points, adjoint=diffrax.ForwardMode())  # fmt: skip
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(5, 6, 7))
-def _steady_beat(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points):
+@functools.partial(jax.jit, static_argnames=("valve_law", "max_beats", "n_points"))
+def _steady_beat_value(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points):
     steady = _steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats)
     return steady, _sampled_beat(params, steady[0], smoothing, solver, valve_law, n_points)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(5, 6, 7))
+def _steady_beat(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points):
+    # compiled once per configuration, so that eager jax.grad does not compile it per call
+    return _steady_beat_value(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points)
+
+
+@functools.partial(jax.jit, static_argnames=("live", "valve_law", "n_points"))
+def _steady_beat_jacobian(params, y_star, smoothing, solver, live, valve_law, n_points):
+    """d(y*, y_end, ts, trace) / d(the parameter leaves numbered `live`), forward mode at the
+    fixed point `y_star` (the IFT rule, then the sampled beat)."""
+    leaves, treedef = jax.tree.flatten(params)
+
+    def differentiable(values):
+        new = list(leaves)
+        for i, v in zip(live, values):
+            new[i] = v
+        p = jax.tree.unflatten(treedef, new)
+        y = _at_fixed_point(p, y_star, smoothing, solver, valve_law)
+        b = _sampled_beat(p, y, smoothing, solver, valve_law, n_points)
+        return y, b.y_end, b.ts, b.trace
+
+    return jax.jacfwd(differentiable)(tuple(leaves[i] for i in live))
 
 
 def _steady_beat_jvp(valve_law, max_beats, n_points, primals, tangents):
@@ -353,30 +395,20 @@ def _steady_beat_jvp(valve_law, max_beats, n_points, primals, tangents):
     out = _steady_beat(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points)
     leaves, treedef = jax.tree.flatten(params)
     t_leaves = treedef.flatten_up_to(tangents[0])
-    live = [i for i, t in enumerate(t_leaves) if not isinstance(t, SymbolicZero)]
-    y_star = out[0][0]
-
-    def differentiable(values):  # from the fixed point: one beat, then the IFT rule
-        new = list(leaves)
-        for i, v in zip(live, values):
-            new[i] = v
-        p = jax.tree.unflatten(treedef, new)
-        y = _steady_state(p, y_star, smoothing, solver, tol, valve_law, max_beats)[0]
-        b = _sampled_beat(p, y, smoothing, solver, valve_law, n_points)
-        return y, b.y_end, b.ts, b.trace
-
-    if live:
-        jac = jax.jacfwd(differentiable)(tuple(leaves[i] for i in live))
+    live = tuple(i for i, t in enumerate(t_leaves) if not isinstance(t, SymbolicZero))
+    steady, b = out
+    if live:  # the Jacobian from the primal values only: the tangent map is linear in t,
+        # so reverse mode transposes it
+        jac = _steady_beat_jacobian(params, steady[0], smoothing, solver, live, valve_law,
+                                    n_points)  # fmt: skip
         d = [sum(jnp.tensordot(j[k], jnp.asarray(t_leaves[i]), axes=jnp.ndim(leaves[i]))
                  for k, i in enumerate(live)) for j in jac]  # fmt: skip
     else:
-        d = [jnp.zeros_like(x) for x in (y_star, out[1].y_end, out[1].ts, out[1].trace)]
+        d = [jnp.zeros_like(x) for x in (steady[0], b.y_end, b.ts, b.trace)]
     dy, dy_end, d_ts, d_trace = d
     zero = lambda x: np.zeros(jnp.shape(x), jax.dtypes.float0)  # noqa: E731
-    steady = out[0]
     t_steady = (dy, jnp.zeros_like(steady[1]), zero(steady[2]), jax.tree.map(zero, steady[3]),
                 jnp.zeros_like(steady[4]), jnp.zeros_like(steady[5]))  # fmt: skip
-    b = out[1]
     t_beat = Beat(dy, dy_end, d_ts, d_trace, zero(b.steps), zero(b.ok), zero(b.segments))
     return out, (t_steady, t_beat)
 

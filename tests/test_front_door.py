@@ -25,10 +25,16 @@ def finite_difference():
     return (m[0] - m[1]) / (2 * h)
 
 
-def test_grad_and_jacfwd_of_a_metric(finite_difference):
+def test_grad_of_a_metric(finite_difference):
     g = jax.grad(esv)(0.05)
     assert float(g) == pytest.approx(finite_difference, rel=2e-3)
-    assert float(jax.jacfwd(esv)(0.05)) == pytest.approx(float(g), rel=1e-10)
+
+
+@pytest.mark.slow
+def test_jacfwd_equals_grad():
+    """Forward and reverse mode through the same derivative rule (jacfwd compiles its own
+    program: ~50 s)."""
+    assert float(jax.jacfwd(esv)(0.05)) == pytest.approx(float(jax.grad(esv)(0.05)), rel=1e-10)
 
 
 def test_jit_and_vmap_give_the_host_values():
@@ -48,5 +54,6 @@ def test_under_a_trace_the_solution_is_traced_and_events_refused():
 
     status, p_lv = jax.jit(inspect)(0.05)
     assert names_of(status) == "converged"
-    np.testing.assert_allclose(np.asarray(p_lv), cvsjax.simulate(P)["P_lv"], rtol=1e-7,
-                               atol=1e-7)  # fmt: skip
+    # the same steady state to within its tolerance (1e-6 of the state): Anderson's
+    # least squares amplifies the round-off of a differently compiled loop
+    np.testing.assert_allclose(np.asarray(p_lv), cvsjax.simulate(P)["P_lv"], rtol=1e-5)

@@ -12,21 +12,23 @@ from cvsjax.results import RESULTS, STEADY_RESULT_NAMES, classify, names_of
 from identification import cohort
 
 # 900 steps per beat at rtol 1e-6: too few at 60 bpm (~950 needed), enough at 130 bpm; at
-# 160 bpm the IMI ventricle steadies with a negative vena cava volume (test_cohort.py)
+# 160 bpm this weaker IMI ventricle steadies with a negative vena cava volume (test_cohort.py)
 SOLVER = cvsjax.Rodas4(rtol=1e-6, atol=1e-6, max_steps=900)
-CASES = {60.0: "solver_failure", 130.0: "converged", 160.0: "nonphysical"}
+MEMBERS = pd.DataFrame({"HR": [60.0, 130.0, 160.0], "Ks": [0.05, 0.05, 0.045],
+                        "Ees_lvf": [1.4399, 1.4399, 1.2]})  # fmt: skip
+EXPECTED = ("solver_failure", "converged", "nonphysical")
 
 
 @pytest.fixture(scope="module")
 def members():
     base = cvsjax.preset("imi")
-    return base, [cvsjax.with_values(base, HR=hr) for hr in CASES]
+    return base, [cvsjax.with_values(base, **row) for row in MEMBERS.to_dict("records")]
 
 
 def test_simulate_and_its_traced_path_agree(members):
     _, params = members
     traced = jax.jit(lambda p: cvsjax.simulate(p, solver=SOLVER, max_beats=60).status)
-    for p, expected in zip(params, CASES.values()):
+    for p, expected in zip(params, EXPECTED):
         sol = cvsjax.simulate(p, solver=SOLVER)
         assert sol.result == expected, (float(p.HR), sol.result, sol.detail)
         assert names_of(traced(p)) == expected
@@ -35,9 +37,8 @@ def test_simulate_and_its_traced_path_agree(members):
 
 def test_a_cohort_classifies_as_simulate(members):
     base, _ = members
-    df = cohort.simulate_cohort(base, pd.DataFrame({"HR": list(CASES)}), solver=SOLVER,
-                                chunk_size=3, progress=False)  # fmt: skip
-    assert list(df["status"]) == list(CASES.values())
+    df = cohort.simulate_cohort(base, MEMBERS, solver=SOLVER, chunk_size=3, progress=False)
+    assert list(df["status"]) == list(EXPECTED)
     assert df.loc[2, "detail"].startswith("V_vc = -")
 
 
@@ -47,7 +48,7 @@ def test_a_fits_steady_state_classifies_as_simulate(members):
     from cvsjax.steady import steady_state
 
     _, params = members
-    for p, expected in zip(params, CASES.values()):
+    for p, expected in zip(params, EXPECTED):
         got = names_of(jax.jit(lambda q: steady_state(q, solver=SOLVER).result)(p))
         assert got == ("converged" if expected == "nonphysical" else expected)
 
