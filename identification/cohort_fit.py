@@ -1,13 +1,14 @@
 """Cohort fitting: the same parameters fitted to many patients' datasets at once.
 
-`fit_cohort` runs fit's Levenberg-Marquardt loop (`identification.fit`) with the batch axis
-over patients instead of starts: each patient has its own data arrays and its own base
-parameters (the heart rate of its sidecar, `data.scalars["HR"]`), so each iteration is one
-vmapped call of the residuals and, for the patients whose trial was accepted, one of their
-Jacobian. Datasets of different lengths are padded to the longest with samples of infinite
-sigma, whose residuals and Jacobian rows are exactly 0, so one compilation serves the
-cohort. Each patient gets a `FitResult` (Gauss-Newton uncertainty of its own samples) and
-a status (`STATUSES`):
+`fit_cohort` runs fit's Levenberg-Marquardt loop (`identification.levenberg_marquardt`) with
+the batch axis over patients instead of starts (`identification.problem.PATIENTS`): each
+patient has its own data arrays and its own base parameters (the heart rate of its
+sidecar, `data.scalars["HR"]`), so each iteration is one vmapped call of the residuals
+and, for the patients whose trial was accepted, one of their Jacobian. Datasets of
+different lengths are padded to the longest with samples of infinite sigma, whose
+residuals and Jacobian rows are exactly 0, so one compilation serves the cohort. Each
+patient gets a `FitResult` (Gauss-Newton uncertainty of its own samples) and a status
+(`STATUSES`: the result of `identification.results.classify`, as a `fit`'s):
 
 - "converged": the LM convergence test passed;
 - "max_iter": still iterating after `max_iter` iterations;
@@ -23,12 +24,12 @@ computed again (its lane copies an active patient's inputs and its outputs are d
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,28 +37,17 @@ import pandas as pd
 
 from cvsjax._io import atomic_write
 from cvsjax.data import Dataset
-from cvsjax.parameters import Parameters, initial_state, with_values
+from cvsjax.parameters import Parameters
 from cvsjax.smoothing import Smoothing
 
-from .fit import (
-    SCALAR_FITTABLE,
-    SCALAR_REL_SIGMA,
-    SHIFT,
-    FitResult,
-    Problem,
-    Transform,
-    _check_names,
-    _run_levenberg_marquardt,
-    _sigmas,
-    _uncertainty_from,
-)
+from .fit import FitResult
+from .levenberg_marquardt import run_levenberg_marquardt
+from .problem import PATIENTS, check_fitted_names, prepare
+from .results import FIT_OUTCOMES
+from .uncertainty import Estimates, gauss_newton
 
-STATUSES = ("converged", "max_iter", "failed")
-PATIENT_AXES = (
-    0,
-    0,
-    (0, 0, 0, 0, 0, 0, None),
-)  # problem (its base: HR), u, (y_guess, t, values, sigmas, scalars, scalar sigmas, smoothing)
+STATUSES = FIT_OUTCOMES
+"""A patient's status: "converged", "max_iter" or "failed" (a `FitResult.result`)."""
 
 
 @dataclasses.dataclass
@@ -149,26 +139,6 @@ def _stack(trees):
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
 
 
-def _padded_arrays(datasets, signals, scalars, scalar_sigma):
-    """Per patient (stacked): t, values, per-sample sigmas (inf past the patient's own
-    samples), scalar values and sigmas; every dataset padded to the longest."""
-    n_pad = max(d.n for d in datasets)
-    ts, values, sigmas, s_values, s_sigmas = [], [], [], [], []
-    for d in datasets:
-        pad = n_pad - d.n
-        ts.append(np.concatenate([d.t, np.full(pad, d.t[-1] if d.n else 0.0)]))
-        v = np.array([d.signals[s] for s in signals]).reshape(len(signals), d.n)
-        values.append(np.pad(v, ((0, 0), (0, pad))))
-        sig = np.repeat(_sigmas(d)[:, None], n_pad, axis=1)
-        sig[:, d.n :] = np.inf
-        sigmas.append(sig)
-        sigma_of = {**{n: SCALAR_REL_SIGMA * abs(x) for n, x in d.scalars.items()},
-                    **(scalar_sigma or {})}  # fmt: skip
-        s_values.append([float(d.scalars[n]) for n in scalars])
-        s_sigmas.append([float(sigma_of[n]) for n in scalars])
-    return tuple(jnp.asarray(np.array(x, float)) for x in (ts, values, sigmas, s_values, s_sigmas))
-
-
 def _own_rows(r, jac, n_signals, n_pad, n):
     """The residuals and Jacobian rows of a patient's own `n` samples (and its scalars)."""
     cut = n_signals * n_pad
@@ -188,18 +158,6 @@ def _record_patients(history, progress, it, losses, done):
             f"{int(finite.sum())} patients)  done {int(np.sum(done))}/{len(done)}\n"
         )
         sys.stderr.flush()
-
-
-def _status(info, converged, i, max_iter):
-    if not info["first_ok"][i]:
-        return "failed", "the steady state (or its Jacobian) at the start failed"
-    if info["trial_failures"][i] == info["iterations"][i] > 0:
-        return "failed", "every trial step failed (no periodic steady state)"
-    if converged[i]:
-        return "converged", ""
-    if not info["done"][i]:
-        return "max_iter", f"not converged in {max_iter} iterations"
-    return "failed", "every trial step was rejected until the damping reached 1e12"
 
 
 def fit_cohort(
@@ -245,25 +203,14 @@ def fit_cohort(
             raise ValueError(f"fit_cohort: expected Datasets (cvsjax.data.load_csv), got {d!r}")
     n_patients = len(datasets)
     names = tuple(names)
-    _check_names(names)
+    check_fitted_names(names)
     _odd_one(datasets, lambda d: frozenset(d.names), "signals")
     _odd_one(datasets, lambda d: frozenset(k for k in d.scalars if k != "HR"), "scalars")
     signals = datasets[0].names
     datasets = [_ordered(d, signals) for d in datasets]
-    scalars = tuple(n for n in datasets[0].scalars if n != "HR")
-    for n in scalars:
-        if n not in SCALAR_FITTABLE:
-            raise ValueError(
-                f"fit_cohort: scalar observation {n!r} of {datasets[0].path} cannot be fitted "
-                f"(no derivative); fittable: {', '.join(SCALAR_FITTABLE)}"
-            )
-    if not signals and not scalars:
-        raise ValueError(
-            f"fit_cohort: {datasets[0].path} has neither signals nor scalar observations"
-        )
     params_list = _per_patient(params, n_patients, "parameter sets", Parameters)
     starts = _per_patient(start, n_patients, "start mappings", Mapping)
-    bases, start_values = [], []
+    setups = []
     for d, p, s in zip(datasets, params_list, starts):
         if (p.mitral, p.rl_form) != (params_list[0].mitral, params_list[0].rl_form):
             raise ValueError(
@@ -271,72 +218,55 @@ def fit_cohort(
                 f"= {p.rl_form!r}; those of {datasets[0].path}: {params_list[0].mitral!r}, "
                 f"{params_list[0].rl_form!r} (one compiled model serves the cohort)"
             )
-        for n in s or {}:
-            if n not in names:
-                raise ValueError(f"fit_cohort: start value for {n!r} ({d.path}), which is "
-                                 f"not fitted ({', '.join(names)})")  # fmt: skip
-        start_values.append({**{n: float(getattr(p, n)) for n in names}, **(s or {})})
-        if "HR" not in names and "HR" in d.scalars:
-            p = with_values(p, HR=float(d.scalars["HR"]))
-        bases.append(p)
+        setups.append(prepare(
+            d, p, names, start=s, bounds=bounds, fit_shift=fit_shift, scalar_sigma=scalar_sigma,
+            steady_tol=steady_tol, caller="fit_cohort", context=f" ({d.path})",
+        ))  # fmt: skip
     smoothing = Smoothing() if smoothing is None else smoothing
-    transform = Transform.for_names(names, bounds)
-    fit_shift = fit_shift and bool(signals)
-    problem = Problem(_stack(bases), names, signals, transform, fit_shift, scalars, steady_tol)
-    us = np.array(
-        [np.concatenate([transform.to_u([s[n] for n in names]), [0.0] if fit_shift else []])
-         for s in start_values]
-    )  # fmt: skip
+    bases = _stack([x.problem.base for x in setups])
+    problem = eqx.tree_at(lambda q: q.base, setups[0].problem, bases)  # one base per patient
+    us = np.array([x.u0 for x in setups])
     t0 = time.perf_counter()
-    arrays = _padded_arrays(datasets, signals, scalars, scalar_sigma)
-    ys = jnp.stack([jnp.asarray(initial_state(b)) for b in bases])
+    n_pad = max(d.n for d in datasets)
+    observations = _stack([x.observations.padded(n_pad) for x in setups])
+    ys = jnp.stack([jnp.asarray(x.y0) for x in setups])
     history: list[np.ndarray] = []
     per_history = [[] for _ in datasets]
     iterations = np.zeros(n_patients, int)
     it = 0
     for factor in (*continuation, None):
         sm = smoothing if factor is None else smoothing.scaled(factor)
-        info: dict = {}
         first = len(history)
-        us, ys, losses, it, converged = _run_levenberg_marquardt(
-            problem, us, ys, arrays, sm, "lm", max_iter, rtol, 0.0, progress, history, it,
-            axes=PATIENT_AXES, record=_record_patients, info=info,
+        run = run_levenberg_marquardt(
+            problem, us, ys, observations, sm, max_iter=max_iter, rtol=rtol, progress=progress,
+            history=history, it0=it, axes=PATIENTS, record=_record_patients,
         )  # fmt: skip
-        iterations += info["iterations"]
+        us, ys, it, info = run.us, run.ys, run.iterations, run.info
+        iterations += info.iterations
         for i, h in enumerate(per_history):
-            h.extend(float(x[i]) for x in history[first : first + info["iterations"][i]])
-    found = [_status(info, converged, i, max_iter) for i in range(n_patients)]
-    r, jac, y_final = info["r"], info["jac"], np.asarray(ys)  # at the estimates, `smoothing`
+            h.extend(float(x[i]) for x in history[first : first + info.iterations[i]])
+    found = [info.outcome(i, max_iter) for i in range(n_patients)]
+    r, jac, y_final = info.r, info.jac, np.asarray(ys)  # at the estimates, `smoothing`
     seconds = time.perf_counter() - t0
-    labels = names + ((SHIFT,) if fit_shift else ())
-    n_pad = max(d.n for d in datasets)
     results = []
     for i, d in enumerate(datasets):
-        own = Problem(bases[i], names, signals, transform, fit_shift, scalars, steady_tol)
+        own = setups[i].problem
         r_i, jac_i = _own_rows(r[i], jac[i], len(signals), n_pad, d.n)
         if np.isfinite(r_i).all() and np.isfinite(jac_i).all():
-            est, err, ci, corr, rms = _uncertainty_from(
-                own, us[i], r_i, jac_i, np.asarray(arrays[4][i]), d
-            )
+            est = gauss_newton(own, us[i], r_i, jac_i, observations.scalar_sigmas[i], d)
         else:  # the first steady state failed: the start's values; nothing else is known
-            k = len(names)
-            theta = np.asarray(transform.to_theta(jnp.asarray(us[i][:k])))
-            est = {n: float(v) for n, v in zip(names, theta)}
-            if fit_shift:
-                est[SHIFT] = float(us[i][k])
-            err = {n: math.nan for n in labels}
-            ci = {n: [math.nan, math.nan] for n in labels}
-            corr = {a: {b: math.nan for b in labels} for a in labels}
-            rms = {s: math.nan for s in (*signals, *scalars)}
-        status, _ = found[i]
+            est = Estimates.unknown(own, us[i])
         results.append(FitResult(
-            names=names, estimates=est, stderr=err, ci95=ci, correlation=corr, rms=rms,
-            converged=status == "converged", iterations=int(iterations[i]), seconds=seconds,
-            loss_history=per_history[i], solver="lm", start=start_values[i], starts=1,
-            best_start=0, params=own.params_at(us[i]), data=d, y_start=y_final[i],
+            names=names, **vars(est), result=found[i].result, detail=found[i].detail,
+            iterations=int(iterations[i]), seconds=seconds, loss_history=per_history[i],
+            solver="lm", start=setups[i].start, starts=1, best_start=0,
+            params=own.params_at(us[i]), data=d, y_start=y_final[i],
         ))  # fmt: skip
     return CohortFit(
         names=names, patients=tuple(d.path for d in datasets), results=results,
-        statuses=[s for s, _ in found], details=[x for _, x in found], iterations=it,
+        statuses=[o.result for o in found], details=[o.detail for o in found], iterations=it,
         seconds=seconds,
     )  # fmt: skip
+
+
+__all__ = ["STATUSES", "CohortFit", "fit_cohort"]

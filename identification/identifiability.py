@@ -3,8 +3,9 @@
 Local (Fisher) analysis at a parameter point theta: noise-free synthetic curves of the
 model at theta (`identification.synth.synthesize`), each signal with the noise std
 sigma = `noise` x its range (the sigma `identification.fit` uses for a sidecar's noise),
-each scalar observation with sigma = `fit.SCALAR_REL_SIGMA` x its value (fit's default).
-The residuals r = (model - data) / sigma are those of `fit.Problem` (no time shift), and
+each scalar observation with sigma = `SCALAR_REL_SIGMA` x its value (fit's default).
+The residuals r = (model - data) / sigma are those of `identification.problem.Problem` (no
+time shift), and
 
     J = dr / d ln(theta)        (dimensionless: residuals per relative change)
     F = J^T J                   Fisher information of ln(theta) under Gaussian noise
@@ -55,17 +56,17 @@ from cvsjax.data import Dataset
 from cvsjax.model import SIGNAL_UNITS
 from cvsjax.parameters import UNITS, Parameters, initial_state, with_values
 from cvsjax.smoothing import Smoothing
-from identification.fit import (
+from identification.fit import finite_or_none, fit
+from identification.problem import (
     SCALAR_FITTABLE,
     SCALAR_REL_SIGMA,
+    STARTS,
+    Observations,
     Problem,
     Transform,
-    _batched_jacobian,
-    _batched_residuals,
-    _check_names,
-    _finite_or_none,
-    _sigmas,
-    fit,
+    batched,
+    check_fitted_names,
+    sigmas_of,
 )
 from identification.synth import synthesize
 
@@ -144,7 +145,7 @@ class Identifiability:
             "fisher": self.fisher.tolist(),
             "thresholds": self.thresholds,
         }
-        return _finite_or_none(out)
+        return finite_or_none(out)
 
     def summary(self) -> str:
         head = f"{'parameter':>10} {'value':>11} {'rel stderr':>11}   verdict"
@@ -310,7 +311,8 @@ class Sensitivity:
     array of dr / d ln(theta) (signals: one row per sample; scalars: one row), with r in
     units of `sigma` (observation -> sigma in its model unit). `data`: the noise-free
     synthetic dataset (noise std in its sidecar, scalars with HR), fit-ready. `problem`,
-    `u` and `args` evaluate the same residuals: `problem.residuals(u, args)`."""
+    `u`, `y_guess` (the steady state), `observations` and `smoothing` evaluate the same
+    residuals: `problem.residuals(u, y_guess, observations, smoothing)`."""
 
     names: tuple[str, ...]
     theta: dict[str, float]
@@ -322,7 +324,9 @@ class Sensitivity:
     data: Dataset = dataclasses.field(repr=False)
     problem: Problem = dataclasses.field(repr=False)
     u: np.ndarray = dataclasses.field(repr=False)
-    args: tuple = dataclasses.field(repr=False)
+    y_guess: np.ndarray = dataclasses.field(repr=False)
+    observations: Observations = dataclasses.field(repr=False)
+    smoothing: Smoothing = dataclasses.field(repr=False)
 
     def _observed(self, observed):
         observed = self.signals + self.scalars if observed is None else tuple(observed)
@@ -366,11 +370,11 @@ def sensitivity(
 ) -> Sensitivity:
     """dr / d ln(theta) of `names` at `params`, for `signals` sampled at `rate` [Hz] over
     `beats` beats with sigma = `noise` x range, and `scalars` (`fit.SCALAR_FITTABLE`) with
-    sigma = 2 % of their value; one forward-mode Jacobian (`fit._batched_jacobian`, with
-    the implicit-function-theorem steady state) from the steady state of one residual call
-    (`fit._batched_residuals`). Every fitted value must be > 0 (log)."""
+    sigma = 2 % of their value, as a `Sensitivity`: one forward-mode Jacobian (the fit's
+    compiled `batched(STARTS).jacobian`, with the implicit-function-theorem steady state)
+    from the steady state of one residual call. Every fitted value must be > 0 (log)."""
     names, signals, scalars = tuple(names), tuple(signals), tuple(scalars)
-    _check_names(names)
+    check_fitted_names(names)
     if not names:
         raise ValueError("identifiability: no parameters to analyse")
     if not signals and not scalars:
@@ -416,20 +420,21 @@ def sensitivity(
     )
     u = np.log([theta[n] for n in names])
     n_s = len(scalars)
-    arrays = [
-        jnp.asarray(t),
-        jnp.asarray(np.array([values[s] for s in signals]).reshape(len(signals), len(t))),
-        jnp.asarray(_sigmas(data)),
-        jnp.zeros(n_s),  # scalars: observed 0 with sigma 1, so r is the model value
-        jnp.ones(n_s),
-    ]
+    observations = Observations(
+        t=jnp.asarray(t),
+        values=jnp.asarray(np.array([values[s] for s in signals]).reshape(len(signals), len(t))),
+        sigmas=jnp.asarray(sigmas_of(data)),
+        scalar_values=jnp.zeros(n_s),  # scalars: observed 0 with sigma 1, so r is the model value
+        scalar_sigmas=jnp.ones(n_s),
+    )
     # the steady state first by a residual call, then the Jacobian from it (as `fit` does:
     # a cold steady state inside forward mode is several times slower)
+    calls = batched(STARTS)
     u1 = jnp.asarray(u)[None]
-    _, (y_star, ok) = _batched_residuals(
-        problem, u1, (initial_state(params)[None], *arrays, smoothing)
+    _, (y_star, ok) = calls.residuals(
+        problem, u1, initial_state(params)[None], observations, smoothing
     )
-    r, jac, (y_star, ok_jac) = _batched_jacobian(problem, u1, (y_star, *arrays, smoothing))
+    r, jac, (y_star, ok_jac) = calls.jacobian(problem, u1, y_star, observations, smoothing)
     r, jac = np.asarray(r[0]), np.asarray(jac[0])
     ok = bool(ok[0]) and bool(ok_jac[0])
     if not (ok and np.isfinite(r).all() and np.isfinite(jac).all()):
@@ -448,12 +453,14 @@ def sensitivity(
         jacobian[s] = jac[len(signals) * n + i][None] / sig
         sigma[s] = sig
         data.scalars[s] = float(model_scalars[i])
-    arrays[3] = jnp.asarray([data.scalars[s] for s in scalars])
-    arrays[4] = jnp.asarray([sigma[s] for s in scalars])
+    observations = dataclasses.replace(  # the model's scalars observed, with their sigma
+        observations, scalar_values=jnp.asarray([data.scalars[s] for s in scalars]),
+        scalar_sigmas=jnp.asarray([sigma[s] for s in scalars]),
+    )  # fmt: skip
     return Sensitivity(
         names=names, theta=theta, signals=signals, scalars=scalars, noise=float(noise),
-        jacobian=jacobian, sigma=sigma, data=data, problem=problem, u=u,
-        args=(y_star[0], *arrays, smoothing),
+        jacobian=jacobian, sigma=sigma, data=data, problem=problem, u=u, y_guess=y_star[0],
+        observations=observations, smoothing=smoothing,
     )  # fmt: skip
 
 
@@ -596,7 +603,7 @@ def profile_likelihood(
     ~0.01, so a small `max_iter` (e.g. 10) is enough from the extrapolated starts.
     """
     others = tuple(n for n in names if n != profile)
-    _check_names(others + (profile,))
+    check_fitted_names(others + (profile,))
     if not others:
         raise ValueError(f"profile_likelihood: no parameter besides {profile} to refit")
     values = np.sort(np.asarray(values, float))
@@ -617,7 +624,7 @@ def profile_likelihood(
     low = float(np.nanmin(loss)) if min_loss is None else float(min(min_loss, np.nanmin(loss)))
     chi2 = 2.0 * (loss - low)
     interval = [_crossing(values, chi2, best, -1), _crossing(values, chi2, best, +1)]
-    return _finite_or_none({
+    return finite_or_none({
         "parameter": profile,
         "unit": UNITS[profile],
         "fitted": list(others),
@@ -662,3 +669,10 @@ def _crossing(values, chi2, best, side):
             return float(values[i] + w * (values[j] - values[i]))
         i = j
     return None
+
+
+__all__ = [
+    "REL_STDERR_MAX", "CORRELATION_MAX", "RANK_RTOL", "STEADY_TOL", "MAX_BEATS", "CHI2_95",
+    "LOADING_MIN", "Identifiability", "assess", "Sensitivity", "sensitivity",
+    "analyse", "KIND_COLOURS", "plot", "write", "profile_likelihood",
+]  # fmt: skip

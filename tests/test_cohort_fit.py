@@ -125,12 +125,13 @@ def test_cohort_table_and_csv(fitted, tmp_path):
 
 
 def test_statuses_of_the_lm_outcomes():
-    from identification.cohort_fit import _status
+    from identification.results import classify
 
     info = {"first_ok": [False, True, True, True, True], "trial_failures": [0, 3, 1, 0, 2],
             "iterations": [0, 3, 4, 60, 30], "done": [True, True, True, False, True]}  # fmt: skip
     converged = [False, True, True, False, False]
-    got = [_status(info, converged, i, 60) for i in range(5)]
+    got = [classify(**{k: v[i] for k, v in info.items()}, converged=converged[i], max_iter=60)
+           for i in range(5)]  # fmt: skip
     assert [s for s, _ in got] == ["failed", "failed", "converged", "max_iter", "failed"]
     assert "every trial step failed" in got[1][1] and "damping" in got[4][1]
 

@@ -33,7 +33,7 @@ def _true_base(truth, fitted):
 
 
 def test_transform_round_trip_and_bounds():
-    from identification.fit import Transform
+    from identification.problem import Transform
 
     tr = Transform.for_names(("Ks", "dc"))
     u = tr.to_u([0.05, 0.2])
@@ -193,29 +193,29 @@ def _toy_lm(monkeypatch, residual_ok, jacobian_ok, max_iter=60, **loop):
     `residual_ok(u)` is False and the Jacobian NaN where `jacobian_ok(u)` is False."""
     import jax.numpy as jnp
 
-    from identification import fit as fit_module
+    from identification import levenberg_marquardt as lm
+    from identification.problem import Batched
 
     target = np.ones(2)
 
-    def residuals(problem, us, args):
+    def residuals(problem, us, y_guess, observations, smoothing):
         us = np.asarray(us)
         r = us - target
         ok = np.array([residual_ok(u) for u in us])
-        return jnp.where(ok[:, None], r, np.nan), (args[0], jnp.asarray(ok))
+        return jnp.where(ok[:, None], r, np.nan), (y_guess, jnp.asarray(ok))
 
-    def jacobian(problem, us, args):
-        r, (y, ok) = residuals(problem, us, args)
+    def jacobian(problem, us, y_guess, observations, smoothing):
+        r, (y, ok) = residuals(problem, us, y_guess, observations, smoothing)
         good = np.array([jacobian_ok(u) for u in np.asarray(us)])
         jac = np.where(good[:, None, None], np.eye(2)[None], np.nan)
         return r, jnp.asarray(jac), (y, ok)
 
-    monkeypatch.setattr(fit_module, "_batched_calls", lambda axes: (residuals, jacobian))
-    info = {}
-    us, ys, losses, _, converged = fit_module._run_levenberg_marquardt(
-        None, np.zeros((1, 2)), jnp.zeros((1, 12)), (), None, "lm", max_iter, 1e-10, None,
-        False, [], 0, record=lambda *a: None, info=info, **loop,
+    monkeypatch.setattr(lm, "batched", lambda axes: Batched(residuals, jacobian))
+    run = lm.run_levenberg_marquardt(
+        None, np.zeros((1, 2)), jnp.zeros((1, 12)), None, None, max_iter=max_iter, rtol=1e-10,
+        progress=False, history=[], it0=0, record=lambda *a: None, **loop,
     )  # fmt: skip
-    return us, losses, converged, info
+    return run.us, run.losses, run.converged, run.info
 
 
 def test_lm_reaches_the_toy_minimum(monkeypatch):
@@ -227,13 +227,13 @@ def test_lm_whose_every_trial_fails_is_not_converged(monkeypatch):
     start = lambda u: bool(np.all(u == 0.0))  # noqa: E731 - only the start evaluates
     us, losses, converged, info = _toy_lm(monkeypatch, start, lambda u: True)
     assert not converged[0]
-    assert info["trial_failures"][0] == info["iterations"][0] > 0
+    assert info.trial_failures[0] == info.iterations[0] > 0
     assert np.all(us[0] == 0.0) and np.isfinite(losses[0])
 
 
 def test_lm_rejects_a_step_whose_jacobian_is_not_finite(monkeypatch):
     us, losses, converged, info = _toy_lm(monkeypatch, lambda u: True, lambda u: u[0] <= 0.5)
-    assert info["gradient_failures"][0] > 0
+    assert info.gradient_failures[0] > 0
     assert np.isfinite(us).all() and np.isfinite(losses).all()  # nothing poisoned
     assert us[0, 0] <= 0.5 and not converged[0]  # it never kept a point past the fault
 
@@ -241,20 +241,20 @@ def test_lm_rejects_a_step_whose_jacobian_is_not_finite(monkeypatch):
 def test_lm_resumed_from_any_saved_iteration_ends_as_the_uninterrupted_run(monkeypatch, tmp_path):
     """The LM state saved after an iteration (to a file and back), picked at random points,
     continues to the same result, bit for bit, as the run never stopped."""
-    from identification import fit as fit_module
+    from identification import levenberg_marquardt as lm
 
     states = []
     full = _toy_lm(monkeypatch, lambda u: True, lambda u: u[0] <= 0.9, save=states.append)
     assert len(states) >= 4
     path = tmp_path / "ck.npz"
     for k in np.random.default_rng(0).choice(len(states), 3, replace=False):
-        fit_module._save_checkpoint(path, "key", 0, states[k])
-        saved = fit_module._load_checkpoint(path, "key")
+        lm.save_checkpoint(path, "key", 0, states[k])
+        saved = lm.load_checkpoint(path, "key")
         resumed = _toy_lm(monkeypatch, lambda u: True, lambda u: u[0] <= 0.9, resume=saved)
         for a, b in zip(full[:3], resumed[:3]):
             np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="belongs to another fit"):
-        fit_module._load_checkpoint(path, "other")
+        lm.load_checkpoint(path, "other")
 
 
 @pytest.mark.slow  # three fits of ~1 min each (compilation)

@@ -121,14 +121,14 @@ def fd(sens):
     """The same sensitivities by central differences of `Problem.residuals` in ln(theta),
     the truth and all 2k perturbed points in one batched (vmapped) evaluation. Returns
     the finite-difference `Sensitivity` and the residuals at the truth."""
-    from identification.fit import _batched_residuals
+    from identification.problem import STARTS, batched
 
     k = len(SIX)
     steps = np.concatenate([np.zeros((1, k)), FD_STEP * np.eye(k), -FD_STEP * np.eye(k)])
-    y_star, *rest = sens.args
-    r, (_, ok) = _batched_residuals(
-        sens.problem, jnp.asarray(sens.u + steps), (jnp.tile(y_star, (2 * k + 1, 1)), *rest)
-    )
+    r, (_, ok) = batched(STARTS).residuals(
+        sens.problem, jnp.asarray(sens.u + steps), jnp.tile(sens.y_guess, (2 * k + 1, 1)),
+        sens.observations, sens.smoothing,
+    )  # fmt: skip
     r = np.asarray(r)
     assert np.asarray(ok).all() and np.isfinite(r).all()
     jac = ((r[1 : k + 1] - r[k + 1 :]) / (2 * FD_STEP)).T
@@ -279,8 +279,8 @@ def test_profile_of_dc_without_the_aperture_is_flat(sens):
 def test_scalar_observations_enter_the_fisher_matrix():
     """ESV and SV (2 % sigma) determine Ees_lvf and dc (as a fit of them does); their
     Jacobian rows match central differences of the residuals."""
-    from identification.fit import _batched_residuals
     from identification.identifiability import sensitivity
+    from identification.problem import STARTS, batched
 
     names = ("Ees_lvf", "dc")
     s = sensitivity(cvsjax.preset("imi"), names, ("P_ao",), scalars=("ESV", "SV"))
@@ -290,8 +290,8 @@ def test_scalar_observations_enter_the_fisher_matrix():
     assert scalars_only.rank == 2 and set(scalars_only.kinds.values()) == {"identifiable"}
     k = len(names)
     us = np.concatenate([s.u + FD_STEP * np.eye(k), s.u - FD_STEP * np.eye(k)])
-    y_star, *rest = s.args
-    r, _ = _batched_residuals(s.problem, jnp.asarray(us), (jnp.tile(y_star, (2 * k, 1)), *rest))
+    r, _ = batched(STARTS).residuals(s.problem, jnp.asarray(us), jnp.tile(s.y_guess, (2 * k, 1)),
+                                     s.observations, s.smoothing)  # fmt: skip
     jac = ((np.asarray(r)[:k] - np.asarray(r)[k:]) / (2 * FD_STEP)).T
     np.testing.assert_allclose(jac[-2:], np.vstack([s.jacobian["ESV"], s.jacobian["SV"]]),
                                rtol=1e-3, atol=1e-3 * np.abs(jac[-2:]).max())  # fmt: skip
