@@ -357,7 +357,7 @@ class Sensitivity:
         )  # fmt: skip
 
 
-def sensitivity(
+def observation_jacobian(
     params: Parameters,
     names: Sequence[str],
     signals: Sequence[str],
@@ -480,9 +480,9 @@ def analyse(
     with relative noise `noise` (sigma = noise x range) at `rate` [Hz] over `beats` beats.
     `thresholds`: `rel_stderr_max`, `correlation_max`, `rank_rtol` of `assess`.
 
-    To compare several measurement sets, compute `sensitivity` once for all their
+    To compare several measurement sets, compute `observation_jacobian` once for all their
     signals and call its `identifiability(observed)` per set (no new Jacobian)."""
-    sens = sensitivity(
+    sens = observation_jacobian(
         params, names, signals, scalars=scalars, noise=noise, rate=rate, beats=beats,
         smoothing=smoothing,
     )  # fmt: skip
@@ -673,6 +673,6 @@ def _crossing(values, chi2, best, side):
 
 __all__ = [
     "REL_STDERR_MAX", "CORRELATION_MAX", "RANK_RTOL", "STEADY_TOL", "MAX_BEATS", "CHI2_95",
-    "LOADING_MIN", "Identifiability", "assess", "Sensitivity", "sensitivity",
+    "LOADING_MIN", "Identifiability", "assess", "Sensitivity", "observation_jacobian",
     "analyse", "KIND_COLOURS", "plot", "write", "profile_likelihood",
 ]  # fmt: skip

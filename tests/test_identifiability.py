@@ -91,17 +91,17 @@ def test_assess_ratio_exponent_and_practical_weakness():
 
 
 def test_bad_requests_are_named():
-    from identification.identifiability import assess, sensitivity
+    from identification.identifiability import assess, observation_jacobian
 
     p = cvsjax.preset("imi")
     with pytest.raises(ValueError, match="unknown parameter 'Kss'"):
-        sensitivity(p, ("Kss",), ("P_lv",))
+        observation_jacobian(p, ("Kss",), ("P_lv",))
     with pytest.raises(ValueError, match="dc = 0.0.*positive"):
-        sensitivity(cvsjax.preset("healthy"), ("dc",), ("P_lv",))
+        observation_jacobian(cvsjax.preset("healthy"), ("dc",), ("P_lv",))
     with pytest.raises(ValueError, match="noise = 0"):
-        sensitivity(p, ("Ks",), ("P_lv",), noise=0)
+        observation_jacobian(p, ("Ks",), ("P_lv",), noise=0)
     with pytest.raises(ValueError, match="EDP.*no derivative"):
-        sensitivity(p, ("Ks",), ("P_lv",), scalars=("EDP",))
+        observation_jacobian(p, ("Ks",), ("P_lv",), scalars=("EDP",))
     with pytest.raises(ValueError, match="shape"):
         assess(np.eye(2), ("a", "b", "c"))
 
@@ -111,9 +111,9 @@ def test_bad_requests_are_named():
 
 @pytest.fixture(scope="module")
 def sens():
-    from identification.identifiability import sensitivity
+    from identification.identifiability import observation_jacobian
 
-    return sensitivity(cvsjax.preset("imi"), SIX, ALL)
+    return observation_jacobian(cvsjax.preset("imi"), SIX, ALL)
 
 
 @pytest.fixture(scope="module")
@@ -279,11 +279,11 @@ def test_profile_of_dc_without_the_aperture_is_flat(sens):
 def test_scalar_observations_enter_the_fisher_matrix():
     """ESV and SV (2 % sigma) determine Ees_lvf and dc (as a fit of them does); their
     Jacobian rows match central differences of the residuals."""
-    from identification.identifiability import sensitivity
+    from identification.identifiability import observation_jacobian
     from identification.problem import STARTS, batched
 
     names = ("Ees_lvf", "dc")
-    s = sensitivity(cvsjax.preset("imi"), names, ("P_ao",), scalars=("ESV", "SV"))
+    s = observation_jacobian(cvsjax.preset("imi"), names, ("P_ao",), scalars=("ESV", "SV"))
     assert set(s.jacobian) == {"P_ao", "ESV", "SV"} and s.jacobian["ESV"].shape == (1, 2)
     assert s.sigma["ESV"] == pytest.approx(0.02 * s.data.scalars["ESV"])
     scalars_only = s.identifiability(("ESV", "SV"))
