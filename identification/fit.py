@@ -252,19 +252,15 @@ def fitted_curves(result: FitResult, ts=None, smoothing: Smoothing | None = None
 
 
 def plot_fit(result: FitResult, path) -> None:
-    """PNG of each measured signal (dots) against the fitted model (line)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """PNG of each measured signal (dots) against the fitted model (line); the matplotlib
+    backend is left alone and the figure is not kept open."""
     from cvsjax.model import SIGNAL_UNITS
-    from cvsjax.plotting import save_figure
+    from cvsjax.plotting import new_figure, save_figure
 
     data = result.data
     ts, model = fitted_curves(result)
     n = len(data.names)
-    fig, axes = plt.subplots(n, 1, figsize=(7, 1.9 * n + 0.6), sharex=True, squeeze=False)
+    fig, axes = new_figure(n, 1, figsize=(7, 1.9 * n + 0.6), sharex=True, squeeze=False)
     for ax, s in zip(axes[:, 0], data.names):
         ax.plot(data.t, data.signals[s], ".", ms=2, color="0.5", label="data")
         ax.plot(ts, model[s], "-", lw=1.2, color="C3", label="fitted model")
@@ -275,7 +271,6 @@ def plot_fit(result: FitResult, path) -> None:
     axes[-1, 0].set_xlabel("t [s]")
     fitted = ", ".join(n for n in result.names)
     fig.suptitle(f"{data.path.split('/')[-1]}: fit of {fitted}", fontsize=10)
-    fig.tight_layout()
     save_figure(fig, path)
 
 
