@@ -41,12 +41,12 @@ def cmd_fit(args, h) -> int:
     params = h.params_from_args(args)
     names = list(h.names(args.fit, "fit"))
     sys.stderr.write(f"fitting {', '.join(names)} to {', '.join(data.names)} of {args.data}\n")
-    checkpoint = os.path.join(args.out, FIT_CHECKPOINT) if args.solver == "lm" else None
+    checkpoint = os.path.join(args.out, FIT_CHECKPOINT) if args.optimizer == "lm" else None
     if args.resume and (checkpoint is None or not os.path.exists(checkpoint)):
         raise ValueError(f"--resume: no checkpoint {checkpoint} to resume (it is kept only "
                          "while an lm fit runs)")  # fmt: skip
     result = fit(
-        data, params, names, start=h.parse_set(args.start), solver=args.solver,
+        data, params, names, start=h.parse_set(args.start), optimizer=args.optimizer,
         starts=args.starts, max_iter=args.max_iter, seed=args.seed, checkpoint=checkpoint,
         resume=args.resume,
     )  # fmt: skip
@@ -137,9 +137,10 @@ def register(sub, helpers) -> None:
     helpers.add_param_args(f)
     f.add_argument("--fit", required=True, help="comma-separated parameters, e.g. Ks,omega,dc")
     f.add_argument("--start", action="append", metavar="NAME=VALUE", help="start value")
-    f.add_argument("--solver", choices=("lm", "optimistix", "adam", "lbfgs"), default="lm")
+    f.add_argument("--optimizer", choices=("lm", "optimistix", "adam", "lbfgs"), default="lm",
+                   help="lm (default), optimistix, adam or lbfgs")  # fmt: skip
     f.add_argument("--starts", type=int, default=1, help="starting points fitted at once (1)")
-    f.add_argument("--max-iter", type=int, default=60, help="solver iterations (60)")
+    f.add_argument("--max-iter", type=int, default=60, help="optimizer iterations (60)")
     f.add_argument("--seed", type=int, default=0, help="seed of the extra starts (0)")
     f.add_argument(
         "--average-beats",

@@ -29,7 +29,6 @@ import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -39,6 +38,7 @@ from cvsjax._io import atomic_write
 from cvsjax.data import Dataset
 from cvsjax.parameters import Parameters
 from cvsjax.smoothing import Smoothing
+from cvsjax.solver import Solver
 
 from .fit import FitResult
 from .levenberg_marquardt import run_levenberg_marquardt
@@ -174,10 +174,11 @@ def fit_cohort(
     continuation: Sequence[float] = (),
     scalar_sigma: dict | None = None,
     progress: bool = True,
-    steady_tol: float = 1e-6,
+    tol: float = 1e-6,
+    solver: Solver | None = None,
 ) -> CohortFit:
     """Fit `names` (flat parameter names) to every patient's `datasets` at once, each
-    patient alone in its result (as `identification.fit.fit` with solver "lm" and one
+    patient alone in its result (as `identification.fit.fit` with optimizer "lm" and one
     start would fit it), all in one vmapped computation per iteration.
 
     **Arguments:**
@@ -188,7 +189,7 @@ def fit_cohort(
     - `start`: start values (name -> value), shared or one mapping per patient; default
       the values in `params`.
     - `max_iter`, `rtol`, `bounds`, `fit_shift`, `smoothing`, `continuation`,
-      `scalar_sigma`, `steady_tol`: as in `fit`. With `continuation`, a patient failed in
+      `scalar_sigma`, `tol`, `solver`: as in `fit`. With `continuation`, a patient failed in
       one stage is tried again in the next from where it stopped.
     - `progress`: print a line per iteration to stderr.
 
@@ -220,11 +221,10 @@ def fit_cohort(
             )
         setups.append(prepare(
             d, p, names, start=s, bounds=bounds, fit_shift=fit_shift, scalar_sigma=scalar_sigma,
-            steady_tol=steady_tol, caller="fit_cohort", context=f" ({d.path})",
+            tol=tol, solver=solver, caller="fit_cohort", context=f" ({d.path})",
         ))  # fmt: skip
     smoothing = Smoothing() if smoothing is None else smoothing
-    bases = _stack([x.problem.base for x in setups])
-    problem = eqx.tree_at(lambda q: q.base, setups[0].problem, bases)  # one base per patient
+    problem = _stack([x.problem for x in setups])  # one base (and HR) per patient
     us = np.array([x.u0 for x in setups])
     t0 = time.perf_counter()
     n_pad = max(d.n for d in datasets)
@@ -259,7 +259,7 @@ def fit_cohort(
         results.append(FitResult(
             names=names, **vars(est), result=found[i].result, detail=found[i].detail,
             iterations=int(iterations[i]), seconds=seconds, loss_history=per_history[i],
-            solver="lm", start=setups[i].start, starts=1, best_start=0,
+            optimizer="lm", start=setups[i].start, starts=1, best_start=0,
             params=own.params_at(us[i]), data=d, y_start=y_final[i],
         ))  # fmt: skip
     return CohortFit(

@@ -1,6 +1,6 @@
 """Fit valve and ventricle parameters to measured curves, through the periodic steady state.
 
-`fit` runs a solver (`identification.runners`; Levenberg-Marquardt by default,
+`fit` runs an optimizer (`identification.runners`; Levenberg-Marquardt by default,
 `identification.levenberg_marquardt`) on the residuals of `identification.problem`, from
 one or several starts at once, and reports the best start's estimates with Gauss-Newton
 uncertainty (`identification.uncertainty`) as a `FitResult`.
@@ -25,6 +25,7 @@ from cvsjax._io import atomic_write_text
 from cvsjax.data import Dataset
 from cvsjax.parameters import Parameters
 from cvsjax.smoothing import Smoothing
+from cvsjax.solver import Solver
 
 from .levenberg_marquardt import fingerprint, load_checkpoint, save_checkpoint
 from .problem import (
@@ -39,7 +40,7 @@ from .problem import (
     prepare,
 )
 from .results import classify
-from .runners import SOLVERS, run_solver
+from .runners import OPTIMIZERS, run_optimizer
 from .uncertainty import Estimates, gauss_newton
 
 
@@ -61,7 +62,7 @@ class FitResult:
     iterations: int
     seconds: float
     loss_history: list[float]
-    solver: str
+    optimizer: str
     start: dict[str, float]
     starts: int
     best_start: int
@@ -76,7 +77,7 @@ class FitResult:
 
     def to_dict(self) -> dict:
         keys = ("estimates", "stderr", "ci95", "correlation", "rms", "converged", "result",
-                "detail", "iterations", "seconds", "loss_history", "solver", "start", "starts",
+                "detail", "iterations", "seconds", "loss_history", "optimizer", "start", "starts",
                 "best_start")  # fmt: skip
         out = {k: getattr(self, k) for k in keys}
         out["names"] = list(self.names)
@@ -121,7 +122,7 @@ def fit(
     names: Sequence[str],
     *,
     start: dict | None = None,
-    solver: str = "lm",
+    optimizer: str = "lm",
     starts: int = 1,
     spread: float = 0.3,
     seed: int = 0,
@@ -134,7 +135,8 @@ def fit(
     learning_rate: float = 0.02,
     scalar_sigma: dict | None = None,
     progress: bool = True,
-    steady_tol: float = 1e-6,
+    tol: float = 1e-6,
+    solver: Solver | None = None,
     checkpoint: str | os.PathLike | None = None,
     resume: bool = False,
 ) -> FitResult:
@@ -143,10 +145,11 @@ def fit(
 
     **Arguments:**
     - `start`: start values (name -> value); default the values in `params`.
-    - `solver`: "lm" (optimistix Levenberg-Marquardt, default), "adam" or "lbfgs" (optax).
+    - `optimizer`: "lm" (Levenberg-Marquardt, `identification.levenberg_marquardt`,
+      default), "optimistix" (its LevenbergMarquardt), "adam" or "lbfgs" (optax).
     - `starts`: number of starting points, fitted at once (vmapped): the first is `start`,
       the others drawn log-uniformly within +-`spread` of it (seed `seed`).
-    - `max_iter`: solver steps; `rtol`: LM's relative tolerance on the parameters.
+    - `max_iter`: optimizer steps; `rtol`: LM's relative tolerance on the parameters.
     - `bounds`: name -> (low, high) for bounded transforms (added to `DEFAULT_BOUNDS`).
     - `fit_shift`: fit a time shift [s] between data and model (else 0).
     - `smoothing`: widths of the smooth valve law; `continuation`: factors (e.g. (8, 2))
@@ -156,23 +159,25 @@ def fit(
       which sets the heart rate); default 2 % of each value. Fittable: `SCALAR_FITTABLE`.
       A dataset of scalars alone (no signals) is fitted the same way.
     - `progress`: print a line per iteration to stderr.
-    - `steady_tol`: tolerance of the periodic steady state (its change over a beat,
-      `cvsjax.steady.steady_state`); it sets the noise floor of the fit (clean data, two
+    - `tol`: tolerance of the periodic steady state (its change over a beat,
+      `cvsjax.steady_state`); it sets the noise floor of the fit (clean data, two
       parameters: estimates within ~1e-5 of the truth at 1e-6, ~1e-7 at 1e-8; a cold start
-      did not reach 1e-9 within the 40 beats allowed).
+      did not reach 1e-9 within the 40 beats allowed). `solver`: the integrator (default
+      `cvsjax.Rodas4()`, rtol = atol = 1e-6).
     - `checkpoint`: a file (.npz) where the LM loop's state is saved (atomically) after
-      every iteration (solver "lm"); removed when the fit ends. `resume=True` goes on from
+      every iteration (optimizer "lm"); removed when the fit ends. `resume=True` goes on from
       it (it must come from a fit of the same data, settings and starts) with the same
       result as a run never stopped; without `resume` an existing checkpoint is replaced.
 
     **Returns:** a `FitResult` of the best start; its `result` says how that start's fit
     ended ("converged", "max_iter" or "failed", `identification.results.classify`).
     """
-    if solver not in SOLVERS:
-        raise ValueError(f"fit: solver = {solver!r}: expected one of {', '.join(SOLVERS)}")
+    if optimizer not in OPTIMIZERS:
+        raise ValueError(f"fit: optimizer = {optimizer!r}: expected one of "
+                         f"{', '.join(OPTIMIZERS)}")  # fmt: skip
     setup = prepare(
         data, params, names, start=start, bounds=bounds, fit_shift=fit_shift,
-        scalar_sigma=scalar_sigma, steady_tol=steady_tol,
+        scalar_sigma=scalar_sigma, tol=tol, solver=solver,
     )  # fmt: skip
     problem, observations, u0 = setup.problem, setup.observations, setup.u0
     smoothing = Smoothing() if smoothing is None else smoothing
@@ -188,9 +193,10 @@ def fit(
     stages = (*continuation, None)
     saved, key = None, None
     if checkpoint is not None:
-        if solver != "lm":
-            raise ValueError(f"fit: checkpoint needs solver 'lm', not {solver!r}")
-        key = fingerprint(problem, u0, us, observations, stages, solver, max_iter, rtol, smoothing)
+        if optimizer != "lm":
+            raise ValueError(f"fit: checkpoint needs optimizer 'lm', not {optimizer!r}")
+        key = fingerprint(problem, u0, us, observations, stages, optimizer, max_iter, rtol,
+                          smoothing)  # fmt: skip
         saved = load_checkpoint(checkpoint, key) if resume else None
         if saved is not None and progress:
             sys.stderr.write(f"resuming from {checkpoint} (iteration {int(saved['it'])})\n")
@@ -204,8 +210,8 @@ def fit(
                 extra["resume"] = saved
                 history[:] = [float(h) for h in saved["history"]]
             extra["save"] = functools.partial(save_checkpoint, checkpoint, key, stage)
-        run = run_solver(
-            solver, problem, us, ys, observations, sm, max_iter=max_iter, rtol=rtol,
+        run = run_optimizer(
+            optimizer, problem, us, ys, observations, sm, max_iter=max_iter, rtol=rtol,
             learning_rate=learning_rate, progress=progress, history=history, it0=iterations,
             **extra,
         )  # fmt: skip
@@ -224,7 +230,7 @@ def fit(
         os.remove(checkpoint)
     return FitResult(
         names=problem.names, **vars(estimates), result=outcome.result, detail=outcome.detail,
-        iterations=iterations, seconds=seconds, loss_history=history, solver=solver,
+        iterations=iterations, seconds=seconds, loss_history=history, optimizer=optimizer,
         start=setup.start, starts=starts, best_start=best, params=problem.params_at(us[best]),
         data=data, y_start=np.asarray(y_star),
     )  # fmt: skip
@@ -275,6 +281,6 @@ def plot_fit(result: FitResult, path) -> None:
 
 
 __all__ = [
-    "FitResult", "finite_or_none", "fit", "fitted_curves", "plot_fit", "SOLVERS",
+    "FitResult", "finite_or_none", "fit", "fitted_curves", "plot_fit", "OPTIMIZERS",
     "DEFAULT_BOUNDS", "SCALAR_FITTABLE", "SHIFT",
 ]  # fmt: skip

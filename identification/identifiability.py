@@ -56,6 +56,7 @@ from cvsjax.data import Dataset
 from cvsjax.model import SIGNAL_UNITS
 from cvsjax.parameters import UNITS, Parameters, initial_state, with_values
 from cvsjax.smoothing import Smoothing
+from cvsjax.solver import Solver, resolve
 from identification.fit import finite_or_none, fit
 from identification.problem import (
     SCALAR_FITTABLE,
@@ -367,12 +368,15 @@ def observation_jacobian(
     rate: float = 500.0,
     beats: int = 1,
     smoothing: Smoothing | None = None,
+    solver: Solver | None = None,
+    tol: float = STEADY_TOL,
 ) -> Sensitivity:
     """dr / d ln(theta) of `names` at `params`, for `signals` sampled at `rate` [Hz] over
     `beats` beats with sigma = `noise` x range, and `scalars` (`fit.SCALAR_FITTABLE`) with
     sigma = 2 % of their value, as a `Sensitivity`: one forward-mode Jacobian (the fit's
     compiled `batched(STARTS).jacobian`, with the implicit-function-theorem steady state)
-    from the steady state of one residual call. Every fitted value must be > 0 (log)."""
+    from the steady state of one residual call. Every fitted value must be > 0 (log).
+    `solver`, `tol`: the integrator and the steady-state tolerance (`STEADY_TOL`)."""
     names, signals, scalars = tuple(names), tuple(signals), tuple(scalars)
     check_fitted_names(names)
     if not names:
@@ -396,8 +400,9 @@ def observation_jacobian(
             )
     smoothing = Smoothing() if smoothing is None else smoothing
     t, values, _ = synthesize(
-        params, signals=signals, noise=0.0, rate=rate, beats=beats, smoothing=smoothing
-    )
+        params, signals=signals, noise=0.0, rate=rate, beats=beats, smoothing=smoothing,
+        solver=solver,
+    )  # fmt: skip
     std = {s: noise * float(np.ptp(values[s])) for s in signals}
     for s, v in std.items():
         if not v > 0:
@@ -408,16 +413,8 @@ def observation_jacobian(
     )  # fmt: skip
     k = len(names)
     log = Transform(names, (math.nan,) * k, (math.nan,) * k)
-    problem = Problem(
-        params,
-        names,
-        signals,
-        log,
-        fit_shift=False,
-        scalars=scalars,
-        tol=STEADY_TOL,
-        max_beats=MAX_BEATS,
-    )
+    problem = Problem(params, names, signals, log, fit_shift=False, scalars=scalars, tol=tol,
+                      max_beats=MAX_BEATS, solver=resolve(solver, "smooth"))  # fmt: skip
     u = np.log([theta[n] for n in names])
     n_s = len(scalars)
     observations = Observations(
@@ -439,7 +436,7 @@ def observation_jacobian(
     ok = bool(ok[0]) and bool(ok_jac[0])
     if not (ok and np.isfinite(r).all() and np.isfinite(jac).all()):
         raise RuntimeError(
-            f"identifiability: the steady state did not converge to {STEADY_TOL} "
+            f"identifiability: the steady state did not converge to {tol} "
             f"in {MAX_BEATS} beats"
         )
     n = len(t)
@@ -469,24 +466,20 @@ def analyse(
     names: Sequence[str],
     signals: Sequence[str],
     *,
-    scalars: Sequence[str] = (),
-    noise: float = 0.02,
-    rate: float = 500.0,
-    beats: int = 1,
-    smoothing: Smoothing | None = None,
-    **thresholds,
+    rel_stderr_max: float = REL_STDERR_MAX,
+    correlation_max: float = CORRELATION_MAX,
+    rank_rtol: float = RANK_RTOL,
+    **options,
 ) -> Identifiability:
-    """Local identifiability of `names` at `params` from `signals` (and `scalars`) measured
-    with relative noise `noise` (sigma = noise x range) at `rate` [Hz] over `beats` beats.
-    `thresholds`: `rel_stderr_max`, `correlation_max`, `rank_rtol` of `assess`.
+    """Local identifiability of `names` at `params` from `signals` measured as `options`
+    say (`scalars`, `noise`, `rate`, `beats`, `smoothing`, `solver`, `tol` of
+    `observation_jacobian`), judged by the thresholds of `assess`.
 
     To compare several measurement sets, compute `observation_jacobian` once for all their
     signals and call its `identifiability(observed)` per set (no new Jacobian)."""
-    sens = observation_jacobian(
-        params, names, signals, scalars=scalars, noise=noise, rate=rate, beats=beats,
-        smoothing=smoothing,
-    )  # fmt: skip
-    return sens.identifiability(**thresholds)
+    sens = observation_jacobian(params, names, signals, **options)
+    return sens.identifiability(rel_stderr_max=rel_stderr_max,
+                                correlation_max=correlation_max, rank_rtol=rank_rtol)  # fmt: skip
 
 
 KIND_COLOURS = {"identifiable": "#1a9850", "correlated": "#e08214", "not identifiable": "#c51b1b"}

@@ -28,6 +28,7 @@ from cvsjax.integrate import beat
 from cvsjax.metrics import beat_metrics
 from cvsjax.model import signals_on_grid
 from cvsjax.parameters import Parameters, check_names, initial_state, with_values
+from cvsjax.solver import Rodas4, Solver, resolve
 from cvsjax.steady import steady_state
 
 DEFAULT_BOUNDS = {"dc": (0.0, 1.0)}
@@ -164,7 +165,9 @@ def observations_of(data: Dataset, scalars: Sequence[str], scalar_sigma=None) ->
 
 class Problem(eqx.Module):
     """The model side of a fit: base parameters, what is fitted and which signals and
-    scalars are compared (the observations and the warm start are arguments)."""
+    scalars are compared, and how the steady state is found: `solver` (the integrator),
+    `tol` (traced, like the solver's tolerances) and `max_beats`. The observations and the
+    warm start are arguments."""
 
     base: Parameters
     names: tuple[str, ...] = eqx.field(static=True)
@@ -172,8 +175,9 @@ class Problem(eqx.Module):
     transform: Transform = eqx.field(static=True)
     fit_shift: bool = eqx.field(static=True)
     scalars: tuple[str, ...] = eqx.field(static=True, default=())
-    tol: float = eqx.field(static=True, default=1e-6)
+    tol: jax.Array = eqx.field(converter=lambda x: jnp.asarray(x, jnp.float64), default=1e-6)
     max_beats: int = eqx.field(static=True, default=40)
+    solver: Solver = eqx.field(default_factory=Rodas4)
 
     def _at(self, u):
         """The parameters (traced) and the time shift [s] at `u`."""
@@ -188,12 +192,13 @@ class Problem(eqx.Module):
         the valve law's widths. NaN everywhere where the steady state failed."""
         obs = observations
         q, shift = self._at(u)
-        y_star, _, _, ok = steady_state(
-            q, y_guess, smoothing=smoothing, tol=self.tol, max_beats=self.max_beats
-        )
+        steady = steady_state(q, y_guess, smoothing=smoothing, solver=self.solver, tol=self.tol,
+                              max_beats=self.max_beats)  # fmt: skip
+        y_star, ok = steady.y_start, steady.converged
         tau = jnp.mod(obs.t - shift, q.period)
         grid = jnp.linspace(0.0, q.period, SCALAR_GRID) if self.scalars else tau[:0]
-        _, _, trace, *_ = beat(q, y_star, smoothing=smoothing, ts=jnp.concatenate([tau, grid]))
+        times = jnp.concatenate([tau, grid])
+        trace = beat(q, y_star, smoothing=smoothing, solver=self.solver, ts=times).trace
         n = tau.shape[0]
         parts = []
         if self.signals:
@@ -232,7 +237,7 @@ def curves(problem: Problem, u, y_start, smoothing, ts) -> dict:
     (a steady state) at the parameters and shift of `u`."""
     q, shift = problem._at(u)
     tau = jnp.mod(ts - shift, q.period)
-    _, _, trace, *_ = beat(q, y_start, smoothing=smoothing, ts=tau)
+    trace = beat(q, y_start, smoothing=smoothing, solver=problem.solver, ts=tau).trace
     return signals_on_grid(q, tau, trace)
 
 
@@ -309,7 +314,8 @@ def prepare(
     bounds: dict | None = None,
     fit_shift: bool = True,
     scalar_sigma: dict | None = None,
-    steady_tol: float = 1e-6,
+    tol: float = 1e-6,
+    solver: Solver | None = None,
     caller: str = "fit",
     context: str = "",
 ) -> Setup:
@@ -336,7 +342,8 @@ def prepare(
     if not data.names and not scalars:
         raise ValueError(f"{caller}: {data.path} has neither signals nor scalar observations")
     fit_shift = fit_shift and bool(data.names)
-    problem = Problem(params, names, data.names, transform, fit_shift, scalars, steady_tol)
+    problem = Problem(params, names, data.names, transform, fit_shift, scalars, tol,
+                      solver=resolve(solver, "smooth"))  # fmt: skip
     u0 = np.concatenate([transform.to_u([start[n] for n in names]), [0.0] if fit_shift else []])
     return Setup(
         problem=problem, observations=observations_of(data, scalars, scalar_sigma), start=start,

@@ -1,6 +1,6 @@
-"""The other solvers of a fit: optimistix's Levenberg-Marquardt and optax's adam and lbfgs,
-each over a batch of starts that share one dataset (vmapped), and `run_solver`, which runs
-the one named."""
+"""The other optimizers of a fit: optimistix's Levenberg-Marquardt and optax's adam and
+lbfgs, each over a batch of starts that share one dataset (vmapped), and `run_optimizer`,
+which runs the one named."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import optimistix as optx
 
 from .levenberg_marquardt import Run, record_best, run_levenberg_marquardt
 
-SOLVERS = ("lm", "optimistix", "adam", "lbfgs")
+OPTIMIZERS = ("lm", "optimistix", "adam", "lbfgs")
 
 
 def run_optimistix(problem, us, ys, observations, smoothing, *, max_iter, rtol, progress,
@@ -95,11 +95,11 @@ def _optax_update(opt, problem, u, y, g, value, state, observations, smoothing):
     return optax.apply_updates(u, upd), state
 
 
-def run_optax(problem, us, ys, observations, smoothing, *, solver, max_iter, rtol,
+def run_optax(problem, us, ys, observations, smoothing, *, optimizer, max_iter, rtol,
               learning_rate, progress, history, it0=0) -> Run:  # fmt: skip
-    """optax's `solver` ("adam" at `learning_rate`, or "lbfgs") per start (vmapped), on
+    """optax's `optimizer` ("adam" at `learning_rate`, or "lbfgs") per start (vmapped), on
     forward-mode gradients; `converged` where the loss changed by <= `rtol` (relative)."""
-    opt = _optax_solver(solver, learning_rate)
+    opt = _optax_solver(optimizer, learning_rate)
     us = jnp.asarray(us)
     state = jax.vmap(opt.init)(us)
     done = np.zeros(us.shape[0], bool)
@@ -129,18 +129,18 @@ def run_optax(problem, us, ys, observations, smoothing, *, solver, max_iter, rto
     return Run(us=np.asarray(us), ys=ys, losses=losses, iterations=it, converged=done)
 
 
-def run_solver(solver, problem, us, ys, observations, smoothing, *, max_iter, rtol,
-               learning_rate, progress, history, it0=0, **lm_options) -> Run:  # fmt: skip
-    """Run `solver` (one of `SOLVERS`) from the starts `us` (warm starts `ys`);
+def run_optimizer(optimizer, problem, us, ys, observations, smoothing, *, max_iter, rtol,
+                  learning_rate, progress, history, it0=0, **lm_options) -> Run:  # fmt: skip
+    """Run `optimizer` (one of `OPTIMIZERS`) from the starts `us` (warm starts `ys`);
     `lm_options` (checkpoint `save`, `resume`) go to Levenberg-Marquardt."""
     common = dict(max_iter=max_iter, rtol=rtol, progress=progress, history=history, it0=it0)
-    if solver == "lm":
+    if optimizer == "lm":
         return run_levenberg_marquardt(problem, us, ys, observations, smoothing, **common,
                                        **lm_options)  # fmt: skip
-    if solver == "optimistix":
+    if optimizer == "optimistix":
         return run_optimistix(problem, us, ys, observations, smoothing, **common)
-    return run_optax(problem, us, ys, observations, smoothing, solver=solver,
+    return run_optax(problem, us, ys, observations, smoothing, optimizer=optimizer,
                      learning_rate=learning_rate, **common)  # fmt: skip
 
 
-__all__ = ["SOLVERS", "run_optimistix", "run_optax", "run_solver"]
+__all__ = ["OPTIMIZERS", "run_optimistix", "run_optax", "run_optimizer"]

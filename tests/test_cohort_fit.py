@@ -168,10 +168,10 @@ def test_cohort_equals_each_patient_fitted_alone(cohort):
     a = datasets[0]
     bad = _dataset("bad.csv", a.t, a.signals, a.scalars["HR"])
     result = fit_cohort([*datasets, bad], base, NAMES, start=[*starts, BAD_START],
-                        steady_tol=1e-8, progress=False)  # fmt: skip
+                        tol=1e-8, progress=False)  # fmt: skip
     assert result.statuses == ["converged", "converged", "converged", "failed"]
     for data, start, truth, res in zip(datasets, starts, truths, result.results):
-        alone = fit(data, base, NAMES, start=start, steady_tol=1e-8, progress=False)
+        alone = fit(data, base, NAMES, start=start, tol=1e-8, progress=False)
         assert alone.converged
         for n in NAMES:
             assert res.estimates[n] == pytest.approx(alone.estimates[n], rel=1e-6), n

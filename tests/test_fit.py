@@ -52,8 +52,8 @@ def test_bad_fit_requests_are_named():
     p = cvsjax.preset("imi")
     with pytest.raises(ValueError, match="unknown parameter 'Kss'.*Ks"):
         fit(data, p, ["Kss"])
-    with pytest.raises(ValueError, match="solver = 'newton'"):
-        fit(data, p, ["Ks"], solver="newton")
+    with pytest.raises(ValueError, match="optimizer = 'newton'"):
+        fit(data, p, ["Ks"], optimizer="newton")
     with pytest.raises(ValueError, match="'omega', which is not fitted"):
         fit(data, p, ["Ks"], start={"omega": 30.0})
 
@@ -160,14 +160,14 @@ def test_scalar_observations_alone_recover_two_parameters():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("solver", ["optimistix", "adam", "lbfgs"])
-def test_other_solvers_lower_the_loss(solver):
+@pytest.mark.parametrize("optimizer", ["optimistix", "adam", "lbfgs"])
+def test_other_optimizers_lower_the_loss(optimizer):
     from identification.fit import fit
 
     data, truth = _patient("imi_a_clean")
     names = ("Ks", "Ees_lvf")
     result = fit(data, _true_base(truth, names), names, start=_start(truth, names, 0.1),
-                 solver=solver, max_iter=6, progress=False)  # fmt: skip
+                 optimizer=optimizer, max_iter=6, progress=False)  # fmt: skip
     losses = [x for x in result.loss_history if math.isfinite(x)]
     assert len(losses) >= 2 and min(losses[1:]) < 0.5 * losses[0], losses
 

@@ -8,8 +8,6 @@ import os
 import subprocess
 import sys
 
-import pytest
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGES = ("cvsjax", "identification")
 PRIVATE_MODULES_ALLOWED = {"cvsjax._io"}  # atomic file output, shared on purpose
@@ -73,9 +71,6 @@ def test_identification_uses_no_private_module_or_name_of_cvsjax():
     assert not found, "\n".join(found)
 
 
-@pytest.mark.xfail(strict=False, reason="cohort_fit.py and identifiability.py still import "
-                   "fit's private helpers (_run_levenberg_marquardt, _sigmas, _batched_jacobian, "
-                   "...); the branch that makes them public is not merged yet")  # fmt: skip
 def test_identification_modules_use_no_private_name_of_each_other():
     found = [v for path in FILES for package, v in _violations(path) if package != "cvsjax"]
     assert not found, "\n".join(found)
