@@ -29,7 +29,7 @@ from cvsjax.metrics import beat_metrics
 from cvsjax.model import signals_on_grid
 from cvsjax.parameters import Parameters, check_names, initial_state, with_values
 from cvsjax.solver import Rodas4, Solver, resolve
-from cvsjax.steady import steady_state
+from cvsjax.steady import SteadyState, steady_state
 
 DEFAULT_BOUNDS = {"dc": (0.0, 1.0)}
 """Bounds of fitted parameters [their units]; every other fitted parameter is positive and
@@ -186,14 +186,21 @@ class Problem(eqx.Module):
         shift = u[k] if self.fit_shift else 0.0
         return with_values(self.base, **dict(zip(self.names, theta))), shift
 
+    def steady_state(self, u, y_guess, smoothing) -> SteadyState:
+        """The steady state at `u` (warm start `y_guess`), as every fit call finds it; its
+        `result` is classified as `cvsjax.simulate` classifies (without the range check
+        of the sampled beat)."""
+        q, _ = self._at(u)
+        return steady_state(q, y_guess, smoothing=smoothing, solver=self.solver, tol=self.tol,
+                            max_beats=self.max_beats)  # fmt: skip
+
     def residuals(self, u, y_guess, observations: Observations, smoothing):
         """Weighted residuals (signals x samples, then scalars) and (steady state, ok):
         `u` (unknowns,), `y_guess` (states,) the steady state's warm start, `smoothing`
         the valve law's widths. NaN everywhere where the steady state failed."""
         obs = observations
         q, shift = self._at(u)
-        steady = steady_state(q, y_guess, smoothing=smoothing, solver=self.solver, tol=self.tol,
-                              max_beats=self.max_beats)  # fmt: skip
+        steady = self.steady_state(u, y_guess, smoothing)
         y_star, ok = steady.y_start, steady.converged
         tau = jnp.mod(obs.t - shift, q.period)
         grid = jnp.linspace(0.0, q.period, SCALAR_GRID) if self.scalars else tau[:0]

@@ -43,14 +43,20 @@ def test_a_cohort_classifies_as_simulate(members):
 
 
 def test_a_fits_steady_state_classifies_as_simulate(members):
-    """The fit's residuals go through `cvsjax.steady.steady_state` (no beat sampled): it
-    agrees with simulate wherever the range check is not needed."""
-    from cvsjax.steady import steady_state
+    """A fit's residuals go through `Problem.steady_state` (no range check: the beat is
+    sampled at the data's times only): it agrees with simulate on the other results."""
+    from cvsjax.data import Dataset
+    from identification.problem import prepare
 
     _, params = members
     for p, expected in zip(params, EXPECTED):
-        got = names_of(jax.jit(lambda q: steady_state(q, solver=SOLVER).result)(p))
-        assert got == ("converged" if expected == "nonphysical" else expected)
+        data = Dataset(path="scalars only", t=np.zeros(0), signals={}, units={},
+                       scalars={"HR": float(p.HR), "EDV": 150.0})  # fmt: skip
+        setup = prepare(data, p, ["Ks"], solver=SOLVER)
+        steady = jax.jit(lambda q, u, y: q.steady_state(u, y, cvsjax.Smoothing()))(
+            setup.problem, setup.u0, setup.y0
+        )
+        assert names_of(steady.result) == ("converged" if expected == "nonphysical" else expected)
 
 
 def test_the_vocabulary():
