@@ -7,7 +7,7 @@ import re
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from cvsjax._io import atomic_write_text  # noqa: E402
+from cvsjax.files import atomic_write_text  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS.md")
 ORDER = ("targets", "steady_state", "profile", "fit", "cohort")

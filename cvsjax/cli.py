@@ -21,7 +21,7 @@ import os
 import sys
 import types
 
-from ._io import atomic_write_text
+from .files import atomic_write_text
 
 ENTRY_POINT_GROUP = "cvsjax.commands"
 # Plug-ins shipped in this distribution: found by import when the entry-point metadata does

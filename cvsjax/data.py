@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_write_text
+from .files import atomic_write_text
 from .model import SIGNAL_UNITS
 
 TIME_UNITS = {"s": 1.0, "ms": 1e-3}

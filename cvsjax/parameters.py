@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._io import atomic_write_text
+from .files import atomic_write_text
 
 MITRAL_MODELS = ("heaviside", "aperture")
 RL_FORMS = ("scaled", "poiseuille")

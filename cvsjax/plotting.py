@@ -7,7 +7,7 @@ import os
 import numpy as np
 from matplotlib.figure import Figure
 
-from ._io import atomic_write
+from .files import atomic_write
 
 # The paper's convention: reference red dotted, new model blue solid.
 REFERENCE_STYLE = dict(color="tab:red", linestyle=":", linewidth=2.0)

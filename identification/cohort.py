@@ -36,7 +36,7 @@ import pandas as pd
 from jax.sharding import NamedSharding, PartitionSpec
 
 import cvsjax
-from cvsjax._io import atomic_write, atomic_write_text
+from cvsjax.files import atomic_write, atomic_write_text
 from cvsjax.metrics import (
     METRIC_NAMES,
     beat_metrics,

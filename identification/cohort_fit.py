@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from cvsjax._io import atomic_write
 from cvsjax.data import Dataset
+from cvsjax.files import atomic_write
 from cvsjax.parameters import Parameters
 from cvsjax.smoothing import Smoothing
 from cvsjax.solver import Solver

@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import cvsjax
-from cvsjax._io import atomic_write_text
 from cvsjax.data import Dataset
+from cvsjax.files import atomic_write_text
 from cvsjax.parameters import Parameters
 from cvsjax.smoothing import Smoothing
 from cvsjax.solver import Solver

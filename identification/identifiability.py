@@ -51,8 +51,8 @@ from collections.abc import Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from cvsjax._io import atomic_write_text
 from cvsjax.data import Dataset
+from cvsjax.files import atomic_write_text
 from cvsjax.model import SIGNAL_UNITS
 from cvsjax.parameters import UNITS, Parameters, initial_state, with_values
 from cvsjax.smoothing import Smoothing

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import cvsjax
-from cvsjax._io import atomic_write
+from cvsjax.files import atomic_write
 
 from .problem import STARTS, BatchAxes, batched
 from .results import DAMPING_CAP, Outcome, classify

@@ -18,8 +18,8 @@ import json
 import os
 
 import cvsjax
-from cvsjax._io import atomic_write_text
 from cvsjax.data import scalar_dataset
+from cvsjax.files import atomic_write_text
 from cvsjax.paper import PAPER_VALUES
 from identification.fit import fit
 

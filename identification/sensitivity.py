@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from cvsjax._io import atomic_write
+from cvsjax.files import atomic_write
 from cvsjax.integrate import beat
 from cvsjax.metrics import METRIC_UNITS, WAVEFORM_METRICS, beat_metrics
 from cvsjax.model import SIGNAL_UNITS, signals_on_grid

@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cvsjax._io import atomic_write_text
 from cvsjax.data import write_csv
+from cvsjax.files import atomic_write_text
 from cvsjax.integrate import beat
 from cvsjax.model import SIGNAL_NAMES, signals_on_grid
 from cvsjax.parameters import Parameters, suggest

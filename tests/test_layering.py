@@ -10,7 +10,7 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGES = ("cvsjax", "identification")
-PRIVATE_MODULES_ALLOWED = {"cvsjax._io"}  # atomic file output, shared on purpose
+PRIVATE_MODULES_ALLOWED: set[str] = set()  # none: what identification needs is public
 
 
 def test_cvsjax_never_imports_identification():
@@ -88,7 +88,40 @@ def test_the_checks_see_what_they_forbid(tmp_path):
     assert sorted(found) == sorted([
         ("cvsjax", "1: private module cvsjax._secret"),
         ("cvsjax", "2: private module cvsjax._secret"),
+        ("cvsjax", "3: private module cvsjax._io"),
         ("cvsjax", "4: from cvsjax.fit import _helper"),
         ("identification", "5: from identification.fit import _lm"),
         ("identification", "8: private module identification._x"),
     ])  # fmt: skip
+
+
+def _extension_api():
+    """module -> names of the extension API, from the block in docs/api.md."""
+    text = open(os.path.join(ROOT, "docs", "api.md")).read()
+    block = text.split("<!-- extension-api -->", 1)[1].split("```text", 1)[1].split("```", 1)[0]
+    api = {}
+    for line in block.strip().splitlines():
+        module, _, names = line.partition(":")
+        api[module.strip()] = set(names.split())
+    return api
+
+
+def _cvsjax_uses(path):
+    """(line, module, name) of every cvsjax name `path` uses: imported from a cvsjax module,
+    or read as an attribute of the package (`cvsjax.preset`)."""
+    for line, module, name in _imports(path):
+        if module.split(".")[0] == "cvsjax" and name is not None:
+            yield line, module, name
+    for node in ast.walk(ast.parse(open(path).read(), path)):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+                and node.value.id == "cvsjax"):  # fmt: skip
+            yield node.lineno, "cvsjax", node.attr
+
+
+def test_identification_uses_only_the_extension_api():
+    api = _extension_api()
+    found = [f"{os.path.relpath(path, ROOT)}:{line}: {module}.{name} is not in the extension "
+             "API (docs/api.md)" for path in FILES for line, module, name in _cvsjax_uses(path)
+             if name not in api.get(module, ())]  # fmt: skip
+    assert not found, "\n".join(found)
+    assert "cvsjax.steady" in api and "steady_state" in api["cvsjax.steady"]  # the block read

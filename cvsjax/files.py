@@ -1,4 +1,5 @@
-"""Atomic file output: a killed run leaves the old file or the new one, never half."""
+"""Atomic file output: a killed run leaves the old file or the new one, never half (part of
+the extension API, docs/api.md)."""
 
 from __future__ import annotations
 
