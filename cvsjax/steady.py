@@ -193,6 +193,7 @@ def steady_state(
     solver: Solver | None = None,
     tol: float = 1e-6,
     max_beats: int = 60,
+    throw: bool = False,
 ) -> SteadyState:
     """Periodic steady state by Anderson acceleration, traceable: jit it, vmap it, and
     (smooth law) differentiate it in forward mode (`jax.jvp`, `jax.jacfwd`).
@@ -207,7 +208,9 @@ def steady_state(
 
     **Arguments:** `y0`: start state (default `cvsjax.initial_state`); `solver`: `Rodas4` or
     `Kvaerno5` (default the law's); `tol`: steady-state tolerance (a traced value: a new
-    one reuses the compilation); `max_beats`: beat limit (static).
+    one reuses the compilation); `max_beats`: beat limit (static); `throw`: raise (an
+    `equinox.error_if` runtime error naming the result, as diffrax's `throw=True`) unless
+    converged.
 
     **Returns:** a `SteadyState` (`last` None).
     """
@@ -215,7 +218,11 @@ def steady_state(
     smoothing = Smoothing() if smoothing is None else smoothing
     solver = resolve(solver, valve_law)
     tol = jnp.asarray(tol, dtype=jnp.float64)
-    return SteadyState(*_steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats))
+    out = SteadyState(*_steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats))
+    if throw:
+        out = eqx.tree_at(lambda s: s.y_start, out,
+                          out.result.error_if(out.y_start, ~out.converged))  # fmt: skip
+    return out
 
 
 def anderson_loop(

@@ -65,3 +65,13 @@ def test_the_vocabulary():
         assert names_of(getattr(RESULTS, name)) == name and RESULTS[getattr(RESULTS, name)]
     batch = jax.vmap(classify)(np.array([True, False, False]), np.array([True, True, False]))
     assert list(names_of(batch)) == ["converged", "max_beats", "solver_failure"]
+
+
+def test_steady_state_throws_when_asked():
+    from cvsjax.steady import steady_state
+
+    p = cvsjax.preset("imi")
+    found = steady_state(p, max_beats=5)  # not steady in 5 beats: reported, not raised
+    assert names_of(found.result) == "max_beats"
+    with pytest.raises(Exception, match="not steady within the beat limit"):
+        jax.block_until_ready(steady_state(p, max_beats=5, throw=True).y_start)
