@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 import cvsjax
-from cvsjax.integrate import _beat_jit
+from cvsjax.integrate import compiled_beat
 from cvsjax.solver import default_solver, with_tolerance
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -76,7 +76,7 @@ def compile_in_process(name, law):
     p = cvsjax.preset(name)
     smoothing = cvsjax.Smoothing() if law == "smooth" else None
     t0 = time.perf_counter()
-    lowered = _beat_jit.lower(p, smoothing, cvsjax.initial_state(p), solver(law), law, 1001)
+    lowered = compiled_beat.lower(p, smoothing, cvsjax.initial_state(p), solver(law), law, 1001)
     t1 = time.perf_counter()
     lowered.compile()
     t2 = time.perf_counter()
@@ -416,7 +416,7 @@ Task: from Smith's start state (`cvsjax.initial_state`) to a start-of-beat state
 changes by < 1e-6 (`state_change`; max {MAX_BEATS} beats), rtol = atol = 1e-6. cvsjax:
 `cvsjax.simulate`, time = `Solution.seconds` (steady-state loop), median of {args.repeats}
 runs after compilation; compile = trace + XLA compile of the beat function
-(`_beat_jit.lower(...).compile()`) in a fresh process.
+(`compiled_beat.lower(...).compile()`) in a fresh process.
 SciPy: `tests/reference_scipy.py` `reference_steady_state` (exact law, LSODA), median of
 {args.repeats} runs; its steps per beat are from one more beat (`reference_beat_info`) from the
 returned state. The SciPy columns repeat on every row of a preset.

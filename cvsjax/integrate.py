@@ -174,7 +174,9 @@ def beat(
 
 
 @functools.partial(jax.jit, static_argnames=("valve_law", "n_points"))
-def _beat_jit(params, smoothing, y0, solver, valve_law, n_points):
+def compiled_beat(params, smoothing, y0, solver, valve_law, n_points):
+    """`beat`, jitted: one compilation per (model configuration, solver type, valve law,
+    n_points); new parameter values and tolerances reuse it."""
     return beat(params, y0, valve_law=valve_law, smoothing=smoothing, solver=solver,
                 n_points=n_points)  # fmt: skip
 
@@ -184,4 +186,4 @@ def state_scale(y0):
     return jnp.abs(reduce_state(y0)) + reduce_state(jnp.asarray(_STATE_SCALE))
 
 
-__all__ = ["Beat", "beat", "state_change", "state_scale", "VALVE_LAWS", "N_POINTS"]
+__all__ = ["Beat", "beat", "compiled_beat", "state_change", "state_scale", "VALVE_LAWS", "N_POINTS"]

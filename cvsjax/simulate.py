@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .integrate import N_POINTS, Beat, _beat_jit
+from .integrate import N_POINTS, Beat, compiled_beat
 from .metrics import extremes, nonphysical_detail, physical
 from .model import SIGNAL_NAMES, VOLUME_IDX, signals_on_grid
 from .parameters import Parameters, initial_state
@@ -132,7 +132,7 @@ class _BeatMap:
 
     def __call__(self, y):
         """One beat from `y`: returns (y_end, change, ok) and keeps the Beat in `last`."""
-        out = _beat_jit(*self.args, y, self.solver, self.valve_law, self.n_points)
+        out = compiled_beat(*self.args, y, self.solver, self.valve_law, self.n_points)
         change = float(out.change)
         ok = bool(out.ok) and np.isfinite(change)
         self.history.append(change)

@@ -85,8 +85,8 @@ def _beat_residual_and_trace(z, params, smoothing, solver):
     return reduce_state(out.y_end) - z, out
 
 
-@functools.partial(jax.jit, static_argnames=("n_points",))
-def _newton_pieces(params, smoothing, z, solver, n_points):
+@jax.jit
+def _newton_pieces(params, smoothing, z, solver):
     def fn(zz):
         res, out = _beat_residual_and_trace(zz, params, smoothing, solver)
         return res, (res, out.ok)
@@ -115,7 +115,7 @@ def periodic_state(
     scale = jnp.abs(z) + 1.0
     last = np.inf
     for it in range(1, max_iter + 1):
-        res, jac, ok = _newton_pieces(params, smoothing, z, solver, STEADY_N_POINTS)
+        res, jac, ok = _newton_pieces(params, smoothing, z, solver)
         if not bool(ok):
             return full_state(z, params.V_total), it, False
         step = jnp.linalg.solve(jac, -res)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax.integrate import _beat_jit
+from cvsjax.integrate import compiled_beat
 from cvsjax.metrics import PV_EVENTS
 from cvsjax.model import VOLUME_IDX
 from cvsjax.simulate import _anderson_jit
@@ -49,14 +49,14 @@ def test_status_and_throw():
 def test_a_new_parameter_value_does_not_recompile(method):
     p = cvsjax.preset("imi")
     cvsjax.simulate(p, valve_law="exact", max_beats=2, method=method)
-    before = _beat_jit._cache_size(), _anderson_jit._cache_size()
+    before = compiled_beat._cache_size(), _anderson_jit._cache_size()
     cvsjax.simulate(
         cvsjax.with_values(p, Ks=0.06, Ees_lvf=1.3, HR=70.0),
         valve_law="exact",
         max_beats=2,
         method=method,
     )
-    assert (_beat_jit._cache_size(), _anderson_jit._cache_size()) == before
+    assert (compiled_beat._cache_size(), _anderson_jit._cache_size()) == before
 
 
 # Agreement of the smooth law (default widths) with the exact law at steady state.
@@ -132,10 +132,10 @@ def test_a_new_tolerance_does_not_recompile():
     p = cvsjax.preset("imi")
     cvsjax.simulate(p, max_beats=2, solver=cvsjax.Rodas4(rtol=1e-6, atol=1e-6))
     cvsjax.simulate(p, max_beats=2, method="brute", solver=cvsjax.Rodas4(rtol=1e-6, atol=1e-6))
-    before = _beat_jit._cache_size(), _anderson_jit._cache_size()
+    before = compiled_beat._cache_size(), _anderson_jit._cache_size()
     loose = cvsjax.simulate(p, max_beats=2, tol=1e-3, solver=cvsjax.Rodas4(rtol=1e-4, atol=1e-5))
     brute = cvsjax.simulate(p, max_beats=2, method="brute", solver=cvsjax.Rodas4(rtol=1e-4))
-    assert (_beat_jit._cache_size(), _anderson_jit._cache_size()) == before
+    assert (compiled_beat._cache_size(), _anderson_jit._cache_size()) == before
     tight = cvsjax.simulate(p, max_beats=2, solver=cvsjax.Rodas4(rtol=1e-6, atol=1e-6))
     assert loose.steps_per_beat < tight.steps_per_beat  # the new tolerance took effect
     assert brute.steps_per_beat < tight.steps_per_beat
