@@ -33,6 +33,7 @@ UNIT_FACTORS = {
     "ml/s": {"ml/s": 1.0, "mL/s": 1.0, "l/min": 1000.0 / 60.0, "L/min": 1000.0 / 60.0},
     "cm^2": {"cm^2": 1.0, "mm^2": 0.01},
     "cm^2/s": {"cm^2/s": 1.0},
+    "cm/s": {"cm/s": 1.0, "m/s": 100.0, "mm/s": 0.1},
     "-": {"-": 1.0},
 }
 """Model unit -> {accepted CSV unit: factor to the model unit}."""
@@ -97,7 +98,7 @@ def _error(path, msg: str) -> DataError:
 
 _KINDS = {
     "s": "time", "mmHg": "pressure", "ml": "volume", "ml/s": "flow", "cm^2": "area",
-    "cm^2/s": "area rate", "-": "dimensionless",
+    "cm^2/s": "area rate", "cm/s": "velocity", "-": "dimensionless",
 }  # fmt: skip
 
 

@@ -45,7 +45,7 @@ SIGNAL_UNITS = {
     "V_spt": "ml",
     "Q_mt": "ml/s", "Q_av": "ml/s", "Q_tc": "ml/s", "Q_pv": "ml/s", "Q_sys": "ml/s",
     "Q_pul": "ml/s",
-    "A_mt": "cm^2", "dA_mt": "cm^2/s", "e": "-",
+    "A_mt": "cm^2", "dA_mt": "cm^2/s", "v_mt": "cm/s", "e": "-",
 }  # fmt: skip
 SIGNAL_NAMES = tuple(SIGNAL_UNITS)
 
@@ -63,6 +63,7 @@ def signals(tau, y: Float[Array, "... 12"], params) -> dict[str, Float[Array, ".
         e=e, P_lv=p_lv, P_rv=p_rv, V_spt=v_spt, P_peri=p_peri, P_ao=p_ao, P_vc=p_vc,
         P_pa=p_pa, P_pu=p_pu,
         Q_sys=(p_ao - p_vc) / params.R_sys, Q_pul=(p_pa - p_pu) / params.R_pul,
+        v_mt=s["Q_mt"] / valves.regularised_area(s["A_mt"], params),
     )  # fmt: skip
     return s
 
