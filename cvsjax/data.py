@@ -1,7 +1,9 @@
 """Measured pressure/flow/volume curves: CSV in (converted to model units), beats, CSV out.
 
 CSV: a header row `t [s]` (or `t [ms]`) and `NAME [unit]` columns, NAME from
-`cvsjax.model.SIGNAL_UNITS`, any order. An optional sidecar `FILE.json` beside `FILE.csv`
+`cvsjax.model.SIGNAL_UNITS` or `ECG` (`[mV]`, `[uV]`), any order. An empty cell is a missing
+sample (NaN in the Dataset; NaN = missing, never compared); `t` has no missing cells. An
+optional sidecar `FILE.json` beside `FILE.csv`
 gives per-signal noise std (in the column's unit), weights and scalar observations (model
 units). `FILE.truth.json` (true parameters of synthetic data) is never a sidecar.
 Every problem raises `DataError` naming the file and, where it applies, column, line, value.
@@ -35,8 +37,12 @@ UNIT_FACTORS = {
     "cm^2/s": {"cm^2/s": 1.0},
     "cm/s": {"cm/s": 1.0, "m/s": 100.0, "mm/s": 0.1},
     "-": {"-": 1.0},
+    "mV": {"mV": 1.0, "uV": 1e-3},
 }
-"""Model unit -> {accepted CSV unit: factor to the model unit}."""
+"""Model unit -> {accepted CSV unit: factor to the model unit} (`mV`: the ECG's unit)."""
+
+ECG = "ECG"
+"""Name of the ECG column [mV]: not a model signal, kept in `Dataset.ecg`."""
 
 SCALAR_NAMES = (
     "EDV", "ESV", "SV", "SV_forward", "EF", "regurgitant_volume", "regurgitant_fraction",
@@ -63,9 +69,11 @@ class DataError(ValueError):
 class Dataset:
     """Sampled curves of one record, in model units.
 
-    `t` [s] strictly increasing; `signals` name -> values [mmHg, ml, ml/s, cm^2, cm^2/s, -];
-    `units` name -> unit written in the CSV header; `noise` name -> std [model unit];
-    `weights` name -> weight; `scalars` name -> value [ml, mmHg, ml/s, s, beats/min, -].
+    `t` [s] strictly increasing, never missing; `signals` name -> values [mmHg, ml, ml/s,
+    cm^2, cm^2/s, cm/s, -], NaN = a missing sample (an empty CSV cell), never compared;
+    `units` name -> unit written in the CSV header (or the record); `noise` name -> std
+    [model unit]; `weights` name -> weight; `scalars` name -> value [ml, mmHg, ml/s, s,
+    beats/min, -]; `ecg` the ECG on the same times [mV] (NaN = missing), None without one.
     """
 
     path: str
@@ -75,6 +83,7 @@ class Dataset:
     noise: dict[str, float] = field(default_factory=dict)
     weights: dict[str, float] = field(default_factory=dict)
     scalars: dict[str, float] = field(default_factory=dict)
+    ecg: np.ndarray | None = None
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -98,7 +107,7 @@ def _error(path, msg: str) -> DataError:
 
 _KINDS = {
     "s": "time", "mmHg": "pressure", "ml": "volume", "ml/s": "flow", "cm^2": "area",
-    "cm^2/s": "area rate", "cm/s": "velocity", "-": "dimensionless",
+    "cm^2/s": "area rate", "cm/s": "velocity", "-": "dimensionless", "mV": "voltage",
 }  # fmt: skip
 
 
@@ -106,17 +115,38 @@ def _accepted_of(model: str) -> dict[str, float]:
     return TIME_UNITS if model == "s" else UNIT_FACTORS[model]
 
 
+def _model_unit(name: str) -> str:
+    """The model unit of a column name: `t` [s], `ECG` [mV] or a signal's."""
+    return {"t": "s", ECG: "mV"}.get(name) or SIGNAL_UNITS[name]
+
+
 def _accepted(name: str) -> dict[str, float]:
-    return _accepted_of("s" if name == "t" else SIGNAL_UNITS[name])
+    return _accepted_of(_model_unit(name))
 
 
-def _parse_header(path, header: list[str]) -> tuple[list[str], list[str]]:
-    """Column names and units of the header row; every header problem raises DataError."""
-    names, units = [], []
-    valid = ("t", *SIGNAL_UNITS)
+def _unit_factor(path, where: str, name: str, unit: str) -> float:
+    """Factor from `unit` to the model unit of `name`; an unknown or wrong-kind unit raises
+    DataError naming `where` (e.g. "column 'P_lv'")."""
+    accepted = _accepted(name)
+    if unit not in accepted:
+        model = _model_unit(name)
+        kind = next((k for m, k in _KINDS.items() if unit in _accepted_of(m)), None)
+        what = f"a {kind} unit, not a {_KINDS[model]} one" if kind else "an unknown unit"
+        raise _error(path, f"{where}: '{unit}' is {what}; accepted: {', '.join(accepted)}")
+    return accepted[unit]
+
+
+def _parse_header(path, header: list[str], columns=None) -> tuple[list[str], list[str]]:
+    """Column names and units of the header row (names renamed by `columns`, header name ->
+    cvsjax name); every header problem raises DataError."""
+    names, units, seen = [], [], set()
+    valid = ("t", *SIGNAL_UNITS, ECG)
+    columns = dict(columns or {})
     for j, cell in enumerate(header, start=1):
         m = _HEADER.match(cell)
         name, unit = (m.group(1), m.group(2)) if m else (cell.strip(), None)
+        seen.add(name)
+        name = columns.get(name, name)
         if name not in valid:
             if not name:
                 raise _error(path, f"column {j} of the header has no name")
@@ -127,29 +157,27 @@ def _parse_header(path, header: list[str]) -> tuple[list[str], list[str]]:
             raise _error(
                 path, f"unknown column name '{name}' (header cell {cell.strip()!r}); {hint}"
             )
-        model = "s" if name == "t" else SIGNAL_UNITS[name]
+        model = _model_unit(name)
         if unit is None:
             raise _error(
                 path, f"column '{name}' has no unit; expected e.g. '{name} [{model}]' in the header"
             )
-        accepted = _accepted(name)
-        if unit not in accepted:
-            kind = next((k for m, k in _KINDS.items() if unit in _accepted_of(m)), None)
-            what = f"a {kind} unit, not a {_KINDS[model]} one" if kind else "an unknown unit"
-            raise _error(
-                path,
-                f"column '{name}': '{unit}' is {what}; accepted: {', '.join(accepted)}",
-            )
+        _unit_factor(path, f"column '{name}'", name, unit)
         if name in names:
             raise _error(
                 path, f"duplicated column '{name}' (columns {names.index(name) + 1} and {j})"
             )
         names.append(name)
         units.append(unit)
+    for key in columns:
+        if key not in seen:
+            raise _error(path, f"column {key!r} to rename is not in the header "
+                               f"({', '.join(c.strip() for c in header)})")  # fmt: skip
     if "t" not in names:
         raise _error(path, "missing time column; expected a 't [s]' or 't [ms]' column")
-    if len(names) == 1:
-        raise _error(path, "no signal columns besides 't'; expected e.g. 'P_lv [mmHg]'")
+    if not set(names) - {"t", ECG}:
+        extra = " and 'ECG'" if ECG in names else ""
+        raise _error(path, f"no signal columns besides 't'{extra}; expected e.g. 'P_lv [mmHg]'")
     return names, units
 
 
@@ -192,11 +220,17 @@ def _read_rows(path) -> tuple[list[str], list[list[str]], list[int]]:
 
 
 def _column(path, name: str, col: int, rows, lines) -> np.ndarray:
-    """Column `col` of `rows` as float64; non-numbers, NaN and infinities raise DataError."""
+    """Column `col` of `rows` as float64, empty cells NaN (missing; not in `t`); non-numbers,
+    'nan' typed out, infinities and a column without any value raise DataError."""
     out = np.empty(len(rows))
     for i, row in enumerate(rows):
         text = row[col].strip()
+        if not text and name != "t":
+            out[i] = math.nan  # a missing sample
+            continue
         where = f"column '{name}' line {lines[i]}: value {text!r}"
+        if not text:
+            raise _error(path, f"{where} is empty; times may not be missing; expected a number")
         try:
             v = float(text)
         except ValueError:
@@ -206,6 +240,9 @@ def _column(path, name: str, col: int, rows, lines) -> np.ndarray:
         if math.isinf(v):
             raise _error(path, f"{where} is infinite; expected a finite number")
         out[i] = v
+    if np.all(np.isnan(out)):
+        raise _error(path, f"column '{name}' has no value (all {len(out)} cells empty); "
+                           "expected at least one number")  # fmt: skip
     return out
 
 
@@ -223,7 +260,19 @@ def _check_time(path, t: np.ndarray, col: int, rows, lines) -> None:
 
 
 def _check_range(path, name: str, unit: str, x: np.ndarray, col: int, rows, lines) -> None:
-    """Pressures within P_RANGE [mmHg]; volumes (but the septal V_spt) and A_mt >= 0."""
+    """Pressures within P_RANGE [mmHg]; volumes (but the septal V_spt) and A_mt >= 0; NaN
+    (missing) passes."""
+
+    def where(i):
+        return f"column '{name}' line {lines[i]}", rows[i][col].strip()
+
+    _check_values(path, name, unit, x, where)
+
+
+def _check_values(path, name: str, unit: str, x: np.ndarray, where) -> None:
+    """The range check of `_check_range`; `where(i)` -> (item of sample i, its raw text)."""
+    if name not in SIGNAL_UNITS:
+        return
     model = SIGNAL_UNITS[name]
     if model == "mmHg":
         lo, hi = P_RANGE
@@ -234,9 +283,10 @@ def _check_range(path, name: str, unit: str, x: np.ndarray, col: int, rows, line
         return
     if bad.size:
         i = int(bad[0])
+        item, text = where(i)
         raise _error(
             path,
-            f"column '{name}' line {lines[i]}: value {rows[i][col].strip()} {unit}"
+            f"{item}: value {text} {unit}"
             + (f" (= {x[i]:.6g} {model})" if unit != model else "")
             + f" is not one a heart produces; expected {what}",
         )
@@ -266,21 +316,10 @@ def _load_sidecar(path, names: list[str], factors: dict[str, float]):
             )
         if not isinstance(doc[key], dict):
             raise _error(path, f"sidecar key '{key}' must be an object {{name: number}}")
-    per_signal = {}
-    for key in ("noise", "weights"):
-        out = {}
-        for name, v in doc.get(key, {}).items():
-            where = f"sidecar '{key}' entry '{name}'"
-            if name not in SIGNAL_UNITS:
-                close = difflib.get_close_matches(name, SIGNAL_UNITS, n=1)
-                hint = f"; did you mean '{close[0]}'?" if close else ""
-                raise _error(path, f"{where}: unknown signal{hint}")
-            if name not in names:
-                raise _error(path, f"{where}: not a column of the CSV ({', '.join(names)})")
-            if not _number(v) or not math.isfinite(v) or v <= 0:
-                raise _error(path, f"{where}: value {v!r}; expected a positive finite number")
-            out[name] = float(v) * (factors[name] if key == "noise" else 1.0)
-        per_signal[key] = out
+    per_signal = {
+        key: _per_signal(path, f"sidecar '{key}'", key, doc.get(key, {}), names, factors)
+        for key in ("noise", "weights")
+    }
     scalars = {}
     for name, v in doc.get("scalars", {}).items():
         where = f"sidecar 'scalars' entry '{name}'"
@@ -298,6 +337,24 @@ def _load_sidecar(path, names: list[str], factors: dict[str, float]):
     return per_signal["noise"], per_signal["weights"], scalars
 
 
+def _per_signal(path, label, key, entries: dict, names, factors, of="a column of the CSV"):
+    """Checked `noise` (std in the column's unit -> model unit, by `factors`) or `weights`
+    entries: name -> positive finite number, name among `names`; else DataError."""
+    out = {}
+    for name, v in entries.items():
+        where = f"{label} entry '{name}'"
+        if name not in SIGNAL_UNITS:
+            close = difflib.get_close_matches(name, SIGNAL_UNITS, n=1)
+            hint = f"; did you mean '{close[0]}'?" if close else ""
+            raise _error(path, f"{where}: unknown signal{hint}")
+        if name not in names:
+            raise _error(path, f"{where}: not {of} ({', '.join(names)})")
+        if not _number(v) or not math.isfinite(v) or v <= 0:
+            raise _error(path, f"{where}: value {v!r}; expected a positive finite number")
+        out[name] = float(v) * (factors[name] if key == "noise" else 1.0)
+    return out
+
+
 def _default_sidecar(path) -> Path | None:
     """`FILE.json` beside `FILE.csv` if it exists and is not a `.truth.json`."""
     p = Path(path).with_suffix(".json")
@@ -306,28 +363,40 @@ def _default_sidecar(path) -> Path | None:
     return p
 
 
-def load_csv(path, sidecar=None) -> Dataset:
+def load_csv(path, sidecar=None, columns: dict[str, str] | None = None) -> Dataset:
     """Read the CSV at `path` (and its sidecar JSON) into a Dataset in model units.
 
     `sidecar`: path of the JSON; by default `FILE.json` beside `FILE.csv`, if it exists.
+    `columns`: header name -> cvsjax name, to rename columns (e.g. {"LVP": "P_lv"}).
+    Empty cells are missing samples (NaN); an `ECG` column goes to `Dataset.ecg` [mV].
     """
     path = os.fspath(path)
     header, rows, lines = _read_rows(path)
     if not rows:
         raise _error(path, "header but no data rows; expected at least one line of values")
-    names, units = _parse_header(path, header)
-    columns = {n: _column(path, n, j, rows, lines) for j, n in enumerate(names)}
+    names, units = _parse_header(path, header, columns)
+    values = {n: _column(path, n, j, rows, lines) for j, n in enumerate(names)}
     jt = names.index("t")
-    t = columns.pop("t") * TIME_UNITS[units[jt]]
+    t = values.pop("t") * TIME_UNITS[units[jt]]
     _check_time(path, t, jt, rows, lines)
-    signals, sig_units, factors = {}, {}, {}
+    signals, sig_units, factors, ecg = {}, {}, {}, None
     for j, (name, unit) in enumerate(zip(names, units)):
         if name == "t":
             continue
+        if name == ECG:
+            ecg = values[name] * UNIT_FACTORS["mV"][unit]
+            continue
         factors[name] = UNIT_FACTORS[SIGNAL_UNITS[name]][unit]
-        signals[name] = columns[name] * factors[name]
+        signals[name] = values[name] * factors[name]
         sig_units[name] = unit
         _check_range(path, name, unit, signals[name], j, rows, lines)
+    noise, weights, scalars = _sidecar_of(path, sidecar, t, signals, factors)
+    return Dataset(path, t, signals, sig_units, noise, weights, scalars, ecg)
+
+
+def _sidecar_of(path, sidecar, t, signals, factors):
+    """noise [model units], weights and scalars of the sidecar of the data file `path`:
+    `sidecar` if given, else `FILE.json` beside it; ({}, {}, {}) without one."""
     noise, weights, scalars = {}, {}, {}
     if sidecar is not None and Path(sidecar).name.endswith(".truth.json"):
         raise _error(sidecar, "a .truth.json holds true parameters, not a data sidecar")
@@ -336,7 +405,7 @@ def load_csv(path, sidecar=None) -> Dataset:
         noise, weights, scalars = _load_sidecar(os.fspath(side), list(signals), factors)
         if "HR" in scalars:
             _check_samples_per_beat(path, t, scalars["HR"])
-    return Dataset(path, t, signals, sig_units, noise, weights, scalars)
+    return noise, weights, scalars
 
 
 def _check_samples_per_beat(path, t: np.ndarray, hr: float) -> None:
@@ -356,18 +425,21 @@ def estimate_heart_rate(data: Dataset) -> float:
     The peak is chosen on the biased autocorrelation (which favours the period over its
     multiples) among lags leaving 1.5 cycles in the record, after its first zero crossing,
     then located on the correlation coefficient of the overlapping parts (exactly 1 at the
-    period of a periodic signal) with a parabola.
+    period of a periodic signal) with a parabola. Only the finite samples of the signal are
+    used (missing ones are interpolated over, within the span of the finite ones).
     """
     name = next((n for n in data.names if n.startswith("P_")), data.names[0])
-    t = data.t
-    dt = float(np.median(np.diff(t))) if data.n > 1 else 0.0
-    n = int(math.floor(data.duration / dt + 1e-9)) + 1 if dt > 0 else data.n
-    x = np.interp(t[0] + dt * np.arange(n), t, data.signals[name])
-    x = x - x.mean()
+    ok = np.isfinite(data.signals[name])
+    t, x = data.t[ok], data.signals[name][ok]
+    duration = float(t[-1] - t[0]) if t.size else 0.0
+    dt = float(np.median(np.diff(data.t))) if data.n > 1 else 0.0
+    n = int(math.floor(duration / dt + 1e-9)) + 1 if dt > 0 else t.size
+    x = np.interp(t[0] + dt * np.arange(n), t, x) if t.size else x
+    x = x - x.mean() if x.size else x
     spectrum = np.fft.rfft(x, 2 * n)
     ac = np.fft.irfft(spectrum * np.conj(spectrum), 2 * n)[:n]
     cannot = (
-        f"cannot estimate the heart rate from '{name}' ({data.duration:.3g} s, shorter than "
+        f"cannot estimate the heart rate from '{name}' ({duration:.3g} s, shorter than "
         "1.5 cycles or not periodic); give HR [beats/min] in the sidecar scalars"
     )
     if n < 4 or ac[0] <= 0:
@@ -400,7 +472,9 @@ def split_beats(data: Dataset, hr: float | None = None, average: bool = False):
     `hr` [beats/min]: the argument, else `data.scalars["HR"]`, else `estimate_heart_rate`.
     Only complete beats are kept (a trailing part spanning >= 0.95 T counts as one).
     `average=True`: a single Dataset, the beats resampled on the first beat's times and
-    averaged sample-wise.
+    averaged sample-wise over the beats not missing there (NaN where all are): a beat's
+    value at a grid time is interpolated over its finite samples where its nearest sample
+    is not missing, else missing.
     """
     if hr is None:
         hr = data.scalars.get("HR")
@@ -424,7 +498,8 @@ def split_beats(data: Dataset, hr: float | None = None, average: bool = False):
             continue
         tk = np.maximum(t[idx] - start, 0.0)
         signals = {n: v[idx].copy() for n, v in data.signals.items()}
-        beats.append(_like(data, tk, signals, hr))
+        ecg = None if data.ecg is None else data.ecg[idx].copy()
+        beats.append(_like(data, tk, signals, hr, ecg))
     if not beats:
         raise _error(
             data.path,
@@ -434,24 +509,53 @@ def split_beats(data: Dataset, hr: float | None = None, average: bool = False):
     if not average:
         return beats
     grid = beats[0].t
-    mean = {
-        n: np.mean([np.interp(grid, b.t, b.signals[n]) for b in beats], axis=0) for n in data.names
-    }
-    return _like(data, grid.copy(), mean, hr)
+    mean = {n: _nan_mean([_resample(grid, b.t, b.signals[n]) for b in beats]) for n in data.names}
+    ecg = None if data.ecg is None else _nan_mean([_resample(grid, b.t, b.ecg) for b in beats])
+    return _like(data, grid.copy(), mean, hr, ecg)
 
 
-def _like(data: Dataset, t: np.ndarray, signals: dict, hr: float) -> Dataset:
+def _resample(grid: np.ndarray, t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """`x` (at times `t`) at `grid`: linear over its finite samples where the nearest sample
+    is finite, NaN where it is missing (np.interp itself when nothing is missing)."""
+    ok = np.isfinite(x)
+    if ok.all():
+        return np.interp(grid, t, x)
+    if not ok.any():
+        return np.full(grid.shape, np.nan)
+    out = np.interp(grid, t[ok], x[ok])
+    j = np.clip(np.searchsorted(t, grid), 1, max(len(t) - 1, 1))
+    nearest = np.where(np.abs(grid - t[j - 1]) <= np.abs(t[np.minimum(j, len(t) - 1)] - grid),
+                       j - 1, np.minimum(j, len(t) - 1))  # fmt: skip
+    return np.where(ok[nearest], out, np.nan)
+
+
+def _nan_mean(stack) -> np.ndarray:
+    """Sample-wise mean over the rows of `stack` that are not NaN; NaN where all are."""
+    stack = np.asarray(stack)
+    if np.isfinite(stack).all():
+        return np.mean(stack, axis=0)
+    count = np.sum(np.isfinite(stack), axis=0)
+    total = np.sum(np.where(np.isfinite(stack), stack, 0.0), axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
+def _like(data: Dataset, t: np.ndarray, signals: dict, hr: float, ecg=None) -> Dataset:
     return Dataset(
         data.path, t, signals, dict(data.units), dict(data.noise), dict(data.weights),
-        {**data.scalars, "HR": hr},
+        {**data.scalars, "HR": hr}, ecg,
     )  # fmt: skip
 
 
-def write_csv(path, t, signals: dict[str, np.ndarray], units: dict[str, str] | None = None):
+def write_csv(
+    path, t, signals: dict[str, np.ndarray], units: dict[str, str] | None = None, ecg=None
+):
     """Write `t` [s] and `signals` (model units) to a CSV that `load_csv` reads back.
 
-    `units`: signal name -> CSV unit (converted from the model unit); default the model unit.
-    10 significant digits; written to a temporary file beside `path`, then renamed over it.
+    `units`: signal name (or "ECG") -> CSV unit (converted from the model unit); default the
+    model unit. `ecg` [mV]: an `ECG` column. NaN (missing) is written as an empty cell;
+    infinities are refused. 10 significant digits; written to a temporary file beside
+    `path`, then renamed over it.
     """
     units = dict(units or {})
     t = np.asarray(t, dtype=np.float64)
@@ -462,14 +566,19 @@ def write_csv(path, t, signals: dict[str, np.ndarray], units: dict[str, str] | N
         raise _error(path, f"unknown unit '{t_unit}' for 't'; accepted: {', '.join(TIME_UNITS)}")
     header = [f"t [{t_unit}]"]
     columns = [t / TIME_UNITS[t_unit]]
+    if not np.all(np.isfinite(t)):
+        raise _error(path, "times to write are not all finite")
+    columns_out = dict(signals)
+    if ecg is not None:
+        columns_out[ECG] = ecg
     for name in units:
-        if name not in signals:
+        if name not in columns_out:
             raise _error(path, f"unit given for '{name}', which is not among the signals")
-    for name, values in signals.items():
-        if name not in SIGNAL_UNITS:
+    for name, values in columns_out.items():
+        if name not in SIGNAL_UNITS and name != ECG:
             raise _error(path, f"unknown signal '{name}'; expected a name of SIGNAL_UNITS")
         accepted = _accepted(name)
-        unit = units.get(name, SIGNAL_UNITS[name])
+        unit = units.get(name, _model_unit(name))
         if unit not in accepted:
             raise _error(
                 path, f"unknown unit '{unit}' for '{name}'; accepted: {', '.join(accepted)}"
@@ -477,12 +586,16 @@ def write_csv(path, t, signals: dict[str, np.ndarray], units: dict[str, str] | N
         x = np.asarray(values, dtype=np.float64)
         if x.shape != t.shape:
             raise _error(path, f"signal '{name}' has shape {x.shape}, t has {t.shape}")
+        if np.all(np.isnan(x)):
+            raise _error(path, f"signal '{name}' has no value (all NaN); load_csv refuses it")
         header.append(f"{name} [{unit}]")
         columns.append(x / accepted[unit])
     table = np.column_stack(columns)
-    if not np.all(np.isfinite(table)):
-        raise _error(path, "values to write are not all finite")
-    lines = [",".join(header)] + [",".join(f"{v:.10g}" for v in row) for row in table]
+    if np.any(np.isinf(table)):
+        raise _error(path, "values to write are not all finite (or NaN for missing)")
+    lines = [",".join(header)] + [
+        ",".join("" if math.isnan(v) else f"{v:.10g}" for v in row) for row in table
+    ]
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 

@@ -230,12 +230,41 @@ ERRORS = [
         ["'P_lv'", "line 3", "'abc'", "not a number"],
     ),
     (
-        "empty-value",
-        _OK.replace("0.004,82,102", "0.004,82,"),
+        "empty-time",
+        _OK.replace("0.004,82,102", ",82,102"),
         None,
         "load",
-        ["'V_lv'", "line 4", "''", "not a number"],
+        ["'t'", "line 4", "''", "times may not be missing"],
     ),
+    (
+        "empty-column",
+        "t [s],P_lv [mmHg],V_lv [ml]\n0,80,\n0.002,81,\n",
+        None,
+        "load",
+        ["'V_lv'", "no value", "all 2 cells empty"],
+    ),
+    (
+        "nan-typed-out",
+        _OK.replace("0.004,82,102", "0.004,82,nan"),
+        None,
+        "load",
+        ["'V_lv'", "line 4", "'nan'", "is NaN"],
+    ),
+    (
+        "ecg-wrong-unit",
+        "t [s],P_lv [mmHg],ECG [mmHg]\n0,80,1\n",
+        None,
+        "load",
+        ["'ECG'", "'mmHg'", "a pressure unit, not a voltage one", "mV, uV"],
+    ),
+    (
+        "ecg-only",
+        "t [s],ECG [mV]\n0,1\n0.1,2\n",
+        None,
+        "load",
+        ["no signal columns besides 't' and 'ECG'"],
+    ),
+    ("rename-not-in-header", _OK, None, "load-renamed", ["'LVP'", "not in the header"]),
     (
         "nan",
         _OK.replace("0.002,81,101", "0.002,81,NaN"),
@@ -371,6 +400,8 @@ def test_errors(tmp_path, text, sidecar, action, fragments):
     with pytest.raises(DataError) as info:
         if action == "load":
             load_csv(path)
+        elif action == "load-renamed":
+            load_csv(path, columns={"LVP": "P_lv"})
         else:
             data = load_csv(path)
             split_beats(data, hr=HR) if action == "split" else estimate_heart_rate(data)
@@ -396,3 +427,89 @@ def test_estimated_hr_other_rates(tmp_path):
         path = tmp_path / "hr.csv"
         write_csv(path, t, {"P_ao": p, "V_lv": 100 + 0 * t})
         assert math.isclose(estimate_heart_rate(load_csv(path)), hr, rel_tol=0.01)
+
+
+# ---- missing samples (empty cells) and the ECG column ----
+
+
+def test_empty_cells_are_missing_samples(tmp_path):
+    t = np.arange(20) / 150.0  # echo: v_mt at 150 Hz, A_mt at 30 frames/s (every 5th row)
+    v = 50.0 + np.arange(20.0)
+    lines = ["t [s],v_mt [m/s],A_mt [cm^2],ECG [uV]"]
+    for i in range(20):
+        area = f"{1.0 + 0.1 * i:g}" if i % 5 == 0 else ""
+        ecg = "" if i == 7 else f"{100 * i}"
+        lines.append(f"{t[i]:.10g},{v[i] / 100:.10g},{area},{ecg}")
+    data = load_csv(_write(tmp_path, "\n".join(lines) + "\n"))
+    assert data.names == ("v_mt", "A_mt")  # the ECG is not a model signal
+    np.testing.assert_allclose(data.signals["v_mt"], v, rtol=1e-12)  # m/s -> cm/s
+    a = data.signals["A_mt"]
+    filled = np.arange(20) % 5 == 0
+    assert np.all(np.isnan(a[~filled]))
+    np.testing.assert_allclose(a[filled], 1.0 + 0.1 * np.flatnonzero(filled), rtol=1e-12)
+    expected_ecg = 0.1 * np.arange(20.0)  # uV -> mV
+    expected_ecg[7] = np.nan
+    np.testing.assert_allclose(data.ecg, expected_ecg, rtol=1e-12)
+    assert data.units == {"v_mt": "m/s", "A_mt": "cm^2"}
+
+
+def test_round_trip_with_missing_samples_and_ecg(tmp_path):
+    t, sig = _beats(n_beats=1)
+    sig["A_mt"] = np.where(np.arange(len(t)) % 5 == 0, 2.0 + np.sin(t), np.nan)
+    ecg = np.cos(7 * t)
+    ecg[3] = np.nan
+    path = tmp_path / "echo.csv"
+    write_csv(path, t, sig, units={"A_mt": "mm^2", "ECG": "uV"}, ecg=ecg)
+    rows = path.read_text().splitlines()
+    assert rows[0] == "t [s],P_lv [mmHg],V_lv [ml],A_mt [mm^2],ECG [uV]"
+    assert rows[2].split(",")[3] == "" and rows[1].split(",")[3] != ""  # NaN -> empty cell
+    assert rows[4].split(",")[4] == ""
+    data = load_csv(path)
+    for name, x in sig.items():
+        np.testing.assert_array_equal(np.isnan(data.signals[name]), np.isnan(x))
+        np.testing.assert_allclose(data.signals[name], x, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(data.ecg, ecg, rtol=1e-9, atol=1e-9)
+    sig["P_lv"] = sig["P_lv"].copy()
+    sig["P_lv"][5] = np.inf
+    with pytest.raises(DataError, match="not all finite"):
+        write_csv(tmp_path / "bad.csv", t, sig)
+    assert not (tmp_path / "bad.csv").exists()
+
+
+def test_average_of_beats_skips_missing_samples(tmp_path):
+    t, sig = _beats(n_beats=3, offsets=(0.0, 6.0, 12.0))  # 400 samples a beat at HR 75, 500 Hz
+    p = sig["P_lv"].copy()
+    p[400 + 10 : 400 + 20] = np.nan  # beat 2 misses samples 10..19
+    p[[30, 430, 830]] = np.nan  # every beat misses sample 30
+    a = np.where(np.arange(len(t)) % 5 == 0, 3.0 + t, np.nan)  # A_mt on every 5th row
+    path = tmp_path / "holes.csv"
+    write_csv(path, t, {"P_lv": p, "A_mt": a})
+    data = load_csv(path)
+    mean = split_beats(data, hr=HR, average=True)
+    beats = split_beats(data, hr=HR)
+    assert [b.n for b in beats] == [400, 400, 400]
+    raw = sig["P_lv"].reshape(3, 400)
+    np.testing.assert_allclose(mean.signals["P_lv"][15], (raw[0, 15] + raw[2, 15]) / 2, rtol=1e-9)
+    np.testing.assert_allclose(mean.signals["P_lv"][50], raw[:, 50].mean(), rtol=1e-9)
+    assert np.isnan(mean.signals["P_lv"][30])  # missing in every beat: missing
+    rows = (3.0 + t).reshape(3, 400)
+    np.testing.assert_allclose(mean.signals["A_mt"][::5], rows[:, ::5].mean(axis=0), rtol=1e-9)
+    assert np.all(np.isnan(mean.signals["A_mt"][1::5]))
+
+
+def test_heart_rate_from_the_finite_samples(tmp_path):
+    t = np.arange(0, 6.0, 1 / FS)
+    p = 80 + 40 * np.maximum(np.sin(2 * np.pi * 72.0 / 60 * t), 0) ** 3
+    p[np.random.default_rng(0).random(t.size) < 0.2] = np.nan  # 20 % of samples missing
+    p[:100] = np.nan
+    path = tmp_path / "hr.csv"
+    write_csv(path, t, {"P_ao": p})
+    assert math.isclose(estimate_heart_rate(load_csv(path)), 72.0, rel_tol=0.01)
+
+
+def test_split_beats_keeps_the_ecg(tmp_path):
+    t, sig = _beats(n_beats=2)
+    path = tmp_path / "ecg.csv"
+    write_csv(path, t, sig, ecg=np.sin(t))
+    beats = split_beats(load_csv(path), hr=HR)
+    np.testing.assert_allclose(beats[1].ecg, np.sin(t[400:800]), rtol=1e-9, atol=1e-12)
