@@ -320,21 +320,28 @@ def _load_sidecar(path, names: list[str], factors: dict[str, float]):
         key: _per_signal(path, f"sidecar '{key}'", key, doc.get(key, {}), names, factors)
         for key in ("noise", "weights")
     }
-    scalars = {}
-    for name, v in doc.get("scalars", {}).items():
-        where = f"sidecar 'scalars' entry '{name}'"
-        if name not in SCALAR_NAMES:
-            raise _error(
-                path, f"{where}: unknown scalar; expected one of {', '.join(SCALAR_NAMES)}"
-            )
-        if not _number(v) or not math.isfinite(v):
-            raise _error(path, f"{where}: value {v!r}; expected a finite number")
-        if name == "HR" and v <= 0:
-            raise _error(path, f"{where}: value {v!r}; expected a heart rate > 0 beats/min")
-        if name in ("EF", "regurgitant_fraction") and not 0 <= v <= 1:
-            raise _error(path, f"{where}: value {v!r}; expected a fraction between 0 and 1")
-        scalars[name] = float(v)
+    scalars = {
+        name: _scalar(path, f"sidecar 'scalars' entry '{name}'", name, v)
+        for name, v in doc.get("scalars", {}).items()
+    }
     return per_signal["noise"], per_signal["weights"], scalars
+
+
+FRACTIONS = ("EF", "regurgitant_fraction", "LA_EF")
+"""Scalars given as a fraction between 0 and 1 (not in percent)."""
+
+
+def _scalar(path, where: str, name: str, v, names=SCALAR_NAMES) -> float:
+    """A checked scalar observation (a name of `names`; finite; HR > 0; FRACTIONS in [0, 1])."""
+    if name not in names:
+        raise _error(path, f"{where}: unknown scalar; expected one of {', '.join(names)}")
+    if not _number(v) or not math.isfinite(v):
+        raise _error(path, f"{where}: value {v!r}; expected a finite number")
+    if name == "HR" and v <= 0:
+        raise _error(path, f"{where}: value {v!r}; expected a heart rate > 0 beats/min")
+    if name in FRACTIONS and not 0 <= v <= 1:
+        raise _error(path, f"{where}: value {v!r}; expected a fraction between 0 and 1")
+    return float(v)
 
 
 def _per_signal(path, label, key, entries: dict, names, factors, of="a column of the CSV"):
