@@ -9,10 +9,12 @@ that the table lists every case, so it cannot fall behind.
 
 import os
 
+import numpy as np
 import pytest
 
 import cvsjax
 from cvsjax.data import DataError, load_csv
+from cvsjax.patient import load_patient
 from identification.cohort import ConfigError, load_sweep_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -45,8 +47,12 @@ PARAMS = [
 DATA = [
     ("csv-not-number", "data value that is not a number", {"d.csv": CSV_OK.replace("0.002,6", "0.002,abc")},
      DataError, ["d.csv", "P_lv", "line 3", "'abc'"]),
-    ("csv-empty-cell", "empty data cell", {"d.csv": CSV_OK.replace("0.002,6,1", "0.002,,1")},
-     DataError, ["d.csv", "P_lv", "line 3"]),
+    ("csv-empty-time", "empty time cell (an empty signal cell is a missing sample)", {"d.csv": CSV_OK.replace("0.002,6,1", ",6,1")},
+     DataError, ["d.csv", "'t'", "line 3", "may not be missing"]),
+    ("csv-empty-column", "column with no value at all", {"d.csv": "t [s],P_lv [mmHg],Q_mt [ml/s]\n0,5,\n0.002,6,\n"},
+     DataError, ["d.csv", "'Q_mt'", "no value"]),
+    ("csv-ecg-unit", "ECG column in a pressure unit", {"d.csv": CSV_OK.replace("Q_mt [ml/s]", "ECG [mmHg]")},
+     DataError, ["d.csv", "'ECG'", "'mmHg'", "mV, uV"]),
     ("csv-nan", "NaN in the data", {"d.csv": CSV_OK.replace("0.002,6", "0.002,nan")},
      DataError, ["d.csv", "P_lv", "line 3"]),
     ("csv-unknown-signal", "column that is not a signal", {"d.csv": CSV_OK.replace("Q_mt [ml/s]", "Q_xx [ml/s]")},
@@ -95,6 +101,101 @@ CONFIGS = [
      ["s.toml", "tol", "2"]),
 ]  # fmt: skip
 
+CATH = "t [s],P_lv [mmHg],P_ao [mmHg]\n0,5,80\n0.002,6,81\n0.004,7,82\n"
+ECHO = "t [s],v_mt [cm/s],A_mt [cm^2]\n0,10,2\n0.002,11,\n0.004,12,2.1\n"
+
+
+def _manifest(head="", cath="", echo="", cath_file="c.csv"):
+    """A two-source manifest (catheter c.csv, echo e.csv) with extra lines per table."""
+    return (
+        f'[patient]\n{head}\n[[source]]\nname = "cath"\nfile = "{cath_file}"\n{cath}\n'
+        f'[[source]]\nname = "echo"\nfile = "e.csv"\n{echo}\n'
+    )
+
+
+def _files(head="", cath="", echo="", **more):
+    return {"p.toml": _manifest(head, cath, echo), "c.csv": CATH, "e.csv": ECHO, **more}
+
+
+def _record(names, units):
+    """A WFDB record r.hea / r.dat written by wfdb itself (two channels, 250 Hz)."""
+
+    def write(folder):
+        wfdb = pytest.importorskip("wfdb")
+        p = [[5.0, 80.0], [6.0, 81.0], [7.0, 82.0]]
+        wfdb.wrsamp(
+            "r",
+            fs=250,
+            units=list(units),
+            sig_name=list(names),
+            p_signal=np.array(p),
+            fmt=["16", "16"],
+            adc_gain=[100.0, 100.0],
+            baseline=[0, 0],
+            write_dir=str(folder),
+        )
+
+    return write
+
+
+# (id, what, files: name -> text (or a writer of the folder), path to load, error, must appear)
+PATIENTS = [
+    ("manifest-not-toml", "patient manifest that is not TOML", {"p.toml": "[[source]\nfile = 1\n"}, "p.toml",
+     DataError, ["p.toml", "not valid TOML", "line 1"]),
+    ("manifest-unknown-key", "unknown top-level key", {**_files(), "p.toml": "sorce = 1\n" + _manifest()}, "p.toml",
+     DataError, ["p.toml", "'sorce'", "did you mean 'source'"]),
+    ("manifest-unknown-patient-key", "unknown [patient] key", _files(head="beat = 'each'"), "p.toml",
+     DataError, ["p.toml", "[patient]", "'beat'", "did you mean 'beats'"]),
+    ("source-unknown-key", "unknown [[source]] key", _files(echo="flow_aera = 'A_mt'"), "p.toml",
+     DataError, ["p.toml", "source 'echo'", "'flow_aera'", "did you mean 'flow_area'"]),
+    ("source-no-file", "source without a file", {"p.toml": "[[source]]\nname = \"cath\"\n"}, "p.toml",
+     DataError, ["p.toml", "source 'cath'", "file is missing"]),
+    ("source-file-missing", "source file that does not exist", {"p.toml": _manifest(), "e.csv": ECHO}, "p.toml",
+     DataError, ["p.toml", "source 'cath'", "'c.csv'", "c.csv does not exist"]),
+    ("source-no-time", "source file without a time column", _files(**{"c.csv": "P_lv [mmHg]\n5\n6\n"}), "p.toml",
+     DataError, ["c.csv", "missing time column"]),
+    ("source-duplicate-name", "two sources of one name", {**_files(), "p.toml": _manifest().replace('"echo"', '"cath"')}, "p.toml",
+     DataError, ["p.toml", "source 2", "'cath'", "also that of source 1"]),
+    ("source-signal-twice", "a signal in two sources", _files(**{"e.csv": ECHO.replace("A_mt [cm^2]", "P_ao [mmHg]").replace(",\n", ",80\n")}), "p.toml",
+     DataError, ["p.toml", "'P_ao'", "source 'cath'", "source 'echo'"]),
+    ("baseline-unknown-signal", "baseline of a signal not in the source", _files(cath="baseline = { P_pu = 'offset' }"), "p.toml",
+     DataError, ["p.toml", "source 'cath'", "baseline", "'P_pu'", "not a signal of the source"]),
+    ("baseline-bad-kind", "baseline neither offset nor drift", _files(cath="baseline = { P_lv = 'linear' }"), "p.toml",
+     DataError, ["p.toml", "source 'cath'", "'P_lv'", "'linear'", "'offset' or 'drift'"]),
+    ("baseline-area", "baseline of an area", _files(echo="baseline = { A_mt = 'offset' }"), "p.toml",
+     DataError, ["p.toml", "source 'echo'", "'A_mt'", "not a cm^2 signal"]),
+    ("scalar-unknown", "unknown patient scalar", _files(head="scalars = { EFF = 0.5 }"), "p.toml",
+     DataError, ["p.toml", "[patient.scalars] EFF", "unknown scalar", "E_over_A"]),
+    ("scalar-ef-percent", "EF in percent", _files(head="scalars = { EF = 55 }"), "p.toml",
+     DataError, ["p.toml", "[patient.scalars] EF", "55", "fraction"]),
+    ("beats-unknown", "beats not one of the four words", _files(head="beats = 'all'"), "p.toml",
+     DataError, ["p.toml", "beats = 'all'", "auto, record, ensemble, each"]),
+    ("reference-unknown", "reference that is not a source", _files(head="reference = 'cathh'"), "p.toml",
+     DataError, ["p.toml", "reference = 'cathh'", "'cath', 'echo'"]),
+    ("flow-area-no-velocity", "flow_area on a source without v_mt", _files(cath="flow_area = 'A_mt'"), "p.toml",
+     DataError, ["p.toml", "source 'cath'", "flow_area", "no v_mt column"]),
+    ("flow-area-no-area", "flow_area = 'A_mt' without an A_mt column", _files(echo="flow_area = 'A_mt'", **{"e.csv": "t [s],v_mt [cm/s]\n0,10\n0.002,11\n"}), "p.toml",
+     DataError, ["p.toml", "source 'echo'", "flow_area = 'A_mt'", "no A_mt column"]),
+    ("flow-area-negative", "negative flow_area", _files(echo="flow_area = -3.0"), "p.toml",
+     DataError, ["p.toml", "source 'echo'", "flow_area = -3.0", "area > 0 [cm^2]"]),
+    ("flow-area-text", "flow_area text other than A_mt", _files(echo="flow_area = 'annulus'"), "p.toml",
+     DataError, ["p.toml", "source 'echo'", "'annulus'", "\"A_mt\""]),
+    ("clock-offset-text", "clock_offset that is not a number", _files(echo="clock_offset = '2 s'"), "p.toml",
+     DataError, ["p.toml", "source 'echo'", "clock_offset = '2 s'", "number of seconds"]),
+    ("annotations-missing", "annotations file that does not exist", _files(cath="annotations = 'c.atr'"), "p.toml",
+     DataError, ["p.toml", "source 'cath'", "annotations = 'c.atr'", "does not exist"]),
+    ("wfdb-no-units", "WFDB channel without units", {"r": _record(("LVP", "ABP"), ("NU", "mmHg"))}, "r.hea",
+     DataError, ["r: signal 'LVP' (channel 1) has no units", "mmHg, kPa, Pa"]),
+    ("wfdb-unknown-unit", "WFDB channel in an unknown unit", {"r": _record(("LVP", "ABP"), ("mmHg", "cmH2O"))}, "r.hea",
+     DataError, ["r: signal 'ABP' (channel 2)", "'cmH2O'", "mmHg, kPa, Pa"]),
+    ("wfdb-nothing-mapped", "WFDB record with no channel cvsjax knows", {"r": _record(("FOO", "BAR"), ("mmHg", "mmHg"))}, "r.hea",
+     DataError, ["r: no channel maps", "FOO, BAR", "LVP->P_lv"]),
+    ("wfdb-missing-file", "WFDB record that does not exist", {}, "r.hea",
+     DataError, ["r.hea", "does not exist"]),
+    ("wfdb-in-manifest-missing", "manifest source naming a missing WFDB record", {"p.toml": _manifest(cath_file="cat.hea"), "e.csv": ECHO}, "p.toml",
+     DataError, ["p.toml", "source 'cath'", "'cat.hea'", "does not exist"]),
+]  # fmt: skip
+
 CLI = [
     ("cli-unknown-preset", "--preset that does not exist", ["simulate", "--preset", "imx"],
      ["imx", "did you mean 'imi'", "healthy"]),
@@ -114,7 +215,7 @@ CLI = [
      ["identifiability", "--preset", "imi", "--signals", "P_lvv", "--names", "Ks"], ["P_lvv", "P_lv"]),
 ]  # fmt: skip
 
-CASES = [c[0] for c in PARAMS + DATA + CONFIGS + CLI]
+CASES = [c[0] for c in PARAMS + DATA + CONFIGS + PATIENTS + CLI]
 
 
 @pytest.mark.parametrize("case", PARAMS, ids=[c[0] for c in PARAMS])
@@ -136,6 +237,22 @@ def test_data_files(case, tmp_path):
     with pytest.raises(error) as info:
         load_csv(tmp_path / "d.csv")
     _names_all(str(info.value), needles)
+
+
+def _write_patient_files(case, folder):
+    for name, text in case[2].items():
+        text(folder) if callable(text) else (folder / name).write_text(text)
+
+
+@pytest.mark.parametrize("case", PATIENTS, ids=[c[0] for c in PATIENTS])
+def test_patient_files(case, tmp_path):
+    _, _, files, entry, error, needles = case
+    _write_patient_files(case, tmp_path)
+    before = sorted(os.listdir(tmp_path))
+    with pytest.raises(error) as info:
+        load_patient(tmp_path / entry)
+    _names_all(str(info.value), needles)
+    assert sorted(os.listdir(tmp_path)) == before  # nothing written
 
 
 @pytest.mark.parametrize("case", CONFIGS, ids=[c[0] for c in CONFIGS])
@@ -196,7 +313,7 @@ def _table():
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for case in PARAMS + DATA + CONFIGS + CLI:
+        for case in PARAMS + DATA + CONFIGS + PATIENTS + CLI:
             cid, what = case[0], case[1]
             try:
                 if case in PARAMS:
@@ -205,6 +322,8 @@ def _table():
                     test_data_files(case, _fresh(tmp, cid))
                 elif case in CONFIGS:
                     test_sweep_configs(case, _fresh(tmp, cid))
+                elif case in PATIENTS:
+                    test_patient_files(case, _fresh(tmp, cid))
                 message = _message(case, _fresh(tmp, cid + "-m"))
             except AssertionError as err:
                 message = f"FAILS: {err}"
@@ -236,6 +355,9 @@ def _message(case, tmp_path):
         elif case in CONFIGS:
             (tmp_path / "s.toml").write_text(case[2])
             load_sweep_config(tmp_path / "s.toml")
+        elif case in PATIENTS:
+            _write_patient_files(case, tmp_path)
+            load_patient(tmp_path / case[3])
         else:
             return _run_cli(case[2], tmp_path / "out")[1].strip().splitlines()[-1]
     except Exception as err:  # noqa: BLE001 - shown as the user would see it
@@ -248,7 +370,9 @@ DOC_HEAD = """# Bad input: what cvsjax says
 Every case below is a test (`tests/test_bad_input.py`): the error type is asserted and
 the message must name the offending file, line, column, key or parameter. Regenerate
 this table with `python tests/test_bad_input.py > docs/bad_input.md` after adding a case.
-Command-line errors exit with status 2 and write no output files.
+Command-line errors exit with status 2 and write no output files. Patient files (manifests,
+their sources, WFDB records) are checked through `cvsjax.patient.load_patient` (the command
+line for manifests comes later); the test asserts that nothing is written.
 
 | case | input | message |
 |---|---|---|"""
