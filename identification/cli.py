@@ -20,8 +20,10 @@ def cmd_synth(args, h) -> int:
     from identification.synth import DEFAULT_SIGNALS, write_synthetic
 
     params = h.params_from_args(args)
-    signals = DEFAULT_SIGNALS if args.signals is None else h.names(args.signals, "signals")
     how = "cvsjax " + " ".join(args.argv) if args.how is None else args.how
+    if args.source:
+        return _synth_patient(args, h, params, how)
+    signals = DEFAULT_SIGNALS if args.signals is None else h.names(args.signals, "signals")
     paths = write_synthetic(
         args.out, params, how=how, signals=signals, noise=args.noise, rate=args.rate,
         beats=args.beats, seed=args.seed,
@@ -30,17 +32,61 @@ def cmd_synth(args, h) -> int:
     return 0
 
 
-def cmd_fit(args, h) -> int:
+def _synth_patient(args, h, params, how) -> int:
+    from identification.synth import parse_source, write_synthetic_patient
+
+    sources = [parse_source(text) for text in args.source]
+    paths = write_synthetic_patient(
+        args.out, params, sources, duration=args.duration, variability=args.hrv,
+        ectopic=args.ectopic or (), noise=args.noise, drift=h.parse_set(args.drift),
+        offset=h.parse_set(args.offset), beats=args.fit_beats, seed=args.seed, how=how,
+    )  # fmt: skip
+    print(f"wrote {paths['manifest']}, {', '.join(paths['data'])}, {paths['truth']}")
+    return 0
+
+
+def _load_patient(args, h):
+    """The data of `cvsjax fit`: a Dataset (--average-beats) or a Patient, with the
+    --baseline choices applied to the sources holding those signals."""
+    import dataclasses
+
     from cvsjax.data import load_csv, split_beats
+    from cvsjax.patient import load_patient, patient_from_files
+
+    if args.average_beats:
+        if len(args.data) != 1:
+            raise ValueError("--average-beats: give one CSV (a record on one time axis)")
+        data = split_beats(load_csv(args.data[0]), average=True)
+        sys.stderr.write(f"averaged the beats of {args.data[0]} into one ({data.n} samples)\n")
+        return data
+    patient = load_patient(args.data[0]) if len(args.data) == 1 else patient_from_files(args.data)
+    chosen = {}
+    for item in args.baseline or []:
+        name, sep, kind = item.partition("=")
+        if not sep or kind not in ("offset", "drift"):
+            raise ValueError(f"--baseline {item!r}: expected SIGNAL=offset or SIGNAL=drift")
+        chosen[name] = kind
+    for name in chosen:
+        if name not in patient.signal_names:
+            raise ValueError(f"--baseline {name}: not a signal of the data "
+                             f"({', '.join(patient.signal_names)})")  # fmt: skip
+    sources = tuple(
+        dataclasses.replace(src, baseline={**src.baseline, **{
+            n: k for n, k in chosen.items() if n in src.data.names}})
+        for src in patient.sources
+    )  # fmt: skip
+    return dataclasses.replace(patient, sources=sources)
+
+
+def cmd_fit(args, h) -> int:
     from identification.fit import fit, plot_fit
 
-    data = load_csv(args.data)
-    if args.average_beats:
-        data = split_beats(data, average=True)
-        sys.stderr.write(f"averaged the beats of {args.data} into one ({data.n} samples)\n")
+    data = _load_patient(args, h)
     params = h.params_from_args(args)
     names = list(h.names(args.fit, "fit"))
-    sys.stderr.write(f"fitting {', '.join(names)} to {', '.join(data.names)} of {args.data}\n")
+    signals = getattr(data, "signal_names", None) or data.names
+    sys.stderr.write(f"fitting {', '.join(names)} to {', '.join(signals)} of "
+                     f"{', '.join(args.data)}\n")  # fmt: skip
     checkpoint = os.path.join(args.out, FIT_CHECKPOINT) if args.optimizer == "lm" else None
     if args.resume and (checkpoint is None or not os.path.exists(checkpoint)):
         raise ValueError(f"--resume: no checkpoint {checkpoint} to resume (it is kept only "
@@ -48,7 +94,7 @@ def cmd_fit(args, h) -> int:
     result = fit(
         data, params, names, start=h.parse_set(args.start), optimizer=args.optimizer,
         starts=args.starts, max_iter=args.max_iter, seed=args.seed, checkpoint=checkpoint,
-        resume=args.resume,
+        resume=args.resume, beats=args.beats,
     )  # fmt: skip
     os.makedirs(args.out, exist_ok=True)
     result.save_json(os.path.join(args.out, "fit.json"))
@@ -125,7 +171,24 @@ def register(sub, helpers) -> None:
     s.add_argument("--beats", type=int, default=1, help="beats to write (1)")
     s.add_argument("--seed", type=int, default=0, help="noise seed (0)")
     s.add_argument("--how", help=argparse.SUPPRESS)
-    s.add_argument("--out", required=True, help="output CSV file")
+    s.add_argument(
+        "--source", action="append", metavar="NAME:SIG@RATE,...",
+        help="a measured patient instead of one CSV: one device per --source, e.g. "
+        "catheter:P_lv@250,P_ao,ECG or echo:v_mt@150,ECG,A_mt@30:clock=-104.5:window=1.3-11; "
+        "--out is then a folder (patient.toml, one CSV per device, truth.json)",
+    )  # fmt: skip
+    s.add_argument("--duration", type=float, default=12.0, help="recording [s] (12; --source)")
+    s.add_argument("--hrv", type=float, default=0.04,
+                   help="beat-to-beat RR std / mean RR (0.04; --source)")  # fmt: skip
+    s.add_argument("--ectopic", type=int, action="append", metavar="K",
+                   help="a premature beat as beat K of the recording (--source)")  # fmt: skip
+    s.add_argument("--drift", action="append", metavar="SIGNAL=RATE",
+                   help="transducer drift [unit/s] of a signal (--source)")  # fmt: skip
+    s.add_argument("--offset", action="append", metavar="SIGNAL=VALUE",
+                   help="transducer zero offset [unit] of a signal (--source)")  # fmt: skip
+    s.add_argument("--fit-beats", choices=("auto", "record", "ensemble", "each"), default="each",
+                   help="the manifest's beats mode (each; --source)")  # fmt: skip
+    s.add_argument("--out", required=True, help="output CSV file (a folder with --source)")
     s.set_defaults(func=command(cmd_synth))
     f = sub.add_parser(
         "fit",
@@ -133,7 +196,9 @@ def register(sub, helpers) -> None:
         description="Fit the named parameters to the curves of DATA.csv through the "
         "periodic steady state; write fit.json and fit.png to --out.",
     )
-    f.add_argument("data", help="data CSV (see data/README.md for the format)")
+    f.add_argument("data", nargs="+",
+                   help="a data CSV, a patient manifest (patient.toml), a WFDB record (.hea), "
+                   "or several CSV/WFDB files, one device each (data/README.md)")  # fmt: skip
     helpers.add_param_args(f)
     f.add_argument("--fit", required=True, help="comma-separated parameters, e.g. Ks,omega,dc")
     f.add_argument("--start", action="append", metavar="NAME=VALUE", help="start value")
@@ -148,6 +213,14 @@ def register(sub, helpers) -> None:
         help="average the data's beats (HR from the sidecar or estimated) into one before "
         "fitting (default: fit all beats together)",
     )
+    f.add_argument("--beats", choices=("auto", "record", "ensemble", "each"),
+                   help="record: the data's time axis at one heart rate; ensemble: the accepted "
+                   "beats pooled at their mean heart rate; each: every accepted beat at its own "
+                   "RR interval; auto (default, or the manifest's): record for one CSV with a "
+                   "stated HR, else ensemble")  # fmt: skip
+    f.add_argument("--baseline", action="append", metavar="SIGNAL=offset|drift",
+                   help="fit an additive baseline of a signal: a constant offset, or offset "
+                   "and linear drift (transducer zero)")  # fmt: skip
     f.add_argument("--out", required=True, help="output folder")
     f.add_argument(
         "--resume",

@@ -139,15 +139,6 @@ def _stack(trees):
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
 
 
-def _own_rows(r, jac, n_signals, n_pad, n):
-    """The residuals and Jacobian rows of a patient's own `n` samples (and its scalars)."""
-    cut = n_signals * n_pad
-    keep = np.concatenate(
-        [(np.arange(n_pad) < n)[None].repeat(n_signals, 0).ravel(), np.ones(len(r) - cut, bool)]
-    )
-    return r[keep], jac[keep]
-
-
 def _record_patients(history, progress, it, losses, done):
     """Append the patients' losses to `history`; print a progress line."""
     history.append(np.array(losses, float))
@@ -251,16 +242,17 @@ def fit_cohort(
     results = []
     for i, d in enumerate(datasets):
         own = setups[i].problem
-        r_i, jac_i = _own_rows(r[i], jac[i], len(signals), n_pad, d.n)
+        r_i, jac_i = r[i], jac[i]  # its padding: rows of 0, outside its degrees of freedom
         if np.isfinite(r_i).all() and np.isfinite(jac_i).all():
-            est = gauss_newton(own, us[i], r_i, jac_i, observations.scalar_sigmas[i], d)
+            own_obs = jax.tree.map(lambda x: x[i], observations)
+            est = gauss_newton(own, us[i], r_i, jac_i, own_obs)
         else:  # the first steady state failed: the start's values; nothing else is known
             est = Estimates.unknown(own, us[i])
         results.append(FitResult(
             names=names, **vars(est), result=found[i].result, detail=found[i].detail,
             iterations=int(iterations[i]), seconds=seconds, loss_history=per_history[i],
             optimizer="lm", start=setups[i].start, starts=1, best_start=0,
-            params=own.params_at(us[i]), data=d, y_start=y_final[i],
+            params=own.params_at(us[i]), data=d, y_start=y_final[i], problem=own, u=us[i],
         ))  # fmt: skip
     return CohortFit(
         names=names, patients=tuple(d.path for d in datasets), results=results,

@@ -24,6 +24,7 @@ import cvsjax
 from cvsjax.data import Dataset
 from cvsjax.files import atomic_write_text
 from cvsjax.parameters import Parameters
+from cvsjax.patient import Patient
 from cvsjax.smoothing import Smoothing
 from cvsjax.solver import Solver
 
@@ -33,15 +34,23 @@ from .problem import (
     SCALAR_FITTABLE,
     SHIFT,
     STARTS,
+    Observations,
     Problem,
-    Transform,
     batched,
     curves,
+    observations_of,
     prepare,
 )
-from .results import classify
+from .recording import (
+    BASELINES,
+    baseline_estimates,
+    beats_report,
+    clock_offsets,
+    prepare_recording,
+)
+from .results import classify, misfit
 from .runners import OPTIMIZERS, run_optimizer
-from .uncertainty import Estimates, gauss_newton
+from .uncertainty import gauss_newton
 
 
 @dataclasses.dataclass
@@ -67,8 +76,16 @@ class FitResult:
     starts: int
     best_start: int
     params: Parameters = dataclasses.field(repr=False)
-    data: Dataset | None = dataclasses.field(repr=False, default=None)
+    data: Dataset | Patient | None = dataclasses.field(repr=False, default=None)
     y_start: np.ndarray | None = dataclasses.field(repr=False, default=None)
+    recording: dict | None = None
+    """A patient's recording: the beats found and used ("beats"), the clock offsets of its
+    sources ("clock_offsets", s) and the fitted baselines ("baselines"); None for a record
+    on one time axis."""
+    problem: Problem | None = dataclasses.field(repr=False, default=None)
+    u: np.ndarray | None = dataclasses.field(repr=False, default=None)
+    """The unknowns at the estimates (parameters in u space, then the shifts)."""
+    arrangement: object = dataclasses.field(repr=False, default=None)
 
     @property
     def converged(self) -> bool:
@@ -82,6 +99,8 @@ class FitResult:
         out = {k: getattr(self, k) for k in keys}
         out["names"] = list(self.names)
         out["units"] = {n: cvsjax.UNITS.get(n, "s") for n in self.estimates}
+        if self.recording is not None:
+            out["recording"] = self.recording
         return finite_or_none(out)
 
     def save_json(self, path) -> None:
@@ -99,6 +118,8 @@ class FitResult:
                      f"{self.seconds:.1f} s; residual RMS: {rms}")  # fmt: skip
         if self.detail:
             lines.append(f"{self.result}: {self.detail}")
+        if self.recording is not None:
+            lines.extend(recording_summary(self.recording))
         return "\n".join(lines)
 
 
@@ -117,7 +138,7 @@ def finite_or_none(obj):
 
 
 def fit(
-    data: Dataset,
+    data: Dataset | Patient,
     params: Parameters,
     names: Sequence[str],
     *,
@@ -139,9 +160,12 @@ def fit(
     solver: Solver | None = None,
     checkpoint: str | os.PathLike | None = None,
     resume: bool = False,
+    beats: str | None = None,
 ) -> FitResult:
-    """Fit `names` (flat parameter names) to the curves of `data`; everything else stays
-    at `params`.
+    """Fit `names` (flat parameter names) to the curves of `data` (a `Dataset`: one record
+    on one time axis at its sidecar's heart rate; or a `cvsjax.patient.Patient`: one or
+    more sources, its beats found and fitted as `beats` says, `identification.recording`);
+    everything else stays at `params`.
 
     **Arguments:**
     - `start`: start values (name -> value); default the values in `params`.
@@ -164,6 +188,8 @@ def fit(
       parameters: estimates within ~1e-5 of the truth at 1e-6, ~1e-7 at 1e-8; a cold start
       did not reach 1e-9 within the 40 beats allowed). `solver`: the integrator (default
       `cvsjax.Rodas4()`, rtol = atol = 1e-6).
+    - `beats`: how a `Patient`'s beats are fitted: "auto" (default, or the manifest's),
+      "record", "ensemble" or "each" (`identification.recording.MODES`).
     - `checkpoint`: a file (.npz) where the LM loop's state is saved (atomically) after
       every iteration (optimizer "lm"); removed when the fit ends. `resume=True` goes on from
       it (it must come from a fit of the same data, settings and starts) with the same
@@ -175,10 +201,15 @@ def fit(
     if optimizer not in OPTIMIZERS:
         raise ValueError(f"fit: optimizer = {optimizer!r}: expected one of "
                          f"{', '.join(OPTIMIZERS)}")  # fmt: skip
-    setup = prepare(
-        data, params, names, start=start, bounds=bounds, fit_shift=fit_shift,
-        scalar_sigma=scalar_sigma, tol=tol, solver=solver,
-    )  # fmt: skip
+    options = dict(start=start, bounds=bounds, fit_shift=fit_shift, scalar_sigma=scalar_sigma,
+                   tol=tol, solver=solver)  # fmt: skip
+    if isinstance(data, Patient):
+        setup = prepare_recording(data, params, names, beats=beats, **options)
+    else:
+        if beats not in (None, "auto", "record"):
+            raise ValueError(f"fit: beats = {beats!r} needs a Patient (cvsjax.patient."
+                             "load_patient); a Dataset is fitted as one record")  # fmt: skip
+        setup = prepare(data, params, names, **options)
     problem, observations, u0 = setup.problem, setup.observations, setup.u0
     smoothing = Smoothing() if smoothing is None else smoothing
     rng = np.random.default_rng(seed)
@@ -224,7 +255,12 @@ def fit(
         done = bool(run.converged[best])
         outcome = classify(converged=done, done=done, finite=bool(np.isfinite(losses[best])),
                            max_iter=max_iter)  # fmt: skip
-    estimates, y_star = _estimates_at(problem, us[best], ys[best], observations, smoothing, data)
+    estimates, y_star, r = _estimates_at(problem, us[best], ys[best], observations, smoothing)
+    outcome = misfit(outcome, estimates.rms, setup.stated_noise, _ranges(observations, problem))
+    recording = None
+    if setup.recording is not None:
+        recording = _recording(setup.recording, problem, us[best], y_star, r, estimates,
+                               smoothing)  # fmt: skip
     seconds = time.perf_counter() - t0
     if checkpoint is not None and os.path.exists(checkpoint):
         os.remove(checkpoint)
@@ -232,17 +268,70 @@ def fit(
         names=problem.names, **vars(estimates), result=outcome.result, detail=outcome.detail,
         iterations=iterations, seconds=seconds, loss_history=history, optimizer=optimizer,
         start=setup.start, starts=starts, best_start=best, params=problem.params_at(us[best]),
-        data=data, y_start=np.asarray(y_star),
+        data=data, y_start=np.asarray(y_star), recording=recording, problem=problem,
+        u=np.asarray(us[best]), arrangement=setup.recording,
     )  # fmt: skip
 
 
-def _estimates_at(problem, u, y, observations, smoothing, data) -> tuple[Estimates, object]:
-    """Gauss-Newton `Estimates` at `u` (warm start `y`) and the steady state there."""
+def _estimates_at(problem, u, y, observations, smoothing):
+    """Gauss-Newton `Estimates` at `u` (warm start `y`), the steady state there and the
+    residuals."""
     r, jac, (y_star, ok) = batched(STARTS).jacobian(  # the compiled function of the fit loop
         problem, jnp.asarray(u)[None], jnp.asarray(y)[None], observations, smoothing
     )
     r, jac = np.asarray(r[0]), np.asarray(jac[0])
-    return gauss_newton(problem, u, r, jac, observations.scalar_sigmas, data), y_star[0]
+    return gauss_newton(problem, u, r, jac, observations), y_star[0], r
+
+
+def _ranges(observations: Observations, problem: Problem) -> dict[str, float]:
+    """Per signal: max - min of its data [unit]."""
+    values, used = np.asarray(observations.values), np.isfinite(np.asarray(observations.sigmas))
+    return {s: float(np.ptp(values[:, i][used[:, i]])) if used[:, i].any() else 0.0
+            for i, s in enumerate(problem.signals)}  # fmt: skip
+
+
+def _recording(arrangement, problem, u, y_star, r, estimates, smoothing) -> dict:
+    """What the fit found in a recording: beats, clock offsets, baselines (JSON-able)."""
+    obs = arrangement.observations
+    model = np.asarray(curves(problem, jnp.asarray(u), jnp.asarray(y_star), smoothing, obs))
+    used = int(np.isfinite(np.asarray(obs.sigmas)).sum()) + (len(r) - obs.sigmas.size)
+    n_base = sum(BASELINES[k] for k in arrangement.baselines.values())
+    s2 = float(r @ r) / max(used - len(u) - n_base, 1)
+    return {
+        "beats": beats_report(arrangement),
+        "clock_offsets": clock_offsets(
+            arrangement, estimates.estimates, estimates.stderr, estimates.correlation
+        ),  # fmt: skip
+        "baselines": baseline_estimates(arrangement, problem, model, s2),
+    }
+
+
+def recording_summary(recording: dict) -> list[str]:
+    """Lines for a terminal: the beats used and rejected, clock offsets, baselines."""
+    beats = recording["beats"]
+    hr = beats["heart_rates"]
+    hr_text = f"{hr[0]:.1f}" if len(hr) == 1 else f"{min(hr):.1f}-{max(hr):.1f}"
+    lines = [f"beats: mode {beats['mode']}, reference {beats['reference']}, "
+             f"{len(beats['used'])} used, HR {hr_text} beats/min"]  # fmt: skip
+    for name, src in beats["sources"].items():
+        b = src.get("beats")
+        if b is None:
+            lines.append(f"  {name}: beats of the reference ({src['how']})")
+            continue
+        rejected = [f"{b['onsets'][i]:.2f} s ({why})" for i, why in enumerate(b["reasons"]) if why]
+        lines.append(f"  {name}: {sum(b['accepted'])} of {len(b['accepted'])} beats accepted "
+                     f"({b['method']}, {src['how']})"
+                     + (f"; rejected: {'; '.join(rejected)}" if rejected else ""))  # fmt: skip
+    for name, c in recording["clock_offsets"].items():
+        lines.append(f"  clock offset of {name}: {c['clock_offset']:.4f} s +- "
+                     f"{c['stderr']:.2g} (reference time = its time + offset)")  # fmt: skip
+    for s, b in recording["baselines"].items():
+        text = (f"  baseline of {s}: offset {b['offset']:.3g} +- {b['offset_stderr']:.2g} "
+                f"{b['unit']}")  # fmt: skip
+        if "slope" in b:
+            text += f", drift {b['slope']:.3g} +- {b['slope_stderr']:.2g} {b['slope_unit']}"
+        lines.append(text)
+    return lines
 
 
 def fitted_curves(result: FitResult, ts=None, smoothing: Smoothing | None = None):
@@ -250,34 +339,82 @@ def fitted_curves(result: FitResult, ts=None, smoothing: Smoothing | None = None
     data = result.data
     if ts is None:
         ts = np.arange(data.t[0], data.t[-1], 2e-3)
-    problem = Problem(result.params, (), data.names, Transform((), (), ()), True)
-    u = np.array([result.estimates.get(SHIFT, 0.0)])
+    if result.arrangement is not None:
+        raise ValueError("fitted_curves: a patient's fit; see identification.recording")
+    ts = np.asarray(ts, float)
+    grid = Dataset("grid", ts, {s: np.zeros_like(ts) for s in data.names}, {})
+    obs = observations_of(grid, (), heart_rate=float(result.params.HR))
     smoothing = Smoothing() if smoothing is None else smoothing
-    out = curves(problem, jnp.asarray(u), jnp.asarray(result.y_start), smoothing, jnp.asarray(ts))
-    return np.asarray(ts), {s: np.asarray(out[s]) for s in data.names}
+    problem, u = result.problem, result.u
+    out = curves(problem, jnp.asarray(u), jnp.asarray(result.y_start), smoothing, obs)[0]
+    return ts, {s: np.asarray(out[i]) for i, s in enumerate(problem.signals)}
 
 
 def plot_fit(result: FitResult, path) -> None:
     """PNG of each measured signal (dots) against the fitted model (line); the matplotlib
-    backend is left alone and the figure is not kept open."""
+    backend is left alone and the figure is not kept open. A patient's recording: each
+    signal over its record on the reference's clock, the model with its fitted baseline,
+    the samples of rejected or unused beats in light grey."""
     from cvsjax.model import SIGNAL_UNITS
     from cvsjax.plotting import new_figure, save_figure
 
     data = result.data
-    ts, model = fitted_curves(result)
-    n = len(data.names)
-    fig, axes = new_figure(n, 1, figsize=(7, 1.9 * n + 0.6), sharex=True, squeeze=False)
-    for ax, s in zip(axes[:, 0], data.names):
-        ax.plot(data.t, data.signals[s], ".", ms=2, color="0.5", label="data")
-        ax.plot(ts, model[s], "-", lw=1.2, color="C3", label="fitted model")
+    panels = _panels(result)
+    n = len(panels)
+    fig, axes = new_figure(n, 1, figsize=(7 if result.arrangement is None else 10,
+                                          1.9 * n + 0.6), squeeze=False)  # fmt: skip
+    for ax, (s, source, all_t, all_x, t, x, tm, xm) in zip(axes[:, 0], panels):
+        if all_t is not None:
+            ax.plot(all_t, all_x, ".", ms=1.5, color="0.85", label="not fitted")
+        ax.plot(t, x, ".", ms=2, color="0.45", label="data")
+        ax.plot(tm, xm, "-", lw=1.1, color="C3", label="fitted model")
         ax.set_ylabel(f"{s} [{SIGNAL_UNITS[s]}]")
-        ax.text(0.99, 0.95, f"RMS {result.rms[s]:.3g}", transform=ax.transAxes, ha="right",
-                va="top", fontsize=8)  # fmt: skip
+        where = f"{source}: " if source else ""
+        ax.text(0.99, 0.95, f"{where}RMS {result.rms[s]:.3g}", transform=ax.transAxes,
+                ha="right", va="top", fontsize=8)  # fmt: skip
+        ax.set_xlabel("t [s]" if result.arrangement is None else "t on the reference clock [s]")
     axes[0, 0].legend(loc="upper left", fontsize=8)
-    axes[-1, 0].set_xlabel("t [s]")
     fitted = ", ".join(n for n in result.names)
-    fig.suptitle(f"{data.path.split('/')[-1]}: fit of {fitted}", fontsize=10)
+    fig.suptitle(f"{os.path.basename(data.path)}: fit of {fitted}", fontsize=10)
     save_figure(fig, path)
+
+
+def _panels(result: FitResult):
+    """Per signal: (name, source, all times, all values, fitted times, values, model times,
+    model values), times on the reference clock [s]; the model broken between beats."""
+    if result.arrangement is None:
+        data = result.data
+        ts, model = fitted_curves(result)
+        return [(s, "", None, None, data.t, data.signals[s], ts, model[s]) for s in data.names]
+    arr, patient = result.arrangement, result.data
+    obs = arr.observations
+    model = np.asarray(curves(result.problem, jnp.asarray(result.u), jnp.asarray(result.y_start),
+                              Smoothing(), obs))  # fmt: skip
+    offsets = {c: v["clock_offset"] for c, v in result.recording["clock_offsets"].items()}
+    panels = []
+    for i, (s, r) in enumerate(zip(arr.signals, arr.rows)):
+        src = patient.sources[r]
+        off = offsets.get(src.name, 0.0)
+        t_all, x_all = src.data.t + off, src.data.signals[s]
+        ts, xs, ms = [], [], []
+        base = result.recording["baselines"].get(s)
+        for g in range(len(arr.index)):
+            ix = arr.index[g][r]
+            ok = np.isfinite(src.data.signals[s][ix])
+            t_own = src.data.t[ix][ok]
+            ts.append(t_own + off)
+            xs.append(src.data.signals[s][ix][ok])
+            line = model[g, i, : ix.size][ok]
+            if base is not None:  # the model as measured: with the fitted baseline
+                line = line + base["offset"] + base.get("slope", 0.0) * (t_own - base["centre_s"])
+            ms.append(line)
+        t, x, m = (np.concatenate(v) for v in (ts, xs, ms))
+        order = np.argsort(t)
+        t, x, m = t[order], x[order], m[order]
+        gap = np.flatnonzero(np.diff(t) > 3 * np.median(np.diff(t))) + 1 if t.size > 2 else []
+        tm, xm = np.insert(t, gap, np.nan), np.insert(m, gap, np.nan)
+        panels.append((s, src.name, t_all, x_all, t, x, tm, xm))
+    return panels
 
 
 __all__ = [

@@ -67,7 +67,7 @@ from identification.problem import (
     Transform,
     batched,
     check_fitted_names,
-    sigmas_of,
+    observations_of,
 )
 from identification.synth import synthesize
 
@@ -417,12 +417,8 @@ def observation_jacobian(
                       max_beats=MAX_BEATS, solver=resolve(solver, "smooth"))  # fmt: skip
     u = np.log([theta[n] for n in names])
     n_s = len(scalars)
-    observations = Observations(
-        t=jnp.asarray(t),
-        values=jnp.asarray(np.array([values[s] for s in signals]).reshape(len(signals), len(t))),
-        sigmas=jnp.asarray(sigmas_of(data)),
-        scalar_values=jnp.zeros(n_s),  # scalars: observed 0 with sigma 1, so r is the model value
-        scalar_sigmas=jnp.ones(n_s),
+    observations = dataclasses.replace(  # scalars: observed 0 with sigma 1: r is the model value
+        observations_of(data, ()), scalar_values=jnp.zeros(n_s), scalar_sigmas=jnp.ones(n_s)
     )
     # the steady state first by a residual call, then the Jacobian from it (as `fit` does:
     # a cold steady state inside forward mode is several times slower)
@@ -436,8 +432,7 @@ def observation_jacobian(
     ok = bool(ok[0]) and bool(ok_jac[0])
     if not (ok and np.isfinite(r).all() and np.isfinite(jac).all()):
         raise RuntimeError(
-            f"identifiability: the steady state did not converge to {tol} "
-            f"in {MAX_BEATS} beats"
+            f"identifiability: the steady state did not converge to {tol} in {MAX_BEATS} beats"
         )
     n = len(t)
     jacobian = {s: jac[i * n : (i + 1) * n] for i, s in enumerate(signals)}

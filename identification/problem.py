@@ -100,35 +100,51 @@ class Transform:
 class Observations(eqx.Module):
     """What a dataset gives a fit (a batch of patients: each field with a leading axis).
 
+    The samples are in groups, each simulated at its own heart rate (one group for a record
+    or an ensemble beat, one per beat for a fit of several beats), and each signal's times
+    are one of a few rows (one row per source: signals of one device share its clock).
     Units: each signal's model unit (`cvsjax.model.SIGNAL_UNITS`), each scalar's
-    (`cvsjax.METRIC_UNITS`). A sample of infinite sigma has a residual (and Jacobian row)
-    of exactly 0, which pads datasets to a common length (`padded`).
+    (`cvsjax.METRIC_UNITS`). A sample of infinite sigma (missing, or padding) has a residual
+    (and Jacobian row) of exactly 0, which pads datasets to a common length (`padded`).
     """
 
     t: jax.Array
-    """(samples,) sample times [s] on the data's time axis."""
+    """(groups, rows, samples) sample times [s]: on the data's axis (a record) or from
+    each beat's onset on its source's clock (beats)."""
     values: jax.Array
-    """(signals, samples) measured signals."""
+    """(groups, signals, samples) measured signals, on the times of their row."""
     sigmas: jax.Array
-    """(signals,) noise std per signal, or (signals, samples) per sample."""
+    """(groups, signals, samples) noise std per sample (inf: no sample)."""
+    heart_rates: jax.Array
+    """(groups,) the heart rate each group is simulated at [beats/min]."""
+    baseline: jax.Array
+    """(signals, groups, samples, columns) orthonormal basis (in the sigma-weighted space) of
+    each signal's fitted additive baseline (constant, or constant and slope); the
+    residuals are projected off it (variable projection). 0 columns: no baseline."""
     scalar_values: jax.Array
     """(scalars,) observed scalars."""
     scalar_sigmas: jax.Array
     """(scalars,) their sigma."""
 
+    @property
+    def samples(self) -> int:
+        return self.values.shape[-1]
+
     def padded(self, n: int) -> Observations:
         """The same observations over `n` samples: past its own, t repeats its last time,
-        values are 0 and sigmas (per sample) inf."""
-        t, values = np.asarray(self.t), np.asarray(self.values)
-        own = t.shape[0]
-        sigmas = np.asarray(self.sigmas)
-        if sigmas.ndim == 1:
-            sigmas = np.repeat(sigmas[:, None], own, axis=1)
-        pad = n - own
+        values are 0, sigmas inf and the baseline basis 0."""
+        t, values, sigmas = (np.asarray(x) for x in (self.t, self.values, self.sigmas))
+        pad = n - t.shape[-1]
+        last = t[..., -1:] if t.shape[-1] else np.zeros(t.shape[:-1] + (1,))
+        widths = ((0, 0), (0, 0), (0, pad))
         return Observations(
-            t=jnp.asarray(np.concatenate([t, np.full(pad, t[-1] if own else 0.0)])),
-            values=jnp.asarray(np.pad(values, ((0, 0), (0, pad)))),
-            sigmas=jnp.asarray(np.pad(sigmas, ((0, 0), (0, pad)), constant_values=np.inf)),
+            t=jnp.asarray(np.concatenate([t, np.repeat(last, pad, axis=-1)], axis=-1)),
+            values=jnp.asarray(np.pad(values, widths)),
+            sigmas=jnp.asarray(np.pad(sigmas, widths, constant_values=np.inf)),
+            heart_rates=self.heart_rates,
+            baseline=jnp.asarray(
+                np.pad(np.asarray(self.baseline), ((0, 0), (0, 0), (0, pad), (0, 0)))
+            ),
             scalar_values=self.scalar_values,
             scalar_sigmas=self.scalar_sigmas,
         )
@@ -136,29 +152,46 @@ class Observations(eqx.Module):
 
 def sigmas_of(data: Dataset) -> np.ndarray:
     """Per signal [its unit]: the noise std from the sidecar, else the signal's range
-    (max - min), divided by sqrt(weight) when a weight is given."""
+    (max - min of its samples), divided by sqrt(weight) when a weight is given."""
     out = []
     for s in data.names:
         sigma = data.noise.get(s)
         if sigma is None:
-            span = float(np.ptp(data.signals[s]))
+            x = data.signals[s]
+            span = float(np.ptp(x[np.isfinite(x)])) if np.isfinite(x).any() else 0.0
             sigma = span if span > 0 else 1.0
         out.append(sigma / math.sqrt(data.weights.get(s, 1.0)))
     return np.array(out)
 
 
-def observations_of(data: Dataset, scalars: Sequence[str], scalar_sigma=None) -> Observations:
-    """`data`'s signals (sigmas `sigmas_of`) and its `scalars`, of sigma `scalar_sigma[name]`
-    or `SCALAR_REL_SIGMA` x the value."""
-    sigma_of = {**{n: SCALAR_REL_SIGMA * abs(v) for n, v in data.scalars.items()},
-                **(scalar_sigma or {})}  # fmt: skip
+def observations_of(
+    data: Dataset, scalars: Sequence[str], scalar_sigma=None, heart_rate: float | None = None
+) -> Observations:
+    """`data` as one record on one time axis (one group at `heart_rate` [beats/min], default
+    the sidecar's HR, one row of times): its signals (sigmas `sigmas_of`; a missing sample,
+    NaN, gets sigma inf) and its `scalars`, of sigma `scalar_sigma[name]` or
+    `SCALAR_REL_SIGMA` x the value."""
+    values = np.array([data.signals[s] for s in data.names]).reshape(len(data.names), data.n)
+    missing = ~np.isfinite(values)
+    sigmas = np.where(missing, np.inf, sigmas_of(data)[:, None] * np.ones_like(values))
+    hr = data.scalars.get("HR", math.nan) if heart_rate is None else heart_rate
     return Observations(
-        t=jnp.asarray(data.t),
-        values=jnp.asarray(
-            np.array([data.signals[s] for s in data.names]).reshape(len(data.names), data.n)
-        ),
-        sigmas=jnp.asarray(sigmas_of(data)),
-        scalar_values=jnp.asarray([float(data.scalars[n]) for n in scalars]),
+        t=jnp.asarray(data.t)[None, None],
+        values=jnp.asarray(np.where(missing, 0.0, values))[None],
+        sigmas=jnp.asarray(sigmas)[None],
+        heart_rates=jnp.asarray([float(hr)]),
+        baseline=jnp.zeros((len(data.names), 1, data.n, 0)),
+        **scalar_observations(data.scalars, scalars, scalar_sigma),
+    )
+
+
+def scalar_observations(observed: Mapping, scalars: Sequence[str], scalar_sigma=None) -> dict:
+    """The `scalar_values` and `scalar_sigmas` fields of `Observations`: `scalars` of
+    `observed` (name -> value), sigma `scalar_sigma[name]` or `SCALAR_REL_SIGMA` x value."""
+    sigma_of = {**{n: SCALAR_REL_SIGMA * abs(v) for n, v in observed.items()},
+                **(scalar_sigma or {})}  # fmt: skip
+    return dict(
+        scalar_values=jnp.asarray([float(observed[n]) for n in scalars]),
         scalar_sigmas=jnp.asarray([float(sigma_of[n]) for n in scalars]),
     )
 
@@ -167,7 +200,12 @@ class Problem(eqx.Module):
     """The model side of a fit: base parameters, what is fitted and which signals and
     scalars are compared, and how the steady state is found: `solver` (the integrator),
     `tol` (traced, like the solver's tolerances) and `max_beats`. The observations and the
-    warm start are arguments."""
+    warm start are arguments.
+
+    `rows[i]`: the row of `Observations.t` that signal i is sampled on (default: all on row
+    0). With `fit_shift`, each row of times has a fitted time shift [s] (the unknowns after
+    the parameters, named `shift_names`), but the rows in `fixed_rows`, which stay at 0.
+    """
 
     base: Parameters
     names: tuple[str, ...] = eqx.field(static=True)
@@ -178,45 +216,98 @@ class Problem(eqx.Module):
     tol: jax.Array = eqx.field(converter=lambda x: jnp.asarray(x, jnp.float64), default=1e-6)
     max_beats: int = eqx.field(static=True, default=40)
     solver: Solver = eqx.field(default_factory=Rodas4)
+    rows: tuple[int, ...] = eqx.field(static=True, default=())
+    shift_names: tuple[str, ...] = eqx.field(static=True, default=(SHIFT,))
+    fixed_rows: tuple[int, ...] = eqx.field(static=True, default=())
+
+    @property
+    def n_rows(self) -> int:
+        """Rows of sample times (sources)."""
+        return 1 + max(self.rows, default=0)
+
+    @property
+    def row_of_signal(self) -> tuple[int, ...]:
+        return self.rows or (0,) * len(self.signals)
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """The unknowns: the fitted parameters, then the fitted shifts."""
+        return self.names + (self.shift_names if self.fit_shift else ())
 
     def _at(self, u):
-        """The parameters (traced) and the time shift [s] at `u`."""
+        """The parameters (traced) and the time shift of each row [s] at `u`."""
         k = len(self.names)
         theta = self.transform.to_theta(u[:k])
-        shift = u[k] if self.fit_shift else 0.0
-        return with_values(self.base, **dict(zip(self.names, theta))), shift
+        shifts = jnp.zeros(self.n_rows, u.dtype)
+        fitted = [r for r in range(self.n_rows) if r not in self.fixed_rows]
+        if self.fit_shift and fitted:
+            shifts = shifts.at[jnp.asarray(fitted)].set(u[k : k + len(fitted)])
+        return with_values(self.base, **dict(zip(self.names, theta))), shifts
+
+    def _groups(self, u, y_guess, observations: Observations, smoothing, steady: bool = True):
+        """Per group: the model's signals at the observed times (groups, signals, samples),
+        its scalar metrics (groups, scalars), the steady states (groups x states,) and ok.
+        `steady=False`: `y_guess` is the steady state already (no iteration)."""
+        q, shifts = self._at(u)
+        n_groups = observations.heart_rates.shape[0]
+        fitted_hr = "HR" in self.names
+
+        def one(hr, y0, t_rows):
+            p = q if fitted_hr else with_values(q, HR=hr)
+            if steady:
+                st = steady_state(p, y0, smoothing=smoothing, solver=self.solver, tol=self.tol,
+                                  max_beats=self.max_beats)  # fmt: skip
+                y_star, ok = st.y_start, st.converged
+            else:
+                y_star, ok = y0, jnp.asarray(True)
+            tau = jnp.mod(t_rows - shifts[:, None], p.period)
+            grid = jnp.linspace(0.0, p.period, SCALAR_GRID) if self.scalars else tau[0, :0]
+            n = tau.size
+            times = jnp.concatenate([tau.reshape(-1), grid])
+            trace = beat(p, y_star, smoothing=smoothing, solver=self.solver, ts=times).trace
+            sig = signals_on_grid(p, times[:n], trace[:n])
+            model = jnp.stack(
+                [sig[s].reshape(tau.shape)[r] for s, r in zip(self.signals, self.row_of_signal)]
+            ) if self.signals else jnp.zeros((0, tau.shape[-1]))  # fmt: skip
+            if self.scalars:
+                m = beat_metrics(p, grid, trace[n:])
+                scal = jnp.stack([m[s] for s in self.scalars])
+            else:
+                scal = jnp.zeros(0)
+            return model, scal, y_star, ok
+
+        ys = y_guess.reshape(n_groups, -1)
+        if n_groups == 1:  # one steady state: no batch (bit for bit as a single record)
+            out = one(observations.heart_rates[0], ys[0], observations.t[0])
+            model, scal, y_star, ok = (x[None] for x in out)
+        else:
+            model, scal, y_star, ok = jax.vmap(one)(observations.heart_rates, ys, observations.t)
+        return model, scal, y_star.reshape(-1), jnp.all(ok)
 
     def steady_state(self, u, y_guess, smoothing) -> SteadyState:
-        """The steady state at `u` (warm start `y_guess`), as every fit call finds it; its
-        `result` is classified as `cvsjax.simulate` classifies (without the range check
-        of the sampled beat)."""
+        """The steady state at `u` (warm start `y_guess`) of a single-group fit, as every
+        fit call finds it; its `result` is classified as `cvsjax.simulate` classifies
+        (without the range check of the sampled beat)."""
         q, _ = self._at(u)
         return steady_state(q, y_guess, smoothing=smoothing, solver=self.solver, tol=self.tol,
                             max_beats=self.max_beats)  # fmt: skip
 
     def residuals(self, u, y_guess, observations: Observations, smoothing):
-        """Weighted residuals (signals x samples, then scalars) and (steady state, ok):
-        `u` (unknowns,), `y_guess` (states,) the steady state's warm start, `smoothing`
-        the valve law's widths. NaN everywhere where the steady state failed."""
+        """Weighted residuals (groups x signals x samples, then scalars) and (steady states,
+        ok): `u` (unknowns,), `y_guess` (groups x states,) the steady states' warm start,
+        `smoothing` the valve law's widths. Each signal's residuals are projected off its
+        baseline basis. NaN everywhere where a steady state failed."""
         obs = observations
-        q, shift = self._at(u)
-        steady = self.steady_state(u, y_guess, smoothing)
-        y_star, ok = steady.y_start, steady.converged
-        tau = jnp.mod(obs.t - shift, q.period)
-        grid = jnp.linspace(0.0, q.period, SCALAR_GRID) if self.scalars else tau[:0]
-        times = jnp.concatenate([tau, grid])
-        trace = beat(q, y_star, smoothing=smoothing, solver=self.solver, ts=times).trace
-        n = tau.shape[0]
+        model, scal, y_star, ok = self._groups(u, y_guess, obs, smoothing)
         parts = []
         if self.signals:
-            sig = signals_on_grid(q, tau, trace[:n])
-            model = jnp.stack([sig[s] for s in self.signals])
-            per = obs.sigmas if obs.sigmas.ndim == 2 else obs.sigmas[:, None]
-            parts.append(((model - obs.values) / per).reshape(-1))
+            r = (model - obs.values) / obs.sigmas
+            if obs.baseline.shape[-1]:
+                r = project_off(r, obs.baseline)
+            parts.append(r.reshape(-1))
         if self.scalars:
-            m = beat_metrics(q, grid, trace[n:])
-            model = jnp.stack([m[s] for s in self.scalars])
-            parts.append((model - obs.scalar_values) / obs.scalar_sigmas)
+            model_scalars = jnp.mean(scal, axis=0)  # several beats: their mean
+            parts.append((model_scalars - obs.scalar_values) / obs.scalar_sigmas)
         r = jnp.concatenate(parts)
         r = jnp.where(ok & jnp.all(jnp.isfinite(r)), r, jnp.nan)
         return r, (y_star, ok)
@@ -238,14 +329,23 @@ class Problem(eqx.Module):
         return with_values(self.base, **dict(zip(self.names, map(float, theta))))
 
 
+def project_off(r, basis):
+    """`r` (groups, signals, samples) minus, per signal, its projection on the orthonormal
+    columns of `basis` (signals, groups, samples, columns)."""
+    g, s, n = r.shape
+    rs = jnp.swapaxes(r, 0, 1).reshape(s, g * n)
+    q = basis.reshape(s, g * n, -1)
+    rs = rs - jnp.einsum("snk,sk->sn", q, jnp.einsum("snk,sn->sk", q, rs))
+    return jnp.swapaxes(rs.reshape(s, g, n), 0, 1)
+
+
 @eqx.filter_jit
-def curves(problem: Problem, u, y_start, smoothing, ts) -> dict:
-    """The model's signals at times `ts` [s] on the data's axis: one beat from `y_start`
-    (a steady state) at the parameters and shift of `u`."""
-    q, shift = problem._at(u)
-    tau = jnp.mod(ts - shift, q.period)
-    trace = beat(q, y_start, smoothing=smoothing, solver=problem.solver, ts=tau).trace
-    return signals_on_grid(q, tau, trace)
+def curves(problem: Problem, u, y_start, smoothing, observations: Observations):
+    """The model's signals (groups, signals, samples) at the times of `observations` (its
+    values are not used): one beat per group from its steady state `y_start` (groups x
+    states,) at the parameters and shifts of `u`."""
+    model, _, _, _ = problem._groups(u, y_start, observations, smoothing, steady=False)
+    return model
 
 
 class BatchAxes(NamedTuple):
@@ -297,6 +397,34 @@ def check_fitted_names(names: Sequence[str]) -> None:
         raise ValueError(f"fit: a parameter is named twice in {', '.join(names)}")
 
 
+MIN_RATE = {"mmHg": 40.0, "ml/s": 40.0, "cm/s": 40.0, "ml": 40.0, "cm^2": 20.0}
+"""Slowest sampling [Hz] a fitted signal may have, by unit. The fastest valve events of the
+model last ~50 ms (isovolumic contraction, mitral closure to aortic opening, at 60-80
+beats/min) and need two samples inside: 40 Hz for pressures, flows, velocities and volumes;
+the aperture opens over ~130 ms (t_mv_open to t_A_max): 20 Hz for an area (3-D echo gives
+20-50 frames/s)."""
+
+
+def check_sampling(path: str, name: str, t: np.ndarray, x: np.ndarray, heart_rate=None) -> None:
+    """ValueError when signal `name` (times `t` [s], values `x`, NaN missing) is sampled
+    more slowly than `MIN_RATE` of its unit: too coarse to resolve the valve events."""
+    from cvsjax.model import SIGNAL_UNITS
+
+    need = MIN_RATE.get(SIGNAL_UNITS[name])
+    tt = np.asarray(t)[np.isfinite(x)]
+    if need is None or tt.size < 2:
+        return
+    rate = 1.0 / float(np.median(np.diff(tt)))
+    if rate < need * (1 - 1e-6):
+        per_beat = f" ({60.0 * rate / heart_rate:.0f} samples per beat at {heart_rate:g} " \
+                   "beats/min)" if heart_rate else ""  # fmt: skip
+        raise ValueError(
+            f"fit: {path}: '{name}' is sampled at {rate:.3g} Hz{per_beat}, too coarse to "
+            f"resolve the valve events (~50 ms); expected at least {need:g} Hz for a "
+            f"{SIGNAL_UNITS[name]} signal"
+        )
+
+
 @dataclasses.dataclass(frozen=True)
 class Setup:
     """One dataset made ready to fit."""
@@ -307,9 +435,40 @@ class Setup:
     start: dict[str, float]
     """Start values [each parameter's unit]."""
     u0: np.ndarray
-    """The start in u, the shift (0) last where fitted."""
+    """The start in u, the shifts (0) last where fitted."""
     y0: np.ndarray
-    """The cold start of the steady state [state units] (`initial_state` of the base)."""
+    """The cold start of the steady states [state units] (`initial_state` of the base, per
+    group)."""
+    stated_noise: dict[str, float] = dataclasses.field(default_factory=dict)
+    """Signal -> the noise std the data stated [model unit] (sidecar or manifest), for the
+    misfit check."""
+    recording: object = None
+    """What was found in a recording (`identification.recording.Arrangement`), or None."""
+
+
+def check_start(names, params: Parameters, start, bounds, caller: str, context: str = ""):
+    """Checked `names`, start values (name -> value) and their `Transform`."""
+    names = tuple(names)
+    check_fitted_names(names)
+    for n in start or {}:
+        if n not in names:
+            raise ValueError(f"{caller}: start value for {n!r}{context}, which is not fitted "
+                             f"({', '.join(names)})")  # fmt: skip
+    start = {**{n: float(getattr(params, n)) for n in names}, **(start or {})}
+    return names, start, Transform.for_names(names, bounds)
+
+
+def fitted_scalars(observed: Mapping, path: str, caller: str) -> tuple[str, ...]:
+    """The scalar observations of `observed` that are fitted (all but HR); ValueError for
+    one without a derivative."""
+    scalars = tuple(n for n in observed if n != "HR")
+    for n in scalars:
+        if n not in SCALAR_FITTABLE:
+            raise ValueError(
+                f"{caller}: scalar observation {n!r} of {path} cannot be fitted (no "
+                f"derivative); fittable: {', '.join(SCALAR_FITTABLE)}"
+            )
+    return scalars
 
 
 def prepare(
@@ -326,40 +485,33 @@ def prepare(
     caller: str = "fit",
     context: str = "",
 ) -> Setup:
-    """Check a fit of `names` to `data` and build its `Setup` (arguments as in `fit`).
-    Errors start with `caller`; `context` (e.g. " (a.csv)") follows the name of a start
-    value that is not fitted."""
-    names = tuple(names)
-    check_fitted_names(names)
-    for n in start or {}:
-        if n not in names:
-            raise ValueError(f"{caller}: start value for {n!r}{context}, which is not fitted "
-                             f"({', '.join(names)})")  # fmt: skip
-    start = {**{n: float(getattr(params, n)) for n in names}, **(start or {})}
+    """Check a fit of `names` to `data` (a record on one time axis, simulated at its
+    sidecar's HR) and build its `Setup` (arguments as in `fit`). Errors start with
+    `caller`; `context` (e.g. " (a.csv)") follows the name of a start value that is not
+    fitted."""
+    names, start, transform = check_start(names, params, start, bounds, caller, context)
     if "HR" not in names and "HR" in data.scalars:
         params = with_values(params, HR=float(data.scalars["HR"]))
-    transform = Transform.for_names(names, bounds)
-    scalars = tuple(n for n in data.scalars if n != "HR")
-    for n in scalars:
-        if n not in SCALAR_FITTABLE:
-            raise ValueError(
-                f"{caller}: scalar observation {n!r} of {data.path} cannot be fitted (no "
-                f"derivative); fittable: {', '.join(SCALAR_FITTABLE)}"
-            )
+    scalars = fitted_scalars(data.scalars, data.path, caller)
     if not data.names and not scalars:
         raise ValueError(f"{caller}: {data.path} has neither signals nor scalar observations")
+    for s in data.names:
+        check_sampling(data.path, s, data.t, data.signals[s], float(params.HR))
     fit_shift = fit_shift and bool(data.names)
     problem = Problem(params, names, data.names, transform, fit_shift, scalars, tol,
                       solver=resolve(solver, "smooth"))  # fmt: skip
     u0 = np.concatenate([transform.to_u([start[n] for n in names]), [0.0] if fit_shift else []])
+    observations = observations_of(data, scalars, scalar_sigma, float(params.HR))
     return Setup(
-        problem=problem, observations=observations_of(data, scalars, scalar_sigma), start=start,
-        u0=u0, y0=np.asarray(initial_state(params)),
+        problem=problem, observations=observations, start=start, u0=u0,
+        y0=np.asarray(initial_state(params)), stated_noise=dict(data.noise),
     )  # fmt: skip
 
 
 __all__ = [
     "DEFAULT_BOUNDS", "SHIFT", "SCALAR_GRID", "SCALAR_FITTABLE", "SCALAR_REL_SIGMA", "Transform",
-    "Observations", "sigmas_of", "observations_of", "Problem", "curves", "BatchAxes", "STARTS",
-    "PATIENTS", "Batched", "batched", "check_fitted_names", "Setup", "prepare",
+    "Observations", "sigmas_of", "observations_of", "scalar_observations", "Problem",
+    "project_off", "curves", "BatchAxes", "STARTS", "PATIENTS", "Batched", "batched",
+    "check_fitted_names", "MIN_RATE", "check_sampling", "Setup", "check_start",
+    "fitted_scalars", "prepare",
 ]  # fmt: skip

@@ -19,11 +19,15 @@ class FIT_RESULTS(RESULTS):
         "the fit could not proceed: the steady state at the start failed, every trial step "
         "failed, or every trial step was rejected until the damping reached its cap"
     )
+    misfit = (
+        "the optimizer converged, but the residuals are far above the data's stated noise "
+        "(or, with none stated, above a tenth of a signal's range): a misfit, not an answer"
+    )
 
 
-FIT_RESULT_NAMES = (*STEADY_RESULT_NAMES, "max_iter", "failed")
+FIT_RESULT_NAMES = (*STEADY_RESULT_NAMES, "max_iter", "failed", "misfit")
 """Every name of `FIT_RESULTS`, in order (for `cvsjax.results.names_of`)."""
-FIT_OUTCOMES = ("converged", "max_iter", "failed")
+FIT_OUTCOMES = ("converged", "max_iter", "failed", "misfit")
 """The names a fit's `result` takes."""
 DAMPING_CAP = 1e12
 """Levenberg-Marquardt damping at which a row gives up (every step rejected)."""
@@ -55,4 +59,33 @@ def classify(*, converged, done, max_iter, first_ok=True, iterations=0, trial_fa
     return Outcome("failed", "every trial step was rejected until the damping reached 1e12")
 
 
-__all__ = ["FIT_RESULTS", "FIT_RESULT_NAMES", "FIT_OUTCOMES", "DAMPING_CAP", "Outcome", "classify"]
+MISFIT_RATIO = 3.0
+"""A converged fit whose residual RMS on a signal exceeds this multiple of the signal's
+stated noise std is a misfit."""
+MISFIT_FRACTION = 0.1
+"""With no noise stated, a residual RMS above this fraction of a signal's range is a misfit."""
+
+
+def misfit(outcome: Outcome, rms: dict, stated_noise: dict, ranges: dict) -> Outcome:
+    """`outcome`, or "misfit" when it converged with a signal's residual RMS (`rms`: name ->
+    [unit]) above `MISFIT_RATIO` x its stated noise std (`stated_noise`), or, with none
+    stated, above `MISFIT_FRACTION` x its range (`ranges`: max - min of its data)."""
+    if outcome.result != "converged":
+        return outcome
+    bad = []
+    for s, value in rms.items():
+        if s in stated_noise and value > MISFIT_RATIO * stated_noise[s]:
+            bad.append(f"{s}: residual RMS {value:.3g} is {value / stated_noise[s]:.1f}x the "
+                       f"stated noise {stated_noise[s]:.3g}")  # fmt: skip
+        elif s not in stated_noise and s in ranges and value > MISFIT_FRACTION * ranges[s]:
+            bad.append(f"{s}: residual RMS {value:.3g} is {value / ranges[s]:.0%} of the "
+                       f"signal's range {ranges[s]:.3g} (no noise stated)")  # fmt: skip
+    if not bad:
+        return outcome
+    return Outcome("misfit", "; ".join(bad) + f" (a misfit above {MISFIT_RATIO:g}x the noise)")
+
+
+__all__ = [
+    "FIT_RESULTS", "FIT_RESULT_NAMES", "FIT_OUTCOMES", "DAMPING_CAP", "Outcome", "classify",
+    "MISFIT_RATIO", "MISFIT_FRACTION", "misfit",
+]  # fmt: skip

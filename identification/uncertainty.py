@@ -8,9 +8,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from cvsjax.data import Dataset
-
-from .problem import SHIFT, Problem, sigmas_of
+from .problem import Observations, Problem
 
 Z95 = 1.959963984540054
 """Standard normal quantile of a two-sided 95 % interval."""
@@ -32,11 +30,10 @@ class Estimates:
     def unknown(cls, problem: Problem, u) -> Estimates:
         """The values at `u` and NaN elsewhere (no residuals or Jacobian to go on)."""
         k = len(problem.names)
-        labels = problem.names + ((SHIFT,) if problem.fit_shift else ())
+        labels = problem.labels
         theta = np.asarray(problem.transform.to_theta(jnp.asarray(u[:k])))
         est = {n: float(v) for n, v in zip(problem.names, theta)}
-        if problem.fit_shift:
-            est[SHIFT] = float(u[k])
+        est.update({n: float(u[k + i]) for i, n in enumerate(labels[k:])})
         return cls(
             estimates=est, stderr={n: math.nan for n in labels},
             ci95={n: [math.nan, math.nan] for n in labels},
@@ -45,15 +42,23 @@ class Estimates:
         )  # fmt: skip
 
 
-def gauss_newton(problem: Problem, u, r, jac, scalar_sigmas, data: Dataset) -> Estimates:
-    """`Estimates` from the residuals `r` at `u` and their Jacobian `jac` (rows: `data`'s
-    samples per signal, then the scalars, of sigma `scalar_sigmas`): the covariance
-    s^2 (J^T J)^+ in u, scaled by the residual variance s^2, mapped to theta."""
-    n, p = jac.shape
+def gauss_newton(problem: Problem, u, r, jac, observations: Observations) -> Estimates:
+    """`Estimates` from the residuals `r` at `u` and their Jacobian `jac` (rows: the
+    samples of `observations`, groups x signals x samples, then its scalars): the
+    covariance s^2 (J^T J)^+ in u, scaled by the residual variance s^2 (its degrees of
+    freedom: the samples less the unknowns and the fitted baseline coefficients), mapped to
+    theta. The residuals are projected off the baselines, so the covariance is the
+    parameters' own, the baselines profiled out."""
+    sigmas = np.asarray(observations.sigmas)
+    used = np.isfinite(sigmas)
+    n_baseline = int(np.sum(np.any(np.asarray(observations.baseline) != 0, axis=(1, 2))))
+    n_sig = sigmas.size
+    n = int(used.sum()) + (len(r) - n_sig)
+    p = jac.shape[1] + n_baseline
     s2 = float(r @ r) / (n - p) if n > p else np.nan  # no residual variance: no intervals
     cov_u = s2 * np.linalg.pinv(jac.T @ jac)
     sd_u = np.sqrt(np.maximum(np.diag(cov_u), 0.0))
-    labels = list(problem.names) + ([SHIFT] if problem.fit_shift else [])
+    labels = list(problem.labels)
     k = len(problem.names)
     theta = np.asarray(problem.transform.to_theta(jnp.asarray(u[:k])))
     d = problem.transform.dtheta_du(u[:k])
@@ -64,23 +69,31 @@ def gauss_newton(problem: Problem, u, r, jac, scalar_sigmas, data: Dataset) -> E
         lo = problem.transform.to_theta(jnp.asarray(u[:k]) - Z95 * sd_u[:k] * (np.arange(k) == i))
         hi = problem.transform.to_theta(jnp.asarray(u[:k]) + Z95 * sd_u[:k] * (np.arange(k) == i))
         ci[n] = [float(lo[i]), float(hi[i])]
-    if problem.fit_shift:
-        est[SHIFT] = float(u[k])
-        err[SHIFT] = float(sd_u[k])
-        ci[SHIFT] = [float(u[k] - Z95 * sd_u[k]), float(u[k] + Z95 * sd_u[k])]
+    for j, n in enumerate(labels[k:], start=k):
+        est[n] = float(u[j])
+        err[n] = float(sd_u[j])
+        ci[n] = [float(u[j] - Z95 * sd_u[j]), float(u[j] + Z95 * sd_u[j])]
     scale = np.where(sd_u > 0, sd_u, np.inf)
     corr_m = cov_u / np.outer(scale, scale)
     np.fill_diagonal(corr_m, 1.0)
     corr = {a: {b: float(corr_m[i, j]) for j, b in enumerate(labels)} for i, a in enumerate(labels)}
-    sig = sigmas_of(data)
-    n_sig = len(problem.signals) * data.n
-    per = r[:n_sig].reshape(len(problem.signals), data.n)
-    rms = {
-        s: float(np.sqrt(np.mean((per[i] * sig[i]) ** 2))) for i, s in enumerate(problem.signals)
-    }
-    off = r[n_sig:] * np.asarray(scalar_sigmas)  # scalars: |model - observed| in their units
+    rms = signal_rms(problem, r, observations)
+    off = r[n_sig:] * np.asarray(observations.scalar_sigmas)  # |model - observed| in units
     rms.update({s: float(abs(v)) for s, v in zip(problem.scalars, off)})
     return Estimates(estimates=est, stderr=err, ci95=ci, correlation=corr, rms=rms)
 
 
-__all__ = ["Z95", "Estimates", "gauss_newton"]
+def signal_rms(problem: Problem, r, observations: Observations) -> dict[str, float]:
+    """Per signal: the RMS of model - data over its samples [its model unit]."""
+    sigmas = np.asarray(observations.sigmas)
+    per = np.asarray(r[: sigmas.size]).reshape(sigmas.shape)
+    used = np.isfinite(sigmas)
+    out = {}
+    for i, s in enumerate(problem.signals):
+        m = used[:, i]
+        out[s] = float(np.sqrt(np.mean((per[:, i][m] * sigmas[:, i][m]) ** 2))) if m.any() \
+            else float("nan")  # fmt: skip
+    return out
+
+
+__all__ = ["Z95", "Estimates", "gauss_newton", "signal_rms"]

@@ -215,7 +215,36 @@ CLI = [
      ["identifiability", "--preset", "imi", "--signals", "P_lvv", "--names", "Ks"], ["P_lvv", "P_lv"]),
 ]  # fmt: skip
 
-CASES = [c[0] for c in PARAMS + DATA + CONFIGS + PATIENTS + CLI]
+
+
+def _recording(ecg=True, hz=250.0, seconds=4.0, sidecar=None):
+    """A catheter CSV (P_lv, and an ECG with beats, or a flat one) as text."""
+    t = np.arange(int(seconds * hz)) / hz
+    beats = np.cumsum(0.8 + 0.05 * np.sin(np.arange(12)))
+    spikes = sum(np.exp(-0.5 * ((t - b) / 0.012) ** 2) for b in beats)
+    p = 10 + 80 * sum(np.exp(-0.5 * ((t - b - 0.15) / 0.08) ** 2) for b in beats)
+    e = spikes if ecg else np.zeros_like(t)
+    rows = "".join(f"{a:.5f},{b:.4f},{c:.4f}\n" for a, b, c in zip(t, p, e))
+    return "t [s],P_lv [mmHg],ECG [mV]\n" + rows
+
+
+RECORDINGS = [
+    ("fit-ecg-no-beats", "fit of a recording whose ECG has no beat", {"c.csv": _recording(ecg=False)},
+     ["c.csv"], ["c.csv: ECG", "no R peaks"]),
+    ("fit-source-not-timed", "a source with neither beats of its own nor a clock_offset",
+     {"c.csv": _recording(), "e.csv": "t [s],v_mt [cm/s]\n" + "".join(f"{i / 150:.5f},{i % 7}\n" for i in range(600)),
+      "p.toml": '[[source]]\nname = "cath"\nfile = "c.csv"\n[[source]]\nname = "echo"\nfile = "e.csv"\n'},
+     ["p.toml"], ["p.toml", "source 'echo'", "no ECG, annotations or pressure", "clock_offset"]),
+    ("fit-too-coarse", "a record sampled at 30 Hz (24 samples per beat)", {"c.csv": _recording(hz=30.0), "c.json": '{"scalars": {"HR": 75}}'},
+     ["c.csv"], ["c.csv", "'P_lv' is sampled at 30 Hz (24 samples per beat at 75 beats/min)", "valve events", "at least 40 Hz"]),
+    ("fit-baseline-unknown", "--baseline of a signal the data has not", {"c.csv": _recording()},
+     ["c.csv", "--baseline", "P_ao=drift"], ["--baseline P_ao", "not a signal of the data", "P_lv"]),
+    ("fit-baseline-kind", "--baseline that is neither offset nor drift", {"c.csv": _recording()},
+     ["c.csv", "--baseline", "P_lv=linear"], ["--baseline 'P_lv=linear'", "SIGNAL=drift"]),
+]  # fmt: skip
+"""Recordings given to `cvsjax fit`: (id, what, files, fit arguments, must appear)."""
+
+CASES = [c[0] for c in PARAMS + DATA + CONFIGS + PATIENTS + CLI + RECORDINGS]
 
 
 @pytest.mark.parametrize("case", PARAMS, ids=[c[0] for c in PARAMS])
@@ -296,6 +325,20 @@ def test_command_line(case, tmp_path):
     assert not (tmp_path / "out").exists() or not os.listdir(tmp_path / "out")  # no partial output
 
 
+@pytest.mark.parametrize("case", RECORDINGS, ids=[c[0] for c in RECORDINGS])
+def test_recordings_given_to_fit(case, tmp_path):
+    _, _, files, args, needles = case
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+    argv = ["fit", *[str(tmp_path / a) if a in files else a for a in args], "--preset", "imi",
+            "--fit", "Ks"]  # fmt: skip
+    status, stderr = _run_cli(argv, tmp_path / "out")
+    assert status == 2, stderr[-2000:]
+    assert "Traceback" not in stderr
+    _names_all(stderr, needles)
+    assert not (tmp_path / "out").exists()  # nothing written
+
+
 def _names_all(message, needles):
     for needle in needles:
         assert needle in message, f"{needle!r} not in: {message}"
@@ -313,7 +356,7 @@ def _table():
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for case in PARAMS + DATA + CONFIGS + PATIENTS + CLI:
+        for case in PARAMS + DATA + CONFIGS + PATIENTS + CLI + RECORDINGS:
             cid, what = case[0], case[1]
             try:
                 if case in PARAMS:
@@ -358,6 +401,14 @@ def _message(case, tmp_path):
         elif case in PATIENTS:
             _write_patient_files(case, tmp_path)
             load_patient(tmp_path / case[3])
+        elif case in RECORDINGS:
+            _, _, files, args, _ = case
+            for name, text in files.items():
+                (tmp_path / name).write_text(text)
+            argv = ["fit", *[str(tmp_path / a) if a in files else a for a in args], "--preset",
+                    "imi", "--fit", "Ks"]  # fmt: skip
+            line = _run_cli(argv, tmp_path / "out")[1].strip().splitlines()[-1]
+            return line.replace(str(tmp_path) + os.sep, "")
         else:
             return _run_cli(case[2], tmp_path / "out")[1].strip().splitlines()[-1]
     except Exception as err:  # noqa: BLE001 - shown as the user would see it
@@ -371,8 +422,9 @@ Every case below is a test (`tests/test_bad_input.py`): the error type is assert
 the message must name the offending file, line, column, key or parameter. Regenerate
 this table with `python tests/test_bad_input.py > docs/bad_input.md` after adding a case.
 Command-line errors exit with status 2 and write no output files. Patient files (manifests,
-their sources, WFDB records) are checked through `cvsjax.patient.load_patient` (the command
-line for manifests comes later); the test asserts that nothing is written.
+their sources, WFDB records) are checked through `cvsjax.patient.load_patient`, recordings
+given to a fit (beats, clocks, sampling) through `cvsjax fit`; the tests assert that nothing
+is written.
 
 | case | input | message |
 |---|---|---|"""

@@ -52,9 +52,10 @@ def test_readme_command_parses_and_its_inputs_exist(line):
     args = build_parser().parse_args(argv[1:])  # exits (SystemExit) on an unknown option
     produced = {shlex.split(c)[-1] for c in README_COMMANDS}  # earlier commands' --out
     for key in ("data", "config"):
-        path = getattr(args, key, None)
-        if path is not None and path not in produced:
-            assert os.path.exists(os.path.join(ROOT, path)), f"{line}: {path} does not exist"
+        paths = getattr(args, key, None)
+        for path in [paths] if isinstance(paths, str) else paths or []:
+            if path not in produced:
+                assert os.path.exists(os.path.join(ROOT, path)), f"{line}: {path} does not exist"
 
 
 @pytest.mark.slow
