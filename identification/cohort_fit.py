@@ -14,7 +14,9 @@ patient gets a `FitResult` (Gauss-Newton uncertainty of its own samples) and a s
 - "max_iter": still iterating after `max_iter` iterations;
 - "failed": the steady state at the start failed, every trial step failed (no periodic
   steady state or non-finite residuals), or every trial step was rejected until the
-  damping reached its cap (1e12). `CohortFit.details` says which.
+  damping reached its cap (1e12). `CohortFit.details` says which;
+- "misfit": converged, with residuals far above the patient's stated noise
+  (`identification.results.misfit`).
 
 A failing patient never takes the others down: the patients are separate lanes of every
 vmapped call and separate rows of the host's LM algebra, and a finished patient is not
@@ -43,8 +45,8 @@ from cvsjax.solver import Solver
 from .fit import FitResult
 from .levenberg_marquardt import run_levenberg_marquardt
 from .problem import PATIENTS, check_fitted_names, prepare
-from .results import FIT_OUTCOMES
-from .uncertainty import Estimates, gauss_newton
+from .results import FIT_OUTCOMES, misfit
+from .uncertainty import Estimates, gauss_newton, signal_ranges
 
 STATUSES = FIT_OUTCOMES
 """A patient's status: "converged", "max_iter" or "failed" (a `FitResult.result`)."""
@@ -246,6 +248,8 @@ def fit_cohort(
         if np.isfinite(r_i).all() and np.isfinite(jac_i).all():
             own_obs = jax.tree.map(lambda x: x[i], observations)
             est = gauss_newton(own, us[i], r_i, jac_i, own_obs)
+            found[i] = misfit(found[i], est.rms, setups[i].stated_noise,
+                              signal_ranges(own, own_obs))  # fmt: skip
         else:  # the first steady state failed: the start's values; nothing else is known
             est = Estimates.unknown(own, us[i])
         results.append(FitResult(

@@ -34,7 +34,6 @@ from .problem import (
     SCALAR_FITTABLE,
     SHIFT,
     STARTS,
-    Observations,
     Problem,
     batched,
     curves,
@@ -50,7 +49,7 @@ from .recording import (
 )
 from .results import classify, misfit
 from .runners import OPTIMIZERS, run_optimizer
-from .uncertainty import gauss_newton
+from .uncertainty import gauss_newton, signal_ranges
 
 
 @dataclasses.dataclass
@@ -256,7 +255,8 @@ def fit(
         outcome = classify(converged=done, done=done, finite=bool(np.isfinite(losses[best])),
                            max_iter=max_iter)  # fmt: skip
     estimates, y_star, r = _estimates_at(problem, us[best], ys[best], observations, smoothing)
-    outcome = misfit(outcome, estimates.rms, setup.stated_noise, _ranges(observations, problem))
+    outcome = misfit(outcome, estimates.rms, setup.stated_noise,
+                     signal_ranges(problem, observations))  # fmt: skip
     recording = None
     if setup.recording is not None:
         recording = _recording(setup.recording, problem, us[best], y_star, r, estimates,
@@ -281,13 +281,6 @@ def _estimates_at(problem, u, y, observations, smoothing):
     )
     r, jac = np.asarray(r[0]), np.asarray(jac[0])
     return gauss_newton(problem, u, r, jac, observations), y_star[0], r
-
-
-def _ranges(observations: Observations, problem: Problem) -> dict[str, float]:
-    """Per signal: max - min of its data [unit]."""
-    values, used = np.asarray(observations.values), np.isfinite(np.asarray(observations.sigmas))
-    return {s: float(np.ptp(values[:, i][used[:, i]])) if used[:, i].any() else 0.0
-            for i, s in enumerate(problem.signals)}  # fmt: skip
 
 
 def _recording(arrangement, problem, u, y_star, r, estimates, smoothing) -> dict:

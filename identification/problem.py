@@ -44,6 +44,8 @@ SCALAR_FITTABLE = (
 )  # fmt: skip
 """Scalar observations with derivatives (`cvsjax.metrics.waveform_metrics`); valve timings
 and EDP are located on the sampled beat and have none, so they cannot be fitted."""
+ATRIAL_SCALARS = ("E_over_A", "V_la_max", "V_la_min", "LA_EF")
+"""Echo scalars a patient may state that only a model with atria has (MODEL.md 11.3)."""
 SCALAR_REL_SIGMA = 0.02
 """Default sigma of a scalar observation: 2 % of its value."""
 
@@ -463,6 +465,11 @@ def fitted_scalars(observed: Mapping, path: str, caller: str) -> tuple[str, ...]
     one without a derivative."""
     scalars = tuple(n for n in observed if n != "HR")
     for n in scalars:
+        if n in ATRIAL_SCALARS:
+            raise ValueError(
+                f"{caller}: scalar observation {n!r} of {path} needs the model with active "
+                "atria (docs/model.md section 11), which cvsjax does not implement yet"
+            )
         if n not in SCALAR_FITTABLE:
             raise ValueError(
                 f"{caller}: scalar observation {n!r} of {path} cannot be fitted (no "

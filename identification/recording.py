@@ -361,6 +361,10 @@ def prepare_recording(
     """`identification.problem.prepare` for a `Patient`: the `Setup` of a fit of `names`
     with its beats arranged by `arrange` (mode `beats`)."""
     names, start, transform = check_start(names, params, start, bounds, "fit")
+    stated = _observed_scalars(patient).get("HR")
+    for src in patient.sources:  # before the beats: coarse data says so first
+        for s in src.data.names:
+            check_sampling(src.data.path, s, src.data.t, src.data.signals[s], stated)
     arrangement = arrange(patient, beats)
     hrs = arrangement.heart_rates
     if "HR" in names and hrs.size > 1:
@@ -368,9 +372,6 @@ def prepare_recording(
                          "own RR interval)")  # fmt: skip
     if "HR" not in names:
         params = with_values(params, HR=float(np.mean(hrs)))
-    for src in patient.sources:
-        for s in src.data.names:
-            check_sampling(src.data.path, s, src.data.t, src.data.signals[s], float(params.HR))
     if scalar_sigma:
         obs = arrangement.observations
         observed = _observed_scalars(patient)

@@ -96,4 +96,11 @@ def signal_rms(problem: Problem, r, observations: Observations) -> dict[str, flo
     return out
 
 
-__all__ = ["Z95", "Estimates", "gauss_newton", "signal_rms"]
+def signal_ranges(problem: Problem, observations: Observations) -> dict[str, float]:
+    """Per signal: max - min of its data [its model unit]."""
+    values, used = np.asarray(observations.values), np.isfinite(np.asarray(observations.sigmas))
+    return {s: float(np.ptp(values[:, i][used[:, i]])) if used[:, i].any() else 0.0
+            for i, s in enumerate(problem.signals)}  # fmt: skip
+
+
+__all__ = ["Z95", "Estimates", "gauss_newton", "signal_rms", "signal_ranges"]

@@ -216,8 +216,7 @@ CLI = [
 ]  # fmt: skip
 
 
-
-def _recording(ecg=True, hz=250.0, seconds=4.0, sidecar=None):
+def _recording(ecg=True, hz=250.0, seconds=4.0):
     """A catheter CSV (P_lv, and an ECG with beats, or a flat one) as text."""
     t = np.arange(int(seconds * hz)) / hz
     beats = np.cumsum(0.8 + 0.05 * np.sin(np.arange(12)))

@@ -9,6 +9,7 @@ the baselines against a least-squares fit done here.
 import json
 import os
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -19,30 +20,26 @@ from cvsjax.patient import load_patient
 from identification.problem import batched, project_off
 from identification.recording import arrange, baseline_estimates, prepare_recording
 from identification.results import Outcome, misfit
-from identification.synth import SourceSpec, parse_source, write_synthetic_patient
+from identification.synth import parse_source
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TRUE = {"Ks": 0.03886, "omega": 29.99, "D": 10.61, "Amax": 0.9324, "dc": 0.1578,
-        "Ees_lvf": 1.81, "HR": 72.0}  # fmt: skip
+FITTED = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 CLOCK = -104.5
-"""The echo machine's clock reads true time + 104.5 s."""
+"""The example's echo machine's clock reads true time + 104.5 s."""
+
+
+EXAMPLE = os.path.join(ROOT, "data", "example_patient")
+"""The shipped measured patient (data/README.md): a catheter (P_lv, P_ao, ECG at 250 Hz,
+both pressures drifting) and an echo machine on its own clock (v_mt at 150 Hz with 2 % of
+its samples missing, A_mt at 30 frames/s, its own ECG) over an overlapping window; 72
+beats/min with 4 % RR variability and one ectopic beat."""
 
 
 @pytest.fixture(scope="module")
-def patient_dir(tmp_path_factory):
-    """A 10 s synthetic recording: a catheter (P_lv, P_ao, ECG at 250 Hz; P_lv drifting)
-    and an echo machine on its own clock (v_mt at 150 Hz with 3 % of its samples missing,
-    A_mt at 30 frames/s, its own ECG), covering an overlapping window; one ectopic beat."""
-    out = tmp_path_factory.mktemp("patient")
-    sources = [
-        SourceSpec("catheter", {"P_lv": 250.0, "P_ao": 250.0, "ECG": 250.0}),
-        SourceSpec("echo", {"v_mt": 150.0, "ECG": 150.0, "A_mt": 30.0}, clock_offset=CLOCK,
-                   window=(0.5, 9.8), dropout=0.03),
-    ]  # fmt: skip
-    params = cvsjax.with_values(cvsjax.preset("imi"), **TRUE)
-    write_synthetic_patient(out, params, sources, duration=10.0, ectopic=(5,), seed=4,
-                            drift={"P_lv": 0.3}, offset={"P_lv": -2.0}, beats="each")  # fmt: skip
-    return out
+def patient_dir():
+    import pathlib
+
+    return pathlib.Path(EXAMPLE)
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +80,8 @@ def test_missing_samples_are_left_out_not_filled(patient_dir):
     patient = load_patient(patient_dir / "patient.toml")
     echo = patient.sources[1].data
     area = echo.signals["A_mt"]
-    assert 0.15 < np.mean(np.isfinite(area)) < 0.25  # 30 of 150 rows
+    assert 0.15 < np.mean(np.isfinite(area)) < 0.25  # 30 of 150 rows, less the dropouts
+    assert 0.005 < np.mean(~np.isfinite(echo.signals["v_mt"])) < 0.05
     arr = arrange(patient, "ensemble")
     i = arr.signals.index("A_mt")
     used = np.isfinite(np.asarray(arr.observations.sigmas)[:, i])
@@ -152,16 +150,16 @@ def test_baselines_are_linear_least_squares_and_projected_off(patient_dir):
 
 
 def test_coarse_sampling_is_refused_naming_the_rate(tmp_path):
-    data = load_csv(os.path.join(ROOT, "data", "imi_a_clean.csv"))
+    """The issue's case: 8 samples per beat, no sidecar (so no stated heart rate)."""
+    data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
     coarse = tmp_path / "coarse.csv"
     keep = slice(None, None, 62)  # 500 Hz -> ~8 samples per beat
     write_csv(coarse, data.t[keep], {s: v[keep] for s, v in data.signals.items()})
-    (tmp_path / "coarse.json").write_text(json.dumps({"scalars": {"HR": 60.0}}))
     from identification.fit import fit
 
-    with pytest.raises(ValueError, match=r"coarse\.csv: 'P_lv' is sampled at 8.06 Hz .*"
-                       r"at least 40 Hz"):  # fmt: skip
-        fit(load_csv(coarse), cvsjax.preset("imi"), ["Ks"], progress=False)
+    with pytest.raises(ValueError, match=r"coarse\.csv: 'P_lv' is sampled at 8.06 Hz, too "
+                       r"coarse to resolve the valve events .* at least 40 Hz"):  # fmt: skip
+        fit(load_patient(coarse), cvsjax.preset("imi"), ["Ks"], progress=False)
 
 
 def test_a_converged_fit_far_above_the_noise_is_a_misfit():
@@ -191,3 +189,119 @@ def test_a_source_parses():
     spec = parse_source("echo:v_mt@150,ECG,A_mt@30:clock=-104.5:window=1.3-11.2")
     assert spec.signals == {"v_mt": 150.0, "ECG": 150.0, "A_mt": 30.0}
     assert spec.clock_offset == -104.5 and spec.window == (1.3, 11.2)
+
+
+def test_beats_from_an_annotation_file_are_the_ecg_beats(patient_dir, tmp_path, truth):
+    """The same record timed by a beat annotation file (as PhysioNet gives them), the
+    ectopic beat marked 'V': the same beats, the ectopic rejected by its symbol too."""
+    import shutil
+
+    for name in ("catheter.csv", "echo.csv"):
+        shutil.copy(patient_dir / name, tmp_path / name)
+    r = np.array(truth["r_peaks"])
+    ectopic = truth["ectopic_beat_starts"][0] + truth["ecg_lag"]
+    symbols = ["V" if abs(x - ectopic) < 1e-9 else "N" for x in r]
+    (tmp_path / "beats.csv").write_text(
+        "t [s],symbol\n" + "".join(f"{x:.6f},{sym}\n" for x, sym in zip(r, symbols))
+    )
+    manifest = (
+        (patient_dir / "patient.toml")
+        .read_text()
+        .replace('file = "catheter.csv"', 'file = "catheter.csv"\nannotations = "beats.csv"')
+    )
+    (tmp_path / "patient.toml").write_text(manifest)
+    by_ecg = arrange(load_patient(patient_dir / "patient.toml"), "each")
+    by_file = arrange(load_patient(tmp_path / "patient.toml"), "each")
+    assert by_file.source_timing("catheter").beats.method.startswith("annotations")
+    assert by_file.used == by_ecg.used
+    np.testing.assert_allclose(by_file.heart_rates, by_ecg.heart_rates, rtol=5e-3)
+    k = symbols.index("V")
+    assert "annotated ectopic ('V')" in by_file.source_timing("catheter").beats.reasons[k]
+
+
+def test_a_wfdb_record_of_the_catheter_gives_the_same_beats(patient_dir, tmp_path):
+    """The catheter written as a WFDB record by wfdb itself (LVP, ABP, II in mmHg and mV):
+    read back and timed as its CSV."""
+    wfdb = pytest.importorskip("wfdb")  # the test extra installs it
+    cath = load_csv(patient_dir / "catheter.csv")
+    signal = np.column_stack([cath.signals["P_lv"], cath.signals["P_ao"], cath.ecg])
+    wfdb.wrsamp("cath", fs=250, units=["mmHg", "mmHg", "mV"], sig_name=["LVP", "ABP", "II"],
+                p_signal=signal, fmt=["16"] * 3, write_dir=str(tmp_path))  # fmt: skip
+    record = load_patient(tmp_path / "cath.hea")
+    data = record.sources[0].data
+    assert set(data.names) == {"P_lv", "P_ao"} and data.ecg is not None
+    np.testing.assert_allclose(data.signals["P_lv"], cath.signals["P_lv"], atol=0.01)
+    from_csv = arrange(load_patient(patient_dir / "catheter.csv"), "each")
+    from_wfdb = arrange(record, "each")
+    assert from_wfdb.used == from_csv.used
+    np.testing.assert_allclose(from_wfdb.heart_rates, from_csv.heart_rates, rtol=1e-3)
+
+
+@pytest.mark.slow
+def test_synth_writes_the_shipped_example_patient(tmp_path, truth):
+    """`cvsjax synth` with the command in truth.json writes the shipped files again."""
+    import shlex
+
+    from cvsjax.cli import main
+
+    argv = shlex.split(truth["made_by"])[1:]
+    argv[argv.index("--out") + 1] = str(tmp_path / "again")
+    assert main(argv) == 0
+    for name in ("catheter.csv", "echo.csv"):
+        a, b = load_csv(tmp_path / "again" / name), load_csv(os.path.join(EXAMPLE, name))
+        np.testing.assert_allclose(a.t, b.t)
+        for s in a.names:
+            np.testing.assert_allclose(a.signals[s], b.signals[s], rtol=1e-8, atol=1e-8,
+                                       equal_nan=True)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_the_readme_fit_of_the_example_patient_recovers_its_truth(tmp_path, truth):
+    """The README's command: the six parameters inside their 95 % intervals; the echo
+    clock, both drifts and the shifts inside theirs (truth.json)."""
+    from cvsjax.cli import main
+
+    out = tmp_path / "fit"
+    status = main(["fit", os.path.join(EXAMPLE, "patient.toml"), "--preset", "imi", "--fit",
+                   ",".join(FITTED), "--out", str(out)])  # fmt: skip
+    assert status == 0
+    fit = json.loads((out / "fit.json").read_text())
+    assert fit["result"] == "converged"
+    for n in FITTED:
+        lo, hi = fit["ci95"][n]
+        assert lo <= truth["parameters"][n] <= hi, (n, truth["parameters"][n], lo, hi)
+    rec = fit["recording"]
+    clock = rec["clock_offsets"]["echo"]
+    assert abs(clock["clock_offset"] - CLOCK) < 2.5 * clock["stderr"] + 1e-3
+    for s, true in truth["sources"]["catheter"]["baselines"].items():
+        b = rec["baselines"][s]
+        at_centre = true["offset_at_t0"] + true["slope"] * b["centre_s"]
+        assert abs(b["slope"] - true["slope"]) < 3 * b["slope_stderr"], (s, b)
+        assert abs(b["offset"] - at_centre) < 3 * b["offset_stderr"], (s, b)
+    for name in ("shift_catheter", "shift_echo"):
+        lo, hi = fit["ci95"][name]
+        assert lo - 1e-3 <= truth["shift"] <= hi + 1e-3
+    ectopic = truth["ectopic_beat_starts"][0] + truth["ecg_lag"]
+    beats = rec["beats"]["sources"]["catheter"]["beats"]
+    k = int(np.argmin(np.abs(np.array(beats["onsets"]) - ectopic)))
+    assert [i for i, ok in enumerate(beats["accepted"]) if not ok] == [k - 1, k, k + 1]
+    assert (out / "fit.png").exists()
+
+
+@pytest.mark.parametrize("name", ["imi_a_noisy", "imi_b_noisy"])
+def test_a_shipped_record_is_fitted_as_before(name):
+    """A shipped synthetic patient (one CSV, HR in its sidecar) read as a Patient is fitted
+    in mode "record" with exactly the problem and observations of the Dataset path (the
+    fit of before beat detection): the same compiled function on the same arrays."""
+    from identification.problem import prepare
+
+    path = os.path.join(ROOT, "data", f"{name}.csv")
+    params = cvsjax.preset("imi")
+    old = prepare(load_csv(path), params, FITTED)
+    new = prepare_recording(load_patient(path), params, FITTED)
+    assert new.recording.mode == "record"
+    assert new.problem == old.problem  # static fields and leaves (the base, HR included)
+    for a, b in zip(jax.tree.leaves(old.observations), jax.tree.leaves(new.observations)):
+        assert a.shape == b.shape and np.array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(new.u0, old.u0)
+    np.testing.assert_array_equal(new.y0, old.y0)
