@@ -304,6 +304,8 @@ def recording_summary(recording: dict) -> list[str]:
     beats = recording["beats"]
     hr = beats["heart_rates"]
     hr_text = f"{hr[0]:.1f}" if len(hr) == 1 else f"{min(hr):.1f}-{max(hr):.1f}"
+    if beats["mode"] == "record" and len(beats["sources"]) == 1:
+        return [f"beats: the record's own time axis at HR {hr_text} beats/min (mode record)"]
     lines = [f"beats: mode {beats['mode']}, reference {beats['reference']}, "
              f"{len(beats['used'])} used, HR {hr_text} beats/min"]  # fmt: skip
     for name, src in beats["sources"].items():

@@ -265,7 +265,10 @@ def test_fit_killed_at_a_random_iteration_resumes_to_the_same_result(tmp_path):
     import sys
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    # omega, D and Amax at patient a's values: the three fitted can fit the curves (with
+    # them at the preset's, the fit is a misfit, and the command exits 1)
     cmd = [sys.executable, "-m", "cvsjax.cli", "fit", "data/imi_a_clean.csv", "--preset", "imi",
+           "--set", "omega=29.99", "--set", "D=10.61", "--set", "Amax=0.9324",
            "--fit", "Ks,dc,Ees_lvf", "--start", "Ks=0.05", "--starts", "2"]  # fmt: skip
     whole = subprocess.run([*cmd, "--out", str(tmp_path / "whole")], cwd=root,
                            capture_output=True, text=True, timeout=900)  # fmt: skip
