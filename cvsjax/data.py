@@ -101,7 +101,8 @@ class Dataset:
         return float(self.t[-1] - self.t[0])
 
 
-def _error(path, msg: str) -> DataError:
+def data_error(path, msg: str) -> DataError:
+    """A `DataError` whose message starts with `path` (shared by the readers of data files)."""
     return DataError(f"{path}: {msg}")
 
 
@@ -120,19 +121,20 @@ def _model_unit(name: str) -> str:
     return {"t": "s", ECG: "mV"}.get(name) or SIGNAL_UNITS[name]
 
 
-def _accepted(name: str) -> dict[str, float]:
+def accepted_units(name: str) -> dict[str, float]:
+    """The units a file may give signal `name` (or "t") in -> factor to the model unit."""
     return _accepted_of(_model_unit(name))
 
 
-def _unit_factor(path, where: str, name: str, unit: str) -> float:
+def unit_factor(path, where: str, name: str, unit: str) -> float:
     """Factor from `unit` to the model unit of `name`; an unknown or wrong-kind unit raises
     DataError naming `where` (e.g. "column 'P_lv'")."""
-    accepted = _accepted(name)
+    accepted = accepted_units(name)
     if unit not in accepted:
         model = _model_unit(name)
         kind = next((k for m, k in _KINDS.items() if unit in _accepted_of(m)), None)
         what = f"a {kind} unit, not a {_KINDS[model]} one" if kind else "an unknown unit"
-        raise _error(path, f"{where}: '{unit}' is {what}; accepted: {', '.join(accepted)}")
+        raise data_error(path, f"{where}: '{unit}' is {what}; accepted: {', '.join(accepted)}")
     return accepted[unit]
 
 
@@ -149,35 +151,35 @@ def _parse_header(path, header: list[str], columns=None) -> tuple[list[str], lis
         name = columns.get(name, name)
         if name not in valid:
             if not name:
-                raise _error(path, f"column {j} of the header has no name")
+                raise data_error(path, f"column {j} of the header has no name")
             close = difflib.get_close_matches(name, valid, n=1)
             hint = f"did you mean '{close[0]}'?" if close else f"expected one of {', '.join(valid)}"
             if ";" in cell or "\t" in cell:
                 hint = "columns must be separated by commas"
-            raise _error(
+            raise data_error(
                 path, f"unknown column name '{name}' (header cell {cell.strip()!r}); {hint}"
             )
         model = _model_unit(name)
         if unit is None:
-            raise _error(
+            raise data_error(
                 path, f"column '{name}' has no unit; expected e.g. '{name} [{model}]' in the header"
             )
-        _unit_factor(path, f"column '{name}'", name, unit)
+        unit_factor(path, f"column '{name}'", name, unit)
         if name in names:
-            raise _error(
+            raise data_error(
                 path, f"duplicated column '{name}' (columns {names.index(name) + 1} and {j})"
             )
         names.append(name)
         units.append(unit)
     for key in columns:
         if key not in seen:
-            raise _error(path, f"column {key!r} to rename is not in the header "
+            raise data_error(path, f"column {key!r} to rename is not in the header "
                                f"({', '.join(c.strip() for c in header)})")  # fmt: skip
     if "t" not in names:
-        raise _error(path, "missing time column; expected a 't [s]' or 't [ms]' column")
+        raise data_error(path, "missing time column; expected a 't [s]' or 't [ms]' column")
     if not set(names) - {"t", ECG}:
         extra = " and 'ECG'" if ECG in names else ""
-        raise _error(path, f"no signal columns besides 't'{extra}; expected e.g. 'P_lv [mmHg]'")
+        raise data_error(path, f"no signal columns besides 't'{extra}; expected e.g. 'P_lv [mmHg]'")
     return names, units
 
 
@@ -185,18 +187,18 @@ def _read_rows(path) -> tuple[list[str], list[list[str]], list[int]]:
     """Header, data rows and their 1-based line numbers of the CSV at `path`."""
     p = Path(path)
     if not p.is_file():
-        raise _error(path, "file does not exist" if not p.exists() else "not a file")
+        raise data_error(path, "file does not exist" if not p.exists() else "not a file")
     raw = p.read_bytes()
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
-        raise _error(
+        raise data_error(
             path, f"not a CSV: not UTF-8 text (byte {exc.start}); expected comma-separated text"
         ) from None
     if "\x00" in text:
-        raise _error(path, "not a CSV: contains NUL bytes (binary file?)")
+        raise data_error(path, "not a CSV: contains NUL bytes (binary file?)")
     if not text.strip():
-        raise _error(path, "file is empty; expected a header 't [s],...' and data rows")
+        raise data_error(path, "file is empty; expected a header 't [s],...' and data rows")
     reader = csv.reader(io.StringIO(text, newline=""))
     header, rows, lines = None, [], []
     try:
@@ -206,7 +208,7 @@ def _read_rows(path) -> tuple[list[str], list[list[str]], list[int]]:
             if header is None:
                 header = row
             elif len(row) != len(header):
-                raise _error(
+                raise data_error(
                     path,
                     f"not a CSV: line {reader.line_num} has {len(row)} fields, the header "
                     f"has {len(header)}; expected {len(header)} comma-separated values",
@@ -215,7 +217,7 @@ def _read_rows(path) -> tuple[list[str], list[list[str]], list[int]]:
                 rows.append(row)
                 lines.append(reader.line_num)
     except csv.Error as exc:
-        raise _error(path, f"not a CSV: line {reader.line_num}: {exc}") from None
+        raise data_error(path, f"not a CSV: line {reader.line_num}: {exc}") from None
     return header, rows, lines
 
 
@@ -230,18 +232,18 @@ def _column(path, name: str, col: int, rows, lines) -> np.ndarray:
             continue
         where = f"column '{name}' line {lines[i]}: value {text!r}"
         if not text:
-            raise _error(path, f"{where} is empty; times may not be missing; expected a number")
+            raise data_error(path, f"{where} is empty; times may not be missing; expected a number")
         try:
             v = float(text)
         except ValueError:
-            raise _error(path, f"{where} is not a number; expected a decimal number") from None
+            raise data_error(path, f"{where} is not a number; expected a decimal number") from None
         if math.isnan(v):
-            raise _error(path, f"{where} is NaN; expected a finite number")
+            raise data_error(path, f"{where} is NaN; expected a finite number")
         if math.isinf(v):
-            raise _error(path, f"{where} is infinite; expected a finite number")
+            raise data_error(path, f"{where} is infinite; expected a finite number")
         out[i] = v
     if np.all(np.isnan(out)):
-        raise _error(path, f"column '{name}' has no value (all {len(out)} cells empty); "
+        raise data_error(path, f"column '{name}' has no value (all {len(out)} cells empty); "
                            "expected at least one number")  # fmt: skip
     return out
 
@@ -256,7 +258,7 @@ def _check_time(path, t: np.ndarray, col: int, rows, lines) -> None:
             msg = f"duplicated time t = {now} at line {lines[i]} (also at line {lines[i - 1]})"
         else:
             msg = f"time not increasing at line {lines[i]}: t = {now} after t = {before}"
-        raise _error(path, f"{msg}; expected strictly increasing times")
+        raise data_error(path, f"{msg}; expected strictly increasing times")
 
 
 def _check_range(path, name: str, unit: str, x: np.ndarray, col: int, rows, lines) -> None:
@@ -266,10 +268,10 @@ def _check_range(path, name: str, unit: str, x: np.ndarray, col: int, rows, line
     def where(i):
         return f"column '{name}' line {lines[i]}", rows[i][col].strip()
 
-    _check_values(path, name, unit, x, where)
+    check_values(path, name, unit, x, where)
 
 
-def _check_values(path, name: str, unit: str, x: np.ndarray, where) -> None:
+def check_values(path, name: str, unit: str, x: np.ndarray, where) -> None:
     """The range check of `_check_range`; `where(i)` -> (item of sample i, its raw text)."""
     if name not in SIGNAL_UNITS:
         return
@@ -284,7 +286,7 @@ def _check_values(path, name: str, unit: str, x: np.ndarray, where) -> None:
     if bad.size:
         i = int(bad[0])
         item, text = where(i)
-        raise _error(
+        raise data_error(
             path,
             f"{item}: value {text} {unit}"
             + (f" (= {x[i]:.6g} {model})" if unit != model else "")
@@ -292,7 +294,8 @@ def _check_values(path, name: str, unit: str, x: np.ndarray, where) -> None:
         )
 
 
-def _number(x) -> bool:
+def is_number(x) -> bool:
+    """A JSON/TOML number (not a bool)."""
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
@@ -300,51 +303,53 @@ def _load_sidecar(path, names: list[str], factors: dict[str, float]):
     """noise [model units], weights and scalars of the sidecar JSON at `path`."""
     p = Path(path)
     if not p.is_file():
-        raise _error(path, "sidecar file does not exist")
+        raise data_error(path, "sidecar file does not exist")
     try:
         doc = json.loads(p.read_text(encoding="utf-8"))
     except UnicodeDecodeError:
-        raise _error(path, "sidecar is not UTF-8 text; expected a JSON object") from None
+        raise data_error(path, "sidecar is not UTF-8 text; expected a JSON object") from None
     except json.JSONDecodeError as exc:
-        raise _error(path, f"sidecar is not valid JSON (line {exc.lineno}): {exc.msg}") from None
+        raise data_error(
+            path, f"sidecar is not valid JSON (line {exc.lineno}): {exc.msg}"
+        ) from None
     if not isinstance(doc, dict):
-        raise _error(path, f"sidecar must be a JSON object with keys {', '.join(SIDECAR_KEYS)}")
+        raise data_error(path, f"sidecar must be a JSON object with keys {', '.join(SIDECAR_KEYS)}")
     for key in doc:
         if key not in SIDECAR_KEYS:
-            raise _error(
+            raise data_error(
                 path, f"unknown sidecar key '{key}'; expected only {', '.join(SIDECAR_KEYS)}"
             )
         if not isinstance(doc[key], dict):
-            raise _error(path, f"sidecar key '{key}' must be an object {{name: number}}")
-    per_signal = {
-        key: _per_signal(path, f"sidecar '{key}'", key, doc.get(key, {}), names, factors)
+            raise data_error(path, f"sidecar key '{key}' must be an object {{name: number}}")
+    entries = {
+        key: per_signal(path, f"sidecar '{key}'", key, doc.get(key, {}), names, factors)
         for key in ("noise", "weights")
     }
     scalars = {
-        name: _scalar(path, f"sidecar 'scalars' entry '{name}'", name, v)
+        name: check_scalar(path, f"sidecar 'scalars' entry '{name}'", name, v)
         for name, v in doc.get("scalars", {}).items()
     }
-    return per_signal["noise"], per_signal["weights"], scalars
+    return entries["noise"], entries["weights"], scalars
 
 
 FRACTIONS = ("EF", "regurgitant_fraction", "LA_EF")
 """Scalars given as a fraction between 0 and 1 (not in percent)."""
 
 
-def _scalar(path, where: str, name: str, v, names=SCALAR_NAMES) -> float:
+def check_scalar(path, where: str, name: str, v, names=SCALAR_NAMES) -> float:
     """A checked scalar observation (a name of `names`; finite; HR > 0; FRACTIONS in [0, 1])."""
     if name not in names:
-        raise _error(path, f"{where}: unknown scalar; expected one of {', '.join(names)}")
-    if not _number(v) or not math.isfinite(v):
-        raise _error(path, f"{where}: value {v!r}; expected a finite number")
+        raise data_error(path, f"{where}: unknown scalar; expected one of {', '.join(names)}")
+    if not is_number(v) or not math.isfinite(v):
+        raise data_error(path, f"{where}: value {v!r}; expected a finite number")
     if name == "HR" and v <= 0:
-        raise _error(path, f"{where}: value {v!r}; expected a heart rate > 0 beats/min")
+        raise data_error(path, f"{where}: value {v!r}; expected a heart rate > 0 beats/min")
     if name in FRACTIONS and not 0 <= v <= 1:
-        raise _error(path, f"{where}: value {v!r}; expected a fraction between 0 and 1")
+        raise data_error(path, f"{where}: value {v!r}; expected a fraction between 0 and 1")
     return float(v)
 
 
-def _per_signal(path, label, key, entries: dict, names, factors, of="a column of the CSV"):
+def per_signal(path, label, key, entries: dict, names, factors, of="a column of the CSV"):
     """Checked `noise` (std in the column's unit -> model unit, by `factors`) or `weights`
     entries: name -> positive finite number, name among `names`; else DataError."""
     out = {}
@@ -353,11 +358,11 @@ def _per_signal(path, label, key, entries: dict, names, factors, of="a column of
         if name not in SIGNAL_UNITS:
             close = difflib.get_close_matches(name, SIGNAL_UNITS, n=1)
             hint = f"; did you mean '{close[0]}'?" if close else ""
-            raise _error(path, f"{where}: unknown signal{hint}")
+            raise data_error(path, f"{where}: unknown signal{hint}")
         if name not in names:
-            raise _error(path, f"{where}: not {of} ({', '.join(names)})")
-        if not _number(v) or not math.isfinite(v) or v <= 0:
-            raise _error(path, f"{where}: value {v!r}; expected a positive finite number")
+            raise data_error(path, f"{where}: not {of} ({', '.join(names)})")
+        if not is_number(v) or not math.isfinite(v) or v <= 0:
+            raise data_error(path, f"{where}: value {v!r}; expected a positive finite number")
         out[name] = float(v) * (factors[name] if key == "noise" else 1.0)
     return out
 
@@ -380,7 +385,7 @@ def load_csv(path, sidecar=None, columns: dict[str, str] | None = None) -> Datas
     path = os.fspath(path)
     header, rows, lines = _read_rows(path)
     if not rows:
-        raise _error(path, "header but no data rows; expected at least one line of values")
+        raise data_error(path, "header but no data rows; expected at least one line of values")
     names, units = _parse_header(path, header, columns)
     values = {n: _column(path, n, j, rows, lines) for j, n in enumerate(names)}
     jt = names.index("t")
@@ -397,16 +402,16 @@ def load_csv(path, sidecar=None, columns: dict[str, str] | None = None) -> Datas
         signals[name] = values[name] * factors[name]
         sig_units[name] = unit
         _check_range(path, name, unit, signals[name], j, rows, lines)
-    noise, weights, scalars = _sidecar_of(path, sidecar, t, signals, factors)
+    noise, weights, scalars = sidecar_of(path, sidecar, t, signals, factors)
     return Dataset(path, t, signals, sig_units, noise, weights, scalars, ecg)
 
 
-def _sidecar_of(path, sidecar, t, signals, factors):
+def sidecar_of(path, sidecar, t, signals, factors):
     """noise [model units], weights and scalars of the sidecar of the data file `path`:
     `sidecar` if given, else `FILE.json` beside it; ({}, {}, {}) without one."""
     noise, weights, scalars = {}, {}, {}
     if sidecar is not None and Path(sidecar).name.endswith(".truth.json"):
-        raise _error(sidecar, "a .truth.json holds true parameters, not a data sidecar")
+        raise data_error(sidecar, "a .truth.json holds true parameters, not a data sidecar")
     side = Path(sidecar) if sidecar is not None else _default_sidecar(path)
     if side is not None:
         noise, weights, scalars = _load_sidecar(os.fspath(side), list(signals), factors)
@@ -419,7 +424,7 @@ def _check_samples_per_beat(path, t: np.ndarray, hr: float) -> None:
     """At least MIN_SAMPLES_PER_BEAT samples with t in the first period 60/hr [s]."""
     count = int(np.sum(t < t[0] + 60.0 / hr))
     if count < MIN_SAMPLES_PER_BEAT:
-        raise _error(
+        raise data_error(
             path,
             f"only {count} samples per beat at HR {hr:g} beats/min; "
             f"expected at least {MIN_SAMPLES_PER_BEAT} (sample faster or check HR)",
@@ -450,7 +455,7 @@ def estimate_heart_rate(data: Dataset) -> float:
         "1.5 cycles or not periodic); give HR [beats/min] in the sidecar scalars"
     )
     if n < 4 or ac[0] <= 0:
-        raise _error(data.path, cannot)
+        raise data_error(data.path, cannot)
     biased = ac / ac[0]
     energy = np.concatenate([[0.0], np.cumsum(x * x)])  # energy[i] = sum of x[:i] ** 2
     lags = np.arange(n)
@@ -459,11 +464,11 @@ def estimate_heart_rate(data: Dataset) -> float:
     max_lag = int((n - 1) / 1.5)
     below = np.flatnonzero(biased[: max_lag + 1] <= 0)
     if not below.size:
-        raise _error(data.path, cannot)
+        raise data_error(data.path, cannot)
     k = np.arange(max(int(below[0]), 1), max_lag)
     k = k[(biased[k] > biased[k - 1]) & (biased[k] >= biased[k + 1]) & (biased[k] > 0)]
     if not k.size:
-        raise _error(data.path, cannot)
+        raise data_error(data.path, cannot)
     lag = int(k[np.argmax(biased[k])])
     w = max(2, lag // 10)
     lo, hi = max(1, lag - w), min(n - 2, lag + w)
@@ -489,7 +494,7 @@ def split_beats(data: Dataset, hr: float | None = None, average: bool = False):
         hr = estimate_heart_rate(data)
     hr = float(hr)
     if not math.isfinite(hr) or hr <= 0:
-        raise _error(data.path, f"heart rate {hr!r}; expected a positive number of beats/min")
+        raise data_error(data.path, f"heart rate {hr!r}; expected a positive number of beats/min")
     period = 60.0 / hr
     t = data.t
     _check_samples_per_beat(data.path, t, hr)
@@ -508,7 +513,7 @@ def split_beats(data: Dataset, hr: float | None = None, average: bool = False):
         ecg = None if data.ecg is None else data.ecg[idx].copy()
         beats.append(_like(data, tk, signals, hr, ecg))
     if not beats:
-        raise _error(
+        raise data_error(
             data.path,
             f"record spans {data.duration + dt:.4g} s, less than one beat of {period:.4g} s "
             f"at HR {hr:g} beats/min; expected at least {FULL_BEAT:g} of a beat",
@@ -567,39 +572,41 @@ def write_csv(
     units = dict(units or {})
     t = np.asarray(t, dtype=np.float64)
     if t.ndim != 1:
-        raise _error(path, f"t must be 1-D, got shape {t.shape}")
+        raise data_error(path, f"t must be 1-D, got shape {t.shape}")
     t_unit = units.pop("t", "s")
     if t_unit not in TIME_UNITS:
-        raise _error(path, f"unknown unit '{t_unit}' for 't'; accepted: {', '.join(TIME_UNITS)}")
+        raise data_error(
+            path, f"unknown unit '{t_unit}' for 't'; accepted: {', '.join(TIME_UNITS)}"
+        )
     header = [f"t [{t_unit}]"]
     columns = [t / TIME_UNITS[t_unit]]
     if not np.all(np.isfinite(t)):
-        raise _error(path, "times to write are not all finite")
+        raise data_error(path, "times to write are not all finite")
     columns_out = dict(signals)
     if ecg is not None:
         columns_out[ECG] = ecg
     for name in units:
         if name not in columns_out:
-            raise _error(path, f"unit given for '{name}', which is not among the signals")
+            raise data_error(path, f"unit given for '{name}', which is not among the signals")
     for name, values in columns_out.items():
         if name not in SIGNAL_UNITS and name != ECG:
-            raise _error(path, f"unknown signal '{name}'; expected a name of SIGNAL_UNITS")
-        accepted = _accepted(name)
+            raise data_error(path, f"unknown signal '{name}'; expected a name of SIGNAL_UNITS")
+        accepted = accepted_units(name)
         unit = units.get(name, _model_unit(name))
         if unit not in accepted:
-            raise _error(
+            raise data_error(
                 path, f"unknown unit '{unit}' for '{name}'; accepted: {', '.join(accepted)}"
             )
         x = np.asarray(values, dtype=np.float64)
         if x.shape != t.shape:
-            raise _error(path, f"signal '{name}' has shape {x.shape}, t has {t.shape}")
+            raise data_error(path, f"signal '{name}' has shape {x.shape}, t has {t.shape}")
         if np.all(np.isnan(x)):
-            raise _error(path, f"signal '{name}' has no value (all NaN); load_csv refuses it")
+            raise data_error(path, f"signal '{name}' has no value (all NaN); load_csv refuses it")
         header.append(f"{name} [{unit}]")
         columns.append(x / accepted[unit])
     table = np.column_stack(columns)
     if np.any(np.isinf(table)):
-        raise _error(path, "values to write are not all finite (or NaN for missing)")
+        raise data_error(path, "values to write are not all finite (or NaN for missing)")
     lines = [",".join(header)] + [
         ",".join("" if math.isnan(v) else f"{v:.10g}" for v in row) for row in table
     ]

@@ -25,11 +25,11 @@ from .data import (
     UNIT_FACTORS,
     DataError,
     Dataset,
-    _error,
-    _number,
-    _per_signal,
-    _scalar,
+    check_scalar,
+    data_error,
+    is_number,
     load_csv,
+    per_signal,
 )
 from .files import atomic_write_text
 from .records import load_wfdb, load_wfdb_annotations
@@ -115,8 +115,8 @@ def load_patient(path) -> Patient:
     if path.endswith(".csv") or _is_record(path):
         return patient_from_files([path])
     if not Path(path).exists():
-        raise _error(path, "file does not exist")
-    raise _error(path, "expected a .toml manifest, a .csv or a WFDB record (.hea)")
+        raise data_error(path, "file does not exist")
+    raise data_error(path, "expected a .toml manifest, a .csv or a WFDB record (.hea)")
 
 
 def patient_from_files(paths) -> Patient:
@@ -129,7 +129,7 @@ def patient_from_files(paths) -> Patient:
     for path in paths:
         name = Path(path[:-4] if path.endswith(".hea") else path).stem
         if name in where:
-            raise _error(path, f"source name '{name}' (the file stem) is also that of "
+            raise data_error(path, f"source name '{name}' (the file stem) is also that of "
                                f"{where[name]}; rename one file")  # fmt: skip
         where[name] = path
         sources.append(Source(name, _load_data(path)))
@@ -144,7 +144,7 @@ def _check_one_source_each(label, sources) -> None:
         for n in s.data.names:
             if n in seen:
                 msg = f"signal '{n}' is in source '{seen[n]}' and in source '{s.name}'"
-                raise _error(label, f"{msg}; a signal may come from one source only")
+                raise data_error(label, f"{msg}; a signal may come from one source only")
             seen[n] = s.name
 
 
@@ -153,7 +153,7 @@ def _sidecar_scalars(label, sources) -> dict[str, float]:
     for s in sources:
         for n, v in s.data.scalars.items():
             if n in scalars and scalars[n] != v:
-                raise _error(label, f"scalar '{n}' is {scalars[n]:g} in the sidecar of source "
+                raise data_error(label, f"scalar '{n}' is {scalars[n]:g} in the sidecar of source "
                                     f"'{of[n]}' and {v:g} in that of '{s.name}'")  # fmt: skip
             scalars[n], of[n] = v, s.name
     return scalars
@@ -170,63 +170,66 @@ def _suggest(key, valid) -> str:
 def _check_keys(path, where: str, table: dict, valid) -> None:
     for key in table:
         if key not in valid:
-            raise _error(path, f"{where}unknown key '{key}'{_suggest(key, valid)}; expected "
+            raise data_error(path, f"{where}unknown key '{key}'{_suggest(key, valid)}; expected "
                                f"{', '.join(valid)}")  # fmt: skip
 
 
 def _table(path, where: str, value, what: str) -> dict:
     if not isinstance(value, dict):
-        raise _error(path, f"{where} = {value!r}: expected a table {{{what}}}")
+        raise data_error(path, f"{where} = {value!r}: expected a table {{{what}}}")
     return value
 
 
 def _load_manifest(path: str) -> Patient:
     p = Path(path)
     if not p.is_file():
-        raise _error(path, "manifest does not exist" if not p.exists() else "not a file")
+        raise data_error(path, "manifest does not exist" if not p.exists() else "not a file")
     try:
         doc = tomllib.loads(p.read_text(encoding="utf-8"))
     except UnicodeDecodeError:
-        raise _error(path, "not UTF-8 text; expected a TOML manifest") from None
+        raise data_error(path, "not UTF-8 text; expected a TOML manifest") from None
     except tomllib.TOMLDecodeError as exc:
-        raise _error(path, f"not valid TOML ({exc})") from None
+        raise data_error(path, f"not valid TOML ({exc})") from None
     _check_keys(path, "", doc, MANIFEST_KEYS)
     head = _table(path, "[patient]", doc.get("patient", {}), "key = value")
     _check_keys(path, "[patient] ", head, PATIENT_KEYS)
     beats = head.get("beats", "auto")
     if beats not in BEAT_MODES:
-        raise _error(path, f"[patient] beats = {beats!r}: expected one of {', '.join(BEAT_MODES)}")
+        raise data_error(
+            path, f"[patient] beats = {beats!r}: expected one of {', '.join(BEAT_MODES)}"
+        )
     given = _table(path, "[patient.scalars]", head.get("scalars", {}), "name = value")
-    scalars = {n: _scalar(path, f"[patient.scalars] {n}", n, v, PATIENT_SCALARS)
+    scalars = {n: check_scalar(path, f"[patient.scalars] {n}", n, v, PATIENT_SCALARS)
                for n, v in given.items()}  # fmt: skip
     sigma = _table(path, "[patient.scalar_sigma]", head.get("scalar_sigma", {}), "name = std")
     for n, v in sigma.items():
         where = f"[patient.scalar_sigma] {n}"
         if n not in PATIENT_SCALARS:
-            raise _error(path, f"{where}: unknown scalar{_suggest(n, PATIENT_SCALARS)}; "
+            raise data_error(path, f"{where}: unknown scalar{_suggest(n, PATIENT_SCALARS)}; "
                                f"expected one of {', '.join(PATIENT_SCALARS)}")  # fmt: skip
-        if not _number(v) or not math.isfinite(v) or v <= 0:
-            raise _error(path, f"{where} = {v!r}: expected a positive finite std")
+        if not is_number(v) or not math.isfinite(v) or v <= 0:
+            raise data_error(path, f"{where} = {v!r}: expected a positive finite std")
     raw = doc.get("source")
     if not raw:
-        raise _error(path, "no [[source]]; expected at least one [[source]] with a file")
+        raise data_error(path, "no [[source]]; expected at least one [[source]] with a file")
     if not isinstance(raw, list) or not all(isinstance(s, dict) for s in raw):
-        raise _error(path, "source must be an array of tables ([[source]] ... [[source]])")
+        raise data_error(path, "source must be an array of tables ([[source]] ... [[source]])")
     specs = [_source_spec(path, i, s) for i, s in enumerate(raw, start=1)]
     names = [s["name"] for s in specs]
     for i, name in enumerate(names):
         if name in names[:i]:
-            raise _error(path, f"source {i + 1}: name = {name!r} is also that of source "
+            raise data_error(path, f"source {i + 1}: name = {name!r} is also that of source "
                                f"{names.index(name) + 1}; expected distinct names")  # fmt: skip
     reference = head.get("reference")
     if reference is not None and reference not in names:
-        raise _error(path, f"[patient] reference = {reference!r}: not a source name; expected "
+        raise data_error(path, f"[patient] reference = {reference!r}: not a source name; expected "
                            f"one of {', '.join(map(repr, names))}")  # fmt: skip
     sources = [_load_source(path, spec) for spec in specs]
     _check_one_source_each(path, sources)
     for n in sigma:
         if n not in scalars and not any(n in s.data.scalars for s in sources):
-            raise _error(path, f"[patient.scalar_sigma] {n}: no such scalar in [patient.scalars] "
+            raise data_error(  # fmt: skip
+                path, f"[patient.scalar_sigma] {n}: no such scalar in [patient.scalars] "
                                "or the sources' sidecars")  # fmt: skip
     scalars = {**_sidecar_scalars(path, sources), **scalars}  # the manifest overrides
     sigma = {n: float(v) for n, v in sigma.items()}
@@ -239,51 +242,51 @@ def _source_spec(path: str, i: int, s: dict) -> dict:
     label = f"source {i}" if not isinstance(name, str) else f"source '{name}'"
     _check_keys(path, f"{label}: ", s, SOURCE_KEYS)
     if "file" not in s:
-        raise _error(path, f"{label}: file is missing; expected file = \"NAME.csv\" or a WFDB "
+        raise data_error(path, f"{label}: file is missing; expected file = \"NAME.csv\" or a WFDB "
                            "record \"NAME.hea\"")  # fmt: skip
     file = s["file"]
     if not isinstance(file, str) or not file:
-        raise _error(path, f"{label}: file = {file!r}: expected a path (a string)")
+        raise data_error(path, f"{label}: file = {file!r}: expected a path (a string)")
     if name is None:
         name = Path(file[:-4] if file.endswith(".hea") else file).stem
     if not isinstance(name, str) or not name:
-        raise _error(path, f"{label}: name = {name!r}: expected a non-empty string")
+        raise data_error(path, f"{label}: name = {name!r}: expected a non-empty string")
     label = f"source '{name}'"
     folder = Path(path).parent
     resolved = os.fspath(folder / file)
     bare_record = not Path(resolved).suffix and Path(resolved + ".hea").is_file()
     if not (Path(resolved).is_file() or bare_record):
-        raise _error(path, f"{label}: file = {file!r}: {resolved} does not exist")
+        raise data_error(path, f"{label}: file = {file!r}: {resolved} does not exist")
     if not (resolved.endswith(".csv") or _is_record(resolved)):
-        raise _error(path, f"{label}: file = {file!r}: expected a .csv or a WFDB record (.hea)")
+        raise data_error(path, f"{label}: file = {file!r}: expected a .csv or a WFDB record (.hea)")
     spec = {"name": name, "label": label, "file": resolved, "i": i}
     for key in ("columns", "noise", "weights", "baseline"):
         spec[key] = _table(path, f"{label}: {key}", s.get(key, {}), "name = value")
     for old, new in spec["columns"].items():
         if not isinstance(new, str):
-            raise _error(path, f"{label}: columns entry '{old}' = {new!r}: expected a name")
+            raise data_error(path, f"{label}: columns entry '{old}' = {new!r}: expected a name")
     for signal, kind in spec["baseline"].items():
         if kind not in BASELINES:
-            raise _error(path, f"{label}: baseline entry '{signal}' = {kind!r}: expected "
+            raise data_error(path, f"{label}: baseline entry '{signal}' = {kind!r}: expected "
                                f"{' or '.join(map(repr, BASELINES))}")  # fmt: skip
     offset = s.get("clock_offset")
-    if offset is not None and (not _number(offset) or not math.isfinite(offset)):
-        raise _error(path, f"{label}: clock_offset = {offset!r}: expected a number of seconds")
+    if offset is not None and (not is_number(offset) or not math.isfinite(offset)):
+        raise data_error(path, f"{label}: clock_offset = {offset!r}: expected a number of seconds")
     spec["clock_offset"] = None if offset is None else float(offset)
     fit_offset = s.get("fit_offset", True)
     if not isinstance(fit_offset, bool):
-        raise _error(path, f"{label}: fit_offset = {fit_offset!r}: expected true or false")
+        raise data_error(path, f"{label}: fit_offset = {fit_offset!r}: expected true or false")
     spec["fit_offset"] = fit_offset
     beat_signal = s.get("beat_signal")
     if beat_signal is not None and not isinstance(beat_signal, str):
-        raise _error(path, f"{label}: beat_signal = {beat_signal!r}: expected a signal name")
+        raise data_error(path, f"{label}: beat_signal = {beat_signal!r}: expected a signal name")
     spec["beat_signal"] = beat_signal
     annotations = s.get("annotations")
     if annotations is not None:
         if not isinstance(annotations, str) or not annotations:
-            raise _error(path, f"{label}: annotations = {annotations!r}: expected a path")
+            raise data_error(path, f"{label}: annotations = {annotations!r}: expected a path")
         if not (folder / annotations).is_file():
-            raise _error(path, f"{label}: annotations = {annotations!r}: "
+            raise data_error(path, f"{label}: annotations = {annotations!r}: "
                                f"{folder / annotations} does not exist")  # fmt: skip
         annotations = os.fspath(folder / annotations)
     spec["annotations"] = annotations
@@ -291,9 +294,9 @@ def _source_spec(path: str, i: int, s: dict) -> dict:
     if (
         area is not None
         and area != "A_mt"
-        and (not _number(area) or not math.isfinite(area) or area <= 0)
+        and (not is_number(area) or not math.isfinite(area) or area <= 0)
     ):
-        raise _error(path, f"{label}: flow_area = {area!r}: expected \"A_mt\" (this source's "
+        raise data_error(path, f"{label}: flow_area = {area!r}: expected \"A_mt\" (this source's "
                            "measured area) or an area > 0 [cm^2]")  # fmt: skip
     spec["flow_area"] = area
     return spec
@@ -305,9 +308,9 @@ def _load_source(path: str, spec: dict) -> Source:
     data = _load_data(spec["file"], spec["columns"])
     factors = {n: UNIT_FACTORS[SIGNAL_UNITS[n]][u] for n, u in data.units.items()}
     of = f"a signal of {label} ({os.path.basename(data.path)})"
-    noise = {**data.noise, **_per_signal(path, f"{label}: noise", "noise", spec["noise"],
+    noise = {**data.noise, **per_signal(path, f"{label}: noise", "noise", spec["noise"],
                                          data.names, factors, of)}  # fmt: skip
-    weights = {**data.weights, **_per_signal(path, f"{label}: weights", "weights",
+    weights = {**data.weights, **per_signal(path, f"{label}: weights", "weights",
                                              spec["weights"], data.names, factors, of)}  # fmt: skip
     data = replace(data, noise=noise, weights=weights)
     area = spec["flow_area"]
@@ -316,16 +319,17 @@ def _load_source(path: str, spec: dict) -> Source:
     for signal in spec["baseline"]:
         where = f"{label}: baseline entry '{signal}'"
         if signal not in data.names:
-            raise _error(path, f"{where}: not a signal of the source ({', '.join(data.names)})")
+            raise data_error(path, f"{where}: not a signal of the source ({', '.join(data.names)})")
         if SIGNAL_UNITS[signal] not in BASELINE_UNITS:
-            raise _error(path, f"{where}: a baseline is for pressures, volumes, flows and "
+            raise data_error(path, f"{where}: a baseline is for pressures, volumes, flows and "
                                f"velocities, not a {SIGNAL_UNITS[signal]} signal")  # fmt: skip
     beat_signal = spec["beat_signal"]
     if beat_signal is not None and (
         beat_signal not in data.names or SIGNAL_UNITS[beat_signal] != "mmHg"
     ):
         pressures = [n for n in data.names if SIGNAL_UNITS[n] == "mmHg"]
-        raise _error(path, f"{label}: beat_signal = {beat_signal!r}: expected a pressure of the "
+        raise data_error(  # fmt: skip
+            path, f"{label}: beat_signal = {beat_signal!r}: expected a pressure of the "
                            f"source ({', '.join(pressures) or 'it has none'})")  # fmt: skip
     annotations = None
     if spec["annotations"] is not None:
@@ -345,13 +349,15 @@ def _flow_from_velocity(path, label, data: Dataset, area) -> Dataset:
     A noise of v_mt becomes v_mt's noise x the median area."""
     where = f"{label}: flow_area = {area!r}"
     if "v_mt" not in data.names:
-        raise _error(path, f"{where}: the source has no v_mt column ({', '.join(data.names)})")
+        raise data_error(path, f"{where}: the source has no v_mt column ({', '.join(data.names)})")
     if "Q_mt" in data.names:
-        raise _error(path, f"{where}: the source has a Q_mt column already")
+        raise data_error(path, f"{where}: the source has a Q_mt column already")
     t, v = data.t, data.signals["v_mt"]
     if area == "A_mt":
         if "A_mt" not in data.names:
-            raise _error(path, f"{where}: the source has no A_mt column ({', '.join(data.names)})")
+            raise data_error(
+                path, f"{where}: the source has no A_mt column ({', '.join(data.names)})"
+            )
         a = data.signals["A_mt"]
         ok = np.isfinite(a)
         at = np.interp(t, t[ok], a[ok])
@@ -361,7 +367,7 @@ def _flow_from_velocity(path, label, data: Dataset, area) -> Dataset:
         at, typical = np.full(t.shape, float(area)), float(area)
     q = v * at
     if not np.any(np.isfinite(q)):
-        raise _error(path, f"{where}: no v_mt sample lies within the span of the A_mt samples")
+        raise data_error(path, f"{where}: no v_mt sample lies within the span of the A_mt samples")
     signals = {("Q_mt" if n == "v_mt" else n): (q if n == "v_mt" else x)
                for n, x in data.signals.items()}  # fmt: skip
     units = {("Q_mt" if n == "v_mt" else n): ("ml/s" if n == "v_mt" else u)
@@ -450,7 +456,7 @@ def write_manifest(path, doc: dict) -> None:
         if tomllib.loads(text) != _plain(doc):
             raise ValueError("the TOML written would not read back as the document")
     except (TypeError, ValueError) as exc:
-        raise _error(path, f"cannot write the manifest: {exc}") from None
+        raise data_error(path, f"cannot write the manifest: {exc}") from None
     atomic_write_text(path, text)
 
 

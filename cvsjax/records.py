@@ -20,11 +20,11 @@ from .data import (
     SIGNAL_UNITS,
     DataError,
     Dataset,
-    _accepted,
-    _check_values,
-    _error,
-    _sidecar_of,
-    _unit_factor,
+    accepted_units,
+    check_values,
+    data_error,
+    sidecar_of,
+    unit_factor,
 )
 
 WFDB_ALIASES = {
@@ -44,7 +44,7 @@ def _wfdb(path):
         import wfdb
     except ImportError:
         msg = 'reading WFDB records needs the wfdb package: pip install -e ".[wfdb]"'
-        raise _error(path, msg) from None
+        raise data_error(path, msg) from None
     return wfdb
 
 
@@ -54,7 +54,7 @@ def _record_name(path) -> str:
     record = path[: -len(".hea")] if path.endswith(".hea") else path
     header = record + ".hea"
     if not Path(header).is_file():
-        raise _error(header, "WFDB header does not exist" if not Path(header).exists()
+        raise data_error(header, "WFDB header does not exist" if not Path(header).exists()
                      else "WFDB header is not a file")  # fmt: skip
     return record
 
@@ -83,19 +83,21 @@ def load_wfdb(path, columns: dict[str, str] | None = None, sidecar=None) -> Data
     try:
         rec = wfdb.rdrecord(record)
     except Exception as exc:  # noqa: BLE001 - wfdb raises many kinds; all mean unreadable
-        raise _error(record, f"not a readable WFDB record ({type(exc).__name__}: {exc})") from None
+        raise data_error(
+            record, f"not a readable WFDB record ({type(exc).__name__}: {exc})"
+        ) from None
     names = list(rec.sig_name or [])
     for key, value in columns.items():
         if key not in names:
-            raise _error(record, f"columns entry {key!r}: no such channel; the record has "
+            raise data_error(record, f"columns entry {key!r}: no such channel; the record has "
                                  f"{', '.join(names)}")  # fmt: skip
         if value not in SIGNAL_UNITS and value != ECG:
-            raise _error(record, f"columns entry {key!r}: {value!r} is not a signal; expected "
+            raise data_error(record, f"columns entry {key!r}: {value!r} is not a signal; expected "
                                  f"one of {', '.join((*SIGNAL_UNITS, ECG))}")  # fmt: skip
     p = rec.p_signal if rec.p_signal is not None else np.zeros((0, len(names)))
     p = np.asarray(p, dtype=np.float64)
     if p.shape[0] == 0:
-        raise _error(record, "record has no samples; expected at least one")
+        raise data_error(record, "record has no samples; expected at least one")
     t = np.arange(p.shape[0], dtype=np.float64) / float(rec.fs)
     channel_of, mapped = {}, []  # the mapping and the units first, then the values
     for j, name in enumerate(names):
@@ -104,20 +106,20 @@ def load_wfdb(path, columns: dict[str, str] | None = None, sidecar=None) -> Data
             continue
         where = f"signal '{name}' (channel {j + 1})"
         if target in channel_of:
-            raise _error(record, f"{where} and signal '{names[channel_of[target]]}' (channel "
+            raise data_error(record, f"{where} and signal '{names[channel_of[target]]}' (channel "
                                  f"{channel_of[target] + 1}) both map to '{target}'; give "
                                  "columns= to choose one")  # fmt: skip
         unit = (rec.units[j] or "").strip()
         if unit in _NO_UNITS:
-            raise _error(record, f"{where} has no units; expected one of "
-                                 f"{', '.join(_accepted(target))}")  # fmt: skip
+            raise data_error(record, f"{where} has no units; expected one of "
+                                 f"{', '.join(accepted_units(target))}")  # fmt: skip
         channel_of[target] = j
-        mapped.append((j, name, target, where, unit, _unit_factor(record, where, target, unit)))
+        mapped.append((j, name, target, where, unit, unit_factor(record, where, target, unit)))
     signals, units, factors, ecg = {}, {}, {}, None
     for j, name, target, where, unit, factor in mapped:
         x = p[:, j] * factor
         if np.all(np.isnan(x)):
-            raise _error(record, f"{where} has no value (all {len(x)} samples missing); "
+            raise data_error(record, f"{where} has no value (all {len(x)} samples missing); "
                                  "expected at least one number")  # fmt: skip
         if target == ECG:
             ecg = x
@@ -126,15 +128,15 @@ def load_wfdb(path, columns: dict[str, str] | None = None, sidecar=None) -> Data
         def at(i, where=where, x=x, factor=factor):
             return f"{where} sample {i} (t = {t[i]:.6g} s)", f"{x[i] / factor:.6g}"
 
-        _check_values(record, target, unit, x, at)
+        check_values(record, target, unit, x, at)
         signals[target], units[target], factors[target] = x, unit, factor
     if not signals:
         known = ", ".join(f"{k}->{v}" for k, v in WFDB_ALIASES.items())
-        raise _error(record, f"no channel maps to a cvsjax signal (channels: {', '.join(names)}"
+        raise data_error(record, f"no channel maps to a cvsjax signal (channels: {', '.join(names)}"
                              f"{'; the ECG alone is not enough' if ecg is not None else ''}); "
                              f"give columns= or name them as WFDB_ALIASES: {known}, or as a "
                              "cvsjax signal")  # fmt: skip
-    noise, weights, scalars = _sidecar_of(record + ".hea", sidecar, t, signals, factors)
+    noise, weights, scalars = sidecar_of(record + ".hea", sidecar, t, signals, factors)
     return Dataset(record, t, signals, units, noise, weights, scalars, ecg)
 
 
@@ -146,7 +148,7 @@ def load_wfdb_annotations(path, extension: str = "atr") -> Annotations:
     record = path[: -len(".hea")] if path.endswith(".hea") else path
     file = f"{record}.{extension}"
     if not Path(file).is_file():
-        raise _error(file, "WFDB annotation file does not exist")
+        raise data_error(file, "WFDB annotation file does not exist")
     try:
         ann = wfdb.rdann(record, extension)
         fs = ann.fs or wfdb.rdheader(_record_name(record)).fs
@@ -154,7 +156,7 @@ def load_wfdb_annotations(path, extension: str = "atr") -> Annotations:
         raise
     except Exception as exc:  # noqa: BLE001 - wfdb raises many kinds; all mean unreadable
         msg = f"not a readable WFDB annotation file ({type(exc).__name__}: {exc})"
-        raise _error(file, msg) from None
+        raise data_error(file, msg) from None
     times = np.asarray(ann.sample, dtype=np.float64) / float(fs)
     return Annotations(times, tuple(ann.symbol or ()), file)
 

@@ -295,7 +295,7 @@ def _recording(arrangement, problem, u, y_star, r, estimates, smoothing) -> dict
         "clock_offsets": clock_offsets(
             arrangement, estimates.estimates, estimates.stderr, estimates.correlation
         ),  # fmt: skip
-        "baselines": baseline_estimates(arrangement, problem, model, s2),
+        "baselines": baseline_estimates(arrangement, model, s2),
     }
 
 

@@ -226,11 +226,12 @@ def _windows(timing: Timing, ref: Timing, k: int):
     return timing.beats.onsets[i] - lead, timing.beats.onsets[i + 1] - lead
 
 
-def arrange(patient: Patient, mode: str | None = None, heart_rate: float | None = None
-            ) -> Arrangement:  # fmt: skip
+def arrange(patient: Patient, mode: str | None = None, heart_rate: float | None = None,
+            scalar_sigma: dict | None = None) -> Arrangement:  # fmt: skip
     """Find the beats, align the sources and group the samples of `patient` for a fit in
     `mode` (`MODES`; default the manifest's). `heart_rate` [beats/min] of a record
-    (default: the stated HR, else the beats' mean)."""
+    (default: the stated HR, else the beats' mean); `scalar_sigma` name -> sigma of scalar
+    observations, over the manifest's."""
     mode = resolve_mode(patient, mode)
     sources = patient.sources
     signals = tuple(s for src in sources for s in src.data.names)
@@ -277,7 +278,7 @@ def arrange(patient: Patient, mode: str | None = None, heart_rate: float | None 
         hrs = (np.array([60.0 / mean_rr]) if mode == "ensemble"
                else 60.0 / beats.rr[list(used)])  # fmt: skip
     observations, basis, baselines, t_mid = _observations(patient, signals, rows, index, onset,
-                                                          hrs)  # fmt: skip
+                                                          hrs, scalar_sigma)  # fmt: skip
     return Arrangement(
         mode=mode, reference=sources[ref_i].name, timings=timings, used=used, heart_rates=hrs,
         signals=signals, rows=rows, sources=tuple(s.name for s in sources), index=index,
@@ -285,7 +286,7 @@ def arrange(patient: Patient, mode: str | None = None, heart_rate: float | None 
     )  # fmt: skip
 
 
-def _observations(patient, signals, rows, index, onset, heart_rates):
+def _observations(patient, signals, rows, index, onset, heart_rates, scalar_sigma=None):
     """Observations of the grouped samples, and the baseline basis (sigma-weighted)."""
     sources = patient.sources
     n_groups, n_rows = len(index), len(sources)
@@ -340,7 +341,8 @@ def _observations(patient, signals, rows, index, onset, heart_rates):
         t=jnp.asarray(t), values=jnp.asarray(values), sigmas=jnp.asarray(sigmas),
         heart_rates=jnp.asarray(np.asarray(heart_rates, float)),
         baseline=jnp.asarray(orthonormal),
-        **scalar_observations(_observed_scalars(patient), scalars, patient.scalar_sigma),
+        **scalar_observations(_observed_scalars(patient), scalars,
+                              {**patient.scalar_sigma, **(scalar_sigma or {})}),
     )  # fmt: skip
     return observations, basis, baselines, t_mid
 
@@ -365,20 +367,13 @@ def prepare_recording(
     for src in patient.sources:  # before the beats: coarse data says so first
         for s in src.data.names:
             check_sampling(src.data.path, s, src.data.t, src.data.signals[s], stated)
-    arrangement = arrange(patient, beats)
+    arrangement = arrange(patient, beats, scalar_sigma=scalar_sigma)
     hrs = arrangement.heart_rates
     if "HR" in names and hrs.size > 1:
         raise ValueError("fit: HR cannot be fitted with beats = 'each' (each beat has its "
                          "own RR interval)")  # fmt: skip
     if "HR" not in names:
         params = with_values(params, HR=float(np.mean(hrs)))
-    if scalar_sigma:
-        obs = arrangement.observations
-        observed = _observed_scalars(patient)
-        scal = fitted_scalars(observed, patient.path, "fit")
-        arrangement = dataclasses.replace(arrangement, observations=dataclasses.replace(
-            obs, **scalar_observations(observed, scal, {**patient.scalar_sigma, **scalar_sigma})
-        ))  # fmt: skip
     scalars = fitted_scalars(_observed_scalars(patient), patient.path, "fit")
     fixed = tuple(i for i, s in enumerate(patient.sources) if not s.fit_offset)
     shift_names = (SHIFT,) if len(patient.sources) == 1 else tuple(
@@ -403,8 +398,7 @@ def prepare_recording(
                  y0=y0, stated_noise=noise, recording=arrangement)  # fmt: skip
 
 
-def baseline_estimates(arrangement: Arrangement, problem: Problem, model: np.ndarray, s2: float
-                       ) -> dict:  # fmt: skip
+def baseline_estimates(arrangement: Arrangement, model: np.ndarray, s2: float) -> dict:
     """Per signal with a baseline: its least-squares coefficients at the fitted `model`
     (groups, signals, samples): "offset" [unit] (at the centre of its record) and, for a
     drift, "slope" [unit/s], each with its standard error (residual variance `s2`)."""

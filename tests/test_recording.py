@@ -140,7 +140,7 @@ def test_baselines_are_linear_least_squares_and_projected_off(patient_dir):
     centre, half = arr.t_mid["P_lv"]
     model = values.copy()
     model[:, i] -= 1.7 + 0.4 * (t_abs - centre)
-    est = baseline_estimates(arr, None, model, s2=1.0)["P_lv"]
+    est = baseline_estimates(arr, model, s2=1.0)["P_lv"]
     assert est["offset"] == pytest.approx(1.7, abs=1e-9)
     assert est["slope"] == pytest.approx(0.4, abs=1e-9)
     # the projected residuals of that model hold nothing of the line
