@@ -356,18 +356,21 @@ def plot_fit(result: FitResult, path) -> None:
     data = result.data
     panels = _panels(result)
     n = len(panels)
-    fig, axes = new_figure(n, 1, figsize=(7 if result.arrangement is None else 10,
-                                          1.9 * n + 0.6), squeeze=False)  # fmt: skip
+    one_clock = result.arrangement is None or len(result.arrangement.sources) == 1
+    fig, axes = new_figure(n, 1, figsize=(7 if one_clock else 10, 1.9 * n + 0.6),
+                           sharex=one_clock, squeeze=False)  # fmt: skip
     for ax, (s, source, all_t, all_x, t, x, tm, xm) in zip(axes[:, 0], panels):
-        if all_t is not None:
+        if all_t is not None and np.isfinite(all_x).sum() > len(x):  # some samples not fitted
             ax.plot(all_t, all_x, ".", ms=1.5, color="0.85", label="not fitted")
         ax.plot(t, x, ".", ms=2, color="0.45", label="data")
         ax.plot(tm, xm, "-", lw=1.1, color="C3", label="fitted model")
         ax.set_ylabel(f"{s} [{SIGNAL_UNITS[s]}]")
-        where = f"{source}: " if source else ""
+        where = "" if one_clock else f"{source}: "
         ax.text(0.99, 0.95, f"{where}RMS {result.rms[s]:.3g}", transform=ax.transAxes,
                 ha="right", va="top", fontsize=8)  # fmt: skip
-        ax.set_xlabel("t [s]" if result.arrangement is None else "t on the reference clock [s]")
+        if not one_clock:
+            ax.set_xlabel("t on the reference clock [s]")
+    axes[-1, 0].set_xlabel("t [s]" if one_clock else "t on the reference clock [s]")
     axes[0, 0].legend(loc="upper left", fontsize=8)
     fitted = ", ".join(n for n in result.names)
     fig.suptitle(f"{os.path.basename(data.path)}: fit of {fitted}", fontsize=10)
