@@ -1,4 +1,4 @@
-"""Driver, ventricular free walls, septum and pericardium (docs/model.md sections 3-4)."""
+"""Drivers, ventricular free walls, septum, pericardium and atria (docs/model.md sections 3-4, 11.1)."""
 
 from __future__ import annotations
 
@@ -18,9 +18,29 @@ def _exp_arg(x):
     return jnp.minimum(x, MAX_EXPONENT)
 
 
+def wrapped_distance(tau, centre, period):
+    """tau - centre on the beat's circle, in [-T/2, T/2) [s] (a pulse may wrap past T)."""
+    return jnp.mod(tau - centre + 0.5 * period, period) - 0.5 * period
+
+
 def driver(tau, params):
-    """Activation e = exp(-B (tau - C)^2) at time `tau` within the beat [s], 0 <= tau < T."""
+    """Activation e = exp(-B (tau - C)^2) at time `tau` within the beat [s], 0 <= tau < T;
+    with active atria periodic, exp(-B d^2) with d the wrapped distance (section 11.1)."""
+    if params.atria == "active":
+        return jnp.exp(-params.B * wrapped_distance(tau, params.C, params.period) ** 2)
     return jnp.exp(-params.B * (tau - params.C) ** 2)
+
+
+def atrial_activation(tau, params):
+    """Atrial activation a = exp(-B_a d^2), d the wrapped distance from C - AV_delay [-]."""
+    centre = params.C - params.AV_delay
+    return jnp.exp(-params.B_a * wrapped_distance(tau, centre, params.period) ** 2)
+
+
+def atrial_pressure(volume, a, params, atrium):
+    """P = (E_pass + E_act a) (V - V0) + P_th [mmHg] of atrium la or ra (section 11.1)."""
+    g = lambda n: getattr(params, f"{n}_{atrium}")  # noqa: E731
+    return (g("E_pass") + g("E_act") * a) * (volume - g("V0")) + params.P_th
 
 
 def driver_mod(t, params):

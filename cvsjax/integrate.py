@@ -25,15 +25,8 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 from . import rosenbrock
-from .model import (
-    JACOBIAN_PATTERN,
-    STATE_NAMES,
-    apply_switches,
-    event_conditions,
-    modes_from_state,
-    reduce_state,
-    vector_field,
-)
+from .layout import Layout, layout_of
+from .model import apply_switches, event_conditions, modes_from_state, vector_field
 from .smoothing import Smoothing
 from .solver import VALVE_LAWS, Kvaerno5, Rodas4, Solver, resolve
 
@@ -42,38 +35,41 @@ MAX_SEGMENTS = 48
 N_POINTS = 1001
 """Default samples of a saved beat, evenly spaced over [0, T] inclusive."""
 
-_SPARSITY = rosenbrock.Sparsity(JACOBIAN_PATTERN)
-_STATE_SCALE = np.array(
-    [1.0 if n[0] in "VQ" else 0.01 for n in STATE_NAMES]
-)  # ml, ml/s; cm^2, cm^2/s
 
 
-def state_change(y_old, y_new):
+@functools.cache
+def _sparsity(layout: Layout) -> rosenbrock.Sparsity:
+    return rosenbrock.Sparsity(layout.jacobian_pattern)
+
+
+def state_change(y_old, y_new, layout: Layout):
     """Largest relative change between two states: max |dy| / (|y_old| + scale), with
-    scale 1 ml, 1 ml/s, 0.01 cm^2 and 0.01 cm^2/s by state."""
-    return jnp.max(jnp.abs(y_new - y_old) / (jnp.abs(y_old) + _STATE_SCALE), axis=-1)
+    scale 1 ml, 1 ml/s, 0.01 cm^2 and 0.01 cm^2/s by state (`Layout.scale`)."""
+    return jnp.max(jnp.abs(y_new - y_old) / (jnp.abs(y_old) + layout.scale), axis=-1)
 
 
 class Beat(eqx.Module):
-    """One integrated beat (states in `cvsjax.STATE_NAMES` order).
+    """One integrated beat (states in `layout.names` order).
 
     **Fields:** `y_start`, `y_end`: the states at t = 0 and t = T; `ts`: save times [s];
     `trace`: the states there; `steps`: solver steps (accepted and rejected); `ok`: the
-    integrator reached T; `segments`: event segments (exact law; 1 for the smooth law).
+    integrator reached T; `segments`: event segments (exact law; 1 for the smooth law);
+    `layout`: the configuration's `cvsjax.layout.Layout`.
     """
 
-    y_start: Float[Array, "... 12"]
-    y_end: Float[Array, "... 12"]
-    ts: Float[Array, "... n"]
-    trace: Float[Array, "... n 12"]
+    y_start: Float[Array, "... n"]
+    y_end: Float[Array, "... n"]
+    ts: Float[Array, "... k"]
+    trace: Float[Array, "... k n"]
     steps: Int[Array, "..."]
     ok: Bool[Array, "..."]
     segments: Int[Array, "..."]
+    layout: Layout = eqx.field(static=True)
 
     @property
     def change(self):
         """`state_change` over the beat."""
-        return state_change(self.y_start, self.y_end)
+        return state_change(self.y_start, self.y_end, self.layout)
 
 
 def _smooth_beat(params, smoothing, y0, ts, solver: Solver, adjoint):
@@ -81,7 +77,7 @@ def _smooth_beat(params, smoothing, y0, ts, solver: Solver, adjoint):
     if isinstance(solver, Rodas4):
         y1, ys, steps, ok = rosenbrock.solve(
             lambda t, y: vector_field(t, y, params, "smooth", smoothing), 0.0, period, y0, ts,
-            rtol=solver.rtol, atol=solver.atol, max_steps=solver.max_steps, sparsity=_SPARSITY,
+            rtol=solver.rtol, atol=solver.atol, max_steps=solver.max_steps, sparsity=_sparsity(layout_of(params)),
         )  # fmt: skip
         return y1, ys, steps, ok, jnp.asarray(1)
     term = diffrax.ODETerm(lambda t, y, _: vector_field(t, y, params, "smooth", smoothing))
@@ -140,7 +136,7 @@ def _exact_beat(params, y0, ts, solver: Kvaerno5, adjoint):
 
 def beat(
     params,
-    y0: Float[Array, "12"],
+    y0: Float[Array, " n"],
     *,
     valve_law: str = "smooth",
     smoothing: Smoothing | None = None,
@@ -170,7 +166,7 @@ def beat(
         y1, trace, steps, ok, seg = _smooth_beat(params, smoothing, y0, ts, solver, adjoint)
     else:
         y1, trace, steps, ok, seg = _exact_beat(params, y0, ts, solver, adjoint)
-    return Beat(y0, y1, ts, trace, steps, ok, seg)
+    return Beat(y0, y1, ts, trace, steps, ok, seg, layout_of(params))
 
 
 @functools.partial(jax.jit, static_argnames=("valve_law", "n_points"))
@@ -181,9 +177,9 @@ def compiled_beat(params, smoothing, y0, solver, valve_law, n_points):
                 n_points=n_points)  # fmt: skip
 
 
-def state_scale(y0):
+def state_scale(y0, layout: Layout):
     """Scale of the reduced coordinates for acceleration: |z0| + 1 ml, ml/s, 0.01 cm^2(/s)."""
-    return jnp.abs(reduce_state(y0)) + reduce_state(jnp.asarray(_STATE_SCALE))
+    return jnp.abs(layout.reduce(y0)) + layout.reduce(jnp.asarray(layout.scale))
 
 
 __all__ = ["Beat", "beat", "compiled_beat", "state_change", "state_scale", "VALVE_LAWS", "N_POINTS"]

@@ -1,4 +1,5 @@
-"""The closed loop: state layout, signals, vector field and the exact law's events."""
+"""The closed loop: signals, vector field and the exact law's events of any configuration
+(its state layout: `cvsjax.layout`)."""
 
 from __future__ import annotations
 
@@ -8,34 +9,30 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import valves
-from .heart import driver, ventricles
+from .heart import atrial_activation, atrial_pressure, driver, ventricles
+from .layout import BASE_STATES, Layout, layout_of
+from .parameters import VALVES
 from .smoothing import Smoothing
 
-STATE_NAMES = (
-    "V_pu", "Q_mt", "V_lv", "Q_av", "V_ao", "V_vc",
-    "Q_tc", "V_rv", "Q_pv", "V_pa", "A_mt", "dA_mt",
-)  # fmt: skip
+STATE_NAMES = BASE_STATES
+"""The states of the paper's configurations (docs/model.md section 2); any configuration's
+are `layout_of(params).names` (active atria and other aperture valves append theirs)."""
 N_STATES = len(STATE_NAMES)
 IDX = {n: i for i, n in enumerate(STATE_NAMES)}
-VOLUMES = ("V_pu", "V_lv", "V_ao", "V_vc", "V_rv", "V_pa")
-VOLUME_IDX = tuple(IDX[n] for n in VOLUMES)
-VALVES = ("mt", "av", "tc", "pv")
-"""Valve order of the exact law's modes and events."""
-
-_ELIMINATED = IDX["V_pu"]
-_KEEP = tuple(i for i in range(N_STATES) if i != _ELIMINATED)
-_OTHER_VOLUMES = tuple(_KEEP.index(i) for i in VOLUME_IDX if i != _ELIMINATED)
+"""Index of each of the paper's states: the same in every configuration."""
+_PAPER = Layout(False, ("aperture", "heaviside", "heaviside", "heaviside"))
+VOLUMES = _PAPER.volumes
+VOLUME_IDX = _PAPER.volume_idx
 
 
-def reduce_state(y: Float[Array, "... 12"]) -> Float[Array, "... 11"]:
-    """The 11 coordinates left free by the volume constraint: the state without V_pu."""
-    return y[..., jnp.array(_KEEP)]
+def reduce_state(y, layout: Layout = _PAPER):
+    """The coordinates left free by the volume constraint: the state without V_pu."""
+    return layout.reduce(y)
 
 
-def full_state(z: Float[Array, "... 11"], v_total) -> Float[Array, "... 12"]:
-    """The 12-state from reduced `z`, with V_pu = V_total - the other five volumes [ml]."""
-    v_pu = v_total - jnp.sum(z[..., jnp.array(_OTHER_VOLUMES)], axis=-1)
-    return jnp.insert(z, _ELIMINATED, v_pu, axis=-1)
+def full_state(z, v_total, layout: Layout = _PAPER):
+    """The state from reduced `z`, with V_pu = V_total - the other volumes [ml]."""
+    return layout.full(z, v_total)
 
 
 SIGNAL_UNITS = {
@@ -46,13 +43,31 @@ SIGNAL_UNITS = {
     "Q_mt": "ml/s", "Q_av": "ml/s", "Q_tc": "ml/s", "Q_pv": "ml/s", "Q_sys": "ml/s",
     "Q_pul": "ml/s",
     "A_mt": "cm^2", "dA_mt": "cm^2/s", "v_mt": "cm/s", "e": "-",
+    # active atria (section 11.1)
+    "P_la": "mmHg", "P_ra": "mmHg", "V_la": "ml", "V_ra": "ml", "Q_pula": "ml/s",
+    "Q_vcra": "ml/s", "e_a": "-",
+    # aperture law on the other valves (section 11.2)
+    "A_av": "cm^2", "dA_av": "cm^2/s", "A_tc": "cm^2", "dA_tc": "cm^2/s",
+    "A_pv": "cm^2", "dA_pv": "cm^2/s",
 }  # fmt: skip
-SIGNAL_NAMES = tuple(SIGNAL_UNITS)
+"""Every signal of any configuration and its unit."""
+SIGNAL_NAMES = tuple(SIGNAL_UNITS)[: tuple(SIGNAL_UNITS).index("P_la")]
+"""The signals of the paper's configurations (docs/model.md section 1)."""
+ATRIAL_SIGNALS = ("P_la", "P_ra", "V_la", "V_ra", "Q_pula", "Q_vcra", "e_a")
 
 
-def signals(tau, y: Float[Array, "... 12"], params) -> dict[str, Float[Array, "..."]]:
-    """Every signal of docs/model.md section 1 at beat time `tau` [s] and state `y` (12,)."""
-    s = {n: y[..., i] for n, i in IDX.items()}
+def signal_names(params) -> tuple[str, ...]:
+    """The signals of `params`' configuration: `SIGNAL_NAMES`, then the atria's, then the
+    other aperture valves' areas."""
+    lay = layout_of(params)
+    extra = ATRIAL_SIGNALS if lay.atria else ()
+    return SIGNAL_NAMES + extra + tuple(n for n in lay.names if n not in BASE_STATES + extra)
+
+
+def signals(tau, y: Float[Array, "... n"], params) -> dict[str, Float[Array, "..."]]:
+    """Every signal of docs/model.md sections 1 and 11 at beat time `tau` [s] and state `y`."""
+    lay = layout_of(params)
+    s = {n: y[..., i] for n, i in lay.idx.items()}
     e = driver(tau, params)
     p_lv, p_rv, v_spt, p_peri = ventricles(s["V_lv"], s["V_rv"], e, params)
     p_ao = params.E_ao * s["V_ao"]
@@ -65,6 +80,14 @@ def signals(tau, y: Float[Array, "... 12"], params) -> dict[str, Float[Array, ".
         Q_sys=(p_ao - p_vc) / params.R_sys, Q_pul=(p_pa - p_pu) / params.R_pul,
         v_mt=s["Q_mt"] / valves.regularised_area(s["A_mt"], params),
     )  # fmt: skip
+    if lay.atria:
+        e_a = atrial_activation(tau, params)
+        p_la = atrial_pressure(s["V_la"], e_a, params, "la")
+        p_ra = atrial_pressure(s["V_ra"], e_a, params, "ra")
+        s.update(
+            e_a=e_a, P_la=p_la, P_ra=p_ra, Q_pula=(p_pu - p_la) / params.R_pula,
+            Q_vcra=(p_vc - p_ra) / params.R_vcra,
+        )  # fmt: skip
     return s
 
 
@@ -75,141 +98,73 @@ def signals_on_grid(
     return jax.vmap(lambda t, y: signals(t, y, params))(ts, trace)
 
 
-def pressure_drops(s):
+def pressure_drops(s, params):
     """dP = P_up - P_down of each valve, in `VALVES` order [mmHg]."""
-    return (
-        s["P_pu"] - s["P_lv"], s["P_lv"] - s["P_ao"],
-        s["P_vc"] - s["P_rv"], s["P_rv"] - s["P_pa"],
-    )  # fmt: skip
+    ends = layout_of(params).valve_connection
+    return tuple(s[f"P_{ends[v].up}"] - s[f"P_{ends[v].down}"] for v in VALVES)
+
+
+def _valve_models(params):
+    return [valves.VALVE_MODEL_TYPES[params.valve_model(v)] for v in VALVES]
 
 
 def vector_field(
-    tau, y: Float[Array, "12"], params, law: str, smoothing: Smoothing, modes=None
-) -> Float[Array, "12"]:
-    """dy/dt of the closed loop (12,).
+    tau, y: Float[Array, " n"], params, law: str, smoothing: Smoothing, modes=None
+) -> Float[Array, " n"]:
+    """dy/dt of the closed loop, in `layout_of(params).names` order.
 
     **Arguments:**
-    - `tau`: time within the beat [s]; `y`: state in `STATE_NAMES` order.
-    - `law`: "exact" (gates are the 0/1 `modes`, one per valve in `VALVES` order; for the
-      aperture mitral the mode is 1 while the aperture moves) or "smooth" (gates from the
+    - `tau`: time within the beat [s]; `y`: the state.
+    - `law`: "exact" (gates are the 0/1 `modes`, one per valve in `VALVES` order; for an
+      aperture valve the mode is 1 while the aperture moves) or "smooth" (gates from the
       surrogates of `smoothing`; `modes` unused).
     """
+    lay = layout_of(params)
     s = signals(tau, y, params)
-    drops = pressure_drops(s)
-    flows = [s["Q_mt"], s["Q_av"], s["Q_tc"], s["Q_pv"]]
-    rs = [params.R_mt, params.R_av, params.R_tc, params.R_pv]
-    ls = [params.L_mt, params.L_av, params.L_tc, params.L_pv]
-    dq, seen = [], []
-    for k in range(4):
-        if k == 0 and params.mitral == "aperture":
-            dq.append(None)
-            seen.append(flows[0])  # backflow allowed, not gated
-            continue
-        if law == "exact":
-            gate = modes[k]
-        else:
-            gate = valves.smith_gate_smooth(drops[k], flows[k], smoothing)
-        dq.append(valves.smith_flow_rate(drops[k], flows[k], rs[k], ls[k], gate))
-        seen.append(valves.smith_flow_seen(flows[k], law, smoothing))
-
-    zero = jnp.zeros_like(s["A_mt"])
-    if params.mitral == "aperture":
-        area, d_area, dp = s["A_mt"], s["dA_mt"], drops[0]
-        accel = valves.aperture_acceleration(dp, area, d_area, params)
-        if law == "exact":
-            gate = modes[0]
-            dd_area = gate * accel
-        else:
-            gate = valves.aperture_gate_smooth(dp, area, params, smoothing)
-            dd_area = gate * accel - (1.0 - gate) * d_area / smoothing.relax
-        da = gate * d_area
-        r, ell = valves.mitral_resistance_inertance(area, params)
-        dq[0] = (dp - r * flows[0]) / ell + flows[0] * da / valves.regularised_area(area, params)
-    else:
-        da, dd_area = zero, zero
-
-    q_mt, q_av, q_tc, q_pv = seen
-    d = {
-        "V_pu": s["Q_pul"] - q_mt,
-        "Q_mt": dq[0],
-        "V_lv": q_mt - q_av,
-        "Q_av": dq[1],
-        "V_ao": q_av - s["Q_sys"],
-        "V_vc": s["Q_sys"] - q_tc,
-        "Q_tc": dq[2],
-        "V_rv": q_tc - q_pv,
-        "Q_pv": dq[3],
-        "V_pa": q_pv - s["Q_pul"],
-        "A_mt": da,
-        "dA_mt": dd_area,
-    }
-    return jnp.stack([d[n] for n in STATE_NAMES], axis=-1)
+    drops = pressure_drops(s, params)
+    d = {"A_mt": jnp.zeros_like(s["A_mt"]), "dA_mt": jnp.zeros_like(s["A_mt"])}
+    seen = {}
+    for k, (v, model) in enumerate(zip(VALVES, _valve_models(params))):
+        mode = None if modes is None else modes[k]
+        rates, seen[v] = model.derivatives(
+            v, drops[k], s, valves.valve_parameters(params, v), params, law, smoothing, mode
+        )
+        d.update(rates)
+    flow = {c.name: seen[c.valve] if c.valve else s[c.name] for c in lay.connections}
+    for chamber in lay.chambers:
+        inflow = [flow[c.name] for c in lay.connections if c.down == chamber]
+        outflow = [flow[c.name] for c in lay.connections if c.up == chamber]
+        d[f"V_{chamber}"] = sum(inflow[1:], inflow[0]) - sum(outflow[1:], outflow[0])
+    return jnp.stack([d[n] for n in lay.names], axis=-1)
 
 
-def _jacobian_pattern():
-    """Which entries of [df/dt, df/dy] of `vector_field` can be nonzero (12, 13), from the
-    equations: a pressure depends on its chamber's volume (both ventricles' on V_lv, V_rv
-    and, through the driver, t); a volume's rate on its valves' flows and the
-    resistances' pressures; a valve's flow rate on its pressure drop and flow (the
-    mitral's also on A_mt, dA_mt); the aperture on the mitral pressure drop, A_mt, dA_mt.
-    Checked against the dense Jacobian (tests/test_equations.py)."""
-    pressure = {"P_pu": ["V_pu"], "P_lv": ["t", "V_lv", "V_rv"], "P_rv": ["t", "V_lv", "V_rv"],
-                "P_ao": ["V_ao"], "P_vc": ["V_vc"], "P_pa": ["V_pa"]}  # fmt: skip
-    drop = {"mt": ("P_pu", "P_lv"), "av": ("P_lv", "P_ao"), "tc": ("P_vc", "P_rv"),
-            "pv": ("P_rv", "P_pa")}  # fmt: skip
-    of = lambda *ps: [v for p in ps for v in pressure[p]]  # noqa: E731
-    rows = {
-        "V_pu": ["Q_mt", *of("P_pa", "P_pu")],
-        "V_lv": ["Q_mt", "Q_av"],
-        "V_ao": ["Q_av", *of("P_ao", "P_vc")],
-        "V_vc": ["Q_tc", *of("P_ao", "P_vc")],
-        "V_rv": ["Q_tc", "Q_pv"],
-        "V_pa": ["Q_pv", *of("P_pa", "P_pu")],
-        "A_mt": ["A_mt", "dA_mt", *of(*drop["mt"])],
-        "dA_mt": ["A_mt", "dA_mt", *of(*drop["mt"])],
-    }
-    for v in VALVES:
-        rows[f"Q_{v}"] = [f"Q_{v}", *of(*drop[v])]
-    rows["Q_mt"] += ["A_mt", "dA_mt"]
-    columns = ("t", *STATE_NAMES)
-    pattern = np.zeros((len(STATE_NAMES), len(columns)), bool)
-    for name, deps in rows.items():
-        pattern[IDX[name], [columns.index(d) for d in deps]] = True
-    return pattern
-
-
-JACOBIAN_PATTERN = _jacobian_pattern()
+JACOBIAN_PATTERN = _PAPER.jacobian_pattern
+"""The sparsity pattern of the paper's configurations (`Layout.jacobian_pattern`)."""
 
 
 # ---- the exact law: modes and events --------------------------------------------------
 
-AREA_EVENT_SCALE = 100.0
-"""mmHg per cm^2 when the aperture's area and pressure conditions are compared."""
+AREA_EVENT_SCALE = valves.AREA_EVENT_SCALE
 
 
 def modes_from_state(tau, y, params):
     """The exact law's valve modes implied by a state: open (1) / closed (0) per valve.
 
-    Smith valves are open when dP > 0 or Q > 0; the aperture moves when dP > 0 or A > dc.
+    Smith valves are open when dP > 0 or Q > 0; an aperture moves when dP > 0 or A > dc.
     """
     s = signals(tau, y, params)
-    drops = pressure_drops(s)
-    flows = (s["Q_mt"], s["Q_av"], s["Q_tc"], s["Q_pv"])
-    m = [((dp > 0) | (q > 0)) for dp, q in zip(drops, flows)]
-    if params.mitral == "aperture":
-        m[0] = (drops[0] > 0) | (s["A_mt"] > params.dc)
+    drops = pressure_drops(s, params)
+    m = [model.mode(v, dp, s, valves.valve_parameters(params, v))
+         for v, dp, model in zip(VALVES, drops, _valve_models(params))]  # fmt: skip
     return jnp.stack(m).astype(jnp.float64)
 
 
 def event_conditions(tau, y, params, modes):
     """Per valve, a value > 0 while the valve keeps its mode and <= 0 when it switches."""
     s = signals(tau, y, params)
-    drops = pressure_drops(s)
-    flows = (s["Q_mt"], s["Q_av"], s["Q_tc"], s["Q_pv"])
-    c = [jnp.where(m > 0.5, q, -dp) for m, q, dp in zip(modes, flows, drops)]
-    if params.mitral == "aperture":
-        moving = jnp.maximum(drops[0], AREA_EVENT_SCALE * (s["A_mt"] - params.dc))
-        c[0] = jnp.where(modes[0] > 0.5, moving, -drops[0])
+    drops = pressure_drops(s, params)
+    c = [model.event(v, dp, s, valves.valve_parameters(params, v), m)
+         for v, dp, model, m in zip(VALVES, drops, _valve_models(params), modes)]  # fmt: skip
     return jnp.stack(c)
 
 
@@ -217,11 +172,7 @@ def apply_switches(y, modes, switch, params):
     """Flip the modes where `switch`; a closing Smith valve sets Q to 0, a freezing
     aperture sets A = dc and dA = 0 (docs/model.md section 7)."""
     closing = switch & (modes > 0.5)
-    flow_idx = [IDX["Q_mt"], IDX["Q_av"], IDX["Q_tc"], IDX["Q_pv"]]
-    for k, i in enumerate(flow_idx):
-        if k == 0 and params.mitral == "aperture":
-            y = y.at[IDX["A_mt"]].set(jnp.where(closing[0], params.dc, y[IDX["A_mt"]]))
-            y = y.at[IDX["dA_mt"]].set(jnp.where(closing[0], 0.0, y[IDX["dA_mt"]]))
-        else:
-            y = y.at[i].set(jnp.where(closing[k], 0.0, y[i]))
+    idx = layout_of(params).idx
+    for k, (v, model) in enumerate(zip(VALVES, _valve_models(params))):
+        y = model.reset(v, y, idx, valves.valve_parameters(params, v), closing[k])
     return y, jnp.where(switch, 1.0 - modes, modes)

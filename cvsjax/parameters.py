@@ -4,9 +4,11 @@ Every leaf is a float64 array named by its public flat name (docs/model.md secti
 ``params.Ees_lvf`` is the name a user types everywhere (API, CLI ``--set``, JSON keys,
 fits).  A flat tree, rather than one module per chamber, keeps a single spelling of each
 name and needs no name <-> path table; the per-part structure lives in the equations
-(``heart.wall_pressure(v, e, params, "lvf")``).  Two static fields configure the model and
-select a compiled variant: ``mitral`` ("heaviside" or "aperture") and ``rl_form``
-("scaled" or "poiseuille").
+(``heart.wall_pressure(v, e, params, "lvf")``).  Static fields, the *options* of
+`OPTIONS`, configure the model and select a compiled variant: a valve model per valve
+(``mitral``, ``aortic``, ``tricuspid``, ``pulmonary``: "heaviside", Smith's law, or
+"aperture", Paeme's; "smith" is read as "heaviside"), ``atria`` ("none" or "active",
+docs/model.md section 11) and ``rl_form`` ("scaled" or "poiseuille", the mitral aperture's).
 """
 
 from __future__ import annotations
@@ -27,8 +29,29 @@ from jaxtyping import Array, Float
 
 from .files import atomic_write_text
 
-MITRAL_MODELS = ("heaviside", "aperture")
+VALVE_MODELS = ("heaviside", "aperture")
+"""Valve models: Smith's "open on pressure, close on flow" law, or the aperture law."""
+MITRAL_MODELS = VALVE_MODELS
+VALVE_MODEL_ALIASES = {"smith": "heaviside"}
+ATRIA = ("none", "active")
 RL_FORMS = ("scaled", "poiseuille")
+VALVES = ("mt", "av", "tc", "pv")
+"""The four valves, in the order of the exact law's modes and events."""
+VALVE_OPTIONS = {"mt": "mitral", "av": "aortic", "tc": "tricuspid", "pv": "pulmonary"}
+"""The option that sets each valve's model."""
+OPTIONS: dict[str, tuple[str, ...]] = {
+    "mitral": VALVE_MODELS, "aortic": VALVE_MODELS, "tricuspid": VALVE_MODELS,
+    "pulmonary": VALVE_MODELS, "atria": ATRIA, "rl_form": RL_FORMS,
+}  # fmt: skip
+"""Options (static fields, strings) -> their values; set like parameters (`with_values`,
+`--set atria=active`, JSON files, sweep configs)."""
+APERTURE_PARAMETERS = ("Ks", "omega", "D", "Amax", "dc")
+
+
+def valve_parameter(name: str, valve: str) -> str:
+    """Flat name of an aperture parameter of `valve`: the mitral's keep section 8's names
+    (`Ks`), the others carry the valve's suffix (`Ks_av`)."""
+    return name if valve == "mt" else f"{name}_{valve}"
 
 # name: (unit, lower bound, lower bound inclusive?, description)
 _POS = (0.0, False)
@@ -44,6 +67,30 @@ def _walls():
         rows[f"V0_{w}"] = ("ml", *_ANY, f"EDPVR volume at zero pressure, {what}")
         rows[f"lambda_{w}"] = ("1/ml", *_POS, f"EDPVR stiffness, {what}")
         rows[f"P0_{w}"] = ("mmHg", *_POS, f"EDPVR pressure scale, {what}")
+    return rows
+
+
+def _atria():
+    rows = {}
+    for c, what in (("la", "left atrium"), ("ra", "right atrium")):
+        rows[f"E_act_{c}"] = ("mmHg/ml", *_NONNEG, f"active elastance, {what} (0: no contraction)")
+        rows[f"E_pass_{c}"] = ("mmHg/ml", *_POS, f"passive elastance, {what}")
+        rows[f"V0_{c}"] = ("ml", *_ANY, f"volume at zero transmural pressure, {what}")
+    rows["B_a"] = ("s^-2", *_POS, "atrial activation width")
+    rows["AV_delay"] = ("s", *_ANY, "atrio-ventricular delay (atrial peak before the ventricular)")
+    rows["R_pula"] = ("mmHg s/ml", *_POS, "pulmonary vein - left atrium resistance")
+    rows["R_vcra"] = ("mmHg s/ml", *_POS, "vena cava - right atrium resistance")
+    return rows
+
+
+def _apertures():
+    rows = {}
+    for v, what in (("av", "aortic"), ("tc", "tricuspid"), ("pv", "pulmonary")):
+        rows[f"Ks_{v}"] = ("1/Pa", *_NONNEG, f"{what} aperture static gain")
+        rows[f"Amax_{v}"] = ("cm^2", *_POS, f"maximal {what} area")
+        rows[f"omega_{v}"] = ("rad/s", *_POS, f"{what} aperture eigenfrequency")
+        rows[f"D_{v}"] = ("-", *_NONNEG, f"{what} aperture damping ratio")
+        rows[f"dc_{v}"] = ("cm^2", *_NONNEG, f"{what} closure defect (must be < Amax_{v})")
     return rows
 
 
@@ -80,6 +127,8 @@ FIELDS: dict[str, tuple[str, float, bool, str]] = {
     "mu": ("Pa s", *_POS, "blood viscosity (poiseuille form)"),
     "rho": ("kg/m^3", *_POS, "blood density (poiseuille form)"),
     "l_mt": ("m", *_POS, "blood column length (poiseuille form)"),
+    **_atria(),
+    **_apertures(),
 }
 NAMES: tuple[str, ...] = tuple(FIELDS)
 UNITS: dict[str, str] = {k: v[0] for k, v in FIELDS.items()}
@@ -91,6 +140,10 @@ def _as_float_array(x):
 
 def _field():
     return eqx.field(converter=_as_float_array)
+
+
+def _valve_model(x):
+    return VALVE_MODEL_ALIASES.get(x, x)
 
 
 def _is_concrete(x) -> bool:
@@ -151,14 +204,45 @@ class Parameters(eqx.Module):
     mu: jax.Array = _field()
     rho: jax.Array = _field()
     l_mt: jax.Array = _field()
-    mitral: str = eqx.field(static=True, default="aperture")
+    E_act_la: jax.Array = _field()
+    E_pass_la: jax.Array = _field()
+    V0_la: jax.Array = _field()
+    E_act_ra: jax.Array = _field()
+    E_pass_ra: jax.Array = _field()
+    V0_ra: jax.Array = _field()
+    B_a: jax.Array = _field()
+    AV_delay: jax.Array = _field()
+    R_pula: jax.Array = _field()
+    R_vcra: jax.Array = _field()
+    Ks_av: jax.Array = _field()
+    Amax_av: jax.Array = _field()
+    omega_av: jax.Array = _field()
+    D_av: jax.Array = _field()
+    dc_av: jax.Array = _field()
+    Ks_tc: jax.Array = _field()
+    Amax_tc: jax.Array = _field()
+    omega_tc: jax.Array = _field()
+    D_tc: jax.Array = _field()
+    dc_tc: jax.Array = _field()
+    Ks_pv: jax.Array = _field()
+    Amax_pv: jax.Array = _field()
+    omega_pv: jax.Array = _field()
+    D_pv: jax.Array = _field()
+    dc_pv: jax.Array = _field()
+    mitral: str = eqx.field(static=True, default="aperture", converter=_valve_model)
     rl_form: str = eqx.field(static=True, default="scaled")
+    aortic: str = eqx.field(static=True, default="heaviside", converter=_valve_model)
+    tricuspid: str = eqx.field(static=True, default="heaviside", converter=_valve_model)
+    pulmonary: str = eqx.field(static=True, default="heaviside", converter=_valve_model)
+    atria: str = eqx.field(static=True, default="none")
 
     def __check_init__(self):
-        if self.mitral not in MITRAL_MODELS:
-            raise ValueError(f"mitral = {self.mitral!r}: expected one of {MITRAL_MODELS}")
-        if self.rl_form not in RL_FORMS:
-            raise ValueError(f"rl_form = {self.rl_form!r}: expected one of {RL_FORMS}")
+        for option, choices in OPTIONS.items():
+            if getattr(self, option) not in choices:
+                raise ValueError(
+                    f"{option} = {getattr(self, option)!r}: expected one of {choices}"
+                    + (" (or 'smith')" if choices == VALVE_MODELS else "")
+                )
         for name, (unit, low, inclusive, _) in FIELDS.items():
             value = getattr(self, name)
             if not _is_concrete(value):
@@ -172,15 +256,18 @@ class Parameters(eqx.Module):
                     f"parameter {name} = {v!r} [{unit}] is invalid: expected a finite "
                     f"value in {rng}"
                 )
-        dc, amax = self.dc, self.Amax
-        if _is_concrete(dc) and _is_concrete(amax):
+        for valve in VALVES:
+            dc_name, amax_name = (valve_parameter(n, valve) for n in ("dc", "Amax"))
+            dc, amax = getattr(self, dc_name), getattr(self, amax_name)
+            if not (_is_concrete(dc) and _is_concrete(amax)):
+                continue
             dc_a, amax_a = np.broadcast_arrays(np.asarray(dc), np.asarray(amax))
             bad = dc_a >= amax_a
             if bad.any():
                 i = int(np.argmax(bad.ravel()))
                 raise ValueError(
-                    f"parameter dc = {float(dc_a.flat[i])!r} [cm^2] is invalid: expected "
-                    f"0 <= dc < Amax = {float(amax_a.flat[i])!r}"
+                    f"parameter {dc_name} = {float(dc_a.flat[i])!r} [cm^2] is invalid: "
+                    f"expected 0 <= {dc_name} < {amax_name} = {float(amax_a.flat[i])!r}"
                 )
 
     @property
@@ -188,21 +275,29 @@ class Parameters(eqx.Module):
         """Beat period T = 60 / HR [s]."""
         return 60.0 / self.HR
 
+    @property
+    def options(self) -> dict[str, str]:
+        """The options (static fields) of `OPTIONS`: the model configuration."""
+        return {k: getattr(self, k) for k in OPTIONS}
+
+    def valve_model(self, valve: str) -> str:
+        """"heaviside" or "aperture": the model of `valve` (mt, av, tc, pv)."""
+        return getattr(self, VALVE_OPTIONS[valve])
+
     def to_dict(self) -> dict[str, Any]:
-        """Flat name -> value (floats, or lists for batched leaves), plus the two options."""
+        """Flat name -> value (floats, or lists for batched leaves), plus the options."""
         out: dict[str, Any] = {}
         for name in NAMES:
             arr = np.asarray(getattr(self, name))
             out[name] = float(arr) if arr.ndim == 0 else arr.tolist()
-        out["mitral"] = self.mitral
-        out["rl_form"] = self.rl_form
+        out.update(self.options)
         return out
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any], base: Parameters | None = None) -> Parameters:
         """Build from flat names; names missing from `values` are taken from `base`."""
         values = dict(values)
-        options = {k: values.pop(k) for k in ("mitral", "rl_form") if k in values}
+        options = {k: values.pop(k) for k in OPTIONS if k in values}
         check_names(values)
         if base is None:
             missing = [n for n in NAMES if n not in values]
@@ -219,9 +314,9 @@ def suggest(name: str, valid) -> str:
 
 
 def check_names(values: Mapping[str, Any]) -> None:
-    """Raise `ValueError` for any name that is not a parameter."""
+    """Raise `ValueError` for any name that is not a parameter (or an option)."""
     for name in values:
-        if name not in FIELDS:
+        if name not in FIELDS and name not in OPTIONS:
             raise ValueError(
                 f"unknown parameter {name!r}{suggest(name, NAMES)}; valid names: {', '.join(NAMES)}"
             )
@@ -230,7 +325,7 @@ def check_names(values: Mapping[str, Any]) -> None:
 def with_values(params: Parameters, **values) -> Parameters:
     """Copy of `params` with flat-named values replaced (validated).
 
-    `mitral=` and `rl_form=` may also be given. Raises `ValueError` for an unknown name
+    Options (`OPTIONS`: `atria="active"`, `aortic="aperture"`, ...) may also be given. Raises `ValueError` for an unknown name
     or an invalid value.
     """
     return Parameters.from_dict(values, base=params)
@@ -292,6 +387,20 @@ _HEALTHY = {
     "mu": 0.004,
     "rho": 1060.0,
     "l_mt": 0.01,
+    # active atria (docs/model.md section 11.1; unused while atria = "none")
+    "E_act_la": 0.29,
+    "E_pass_la": 0.12,
+    "V0_la": 4.0,
+    "E_act_ra": 0.06,
+    "E_pass_ra": 0.07,
+    "V0_ra": 4.0,
+    "B_a": 290.0,
+    "AV_delay": 0.25,
+    "R_pula": 0.024,
+    "R_vcra": 0.01,
+    # the aperture law on the other valves (section 11.2; unused while they are Smith's)
+    **{f"{k}_{v}": x for v, amax in (("av", 3.0), ("tc", 5.0), ("pv", 3.0))
+       for k, x in (("Ks", 0.05), ("Amax", amax), ("omega", 30.0), ("D", 10.0), ("dc", 0.0))},
 }
 
 _PRESETS: dict[str, dict[str, Any]] = {
@@ -309,11 +418,19 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "mitral": "aperture",
     },
 }
+_PRESETS["healthy_atria"] = {**_PRESETS["healthy"], "atria": "active"}
+_PRESETS["imi_atria"] = {**_PRESETS["imi"], "atria": "active"}
+_PRESETS["healthy_dynamic_valves"] = {
+    **_PRESETS["healthy_atria"], "aortic": "aperture", "tricuspid": "aperture",
+    "pulmonary": "aperture",
+}  # fmt: skip
 PRESETS: tuple[str, ...] = tuple(_PRESETS)
 
 
 def preset(name: str) -> Parameters:
-    """The parameter tree of a named preset: smith2004, healthy_heaviside, healthy, imi."""
+    """The parameter tree of a named preset: smith2004, healthy_heaviside, healthy, imi (the
+    paper's, docs/model.md section 8) and healthy_atria, imi_atria, healthy_dynamic_valves
+    (section 11)."""
     if name not in _PRESETS:
         raise ValueError(
             f"unknown preset {name!r}{suggest(name, PRESETS)}; valid presets: {', '.join(PRESETS)}"
@@ -321,16 +438,27 @@ def preset(name: str) -> Parameters:
     return Parameters.from_dict(_PRESETS[name])
 
 
-def initial_state(params: Parameters) -> Float[Array, "... 12"]:
-    """Smith's start state scaled to V_total: volumes [ml], flows 0, A = dc, dA = 0."""
-    from .model import STATE_NAMES
+_ATRIAL_START = {"V_la": ("V_pu", 40.0), "V_ra": ("V_vc", 40.0)}
+"""Start volumes of the atria [ml at 1500 ml], taken from the veins that feed them."""
 
+
+def initial_state(params: Parameters) -> Float[Array, "... n"]:
+    """Smith's start state scaled to V_total: volumes [ml], flows 0, each aperture's A = dc,
+    dA = 0; active atria start at 40 ml each, taken from V_pu and V_vc (the steady state
+    does not depend on the split). States in `cvsjax.layout.layout_of(params).names` order."""
+    from .layout import layout_of
+
+    names = layout_of(params).names
+    start = dict(_SMITH_VOLUMES)
+    for atrium, (vein, volume) in _ATRIAL_START.items():
+        if atrium in names:
+            start[atrium], start[vein] = volume, start[vein] - volume
     scale = params.V_total / 1500.0
-    y = [
-        _SMITH_VOLUMES[n] * scale if n in _SMITH_VOLUMES else jnp.zeros_like(params.V_total)
-        for n in STATE_NAMES
-    ]
-    y[STATE_NAMES.index("A_mt")] = params.dc * jnp.ones_like(params.V_total)
+    zero = jnp.zeros_like(params.V_total)
+    y = [start[n] * scale if n in start else zero for n in names]
+    for valve in VALVES:
+        if f"A_{valve}" in names:
+            y[names.index(f"A_{valve}")] = getattr(params, valve_parameter("dc", valve)) + zero
     return jnp.stack(y, axis=-1)
 
 
@@ -348,7 +476,9 @@ def load_json(path: str | os.PathLike, base: Parameters | None = None) -> Parame
     if not isinstance(values, dict):
         raise ValueError(f"{path}: expected a JSON object of parameter name -> value")
     for k, v in values.items():
-        if k in ("mitral", "rl_form"):
+        if k in OPTIONS:
+            if not isinstance(v, str):
+                raise ValueError(f"{path}: option {k} = {v!r}: expected one of {OPTIONS[k]}")
             continue
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ValueError(f"{path}: parameter {k} = {v!r}: expected a number")

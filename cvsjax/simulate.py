@@ -19,7 +19,8 @@ import numpy as np
 
 from .integrate import N_POINTS, Beat, compiled_beat
 from .metrics import extremes, nonphysical_detail, physical
-from .model import SIGNAL_NAMES, VOLUME_IDX, signals_on_grid
+from .layout import layout_of
+from .model import signal_names, signals_on_grid
 from .parameters import Parameters, initial_state
 from .results import RESULTS, STEADY_RESULT_NAMES, names_of, with_physical_check
 from .smoothing import Smoothing
@@ -42,7 +43,7 @@ class Solution(eqx.Module):
     - `params`, `valve_law`, `smoothing`: what was simulated.
     - `t`: time within the beat [s] (n_points, from 0 to T inclusive).
     - `traces`: signal name -> values on `t` (every signal of docs/model.md section 1).
-    - `y_start`, `y_final`: state at the start and end of the last beat (`STATE_NAMES`).
+    - `y_start`, `y_final`: state at the start and end of the last beat (`layout_of(params).names`).
     - `beats`: beats integrated (beat-equivalents); `change`: the last beat's
       `state_change`.
     - `status`: the `cvsjax.RESULTS` item; `result` (a property) its name: "converged",
@@ -78,7 +79,7 @@ class Solution(eqx.Module):
         if name == "t":
             return self.t
         if name not in self.traces:
-            raise KeyError(f"unknown signal {name!r}; signals: t, {', '.join(SIGNAL_NAMES)}")
+            raise KeyError(f"unknown signal {name!r}; signals: t, {', '.join(self.traces)}")
         return self.traces[name]
 
     @property
@@ -97,8 +98,8 @@ class Solution(eqx.Module):
 
     @property
     def total_volume(self) -> float:
-        """Sum of the six chamber volumes at the end of the last beat [ml]."""
-        return float(np.sum(self.y_final[list(VOLUME_IDX)]))
+        """Sum of the chamber volumes (six, eight with atria) at the end of the last beat [ml]."""
+        return float(np.sum(self.y_final[list(layout_of(self.params).volume_idx)]))
 
 
 def _progress_printer(progress) -> Callable[[int, float], None] | None:
@@ -200,7 +201,8 @@ def simulate(
       reuse the compilation.
     - `tol`: steady-state tolerance; `max_beats`, `min_beats`: beat limits (all methods).
     - `n_points`: samples of the saved beat.
-    - `y0`: start state (12,) in `STATE_NAMES` order; default Smith's (`initial_state`).
+    - `y0`: start state in `cvsjax.layout.layout_of(params).names` order (12 states for the
+      paper's configurations); default Smith's (`initial_state`).
     - `progress`: True prints the beat and change to stderr; or a callable(beat, change).
     - `throw`: raise `RuntimeError` unless the result is "converged" (under a trace: an
       `equinox.error_if` runtime error).
@@ -243,7 +245,7 @@ def simulate(
         sys.stderr.write("\n")
     last = beats.last
     sig = _signals_on_grid(params, last.ts, last.trace)
-    traces = {n: np.asarray(sig[n]) for n in SIGNAL_NAMES}
+    traces = {n: np.asarray(sig[n]) for n in signal_names(params)}
     t = np.asarray(last.ts)
     detail = ""
     if result == "converged":

@@ -2,7 +2,7 @@
 
 The beat map Phi (start-of-beat state -> state one beat later) conserves total volume, so
 it has an eigenvalue 1 along it: the fixed point is sought in the 11 reduced coordinates
-z of `model.reduce_state`.
+z of `cvsjax.layout.Layout.reduce`.
 Derivatives use forward mode through the smooth law's solve; the exact law's event
 times carry no sensitivities there, so only the smooth law is differentiated.
 """
@@ -20,7 +20,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .integrate import Beat, beat, state_scale
 from .metrics import beat_metrics
-from .model import full_state, reduce_state
+from .layout import layout_of
 from .parameters import Parameters, initial_state, with_values
 from .results import RESULTS, classify
 from .smoothing import Smoothing
@@ -34,7 +34,7 @@ STEADY_N_POINTS = 2
 
 
 class SteadyState(eqx.Module):
-    """What the steady-state iteration found (states in `cvsjax.STATE_NAMES` order).
+    """What the steady-state iteration found (states in `cvsjax.layout.layout_of(params).names` order).
 
     **Fields:**
     - `y_start`: the start-of-beat state whose beat changes it by `change` (< `tol` when
@@ -47,12 +47,12 @@ class SteadyState(eqx.Module):
     - `last`: the last beat integrated (`anderson_loop` only; None from `steady_state`).
     """
 
-    y_start: Float[Array, "... 12"]
+    y_start: Float[Array, "... n"]
     change: Float[Array, "..."]
     beats: Int[Array, "..."]
     result: RESULTS
     history: Float[Array, "... max_beats"]
-    best_y: Float[Array, "... 12"]
+    best_y: Float[Array, "... n"]
     last: Beat | None = None
 
     @property
@@ -80,9 +80,10 @@ def _push(history, row):
 
 
 def _beat_residual_and_trace(z, params, smoothing, solver):
-    out = beat(params, full_state(z, params.V_total), smoothing=smoothing, solver=solver,
+    lay = layout_of(params)
+    out = beat(params, lay.full(z, params.V_total), smoothing=smoothing, solver=solver,
                adjoint=diffrax.ForwardMode())  # fmt: skip
-    return reduce_state(out.y_end) - z, out
+    return lay.reduce(out.y_end) - z, out
 
 
 @jax.jit
@@ -104,27 +105,28 @@ def periodic_state(
     tol: float = 1e-11,
     max_iter: int = 12,
 ):
-    """Fixed point of the smooth law's beat map by Newton shooting from `y0` (12,).
+    """Fixed point of the smooth law's beat map by Newton shooting from `y0`.
 
     Stops when the Newton update is below `tol` relative (or stalls at integrator noise).
     Returns `(y_star, iterations, converged)`. Start from a few brute-force beats.
     """
     smoothing = Smoothing() if smoothing is None else smoothing
     solver = resolve(solver, "smooth")
-    z = reduce_state(jnp.asarray(y0))
+    lay = layout_of(params)
+    z = lay.reduce(jnp.asarray(y0))
     scale = jnp.abs(z) + 1.0
     last = np.inf
     for it in range(1, max_iter + 1):
         res, jac, ok = _newton_pieces(params, smoothing, z, solver)
         if not bool(ok):
-            return full_state(z, params.V_total), it, False
+            return lay.full(z, params.V_total), it, False
         step = jnp.linalg.solve(jac, -res)
         z = z + step
         size = float(jnp.max(jnp.abs(step) / scale))
         if size < tol or (size > 0.5 * last and size < 1e3 * tol):
-            return full_state(z, params.V_total), it, True
+            return lay.full(z, params.V_total), it, True
         last = size
-    return full_state(z, params.V_total), max_iter, False
+    return lay.full(z, params.V_total), max_iter, False
 
 
 def steady_metric_gradient(
@@ -146,7 +148,7 @@ def steady_metric_gradient(
     solver = resolve(solver, "smooth")
     names = tuple(names)
     theta = jnp.stack([jnp.asarray(getattr(params, n), dtype=jnp.float64) for n in names])
-    z_star = reduce_state(jnp.asarray(y_star))
+    z_star = layout_of(params).reduce(jnp.asarray(y_star))
     value, ((f_z, f_theta), (m_z, m_theta)) = _metric_jacobians(
         params, smoothing, z_star, theta, solver, names, metric
     )
@@ -169,7 +171,7 @@ def steady_metrics(params, y_star, *, smoothing=None, solver: Solver | None = No
     """`waveform_metrics` (name -> float) of the smooth-law beat from `y_star`."""
     smoothing = Smoothing() if smoothing is None else smoothing
     solver = resolve(solver, "smooth")
-    out = _steady_metrics(params, smoothing, reduce_state(jnp.asarray(y_star)), solver)
+    out = _steady_metrics(params, smoothing, layout_of(params).reduce(jnp.asarray(y_star)), solver)
     return {k: float(v) for k, v in out.items()}
 
 
@@ -186,7 +188,7 @@ def _metric_jacobians(params, smoothing, z, theta, solver, names, metric):
 
 def steady_state(
     params: Parameters,
-    y0: Float[Array, "12"] | None = None,
+    y0: Float[Array, " n"] | None = None,
     *,
     valve_law: str = "smooth",
     smoothing: Smoothing | None = None,
@@ -238,10 +240,11 @@ def anderson_loop(
     solver = resolve(solver, valve_law)
     run = functools.partial(beat, params, valve_law=valve_law, smoothing=smoothing,
                             solver=solver, n_points=n_points)  # fmt: skip
-    scale = state_scale(y0)
+    lay = layout_of(params)
+    scale = state_scale(y0, lay)
     hist = jnp.zeros((ANDERSON_MEMORY + 1, scale.shape[-1]))
     inf = jnp.asarray(jnp.inf)
-    scaled = lambda y: reduce_state(y) / scale  # noqa: E731
+    scaled = lambda y: lay.reduce(y) / scale  # noqa: E731
     last0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(run, y0))
     history0 = jnp.full((max_beats,), jnp.inf)
 
@@ -257,7 +260,7 @@ def anderson_loop(
         xs, gs = _push(xs, scaled(y)), _push(gs, scaled(out.y_end))
         count = jnp.minimum(count + 1, ANDERSON_MEMORY + 1)
         g_next = jnp.where(k + 1 > ANDERSON_WARMUP, anderson_step(xs, gs, count), gs[-1])
-        y_next = full_state(g_next * scale, params.V_total)
+        y_next = lay.full(g_next * scale, params.V_total)
         y_next = jnp.where(ok, y_next, best_y)
         count = jnp.where(ok, count, 0)
         y_next = jnp.where(done, y, y_next)
@@ -303,19 +306,20 @@ def _ift_tangent(params, t_params, y_star, smoothing, solver, valve_law):
             "steady_state is differentiable with the smooth law only (the exact law's "
             "event times carry no sensitivities)"
         )
-    z_star = reduce_state(y_star)
+    lay = layout_of(params)
+    z_star = lay.reduce(y_star)
 
     def reduced_map(z, p):
         y1 = beat(
-            p, full_state(z, p.V_total), valve_law=valve_law, smoothing=smoothing,
+            p, lay.full(z, p.V_total), valve_law=valve_law, smoothing=smoothing,
             solver=solver, adjoint=diffrax.ForwardMode(), n_points=STEADY_N_POINTS,
         ).y_end  # fmt: skip
-        return reduce_state(y1)
+        return lay.reduce(y1)
 
     jac = jax.jacfwd(reduced_map)(z_star, params)
     _, rhs = jax.jvp(lambda p: reduced_map(z_star, p), (params,), (t_params,))
     dz = jnp.linalg.solve(jnp.eye(jac.shape[0]) - jac, rhs)
-    return jax.jvp(full_state, (z_star, params.V_total), (dz, t_params.V_total))[1]
+    return jax.jvp(lay.full, (z_star, params.V_total), (dz, t_params.V_total))[1]
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
@@ -333,7 +337,7 @@ def _at_fixed_point_jvp(valve_law, primals, tangents):
 
 def steady_beat(
     params: Parameters,
-    y0: Float[Array, "12"] | None = None,
+    y0: Float[Array, " n"] | None = None,
     *,
     valve_law: str = "smooth",
     smoothing: Smoothing | None = None,
@@ -416,7 +420,8 @@ def _steady_beat_jvp(valve_law, max_beats, n_points, primals, tangents):
     zero = lambda x: np.zeros(jnp.shape(x), jax.dtypes.float0)  # noqa: E731
     t_steady = (dy, jnp.zeros_like(steady[1]), zero(steady[2]), jax.tree.map(zero, steady[3]),
                 jnp.zeros_like(steady[4]), jnp.zeros_like(steady[5]))  # fmt: skip
-    t_beat = Beat(dy, dy_end, d_ts, d_trace, zero(b.steps), zero(b.ok), zero(b.segments))
+    t_beat = Beat(dy, dy_end, d_ts, d_trace, zero(b.steps), zero(b.ok), zero(b.segments),
+                  b.layout)
     return out, (t_steady, t_beat)
 
 

@@ -1,13 +1,19 @@
-"""Valve laws: Smith's "open on pressure, close on flow" and the Paeme mitral aperture.
+"""Valve models: Smith's "open on pressure, close on flow" and the Paeme aperture, on any valve.
 
-Both laws share one code path: a law supplies the gate and the positive part, exactly
-(event-driven modes, hard max) or smoothly (`smoothing` surrogates).
+Both share one code path: a model supplies the gate and the positive part, exactly
+(event-driven modes, hard max) or smoothly (`smoothing` surrogates). A valve model is a
+class with the methods of `SmithValve` registered in `VALVE_MODEL_TYPES`: its states,
+derivatives, exact-law mode, event and reset, and Jacobian rows; `cvsjax.layout` and
+`cvsjax.model` take everything else from there.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax.numpy as jnp
 
+from .parameters import APERTURE_PARAMETERS, valve_parameter
 from .smoothing import or_gate, positive_part, step
 
 PA_PER_MMHG = 133.322
@@ -40,29 +46,150 @@ def regularised_area(area, params):
     return jnp.maximum(area + params.eps, 0.01 * params.eps)
 
 
-def mitral_resistance_inertance(area, params):
-    """R_mt(A) [mmHg s/ml] and L_mt(A) [mmHg s^2/ml] of the aperture model (docs/model.md
-    section 7.4)."""
+class ValveParameters(NamedTuple):
+    """One valve's parameters: Smith's R [mmHg s/ml], L [mmHg s^2/ml] (R_v0, L_v0 of the
+    aperture) and the aperture's Ks [1/Pa], omega [rad/s], D [-], Amax, dc [cm^2]."""
+
+    R: object
+    L: object
+    Ks: object
+    omega: object
+    D: object
+    Amax: object
+    dc: object
+
+
+def valve_parameters(params, valve: str) -> ValveParameters:
+    """The `ValveParameters` of `valve` (mt, av, tc, pv): `R_av`, `Ks_av`, ...; the mitral's
+    aperture parameters keep section 8's names (`Ks`, `Amax`, ...)."""
+    aperture = (getattr(params, valve_parameter(n, valve)) for n in APERTURE_PARAMETERS)
+    return ValveParameters(getattr(params, f"R_{valve}"), getattr(params, f"L_{valve}"), *aperture)
+
+
+def aperture_resistance_inertance(area, vp: ValveParameters, params, valve: str = "mt"):
+    """R(A) [mmHg s/ml] and L(A) [mmHg s^2/ml] of an aperture valve (docs/model.md section
+    7.4): form `scaled`, R = R0 (Amax / (A + eps))^2, L = L0 Amax / (A + eps); the
+    `poiseuille` form of `params.rl_form` applies to the mitral only."""
     a = regularised_area(area, params)
-    if params.rl_form == "scaled":
-        return params.R_mt * (params.Amax / a) ** 2, params.L_mt * params.Amax / a
+    if params.rl_form == "scaled" or valve != "mt":
+        return vp.R * (vp.Amax / a) ** 2, vp.L * vp.Amax / a
     a_si = a * CM2_TO_M2
     r = 8.0 * jnp.pi * params.mu * params.l_mt / a_si**2 / SI_PER_MMHG_S_PER_ML
     ell = params.rho * params.l_mt / a_si / SI_PER_MMHG_S_PER_ML
     return r, ell
 
 
-def aperture_gate_smooth(dp, area, params, smoothing):
+def mitral_resistance_inertance(area, params):
+    """`aperture_resistance_inertance` of the mitral valve."""
+    return aperture_resistance_inertance(area, valve_parameters(params, "mt"), params)
+
+
+def aperture_gate_smooth(dp, area, vp: ValveParameters, smoothing):
     """Smooth H(dP > 0 or A > dc), the A step centred `offset` widths above dc."""
-    centre = params.dc + smoothing.offset * smoothing.area
+    centre = vp.dc + smoothing.offset * smoothing.area
     return or_gate(step(dp, smoothing.pressure), step(area - centre, smoothing.area))
 
 
-def aperture_acceleration(dp, area, d_area, params):
+def aperture_acceleration(dp, area, d_area, vp: ValveParameters):
     """omega^2 (Amax - A) Ks dP_Pa - 2 D omega dA - omega^2 A [cm^2/s^2]."""
-    w2 = params.omega**2
+    w2 = vp.omega**2
     return (
-        w2 * (params.Amax - area) * params.Ks * dp * PA_PER_MMHG
-        - 2.0 * params.D * params.omega * d_area
+        w2 * (vp.Amax - area) * vp.Ks * dp * PA_PER_MMHG
+        - 2.0 * vp.D * vp.omega * d_area
         - w2 * area
     )
+
+
+AREA_EVENT_SCALE = 100.0
+"""mmHg per cm^2 when the aperture's area and pressure conditions are compared."""
+
+
+class SmithValve:
+    """Smith's law: dQ/dt = g (dP - R Q) / L, g = H(dP > 0 or Q > 0), the chambers see
+    max(Q, 0); in the exact law a closing valve sets Q to 0 (docs/model.md section 6)."""
+
+    @staticmethod
+    def extra_states(valve: str) -> tuple[str, ...]:
+        """States beyond the flow Q_v."""
+        return ()
+
+    @staticmethod
+    def derivatives(valve, dp, s, vp, params, law, smoothing, mode):
+        """({state: rate}, the flow the chambers see) at signals `s`, drop `dp` [mmHg]."""
+        q = s[f"Q_{valve}"]
+        gate = mode if law == "exact" else smith_gate_smooth(dp, q, smoothing)
+        return {f"Q_{valve}": smith_flow_rate(dp, q, vp.R, vp.L, gate)}, smith_flow_seen(
+            q, law, smoothing
+        )
+
+    @staticmethod
+    def mode(valve, dp, s, vp):
+        """Exact law: open (True) when dP > 0 or Q > 0."""
+        return (dp > 0) | (s[f"Q_{valve}"] > 0)
+
+    @staticmethod
+    def event(valve, dp, s, vp, mode):
+        """> 0 while the valve keeps `mode`, <= 0 when it switches."""
+        return jnp.where(mode > 0.5, s[f"Q_{valve}"], -dp)
+
+    @staticmethod
+    def reset(valve, y, idx, vp, closing):
+        """The state after a switch: a closing valve's flow is 0."""
+        i = idx[f"Q_{valve}"]
+        return y.at[i].set(jnp.where(closing, 0.0, y[i]))
+
+    @staticmethod
+    def jacobian_rows(valve, drop):
+        """Rows of the sparsity pattern: state -> what its rate depends on."""
+        return {f"Q_{valve}": [f"Q_{valve}", *drop]}
+
+
+class ApertureValve:
+    """Paeme's law on valve v: the aperture A_v a forced, damped oscillator, frozen at dc
+    while dP <= 0 and A <= dc (reset A = dc, dA = 0), R and L of the area, the flow not
+    gated (backflow allowed; docs/model.md sections 7 and 11.2)."""
+
+    @staticmethod
+    def extra_states(valve):
+        return (f"A_{valve}", f"dA_{valve}")
+
+    @staticmethod
+    def derivatives(valve, dp, s, vp, params, law, smoothing, mode):
+        q, area, d_area = s[f"Q_{valve}"], s[f"A_{valve}"], s[f"dA_{valve}"]
+        accel = aperture_acceleration(dp, area, d_area, vp)
+        if law == "exact":
+            gate = mode
+            dd_area = gate * accel
+        else:
+            gate = aperture_gate_smooth(dp, area, vp, smoothing)
+            dd_area = gate * accel - (1.0 - gate) * d_area / smoothing.relax
+        da = gate * d_area
+        r, ell = aperture_resistance_inertance(area, vp, params, valve)
+        dq = (dp - r * q) / ell + q * da / regularised_area(area, params)
+        return {f"Q_{valve}": dq, f"A_{valve}": da, f"dA_{valve}": dd_area}, q
+
+    @staticmethod
+    def mode(valve, dp, s, vp):
+        """Exact law: moving (True) when dP > 0 or A > dc."""
+        return (dp > 0) | (s[f"A_{valve}"] > vp.dc)
+
+    @staticmethod
+    def event(valve, dp, s, vp, mode):
+        moving = jnp.maximum(dp, AREA_EVENT_SCALE * (s[f"A_{valve}"] - vp.dc))
+        return jnp.where(mode > 0.5, moving, -dp)
+
+    @staticmethod
+    def reset(valve, y, idx, vp, closing):
+        """A freezing aperture: A = dc, dA = 0."""
+        ia, ida = idx[f"A_{valve}"], idx[f"dA_{valve}"]
+        y = y.at[ia].set(jnp.where(closing, vp.dc, y[ia]))
+        return y.at[ida].set(jnp.where(closing, 0.0, y[ida]))
+
+    @staticmethod
+    def jacobian_rows(valve, drop):
+        a, da = f"A_{valve}", f"dA_{valve}"
+        return {f"Q_{valve}": [f"Q_{valve}", *drop, a, da], a: [a, da, *drop], da: [a, da, *drop]}
+
+
+VALVE_MODEL_TYPES = {"heaviside": SmithValve, "aperture": ApertureValve}
+"""Valve model name (the options of `cvsjax.parameters.VALVE_MODELS`) -> its class."""

@@ -1,0 +1,181 @@
+"""The state layout of a model configuration: its chambers and connections, its states in
+order, which are volumes, the volume constraint's reduced coordinates and the Jacobian's
+sparsity pattern, all derived from the options (docs/model.md sections 2 and 11).
+
+The paper's configurations (atria "none", Smith's law on av, tc, pv) have the 12 states
+of section 2 in that order; active atria append V_la, V_ra, and an aperture valve v other
+than the mitral appends A_v, dA_v (its valve model's `extra_states`). A new chamber type
+adds its chambers and connections in `connections`; a new valve model registers in
+`cvsjax.valves.VALVE_MODEL_TYPES`: the layout follows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from functools import cached_property
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .parameters import VALVES
+
+BASE_STATES = (
+    "V_pu", "Q_mt", "V_lv", "Q_av", "V_ao", "V_vc",
+    "Q_tc", "V_rv", "Q_pv", "V_pa", "A_mt", "dA_mt",
+)  # fmt: skip
+"""The 12 states of the paper's model (section 2); the mitral's A_mt, dA_mt are states of
+every configuration (0 and unused for a Heaviside mitral valve)."""
+ATRIAL_STATES = ("V_la", "V_ra")
+ELIMINATED = "V_pu"
+"""The volume the constraint eliminates: V_pu = V_total - the other volumes."""
+
+
+class Connection(NamedTuple):
+    """A flow `name` from chamber `up` to `down`: through `valve` (mt, av, tc, pv), or a
+    resistance (`valve` None) whose flow is the signal `name`."""
+
+    name: str
+    up: str
+    down: str
+    valve: str | None = None
+
+
+def connections(atria: bool) -> tuple[Connection, ...]:
+    """The closed loop's connections, in the order of the circulation."""
+    left, right = ("la", "ra") if atria else ("pu", "vc")
+    loop = [
+        Connection("Q_mt", left, "lv", "mt"),
+        Connection("Q_av", "lv", "ao", "av"),
+        Connection("Q_sys", "ao", "vc"),
+        Connection("Q_tc", right, "rv", "tc"),
+        Connection("Q_pv", "rv", "pa", "pv"),
+        Connection("Q_pul", "pa", "pu"),
+    ]
+    if atria:
+        loop += [Connection("Q_pula", "pu", "la"), Connection("Q_vcra", "vc", "ra")]
+    return tuple(loop)
+
+
+PRESSURE_DEPENDS = {
+    "pu": ("V_pu",), "la": ("t", "V_la"), "lv": ("t", "V_lv", "V_rv"),
+    "rv": ("t", "V_lv", "V_rv"), "ao": ("V_ao",), "vc": ("V_vc",), "ra": ("t", "V_ra"),
+    "pa": ("V_pa",),
+}  # fmt: skip
+"""What each chamber's pressure depends on (time through a driver; both ventricles
+through the septum and pericardium)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """The states of one configuration (hashable: a static argument of compiled code).
+
+    **Fields:** `atria`: active atria; `models`: the valve model of each valve of `VALVES`.
+    """
+
+    atria: bool
+    models: tuple[str, ...]
+
+    @cached_property
+    def connections(self) -> tuple[Connection, ...]:
+        return connections(self.atria)
+
+    @cached_property
+    def chambers(self) -> tuple[str, ...]:
+        """Chambers with a volume state: the six of section 2, then the atria."""
+        return ("pu", "lv", "ao", "vc", "rv", "pa") + (("la", "ra") if self.atria else ())
+
+    @cached_property
+    def valve_connection(self) -> dict[str, Connection]:
+        return {c.valve: c for c in self.connections if c.valve}
+
+    @cached_property
+    def names(self) -> tuple[str, ...]:
+        """State names in order."""
+        from .valves import VALVE_MODEL_TYPES
+
+        extra = [n for v, m in zip(VALVES, self.models) if v != "mt"
+                 for n in VALVE_MODEL_TYPES[m].extra_states(v)]  # fmt: skip
+        return BASE_STATES + (ATRIAL_STATES if self.atria else ()) + tuple(extra)
+
+    @property
+    def n(self) -> int:
+        return len(self.names)
+
+    @cached_property
+    def idx(self) -> dict[str, int]:
+        return {n: i for i, n in enumerate(self.names)}
+
+    @cached_property
+    def volumes(self) -> tuple[str, ...]:
+        """Volume states [ml]; their sum is V_total."""
+        return tuple(n for n in self.names if n.startswith("V_"))
+
+    @cached_property
+    def volume_idx(self) -> tuple[int, ...]:
+        return tuple(self.idx[n] for n in self.volumes)
+
+    @cached_property
+    def keep(self) -> tuple[int, ...]:
+        return tuple(i for i in range(self.n) if i != self.idx[ELIMINATED])
+
+    @cached_property
+    def other_volumes(self) -> tuple[int, ...]:
+        eliminated = self.idx[ELIMINATED]
+        return tuple(self.keep.index(i) for i in self.volume_idx if i != eliminated)
+
+    @cached_property
+    def scale(self) -> np.ndarray:
+        """Per-state scale of `state_change`: 1 ml, 1 ml/s; 0.01 cm^2, 0.01 cm^2/s."""
+        return np.array([1.0 if n[0] in "VQ" else 0.01 for n in self.names])
+
+    def reduce(self, y):
+        """The n - 1 coordinates left free by the volume constraint: the state without V_pu."""
+        return y[..., jnp.array(self.keep)]
+
+    def full(self, z, v_total):
+        """The state from reduced `z`, with V_pu = V_total - the other volumes [ml]."""
+        v_pu = v_total - jnp.sum(z[..., jnp.array(self.other_volumes)], axis=-1)
+        return jnp.insert(z, self.idx[ELIMINATED], v_pu, axis=-1)
+
+    @cached_property
+    def jacobian_pattern(self) -> np.ndarray:
+        """Which entries of [df/dt, df/dy] can be nonzero (n, n + 1), from the equations: a
+        volume's rate on its connections' flows (a valve's flow state, a resistance's two
+        pressures); a valve's rows as its model says (the mitral's always the aperture's,
+        as in the paper's layout). Checked against the dense Jacobian per configuration
+        (tests/test_equations.py)."""
+        from .valves import VALVE_MODEL_TYPES
+
+        def of(*chambers):
+            return [d for c in chambers for d in PRESSURE_DEPENDS[c]]
+
+        flow = {c.name: [c.name] if c.valve else of(c.up, c.down) for c in self.connections}
+        rows: dict[str, list[str]] = {}
+        for chamber in self.chambers:
+            rows[f"V_{chamber}"] = [
+                d for c in self.connections if chamber in (c.up, c.down) for d in flow[c.name]
+            ]
+        for valve, model in zip(VALVES, self.models):
+            c = self.valve_connection[valve]
+            law = VALVE_MODEL_TYPES["aperture" if valve == "mt" else model]
+            rows.update(law.jacobian_rows(valve, of(c.up, c.down)))
+        columns = ("t", *self.names)
+        pattern = np.zeros((self.n, len(columns)), bool)
+        for name, deps in rows.items():
+            pattern[self.idx[name], [columns.index(d) for d in deps]] = True
+        return pattern
+
+
+@functools.cache
+def _layout(atria: bool, models: tuple[str, ...]) -> Layout:
+    return Layout(atria, models)
+
+
+def layout_of(params) -> Layout:
+    """The `Layout` of a `Parameters` tree's options (cached: one object per configuration)."""
+    return _layout(params.atria == "active", tuple(params.valve_model(v) for v in VALVES))
+
+
+__all__ = ["Layout", "Connection", "layout_of", "connections", "BASE_STATES", "ATRIAL_STATES"]
