@@ -1,4 +1,4 @@
-"""Drivers, ventricular free walls, septum, pericardium and atria (docs/model.md sections 3-4, 11.1)."""
+"""Drivers, ventricular free walls, septum, pericardium, atria (docs/model.md 3-4, 11.1)."""
 
 from __future__ import annotations
 

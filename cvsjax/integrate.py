@@ -19,7 +19,6 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optimistix as optx
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
@@ -34,7 +33,6 @@ MAX_SEGMENTS = 48
 """Most valve-event segments in one beat (a beat has about 8-12)."""
 N_POINTS = 1001
 """Default samples of a saved beat, evenly spaced over [0, T] inclusive."""
-
 
 
 @functools.cache
@@ -77,7 +75,8 @@ def _smooth_beat(params, smoothing, y0, ts, solver: Solver, adjoint):
     if isinstance(solver, Rodas4):
         y1, ys, steps, ok = rosenbrock.solve(
             lambda t, y: vector_field(t, y, params, "smooth", smoothing), 0.0, period, y0, ts,
-            rtol=solver.rtol, atol=solver.atol, max_steps=solver.max_steps, sparsity=_sparsity(layout_of(params)),
+            rtol=solver.rtol, atol=solver.atol, max_steps=solver.max_steps, 
+            sparsity=_sparsity(layout_of(params)),
         )  # fmt: skip
         return y1, ys, steps, ok, jnp.asarray(1)
     term = diffrax.ODETerm(lambda t, y, _: vector_field(t, y, params, "smooth", smoothing))

@@ -53,6 +53,7 @@ def valve_parameter(name: str, valve: str) -> str:
     (`Ks`), the others carry the valve's suffix (`Ks_av`)."""
     return name if valve == "mt" else f"{name}_{valve}"
 
+
 # name: (unit, lower bound, lower bound inclusive?, description)
 _POS = (0.0, False)
 _ANY = (-math.inf, True)
@@ -281,7 +282,7 @@ class Parameters(eqx.Module):
         return {k: getattr(self, k) for k in OPTIONS}
 
     def valve_model(self, valve: str) -> str:
-        """"heaviside" or "aperture": the model of `valve` (mt, av, tc, pv)."""
+        """The model ("heaviside" or "aperture") of `valve` (mt, av, tc, pv)."""
         return getattr(self, VALVE_OPTIONS[valve])
 
     def to_dict(self) -> dict[str, Any]:
@@ -325,8 +326,8 @@ def check_names(values: Mapping[str, Any]) -> None:
 def with_values(params: Parameters, **values) -> Parameters:
     """Copy of `params` with flat-named values replaced (validated).
 
-    Options (`OPTIONS`: `atria="active"`, `aortic="aperture"`, ...) may also be given. Raises `ValueError` for an unknown name
-    or an invalid value.
+    Options (`OPTIONS`: `atria="active"`, `aortic="aperture"`, ...) may also be given.
+    Raises `ValueError` for an unknown name or an invalid value.
     """
     return Parameters.from_dict(values, base=params)
 
@@ -399,8 +400,11 @@ _HEALTHY = {
     "R_pula": 0.024,
     "R_vcra": 0.01,
     # the aperture law on the other valves (section 11.2; unused while they are Smith's)
-    **{f"{k}_{v}": x for v, amax in (("av", 3.0), ("tc", 5.0), ("pv", 3.0))
-       for k, x in (("Ks", 0.05), ("Amax", amax), ("omega", 30.0), ("D", 10.0), ("dc", 0.0))},
+    **{
+        f"{k}_{v}": x
+        for v, amax in (("av", 3.0), ("tc", 5.0), ("pv", 3.0))
+        for k, x in (("Ks", 0.05), ("Amax", amax), ("omega", 30.0), ("D", 10.0), ("dc", 0.0))
+    },
 }
 
 _PRESETS: dict[str, dict[str, Any]] = {

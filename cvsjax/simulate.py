@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .integrate import N_POINTS, Beat, compiled_beat
-from .metrics import extremes, nonphysical_detail, physical
 from .layout import layout_of
+from .metrics import extremes, nonphysical_detail, physical
 from .model import signal_names, signals_on_grid
 from .parameters import Parameters, initial_state
 from .results import RESULTS, STEADY_RESULT_NAMES, names_of, with_physical_check

@@ -19,8 +19,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from .integrate import Beat, beat, state_scale
-from .metrics import beat_metrics
 from .layout import layout_of
+from .metrics import beat_metrics
 from .parameters import Parameters, initial_state, with_values
 from .results import RESULTS, classify
 from .smoothing import Smoothing
@@ -34,7 +34,7 @@ STEADY_N_POINTS = 2
 
 
 class SteadyState(eqx.Module):
-    """What the steady-state iteration found (states in `cvsjax.layout.layout_of(params).names` order).
+    """What the steady-state iteration found (states in `layout_of(params).names` order).
 
     **Fields:**
     - `y_start`: the start-of-beat state whose beat changes it by `change` (< `tol` when
@@ -420,8 +420,7 @@ def _steady_beat_jvp(valve_law, max_beats, n_points, primals, tangents):
     zero = lambda x: np.zeros(jnp.shape(x), jax.dtypes.float0)  # noqa: E731
     t_steady = (dy, jnp.zeros_like(steady[1]), zero(steady[2]), jax.tree.map(zero, steady[3]),
                 jnp.zeros_like(steady[4]), jnp.zeros_like(steady[5]))  # fmt: skip
-    t_beat = Beat(dy, dy_end, d_ts, d_trace, zero(b.steps), zero(b.ok), zero(b.segments),
-                  b.layout)
+    t_beat = Beat(dy, dy_end, d_ts, d_trace, zero(b.steps), zero(b.ok), zero(b.segments), b.layout)
     return out, (t_steady, t_beat)
 
 
