@@ -28,16 +28,25 @@ ENTRY_POINT_GROUP = "cvsjax.commands"
 # not name them (a source tree on the path, an install made before the group existed).
 BUNDLED_PLUGINS = {"identification": "identification.cli:register"}
 # The names of cvsjax.PRESETS, for --help without loading the model (a test keeps them equal).
-PRESET_NAMES = ("smith2004", "healthy_heaviside", "healthy", "imi")
+PRESET_NAMES = (
+    "smith2004", "healthy_heaviside", "healthy", "imi", "healthy_atria", "imi_atria",
+    "healthy_dynamic_valves",
+)  # fmt: skip
+# The options of cvsjax.parameters.OPTIONS (strings; a test keeps them equal).
+OPTION_NAMES = ("mitral", "aortic", "tricuspid", "pulmonary", "atria", "rl_form")
 
 
 def parse_set(items) -> dict:
-    """`--set NAME=VALUE` items as {name: float}."""
+    """`--set NAME=VALUE` items as {name: float}; an option (`OPTION_NAMES`, e.g.
+    `atria=active`) keeps its value as a string."""
     values = {}
     for item in items or []:
         name, sep, raw = item.partition("=")
         if not sep:
             raise ValueError(f"--set {item!r}: expected NAME=VALUE")
+        if name.strip() in OPTION_NAMES:
+            values[name.strip()] = raw.strip()
+            continue
         try:
             values[name.strip()] = float(raw)
         except ValueError:
@@ -73,13 +82,14 @@ def _json_ready(obj):
 
 def trace_csv(sol) -> str:
     """The last beat as CSV: `t [s]` then every signal with its unit in brackets."""
-    from .model import SIGNAL_NAMES, SIGNAL_UNITS
+    from .model import SIGNAL_UNITS, signal_names
 
+    names = signal_names(sol.params)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["t [s]"] + [f"{n} [{SIGNAL_UNITS[n]}]" for n in SIGNAL_NAMES])
+    w.writerow(["t [s]"] + [f"{n} [{SIGNAL_UNITS[n]}]" for n in names])
     for i, t in enumerate(sol.t):
-        w.writerow([f"{t:.6f}"] + [f"{sol.traces[n][i]:.10g}" for n in SIGNAL_NAMES])
+        w.writerow([f"{t:.6f}"] + [f"{sol.traces[n][i]:.10g}" for n in names])
     return buf.getvalue()
 
 
@@ -156,7 +166,7 @@ def add_param_args(p):
         "--set",
         action="append",
         metavar="NAME=VALUE",
-        help="override one parameter (repeatable), e.g. --set Ks=0.06",
+        help="override a parameter or option (repeatable): --set Ks=0.06, --set atria=active",
     )
 
 

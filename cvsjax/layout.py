@@ -19,7 +19,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .parameters import VALVES
+from .options import VALVES
 
 BASE_STATES = (
     "V_pu", "Q_mt", "V_lv", "Q_av", "V_ao", "V_vc",

@@ -10,7 +10,7 @@ from jaxtyping import Array, Float
 from . import valves
 from .heart import atrial_activation, atrial_pressure, driver, ventricles
 from .layout import BASE_STATES, Layout, layout_of
-from .parameters import VALVES
+from .options import VALVES
 from .smoothing import Smoothing
 
 STATE_NAMES = BASE_STATES

@@ -28,31 +28,18 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .files import atomic_write_text
-
-VALVE_MODELS = ("heaviside", "aperture")
-"""Valve models: Smith's "open on pressure, close on flow" law, or the aperture law."""
-MITRAL_MODELS = VALVE_MODELS
-VALVE_MODEL_ALIASES = {"smith": "heaviside"}
-ATRIA = ("none", "active")
-RL_FORMS = ("scaled", "poiseuille")
-VALVES = ("mt", "av", "tc", "pv")
-"""The four valves, in the order of the exact law's modes and events."""
-VALVE_OPTIONS = {"mt": "mitral", "av": "aortic", "tc": "tricuspid", "pv": "pulmonary"}
-"""The option that sets each valve's model."""
-OPTIONS: dict[str, tuple[str, ...]] = {
-    "mitral": VALVE_MODELS, "aortic": VALVE_MODELS, "tricuspid": VALVE_MODELS,
-    "pulmonary": VALVE_MODELS, "atria": ATRIA, "rl_form": RL_FORMS,
-}  # fmt: skip
-"""Options (static fields, strings) -> their values; set like parameters (`with_values`,
-`--set atria=active`, JSON files, sweep configs)."""
-APERTURE_PARAMETERS = ("Ks", "omega", "D", "Amax", "dc")
-
-
-def valve_parameter(name: str, valve: str) -> str:
-    """Flat name of an aperture parameter of `valve`: the mitral's keep section 8's names
-    (`Ks`), the others carry the valve's suffix (`Ks_av`)."""
-    return name if valve == "mt" else f"{name}_{valve}"
-
+from .options import (  # noqa: F401  (re-exported: the options belong to the parameters)
+    APERTURE_PARAMETERS,
+    ATRIA,
+    MITRAL_MODELS,
+    OPTIONS,
+    RL_FORMS,
+    VALVE_MODEL_ALIASES,
+    VALVE_MODELS,
+    VALVE_OPTIONS,
+    VALVES,
+    valve_parameter,
+)
 
 # name: (unit, lower bound, lower bound inclusive?, description)
 _POS = (0.0, False)

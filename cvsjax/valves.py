@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .parameters import APERTURE_PARAMETERS, valve_parameter
+from .options import APERTURE_PARAMETERS, valve_parameter
 from .smoothing import or_gate, positive_part, step
 
 PA_PER_MMHG = 133.322

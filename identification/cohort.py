@@ -37,6 +37,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 import cvsjax
 from cvsjax.files import atomic_write, atomic_write_text
+from cvsjax.layout import layout_of
 from cvsjax.metrics import (
     METRIC_NAMES,
     beat_metrics,
@@ -45,8 +46,16 @@ from cvsjax.metrics import (
     nonphysical_detail,
     physical,
 )
-from cvsjax.model import IDX, N_STATES, VOLUME_IDX, signals_on_grid
-from cvsjax.parameters import NAMES, check_names, initial_state, suggest, with_values
+from cvsjax.model import signals_on_grid
+from cvsjax.parameters import (
+    NAMES,
+    VALVES,
+    check_names,
+    initial_state,
+    suggest,
+    valve_parameter,
+    with_values,
+)
 from cvsjax.results import STEADY_RESULT_NAMES, names_of, with_physical_check
 from cvsjax.smoothing import Smoothing
 from cvsjax.solver import Rodas4, Solver, resolve, with_tolerance
@@ -327,10 +336,15 @@ def cohort_solver(rtol: float = COHORT_RTOL, max_steps: int = 20_000) -> Rodas4:
 
 def warm_start(y_ref, base, params):
     """A start state for `params` from `y_ref`, a (steady) state of `base`: volumes scaled
-    to `params.V_total`, the aperture shifted with dc, flows as they are."""
-    volume = jnp.zeros(N_STATES, bool).at[jnp.array(VOLUME_IDX)].set(True)
+    to `params.V_total`, each aperture shifted with its dc, flows as they are."""
+    lay = layout_of(base)
+    volume = jnp.zeros(lay.n, bool).at[jnp.array(lay.volume_idx)].set(True)
     y = jnp.where(volume, y_ref * (params.V_total / base.V_total), y_ref)
-    return y.at[IDX["A_mt"]].add(params.dc - base.dc)
+    for valve in VALVES:
+        if f"A_{valve}" in lay.idx:
+            dc = valve_parameter("dc", valve)
+            y = y.at[lay.idx[f"A_{valve}"]].add(getattr(params, dc) - getattr(base, dc))
+    return y
 
 
 @functools.partial(jax.jit, static_argnames=("names", "max_beats", "n_points"))

@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax.parameters import FIELDS
+from cvsjax.parameters import FIELDS, OPTIONS
 
 
 @pytest.mark.parametrize("name", cvsjax.PRESETS)
 def test_presets_build_with_every_flat_name(name):
     p = cvsjax.preset(name)
     d = p.to_dict()
-    assert set(d) == set(cvsjax.NAMES) | {"mitral", "rl_form"}
+    assert set(d) == set(cvsjax.NAMES) | set(OPTIONS)
     assert all(np.isfinite(d[n]) for n in cvsjax.NAMES)
 
 

@@ -1,6 +1,11 @@
 """Store today's presets' steady states (before issue 15) for the bit-for-bit test."""
-import json, numpy as np
+
+import json
+
+import numpy as np
+
 import cvsjax
+
 out = {}
 for name in cvsjax.PRESETS:
     p = cvsjax.preset(name)
@@ -8,7 +13,8 @@ for name in cvsjax.PRESETS:
         sol = cvsjax.simulate(p, valve_law=law, n_points=201)
         m = cvsjax.metrics(sol)
         out[f"{name}/{law}"] = {
-            "result": sol.result, "beats": int(sol.beats),
+            "result": sol.result,
+            "beats": int(sol.beats),
             "y_start": np.asarray(sol.y_start).tolist(),
             "P_lv": np.asarray(sol["P_lv"]).tolist(),
             "Q_mt": np.asarray(sol["Q_mt"]).tolist(),

@@ -1,0 +1,30 @@
+"""The model's options (its configuration) and the names they give to valves' parameters.
+
+The vocabulary only, below everything that uses it (`cvsjax.parameters` holds the values).
+"""
+
+from __future__ import annotations
+
+VALVE_MODELS = ("heaviside", "aperture")
+"""Valve models: Smith's "open on pressure, close on flow" law, or the aperture law."""
+MITRAL_MODELS = VALVE_MODELS
+VALVE_MODEL_ALIASES = {"smith": "heaviside"}
+ATRIA = ("none", "active")
+RL_FORMS = ("scaled", "poiseuille")
+VALVES = ("mt", "av", "tc", "pv")
+"""The four valves, in the order of the exact law's modes and events."""
+VALVE_OPTIONS = {"mt": "mitral", "av": "aortic", "tc": "tricuspid", "pv": "pulmonary"}
+"""The option that sets each valve's model."""
+OPTIONS: dict[str, tuple[str, ...]] = {
+    "mitral": VALVE_MODELS, "aortic": VALVE_MODELS, "tricuspid": VALVE_MODELS,
+    "pulmonary": VALVE_MODELS, "atria": ATRIA, "rl_form": RL_FORMS,
+}  # fmt: skip
+"""Options (static fields, strings) -> their values; set like parameters (`with_values`,
+`--set atria=active`, JSON files, sweep configs)."""
+APERTURE_PARAMETERS = ("Ks", "omega", "D", "Amax", "dc")
+
+
+def valve_parameter(name: str, valve: str) -> str:
+    """Flat name of an aperture parameter of `valve`: the mitral's keep section 8's names
+    (`Ks`), the others carry the valve's suffix (`Ks_av`)."""
+    return name if valve == "mt" else f"{name}_{valve}"
