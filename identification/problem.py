@@ -27,13 +27,24 @@ from cvsjax.data import Dataset
 from cvsjax.integrate import beat
 from cvsjax.metrics import beat_metrics
 from cvsjax.model import signals_on_grid
-from cvsjax.parameters import Parameters, check_names, initial_state, with_values
+from cvsjax.parameters import (
+    VALVE_OPTIONS,
+    Parameters,
+    check_names,
+    initial_state,
+    with_values,
+)
 from cvsjax.solver import Rodas4, Solver, resolve
 from cvsjax.steady import SteadyState, steady_state
 
-DEFAULT_BOUNDS = {"dc": (0.0, 1.0)}
+DEFAULT_BOUNDS = {
+    "dc": (0.0, 1.0), "dc_av": (0.0, 1.0), "dc_tc": (0.0, 1.0), "dc_pv": (0.0, 1.0),
+    "E_act_la": (0.0, 2.0), "E_act_ra": (0.0, 2.0), "AV_delay": (-0.2, 0.6),
+}  # fmt: skip
 """Bounds of fitted parameters [their units]; every other fitted parameter is positive and
-fitted in log space. dc may be 0 (a competent valve), so it gets a bounded transform."""
+fitted in log space. A closure defect dc may be 0 (a competent valve), an atrial active
+elastance 0 (atrial fibrillation) and the AV delay any sign, so they get bounded
+transforms."""
 SHIFT = "shift"
 """Name of the fitted time shift [s] between the data's time axis and the model's beat."""
 SCALAR_GRID = 1001
@@ -427,6 +438,26 @@ def check_sampling(path: str, name: str, t: np.ndarray, x: np.ndarray, heart_rat
         )
 
 
+def check_model_signals(path: str, names: Sequence[str], params: Parameters) -> None:
+    """ValueError for a data signal that the model's configuration does not have (P_la
+    without active atria, A_av without an aperture aortic valve), naming the option."""
+    from cvsjax.model import ATRIAL_SIGNALS, signal_names
+
+    have = signal_names(params)
+    for name in names:
+        if name in have:
+            continue
+        if name in ATRIAL_SIGNALS:
+            need = (
+                "active atria (atria = 'active', e.g. --preset healthy_atria or --set atria=active)"
+            )
+        else:
+            valve = name.split("_")[-1]
+            need = f"the aperture law on that valve (--set {VALVE_OPTIONS[valve]}=aperture)"
+        raise ValueError(f"fit: {path}: signal '{name}' needs {need}; this model has "
+                         f"{', '.join(have)}")  # fmt: skip
+
+
 @dataclasses.dataclass(frozen=True)
 class Setup:
     """One dataset made ready to fit."""
@@ -502,6 +533,7 @@ def prepare(
     scalars = fitted_scalars(data.scalars, data.path, caller)
     if not data.names and not scalars:
         raise ValueError(f"{caller}: {data.path} has neither signals nor scalar observations")
+    check_model_signals(data.path, data.names, params)
     for s in data.names:
         check_sampling(data.path, s, data.t, data.signals[s], float(params.HR))
     fit_shift = fit_shift and bool(data.names)

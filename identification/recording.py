@@ -50,6 +50,7 @@ from .problem import (
     Observations,
     Problem,
     Setup,
+    check_model_signals,
     check_sampling,
     check_start,
     fitted_scalars,
@@ -365,6 +366,7 @@ def prepare_recording(
     names, start, transform = check_start(names, params, start, bounds, "fit")
     stated = _observed_scalars(patient).get("HR")
     for src in patient.sources:  # before the beats: coarse data says so first
+        check_model_signals(src.data.path, src.data.names, params)
         for s in src.data.names:
             check_sampling(src.data.path, s, src.data.t, src.data.signals[s], stated)
     arrangement = arrange(patient, beats, scalar_sigma=scalar_sigma)

@@ -15,7 +15,7 @@ import numpy as np
 from cvsjax.data import write_csv
 from cvsjax.files import atomic_write_text
 from cvsjax.integrate import beat
-from cvsjax.model import SIGNAL_NAMES, signals_on_grid
+from cvsjax.model import SIGNAL_UNITS, signal_names, signals_on_grid
 from cvsjax.parameters import Parameters, suggest, with_values
 from cvsjax.smoothing import Smoothing
 from cvsjax.solver import Solver, resolve
@@ -55,9 +55,11 @@ def synthesize(
     **Returns:** `(t, values, noise_std)`: times [s], signal -> values in model units, and
     signal -> the noise std used [model unit].
     """
+    valid = signal_names(params)
     for s in signals:
-        if s not in SIGNAL_NAMES:
-            raise ValueError(f"synth: unknown signal {s!r}{suggest(s, SIGNAL_NAMES)}")
+        if s not in valid:
+            raise ValueError(f"synth: unknown signal {s!r}{suggest(s, valid)}; the signals of "
+                             f"this configuration: {', '.join(valid)}")  # fmt: skip
     if not rate > 0 or beats < 1 or noise < 0:
         raise ValueError(
             f"synth: rate = {rate}, beats = {beats}, noise = {noise}: expected rate > 0, "
@@ -142,9 +144,9 @@ def parse_source(text: str) -> SourceSpec:
     signals, rate = {}, None
     for item in parts[1].split(","):
         name, _, r = item.partition("@")
-        if name != "ECG" and name not in SIGNAL_NAMES:
+        if name != "ECG" and name not in SIGNAL_UNITS:
             raise ValueError(f"synth: --source {text!r}: unknown signal {name!r}"
-                             f"{suggest(name, (*SIGNAL_NAMES, 'ECG'))}")  # fmt: skip
+                             f"{suggest(name, (*SIGNAL_UNITS, 'ECG'))}")  # fmt: skip
         try:
             value = float(r) if r else rate
         except ValueError:
