@@ -137,8 +137,9 @@ def cmd_identifiability(args, h) -> int:
     sys.stderr.write(f"identifiability of {', '.join(names)} from {', '.join(signals + scalars)}"
                      " (one Jacobian through the steady state; the first compiles)\n")  # fmt: skip
     result = identifiability.analyse(
-        params, names, signals, scalars=scalars, noise=args.noise, rate=args.rate
-    )
+        params, names, signals, scalars=scalars, noise=args.noise, rate=args.rate,
+        without_a_wave=args.without_a_wave,
+    )  # fmt: skip
     paths = identifiability.write(result, args.out)
     print(result.summary())
     print("wrote " + ", ".join(paths.values()))
@@ -280,5 +281,8 @@ def register(sub, helpers) -> None:
     i.add_argument("--scalars", help="scalar observations too, e.g. ESV,SV")
     i.add_argument("--noise", type=float, default=0.02, help="noise std / signal range (0.02)")
     i.add_argument("--rate", type=float, default=500.0, help="sampling rate [Hz] (500)")
+    i.add_argument("--without-a-wave", action="store_true",
+                   help="leave out Q_mt's (v_mt's) samples in atrial systole: the A wave "
+                   "not measured (a preset with active atria)")  # fmt: skip
     i.add_argument("--out", required=True, help="output folder")
     i.set_defaults(func=command(cmd_identifiability))

@@ -306,6 +306,18 @@ def _describe(names, v, members, pair):
     return text
 
 
+A_WAVE_SIGNALS = ("Q_mt", "v_mt")
+"""Transmitral flow signals whose A wave `without_a_wave` leaves out."""
+
+
+def a_wave_window(params) -> tuple[float, float]:
+    """(start, end) [s, beat time, may wrap past T] of atrial systole: the atrial pulse's
+    peak C - AV_delay +- 2 sigma, sigma = 1 / sqrt(2 B_a) (MODEL.md 11.3's a-wave window)."""
+    peak = float(params.C) - float(params.AV_delay)
+    half = 2.0 / math.sqrt(2.0 * float(params.B_a))
+    return peak - half, peak + half
+
+
 @dataclasses.dataclass
 class Sensitivity:
     """Weighted residual sensitivities at `theta`: `jacobian` observation -> (samples, k)
@@ -339,19 +351,34 @@ class Sensitivity:
                 )
         return observed
 
-    def fisher(self, observed: Sequence[str] | None = None) -> np.ndarray:
-        """F = J^T J over `observed` (default: all) [dimensionless, ln theta]."""
+    def rows(self, signal: str, without_a_wave: bool = False) -> np.ndarray:
+        """The Jacobian rows of `signal`; `without_a_wave`: a flow's or velocity's samples
+        inside `a_wave_window` left out (the Doppler A wave not measured)."""
+        jac = self.jacobian[signal]
+        if not without_a_wave or signal not in A_WAVE_SIGNALS:
+            return jac
+        lo, hi = a_wave_window(self.problem.base)
+        tau = np.mod(np.asarray(self.data.t) - lo, float(self.problem.base.period))
+        return jac[tau > hi - lo]
+
+    def fisher(self, observed: Sequence[str] | None = None, without_a_wave: bool = False):
+        """F = J^T J over `observed` (default: all) [dimensionless, ln theta], the A wave's
+        samples left out if `without_a_wave` (`rows`)."""
         k = len(self.names)
         f = np.zeros((k, k))
         for s in self._observed(observed):
-            f += self.jacobian[s].T @ self.jacobian[s]
+            jac = self.rows(s, without_a_wave)
+            f += jac.T @ jac
         return f
 
-    def identifiability(self, observed: Sequence[str] | None = None, **thresholds):
-        """`assess` of the Fisher matrix of a subset `observed` of the observations."""
+    def identifiability(
+        self, observed: Sequence[str] | None = None, without_a_wave: bool = False, **thresholds
+    ):
+        """`assess` of the Fisher matrix of a subset `observed` of the observations (the A
+        wave's samples left out if `without_a_wave`)."""
         observed = self._observed(observed)
         return assess(
-            self.fisher(observed), self.names, theta=self.theta,
+            self.fisher(observed, without_a_wave), self.names, theta=self.theta,
             signals=tuple(s for s in observed if s in self.signals),
             scalars=tuple(s for s in observed if s in self.scalars), noise=self.noise,
             **thresholds,
@@ -461,6 +488,7 @@ def analyse(
     names: Sequence[str],
     signals: Sequence[str],
     *,
+    without_a_wave: bool = False,
     rel_stderr_max: float = REL_STDERR_MAX,
     correlation_max: float = CORRELATION_MAX,
     rank_rtol: float = RANK_RTOL,
@@ -468,12 +496,16 @@ def analyse(
 ) -> Identifiability:
     """Local identifiability of `names` at `params` from `signals` measured as `options`
     say (`scalars`, `noise`, `rate`, `beats`, `smoothing`, `solver`, `tol` of
-    `observation_jacobian`), judged by the thresholds of `assess`.
+    `observation_jacobian`), judged by the thresholds of `assess`; `without_a_wave`: the
+    transmitral flow's samples in atrial systole left out (`a_wave_window`, active atria).
 
     To compare several measurement sets, compute `observation_jacobian` once for all their
     signals and call its `identifiability(observed)` per set (no new Jacobian)."""
+    if without_a_wave and params.atria != "active":
+        raise ValueError("identifiability: without_a_wave needs a model with active atria "
+                         "(atria = 'active'): without them there is no A wave")  # fmt: skip
     sens = observation_jacobian(params, names, signals, **options)
-    return sens.identifiability(rel_stderr_max=rel_stderr_max,
+    return sens.identifiability(without_a_wave=without_a_wave, rel_stderr_max=rel_stderr_max,
                                 correlation_max=correlation_max, rank_rtol=rank_rtol)  # fmt: skip
 
 
