@@ -3,8 +3,9 @@
 The clinical question of the paper's next step (issue 15): at the `imi_atria` point, the
 local identifiability (`identification.identifiability`, 2 % noise, 500 Hz, one beat) of
 the atrial and mitral parameters and the LV elastance from P_lv, P_la (or P_pu), Q_mt and
-A_mt (or echo alone: Q_mt and A_mt), with Q_mt's A wave measured or left out (`a_wave_window`). One Jacobian through the
-steady state serves every row. Run: `python -m identification.a_wave_study [OUT.md]`.
+A_mt (or echo alone: Q_mt and A_mt), with Q_mt's A wave measured or left out
+(`a_wave_window`). One Jacobian through the steady state serves every row.
+Run: `python -m identification.a_wave_study [OUT.md]`.
 """
 
 from __future__ import annotations

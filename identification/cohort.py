@@ -49,6 +49,7 @@ from cvsjax.metrics import (
 from cvsjax.model import signals_on_grid
 from cvsjax.parameters import (
     NAMES,
+    OPTIONS,
     VALVES,
     check_names,
     initial_state,
@@ -192,7 +193,7 @@ class SweepConfig:
     n: int
     seed: int
     parameters: dict[str, Distribution]
-    set_values: dict[str, float]
+    set_values: dict[str, float | str]
     design: str = "random"
     chunk_size: int | None = None
     tol: float = 1e-6
@@ -223,7 +224,8 @@ def load_sweep_config(path) -> SweepConfig:
     Keys: `preset` (name), `n` (members), `seed`, `design` ("random", "sobol", "lhs"),
     optional `chunk_size`, `tol`, `rtol`, `max_beats`, `members` (a CSV of parameter sets instead
     of sampling; columns are parameter names), a `[parameters]` table of distributions
-    (`Distribution`) and a `[set]` table of fixed values replacing the preset's.
+    (`Distribution`) and a `[set]` table of fixed values replacing the preset's (numbers, or
+    an option's string: `atria = "active"`).
     """
     path = os.fspath(path)
     try:
@@ -286,8 +288,14 @@ def load_sweep_config(path) -> SweepConfig:
     if not isinstance(set_values, Mapping):
         raise ConfigError(f"{path}: [set] must be a table of NAME = value")
     for name, value in set_values.items():
+        if name in OPTIONS:
+            if not isinstance(value, str):
+                raise ConfigError(f"{path}: [set] {name} = {value!r}: expected one of "
+                                  f"{', '.join(OPTIONS[name])}")  # fmt: skip
+            continue
         if name not in NAMES:
-            raise ConfigError(f"{path}: [set] {name}: unknown parameter{suggest(name, NAMES)}")
+            raise ConfigError(f"{path}: [set] {name}: unknown parameter"
+                              f"{suggest(name, (*NAMES, *OPTIONS))}")  # fmt: skip
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{path}: [set] {name} = {value!r}: expected a number")
     try:
@@ -296,7 +304,8 @@ def load_sweep_config(path) -> SweepConfig:
         raise ConfigError(f"{path}: [set]: {err}") from None
     return SweepConfig(
         path=path, preset=preset, n=n, seed=integer("seed", 0, 0), parameters=dists,
-        set_values={k: float(v) for k, v in set_values.items()}, design=design,
+        set_values={k: v if k in OPTIONS else float(v) for k, v in set_values.items()},
+        design=design,
         chunk_size=integer("chunk_size", None, 1), tol=tol, rtol=rtol,
         max_beats=integer("max_beats", 60, 5), members_csv=members_csv,
         text_sha256=hashlib.sha256(raw_bytes).hexdigest(),
