@@ -33,7 +33,7 @@ PRESET_NAMES = (
     "healthy_dynamic_valves",
 )  # fmt: skip
 # The options of cvsjax.parameters.OPTIONS (strings; a test keeps them equal).
-OPTION_NAMES = ("mitral", "aortic", "tricuspid", "pulmonary", "atria", "rl_form")
+OPTION_NAMES = ("mitral", "aortic", "tricuspid", "pulmonary", "atria", "rl_form", "aperture_stop")
 
 
 def parse_set(items) -> dict:

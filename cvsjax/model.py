@@ -162,16 +162,19 @@ def event_conditions(tau, y, params, modes):
     """Per valve, a value > 0 while the valve keeps its mode and <= 0 when it switches."""
     s = signals(tau, y, params)
     drops = pressure_drops(s, params)
-    c = [model.event(v, dp, s, valves.valve_parameters(params, v), m)
+    c = [model.event(v, dp, s, valves.valve_parameters(params, v), m, params)
          for v, dp, model, m in zip(VALVES, drops, _valve_models(params), modes)]  # fmt: skip
     return jnp.stack(c)
 
 
 def apply_switches(y, modes, switch, params):
-    """Flip the modes where `switch`; a closing Smith valve sets Q to 0, a freezing
-    aperture sets A = dc and dA = 0 (docs/model.md section 7)."""
-    closing = switch & (modes > 0.5)
+    """The state and modes after the events of the valves where `switch`: a closing Smith
+    valve sets Q to 0, a freezing aperture sets A = dc and dA = 0 (docs/model.md section
+    7), each as its valve model's `switch` says."""
     idx = layout_of(params).idx
+    new = []
     for k, (v, model) in enumerate(zip(VALVES, _valve_models(params))):
-        y = model.reset(v, y, idx, valves.valve_parameters(params, v), closing[k])
-    return y, jnp.where(switch, 1.0 - modes, modes)
+        vp = valves.valve_parameters(params, v)
+        y, mode = model.switch(v, y, idx, vp, modes[k], switch[k], params)
+        new.append(mode)
+    return y, jnp.stack(new)

@@ -11,6 +11,8 @@ MITRAL_MODELS = VALVE_MODELS
 VALVE_MODEL_ALIASES = {"smith": "heaviside"}
 ATRIA = ("none", "active")
 RL_FORMS = ("scaled", "poiseuille")
+APERTURE_STOPS = ("none", "amax")
+"""An aperture's travel: unbounded (the paper's), or stopped at Amax (docs/model.md 11.5)."""
 VALVES = ("mt", "av", "tc", "pv")
 """The four valves, in the order of the exact law's modes and events."""
 VALVE_OPTIONS = {"mt": "mitral", "av": "aortic", "tc": "tricuspid", "pv": "pulmonary"}
@@ -18,6 +20,7 @@ VALVE_OPTIONS = {"mt": "mitral", "av": "aortic", "tc": "tricuspid", "pv": "pulmo
 OPTIONS: dict[str, tuple[str, ...]] = {
     "mitral": VALVE_MODELS, "aortic": VALVE_MODELS, "tricuspid": VALVE_MODELS,
     "pulmonary": VALVE_MODELS, "atria": ATRIA, "rl_form": RL_FORMS,
+    "aperture_stop": APERTURE_STOPS,
 }  # fmt: skip
 """Options (static fields, strings) -> their values; set like parameters (`with_values`,
 `--set atria=active`, JSON files, sweep configs)."""

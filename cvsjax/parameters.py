@@ -8,7 +8,8 @@ name and needs no name <-> path table; the per-part structure lives in the equat
 `OPTIONS`, configure the model and select a compiled variant: a valve model per valve
 (``mitral``, ``aortic``, ``tricuspid``, ``pulmonary``: "heaviside", Smith's law, or
 "aperture", Paeme's; "smith" is read as "heaviside"), ``atria`` ("none" or "active",
-docs/model.md section 11) and ``rl_form`` ("scaled" or "poiseuille", the mitral aperture's).
+docs/model.md section 11), ``rl_form`` ("scaled" or "poiseuille", the mitral aperture's) and
+``aperture_stop`` ("none", or "amax": every aperture stops at its Amax).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from jaxtyping import Array, Float
 from .files import atomic_write_text
 from .options import (  # noqa: F401  (re-exported: the options belong to the parameters)
     APERTURE_PARAMETERS,
+    APERTURE_STOPS,
     ATRIA,
     MITRAL_MODELS,
     OPTIONS,
@@ -223,6 +225,7 @@ class Parameters(eqx.Module):
     tricuspid: str = eqx.field(static=True, default="heaviside", converter=_valve_model)
     pulmonary: str = eqx.field(static=True, default="heaviside", converter=_valve_model)
     atria: str = eqx.field(static=True, default="none")
+    aperture_stop: str = eqx.field(static=True, default="none")
 
     def __check_init__(self):
         for option, choices in OPTIONS.items():

@@ -100,6 +100,15 @@ def aperture_acceleration(dp, area, d_area, vp: ValveParameters):
     )
 
 
+def aperture_stop_smooth(area, d_area, vp: ValveParameters, smoothing):
+    """Smooth stop at Amax [cm^2/s^2]: a deceleration v^2 / w, v = max(dA, 0), w the area
+    step's width, switched on by a step centred `offset` widths below Amax: an opening
+    aperture loses its velocity within a few widths of Amax (exact as w -> 0)."""
+    w = smoothing.area
+    near = step(area - (vp.Amax - smoothing.offset * w), w)
+    return near * positive_part(d_area, 1e-2 * smoothing.flow) ** 2 / w
+
+
 AREA_EVENT_SCALE = 100.0
 """mmHg per cm^2 when the aperture's area and pressure conditions are compared."""
 
@@ -128,15 +137,17 @@ class SmithValve:
         return (dp > 0) | (s[f"Q_{valve}"] > 0)
 
     @staticmethod
-    def event(valve, dp, s, vp, mode):
+    def event(valve, dp, s, vp, mode, params):
         """> 0 while the valve keeps `mode`, <= 0 when it switches."""
         return jnp.where(mode > 0.5, s[f"Q_{valve}"], -dp)
 
     @staticmethod
-    def reset(valve, y, idx, vp, closing):
-        """The state after a switch: a closing valve's flow is 0."""
+    def switch(valve, y, idx, vp, mode, switching, params):
+        """(state, mode) after an event of this valve where `switching`: the mode flips, and
+        a closing valve's flow is 0."""
         i = idx[f"Q_{valve}"]
-        return y.at[i].set(jnp.where(closing, 0.0, y[i]))
+        y = y.at[i].set(jnp.where(switching & (mode > 0.5), 0.0, y[i]))
+        return y, jnp.where(switching, 1.0 - mode, mode)
 
     @staticmethod
     def jacobian_rows(valve, drop):
@@ -147,7 +158,10 @@ class SmithValve:
 class ApertureValve:
     """Paeme's law on valve v: the aperture A_v a forced, damped oscillator, frozen at dc
     while dP <= 0 and A <= dc (reset A = dc, dA = 0), R and L of the area, the flow not
-    gated (backflow allowed; docs/model.md sections 7 and 11.2)."""
+    gated (backflow allowed; docs/model.md sections 7 and 11.2). With `aperture_stop =
+    "amax"` the leaflets stop at Amax: an opening aperture that reaches it loses its
+    velocity (reset dA = 0; the oscillator's restoring force then moves it back), smoothly
+    a relaxation of the outward velocity above Amax (docs/model.md 11.5)."""
 
     @staticmethod
     def extra_states(valve):
@@ -163,6 +177,8 @@ class ApertureValve:
         else:
             gate = aperture_gate_smooth(dp, area, vp, smoothing)
             dd_area = gate * accel - (1.0 - gate) * d_area / smoothing.relax
+            if params.aperture_stop == "amax":
+                dd_area = dd_area - aperture_stop_smooth(area, d_area, vp, smoothing)
         da = gate * d_area
         r, ell = aperture_resistance_inertance(area, vp, params, valve)
         dq = (dp - r * q) / ell + q * da / regularised_area(area, params)
@@ -174,16 +190,30 @@ class ApertureValve:
         return (dp > 0) | (s[f"A_{valve}"] > vp.dc)
 
     @staticmethod
-    def event(valve, dp, s, vp, mode):
-        moving = jnp.maximum(dp, AREA_EVENT_SCALE * (s[f"A_{valve}"] - vp.dc))
+    def event(valve, dp, s, vp, mode, params):
+        area = s[f"A_{valve}"]
+        moving = jnp.maximum(dp, AREA_EVENT_SCALE * (area - vp.dc))
+        if params.aperture_stop == "amax":  # and the stop, reached while opening
+            opening = s[f"dA_{valve}"] > 0
+            moving = jnp.minimum(
+                moving, jnp.where(opening, AREA_EVENT_SCALE * (vp.Amax - area), 1.0)
+            )
         return jnp.where(mode > 0.5, moving, -dp)
 
     @staticmethod
-    def reset(valve, y, idx, vp, closing):
-        """A freezing aperture: A = dc, dA = 0."""
+    def switch(valve, y, idx, vp, mode, switching, params):
+        """A freezing aperture: A = dc, dA = 0; one at its stop (`aperture_stop`): A = Amax,
+        dA = 0, still moving; a frozen one starts to move."""
         ia, ida = idx[f"A_{valve}"], idx[f"dA_{valve}"]
-        y = y.at[ia].set(jnp.where(closing, vp.dc, y[ia]))
-        return y.at[ida].set(jnp.where(closing, 0.0, y[ida]))
+        moving = mode > 0.5
+        stop = jnp.zeros_like(switching)
+        if params.aperture_stop == "amax":
+            stop = moving & (y[ida] > 0) & (y[ia] > 0.5 * (vp.dc + vp.Amax))
+        freezing = switching & moving & ~stop
+        stopping = switching & stop
+        y = y.at[ia].set(jnp.where(freezing, vp.dc, jnp.where(stopping, vp.Amax, y[ia])))
+        y = y.at[ida].set(jnp.where(freezing | stopping, 0.0, y[ida]))
+        return y, jnp.where(switching & ~stop, 1.0 - mode, mode)
 
     @staticmethod
     def jacobian_rows(valve, drop):
