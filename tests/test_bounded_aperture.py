@@ -31,9 +31,9 @@ def test_the_stop_keeps_the_aperture_within_amax(bounded):
         # the freeze at dc is located to ~1e-9 s, where A moves at ~100s of cm^2/s
         assert sol["A_mt"].min() >= float(sol.params.dc) - 1e-6, law
     exact = bounded["exact"]
-    # the stop is reached (the valve would overshoot): A sits at Amax, dA = 0 there
-    at_stop = exact["A_mt"] > float(exact.params.Amax) - 1e-6
-    assert at_stop.any()
+    # the stop is reached (free, the valve goes to 1.87): A comes back from Amax at once
+    # (at A = Amax the oscillator's restoring force exceeds the pressure's, whatever dP)
+    assert exact["A_mt"].max() > float(exact.params.Amax) - 2e-3
 
 
 def test_smooth_stop_agrees_with_the_exact_one(bounded):
