@@ -1,4 +1,4 @@
-"""Drivers, ventricular free walls, septum, pericardium, atria (docs/model.md 3-4, 11.1)."""
+"""Drivers, ventricular free walls, septum, pericardium, atria (docs/model.md 3-4, 11.2)."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ def wrapped_distance(tau, centre, period):
 
 def driver(tau, params):
     """Activation e = exp(-B (tau - C)^2) at time `tau` within the beat [s], 0 <= tau < T;
-    with active atria periodic, exp(-B d^2) with d the wrapped distance (section 11.1)."""
+    with active atria periodic, exp(-B d^2) with d the wrapped distance (section 11.2)."""
     if params.atria == "active":
         return jnp.exp(-params.B * wrapped_distance(tau, params.C, params.period) ** 2)
     return jnp.exp(-params.B * (tau - params.C) ** 2)
@@ -38,7 +38,7 @@ def atrial_activation(tau, params):
 
 
 def atrial_pressure(volume, a, params, atrium):
-    """P = (E_pass + E_act a) (V - V0) + P_th [mmHg] of atrium la or ra (section 11.1)."""
+    """P = (E_pass + E_act a) (V - V0) + P_th [mmHg] of atrium la or ra (section 11.2)."""
     g = lambda n: getattr(params, f"{n}_{atrium}")  # noqa: E731
     return (g("E_pass") + g("E_act") * a) * (volume - g("V0")) + params.P_th
 

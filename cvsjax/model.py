@@ -42,10 +42,10 @@ SIGNAL_UNITS = {
     "Q_mt": "ml/s", "Q_av": "ml/s", "Q_tc": "ml/s", "Q_pv": "ml/s", "Q_sys": "ml/s",
     "Q_pul": "ml/s",
     "A_mt": "cm^2", "dA_mt": "cm^2/s", "v_mt": "cm/s", "e": "-",
-    # active atria (section 11.1)
+    # active atria (section 11.2)
     "P_la": "mmHg", "P_ra": "mmHg", "V_la": "ml", "V_ra": "ml", "Q_pula": "ml/s",
     "Q_vcra": "ml/s", "e_a": "-",
-    # aperture law on the other valves (section 11.2)
+    # aperture law on the other valves (section 11.3)
     "A_av": "cm^2", "dA_av": "cm^2/s", "A_tc": "cm^2", "dA_tc": "cm^2/s",
     "A_pv": "cm^2", "dA_pv": "cm^2/s",
 }  # fmt: skip

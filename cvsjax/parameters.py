@@ -378,7 +378,7 @@ _HEALTHY = {
     "mu": 0.004,
     "rho": 1060.0,
     "l_mt": 0.01,
-    # active atria (docs/model.md section 11.1; unused while atria = "none")
+    # active atria (docs/model.md section 11.2; unused while atria = "none")
     "E_act_la": 0.29,
     "E_pass_la": 0.12,
     "V0_la": 4.0,
@@ -389,7 +389,7 @@ _HEALTHY = {
     "AV_delay": 0.25,
     "R_pula": 0.024,
     "R_vcra": 0.01,
-    # the aperture law on the other valves (section 11.2; unused while they are Smith's)
+    # the aperture law on the other valves (section 11.3; unused while they are Smith's)
     **{
         f"{k}_{v}": x
         for v, amax in (("av", 3.0), ("tc", 5.0), ("pv", 3.0))

@@ -158,7 +158,7 @@ class SmithValve:
 class ApertureValve:
     """Paeme's law on valve v: the aperture A_v a forced, damped oscillator, frozen at dc
     while dP <= 0 and A <= dc (reset A = dc, dA = 0), R and L of the area, the flow not
-    gated (backflow allowed; docs/model.md sections 7 and 11.2). With `aperture_stop =
+    gated (backflow allowed; docs/model.md sections 7 and 11.3). With `aperture_stop =
     "amax"` the leaflets stop at Amax: an opening aperture that reaches it loses its
     velocity (reset dA = 0; the oscillator's restoring force then moves it back), smoothly
     a relaxation of the outward velocity above Amax (docs/model.md 11.5)."""
