@@ -42,6 +42,12 @@ PARAMS = [
      ["omega", "nan"]),
     ("params-missing-file", "parameter file that does not exist", None, None, (ValueError, OSError),
      ["missing.json"]),
+    ("params-option-unknown", "an option's value that is not one of its values", "p.json", '{"atria": "yes"}',
+     ValueError, ["atria", "'yes'", "none", "active"]),
+    ("params-option-number", "an option given as a number", "p.json", '{"aortic": 1}',
+     ValueError, ["p.json", "aortic", "heaviside", "aperture"]),
+    ("params-dc-av-above-amax", "a non-mitral closure defect above its Amax", "p.json", '{"dc_av": 5.0}',
+     ValueError, ["dc_av", "5.0", "Amax_av"]),
 ]  # fmt: skip
 
 DATA = [
@@ -99,6 +105,8 @@ CONFIGS = [
      ["s.toml", "Ks", "low"]),
     ("sweep-bad-tol", "tolerance out of (0, 1)", "tol = 2\n" + TOML_OK, ConfigError,
      ["s.toml", "tol", "2"]),
+    ("sweep-set-option-number", "[set] of an option to a number", TOML_OK + "[set]\natria = 1\n",
+     ConfigError, ["s.toml", "[set] atria = 1", "none, active"]),
 ]  # fmt: skip
 
 CATH = "t [s],P_lv [mmHg],P_ao [mmHg]\n0,5,80\n0.002,6,81\n0.004,7,82\n"
@@ -213,6 +221,12 @@ CLI = [
      ["sensitivity", "--preset", "imi", "--names", "Ks", "--metrics", "ESVV"], ["ESVV", "ESV"]),
     ("cli-signal-unknown", "identifiability --signals that is not a signal",
      ["identifiability", "--preset", "imi", "--signals", "P_lvv", "--names", "Ks"], ["P_lvv", "P_lv"]),
+    ("cli-set-option-unknown", "--set of an option to a value it does not have", ["simulate", "--preset", "imi", "--set", "atria=both"],
+     ["atria", "'both'", "none", "active"]),
+    ("cli-signal-needs-atria", "a data signal the configuration lacks (P_la without atria)",
+     ["fit", "data/imi_atria_noisy.csv", "--preset", "imi", "--fit", "Ks"], ["imi_atria_noisy.csv", "'P_la'", "active atria", "--set atria=active"]),
+    ("cli-no-a-wave-without-atria", "identifiability --without-a-wave of a model without atria",
+     ["identifiability", "--preset", "imi", "--signals", "P_lv,Q_mt", "--names", "Ks", "--without-a-wave"], ["without_a_wave", "active atria"]),
 ]  # fmt: skip
 
 
