@@ -47,6 +47,8 @@ def solver(law):
 
 def steady_kw(law):
     return dict(tol=TOL["tol"], solver=solver(law))
+
+
 METHOD: dict = {}  # {"method": ...} when cvsjax.simulate has a steady-state method argument
 
 
