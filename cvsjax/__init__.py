@@ -47,7 +47,7 @@ else:
 # public name -> the submodule that defines it (imported in this order, as before)
 # fmt: off
 _EXPORTS = {
-    "metrics": ("METRIC_NAMES", "METRIC_UNITS", "metrics"),
+    "metrics": ("METRIC_NAMES", "METRIC_UNITS", "metric_names", "metrics"),
     "model": ("SIGNAL_NAMES", "SIGNAL_UNITS", "STATE_NAMES"),
     "parameters": ("NAMES", "PRESETS", "UNITS", "Parameters", "initial_state", "load_json",
                    "preset", "save_json", "with_values"),
@@ -98,6 +98,7 @@ _sys.modules[__name__].__class__ = _Package
 if TYPE_CHECKING:
     from .metrics import METRIC_NAMES as METRIC_NAMES
     from .metrics import METRIC_UNITS as METRIC_UNITS
+    from .metrics import metric_names as metric_names
     from .metrics import metrics as metrics
     from .model import SIGNAL_NAMES as SIGNAL_NAMES
     from .model import SIGNAL_UNITS as SIGNAL_UNITS

@@ -1,8 +1,12 @@
-"""Clinical metrics of a steady-state beat (docs/model.md section 10), names and units exact.
+"""Clinical metrics of a steady-state beat (docs/model.md sections 10 and 11.3), names and
+units exact.
 
 `waveform_metrics` (extrema and integrals) is written in `jax.numpy` and is
-differentiable; `event_metrics` (valve timings, EDP, PV corners) locates valve events
-on the sampled beat with sub-sample interpolation, in numpy.
+differentiable; `event_metrics` (valve timings, EDP, PV corners, the E and A waves, the
+left atrium's a and v waves) locates events on the sampled beat with sub-sample
+interpolation, in numpy. The metrics follow the configuration (`metric_names`): the paper's
+configurations have `METRIC_NAMES`; active atria add `ATRIAL_METRICS`; active atria or an
+aperture valve other than the mitral add `VALVE_METRICS` (four per valve).
 """
 
 from __future__ import annotations
@@ -10,48 +14,101 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .model import VOLUMES
+from .layout import layout_of
+from .options import VALVES, valve_parameter
 
-METRIC_UNITS = {
+_PAPER_UNITS = {
     "EDV": "ml", "ESV": "ml", "SV": "ml", "EF": "-", "SV_forward": "ml", "CO": "l/min",
     "regurgitant_volume": "ml", "regurgitant_fraction": "-",
     "P_ao_sys": "mmHg", "P_ao_dia": "mmHg", "P_lv_max": "mmHg", "EDP": "mmHg",
     "Q_mt_peak": "ml/s", "t_Q_mt_peak": "s", "t_mv_open": "s", "t_A_max": "s",
     "t_mv_close": "s", "pv_corners": "ml, mmHg",
 }  # fmt: skip
-METRIC_NAMES = tuple(METRIC_UNITS)
+_ATRIAL_UNITS = {
+    "E_peak": "ml/s", "A_peak": "ml/s", "E_over_A": "-", "atrial_filling_fraction": "-",
+    "P_la_mean": "mmHg", "P_la_a": "mmHg", "P_la_v": "mmHg",
+    "pulmonary_vein_reversal_volume": "ml", "V_la_max": "ml", "V_la_min": "ml", "LA_EF": "-",
+}  # fmt: skip
+_VALVE_UNITS = {
+    name: unit
+    for v in VALVES
+    for name, unit in ((f"t_{v}_open", "s"), (f"t_{v}_close", "s"),
+                       (f"regurgitant_volume_{v}", "ml"), (f"regurgitant_fraction_{v}", "-"))
+}  # fmt: skip
+METRIC_UNITS = {**_PAPER_UNITS, **_ATRIAL_UNITS, **_VALVE_UNITS}
+"""Every metric of any configuration and its unit."""
+METRIC_NAMES = tuple(_PAPER_UNITS)
+"""The metrics of the paper's configurations (docs/model.md section 10)."""
+ATRIAL_METRICS = tuple(_ATRIAL_UNITS)
+"""The metrics active atria add (section 11.3)."""
+VALVE_METRICS = tuple(_VALVE_UNITS)
+"""The per-valve metrics (section 11.3) of a configuration with atria or another aperture."""
 PV_EVENTS = ("mv_close", "av_open", "av_close", "mv_open")
 WAVEFORM_METRICS = ("EDV", "ESV", "SV", "EF", "SV_forward", "CO", "regurgitant_volume",
                     "regurgitant_fraction", "P_ao_sys", "P_ao_dia", "P_lv_max",
                     "Q_mt_peak")  # fmt: skip
-"""The metrics of `waveform_metrics`: extrema and integrals, always defined and
-differentiable (valve timings and EDP are located events: NaN where one is missing)."""
+"""The metrics of `waveform_metrics` of the paper's configurations: extrema and integrals,
+always defined and differentiable (valve timings and EDP are located events: NaN where one
+is missing). `waveform_metric_names` gives any configuration's."""
+ATRIAL_WAVEFORM_METRICS = ("P_la_mean", "pulmonary_vein_reversal_volume", "V_la_max",
+                           "V_la_min", "LA_EF")  # fmt: skip
+VALVE_WAVEFORM_METRICS = tuple(n for n in VALVE_METRICS if n.startswith("regurgitant"))
+
+
+def _has_valve_metrics(params) -> bool:
+    return params.atria == "active" or any(params.valve_model(v) == "aperture" for v in VALVES[1:])
+
+
+def metric_names(params) -> tuple[str, ...]:
+    """The metrics of `params`' configuration, in order: `METRIC_NAMES`, then
+    `ATRIAL_METRICS` with active atria, then `VALVE_METRICS` with active atria or an
+    aperture law on the aortic, tricuspid or pulmonary valve."""
+    atria = ATRIAL_METRICS if params.atria == "active" else ()
+    return METRIC_NAMES + atria + (VALVE_METRICS if _has_valve_metrics(params) else ())
+
+
+def waveform_metric_names(params) -> tuple[str, ...]:
+    """The differentiable metrics (`waveform_metrics`) of `params`' configuration."""
+    atria = ATRIAL_WAVEFORM_METRICS if params.atria == "active" else ()
+    valves = VALVE_WAVEFORM_METRICS if _has_valve_metrics(params) else ()
+    return WAVEFORM_METRICS + atria + valves
 
 
 def _trapezoid(t, f):
     return jnp.sum(0.5 * (f[1:] + f[:-1]) * (t[1:] - t[:-1]))
 
 
-def waveform_metrics(t, traces, heart_rate, mitral_backflow=True):
-    """Extrema and integrals of one beat; `traces` maps signal names to arrays on `t` [s].
+def _backflow(traces, params, valve):
+    """max(-Q_v, 0) [ml/s] of an aperture valve; 0 for a Smith valve (the chambers see
+    max(Q_v, 0), whatever the sign of the smooth law's Q_v state)."""
+    q = traces[f"Q_{valve}"]
+    return jnp.maximum(-q, 0.0) if params.valve_model(valve) == "aperture" else 0.0 * q
 
-    Differentiable (jax.numpy). Returns EDV, ESV, SV, EF, SV_forward, CO,
-    regurgitant_volume, regurgitant_fraction, P_ao_sys, P_ao_dia, P_lv_max, Q_mt_peak.
-    `mitral_backflow=False` (a Heaviside mitral valve): chambers see max(Q_mt, 0), so no
-    volume flows back whatever the sign of the smooth law's Q_mt state.
+
+def waveform_metrics(t, traces, params):
+    """Extrema and integrals of one beat (`waveform_metric_names(params)`); `traces` maps
+    signal names to arrays on `t` [s], from 0 to T inclusive.
+
+    Differentiable (jax.numpy). The paper's: EDV, ESV, SV, EF, SV_forward, CO,
+    regurgitant_volume, regurgitant_fraction (the mitral's), P_ao_sys, P_ao_dia, P_lv_max,
+    Q_mt_peak. Active atria add P_la_mean (absolute), pulmonary_vein_reversal_volume
+    (integral of max(-Q_pula, 0)), V_la_max, V_la_min, LA_EF; active atria or another
+    aperture valve add regurgitant_volume_v and regurgitant_fraction_v of each valve: the
+    mitral's are section 10's; the others' are backflow over forward volume through the
+    valve (integral of max(-Q_v, 0) / integral of max(Q_v, 0): the clinical fraction of
+    aortic regurgitation); 0 for a Smith valve, which has no backflow.
     """
     v_lv = traces["V_lv"]
     edv, esv = jnp.max(v_lv), jnp.min(v_lv)
     sv_forward = _trapezoid(t, jnp.maximum(traces["Q_av"], 0.0))
-    backflow = jnp.maximum(-traces["Q_mt"], 0.0) if mitral_backflow else 0.0 * traces["Q_mt"]
-    regurgitant = _trapezoid(t, backflow)
-    return {
+    regurgitant = _trapezoid(t, _backflow(traces, params, "mt"))
+    out = {
         "EDV": edv,
         "ESV": esv,
         "SV": edv - esv,
         "EF": (edv - esv) / edv,
         "SV_forward": sv_forward,
-        "CO": sv_forward * heart_rate / 1000.0,
+        "CO": sv_forward * params.HR / 1000.0,
         "regurgitant_volume": regurgitant,
         "regurgitant_fraction": regurgitant / (regurgitant + sv_forward),
         "P_ao_sys": jnp.max(traces["P_ao"]),
@@ -59,17 +116,32 @@ def waveform_metrics(t, traces, heart_rate, mitral_backflow=True):
         "P_lv_max": jnp.max(traces["P_lv"]),
         "Q_mt_peak": jnp.max(traces["Q_mt"]),
     }
+    if params.atria == "active":
+        v_max, v_min = jnp.max(traces["V_la"]), jnp.min(traces["V_la"])
+        out.update(
+            P_la_mean=_trapezoid(t, traces["P_la"]) / (t[-1] - t[0]),
+            pulmonary_vein_reversal_volume=_trapezoid(t, jnp.maximum(-traces["Q_pula"], 0.0)),
+            V_la_max=v_max, V_la_min=v_min, LA_EF=(v_max - v_min) / v_max,
+        )  # fmt: skip
+    if _has_valve_metrics(params):
+        out.update(regurgitant_volume_mt=regurgitant,
+                   regurgitant_fraction_mt=out["regurgitant_fraction"])  # fmt: skip
+        for v in VALVES[1:]:
+            back = _trapezoid(t, _backflow(traces, params, v))
+            forward = _trapezoid(t, jnp.maximum(traces[f"Q_{v}"], 0.0))
+            out[f"regurgitant_volume_{v}"] = back
+            out[f"regurgitant_fraction_{v}"] = back / forward
+    return {k: out[k] for k in waveform_metric_names(params)}
 
 
 def beat_metrics(params, ts, trace):
-    """`waveform_metrics` of a saved beat (times `ts` [s], states `trace` (n, 12)).
+    """`waveform_metrics` of a saved beat (times `ts` [s], states `trace` (n, states)).
 
     Traceable and differentiable: the one path from a beat to its metrics in JAX.
     """
     from .model import signals_on_grid
 
-    sig = signals_on_grid(params, ts, trace)
-    return waveform_metrics(ts, sig, params.HR, mitral_backflow=params.mitral == "aperture")
+    return waveform_metrics(ts, signals_on_grid(params, ts, trace), params)
 
 
 def _longest_run(mask):
@@ -136,14 +208,19 @@ def _valve_events(t, closed, distance, dp, period):
     return float(np.mod(t_close, period)), float(np.mod(t_open, period))
 
 
+def _vertex(fm, f0, fp):
+    """(shift in samples, value) of the parabola through three samples around a maximum."""
+    denom = fm - 2 * f0 + fp
+    shift = float(np.clip(0.5 * (fm - fp) / denom, -0.5, 0.5)) if denom < 0 else 0.0
+    return shift, float(f0 - 0.25 * (fm - fp) * shift)
+
+
 def _peak_time(t, f):
     """Time of the maximum of f, refined by a parabola through the three top samples."""
     k = int(np.argmax(f))
     n = len(f)
-    fm, f0, fp = f[(k - 1) % n], f[k], f[(k + 1) % n]
-    denom = fm - 2 * f0 + fp
-    shift = 0.5 * (fm - fp) / denom if denom < 0 else 0.0
-    return float(t[k] + np.clip(shift, -0.5, 0.5) * (t[1] - t[0]))
+    shift, _ = _vertex(f[(k - 1) % n], f[k], f[(k + 1) % n])
+    return float(t[k] + shift * (t[1] - t[0]))
 
 
 def _tolerances(params, valve_law, smoothing):
@@ -153,32 +230,139 @@ def _tolerances(params, valve_law, smoothing):
     return 3.0 * float(smoothing.flow), float((smoothing.offset + 5.0) * smoothing.area)
 
 
-def event_metrics(t, traces, params, valve_law="exact", smoothing=None):
-    """Valve timings [s, mod T], EDP [mmHg] and PV corners (V_lv [ml], P_lv [mmHg])."""
-    t = np.asarray(t)[:-1]  # the last sample is the start of the next beat
-    tr = {k: np.asarray(v)[:-1] for k, v in traces.items()}
-    period = float(params.period)
-    q_tol, a_tol = _tolerances(params, valve_law, smoothing)
-    dp_mt = tr["P_pu"] - tr["P_lv"]
-    if params.mitral == "aperture":
-        distance = tr["A_mt"] - (float(params.dc) + a_tol)
-        closed_mt = (distance <= 0) & (dp_mt <= 0)
+def _valve_state(tr, params, valve, tolerances):
+    """(closed mask, distance to closure, dP [mmHg]) of `valve` on the samples: closed
+    while dP <= 0 and Q <= 0 (Smith) or A <= dc (aperture, the freeze), within the
+    tolerances of `_tolerances`."""
+    c = layout_of(params).valve_connection[valve]
+    dp = tr[f"P_{c.up}"] - tr[f"P_{c.down}"]
+    q_tol, a_tol = tolerances
+    if params.valve_model(valve) == "aperture":
+        distance = tr[f"A_{valve}"] - (float(getattr(params, valve_parameter("dc", valve))) + a_tol)
     else:
-        distance = tr["Q_mt"] - q_tol
-        closed_mt = (distance <= 0) & (dp_mt <= 0)
-    mv_close, mv_open = _valve_events(t, closed_mt, distance, dp_mt, period)
-    dp_av = tr["P_lv"] - tr["P_ao"]
-    q_av = tr["Q_av"] - q_tol
-    av_close, av_open = _valve_events(t, (q_av <= 0) & (dp_av <= 0), q_av, dp_av, period)
+        distance = tr[f"Q_{valve}"] - q_tol
+    return (distance <= 0) & (dp <= 0), distance, dp
+
+
+def _open_window(closed):
+    """Sample indices from the valve's opening to its next closure (cyclic, in order), the
+    complement of its longest closed stretch; None if it never closes or never opens."""
+    run = _longest_run(closed)
+    if run is None or closed.all():
+        return None
+    first, last = run
+    n = len(closed)
+    return (last + 1 + np.arange(n - ((last - first) % n + 1))) % n
+
+
+def _beat(t, traces):
+    """The beat without its last sample (the start of the next beat)."""
+    return np.asarray(t)[:-1], {k: np.asarray(v)[:-1] for k, v in traces.items()}
+
+
+def event_signals(params) -> tuple[str, ...]:
+    """The signals `event_metrics` reads for `params`' configuration."""
+    lay = layout_of(params)
+    names = ["P_lv", "P_ao", "V_lv", "Q_mt", "Q_av", "A_mt"]
+    for v in VALVES if _has_valve_metrics(params) else ("mt", "av"):
+        c = lay.valve_connection[v]
+        names += [f"P_{c.up}", f"P_{c.down}", f"Q_{v}"]
+        names += [f"A_{v}"] if params.valve_model(v) == "aperture" else []
+    names += ["P_la"] if lay.atria else []
+    return tuple(dict.fromkeys(names))
+
+
+MERGE_DIP = 0.10
+"""The E and A waves are told apart when the flow between them dips at least 10 % below
+the smaller peak; a shallower dip is one merged wave."""
+PEAK_FLOOR = 0.05
+"""A local maximum of the forward mitral flow below 5 % of the filling window's maximum
+is no wave (a ripple at the valve's closure)."""
+
+
+def filling_waves(t, q_mt, window, e_act_la) -> tuple[dict, dict]:
+    """The E and A waves of the mitral flow `q_mt` [ml/s] on samples `t` [s] (one beat,
+    uniform) in its filling window (`window`: sample indices from mitral opening to the
+    next closure, cyclic: the A wave crosses tau = 0).
+
+    Returns (values, notes): E_peak, A_peak [ml/s] (first and last local maximum of the
+    forward flow, parabola-refined), their times t_E_peak, t_A_peak [s, mod T], E_over_A,
+    atrial_filling_fraction (forward volume after the E-A trough / all forward volume of
+    the window); NaN with a reason in `notes` when the waves merge (one peak, or a dip of
+    less than `MERGE_DIP`). Without atrial contraction (`e_act_la` = 0) there is no A
+    wave: A_peak and E_over_A NaN, atrial_filling_fraction 0.
+    """
+    nan = float("nan")
+    names = ("E_peak", "A_peak", "t_E_peak", "t_A_peak", "E_over_A", "atrial_filling_fraction")
+    out = dict.fromkeys(names, nan)
+    if window is None:
+        return out, dict.fromkeys(names, "the mitral valve does not open and close in the beat")
+    dt = t[1] - t[0]
+    period = len(t) * dt
+    w = q_mt[window]
+    forward = np.maximum(w, 0.0)
+    inner = (w[1:-1] > w[:-2]) & (w[1:-1] >= w[2:]) & (w[1:-1] > PEAK_FLOOR * w.max())
+    peaks = np.flatnonzero(inner) + 1
+
+    def peak(k):
+        shift, value = _vertex(w[k - 1], w[k], w[k + 1])
+        return value, float(np.mod(t[window[k]] + shift * dt, period))
+
+    if len(peaks):
+        out["E_peak"], out["t_E_peak"] = peak(peaks[0])
+    if e_act_la == 0:
+        out["atrial_filling_fraction"] = 0.0
+        why = "no atrial contraction (E_act_la = 0): no A wave"
+        return out, {"A_peak": why, "t_A_peak": why, "E_over_A": why}
+    trough = peaks[0] + int(np.argmin(w[peaks[0] : peaks[-1] + 1])) if len(peaks) else 0
+    if len(peaks) < 2 or w[trough] > (1.0 - MERGE_DIP) * min(w[peaks[0]], w[peaks[-1]]):
+        out["E_peak"] = out["t_E_peak"] = nan
+        why = "the E and A waves merge (no dip between them)"
+        return out, {k: why for k in names}
+    out["A_peak"], out["t_A_peak"] = peak(peaks[-1])
+    out["E_over_A"] = out["E_peak"] / out["A_peak"]
+    out["atrial_filling_fraction"] = float(
+        np.trapezoid(forward[trough:], dx=dt) / np.trapezoid(forward, dx=dt)
+    )
+    return out, {}
+
+
+def _atrial_waves(t, tr, params, closed_mt):
+    """P_la_a: peak P_la within +-2 sigma of the atrial pulse (sigma = 1/sqrt(2 B_a));
+    P_la_v: peak P_la while the mitral valve is closed [mmHg]."""
+    period = float(params.period)
+    centre = float(params.C) - float(params.AV_delay)
+    d = np.mod(t - centre + 0.5 * period, period) - 0.5 * period
+    a_wave = np.abs(d) <= 2.0 / np.sqrt(2.0 * float(params.B_a))
+    p_la = tr["P_la"]
+    return float(p_la[a_wave].max()), float(p_la[closed_mt].max()) if closed_mt.any() else np.nan
+
+
+def event_metrics(t, traces, params, valve_law="exact", smoothing=None):
+    """The located metrics of a beat: valve timings [s, mod T], EDP [mmHg] and PV corners
+    (V_lv [ml], P_lv [mmHg]); with active atria the E and A waves (`filling_waves`) and
+    P_la_a, P_la_v [mmHg]; with per-valve metrics t_v_open, t_v_close of each valve.
+
+    `traces` needs `event_signals(params)`. Besides the metrics it returns t_av_open,
+    t_av_close (always), t_E_peak, t_A_peak (atria) and `notes`: metric -> why it is NaN.
+    """
+    t, tr = _beat(t, traces)
+    period = float(params.period)
+    tolerances = _tolerances(params, valve_law, smoothing)
+    times, closed = {}, {}
+    for v in VALVES if _has_valve_metrics(params) else ("mt", "av"):
+        closed[v], distance, dp = _valve_state(tr, params, v, tolerances)
+        times[v] = _valve_events(t, closed[v], distance, dp, period)
 
     def at(name, time):
         if not np.isfinite(time):
             return np.nan
         return float(np.interp(time, t, tr[name], period=period))
 
-    times = dict(mv_close=mv_close, av_open=av_open, av_close=av_close, mv_open=mv_open)
-    corners = {k: {"V_lv": at("V_lv", v), "P_lv": at("P_lv", v)} for k, v in times.items()}
-    return {
+    (mv_close, mv_open), (av_close, av_open) = times["mt"], times["av"]
+    events = dict(mv_close=mv_close, av_open=av_open, av_close=av_close, mv_open=mv_open)
+    corners = {k: {"V_lv": at("V_lv", v), "P_lv": at("P_lv", v)} for k, v in events.items()}
+    out = {
         "EDP": at("P_lv", mv_close),
         "t_Q_mt_peak": _peak_time(t, tr["Q_mt"]),
         "t_mv_open": mv_open,
@@ -188,14 +372,94 @@ def event_metrics(t, traces, params, valve_law="exact", smoothing=None):
         "t_av_open": av_open,
         "t_av_close": av_close,
     }
+    notes = {}
+    if _has_valve_metrics(params):
+        for v, (close, open_) in times.items():
+            out[f"t_{v}_open"], out[f"t_{v}_close"] = open_, close
+    if params.atria == "active":
+        window = _open_window(closed["mt"])
+        waves, notes = filling_waves(t, tr["Q_mt"], window, float(params.E_act_la))
+        out.update(waves)
+        closed_stretch = closed["mt"] if window is None else np.ones(len(t), bool)
+        if window is not None:
+            closed_stretch[window] = False
+        out["P_la_a"], out["P_la_v"] = _atrial_waves(t, tr, params, closed_stretch)
+    out["notes"] = notes
+    return out
 
 
-PHYSICAL_SIGNALS = (*VOLUMES, "A_mt")
-"""The signals whose range `nonphysical_detail` checks."""
+KINETICS_FRACTION = 0.9
+"""An aperture's opening lasts from leaving dc to `KINETICS_FRACTION` of its maximum."""
 
 
-def extremes(t, traces, names=PHYSICAL_SIGNALS, xp=np):
-    """name -> (min, t at min, max, t at max) of sampled signals (`xp`: numpy or jax.numpy)."""
+def _level_crossings(t_window, x, level):
+    """Times [s] at which `x` (on the uniform `t_window`) first rises to and last falls
+    from `level`, linearly interpolated."""
+    dt = t_window[1] - t_window[0]
+    above = np.flatnonzero(x >= level)
+    i, j = above[0], above[-1]
+    rise = t_window[i] - (dt * (x[i] - level) / (x[i] - x[i - 1]) if i else 0.0)
+    fall = t_window[j] + (dt * (x[j] - level) / (x[j] - x[j + 1]) if j + 1 < len(x) else 0.0)
+    return rise, fall
+
+
+def aperture_kinetics(t, traces, params, valve, valve_law="exact", smoothing=None) -> dict:
+    """How fast an aperture valve's leaflets move in a beat [s] (the echo's rapid phases):
+
+    - `opening`: from the opening (A leaves dc, `t_{valve}_open`) to A first at
+      `KINETICS_FRACTION` (90 %) of its maximum;
+    - `closing`: the rapid closing, from the end of forward flow (Q_v's last downward zero
+      crossing while open: the reversed gradient starts to shut the leaflets) to the freeze
+      at dc (`t_{valve}_close`); 0 if the flow does not reverse;
+    - `closing_from_90`: from A last at 90 % of its maximum to the freeze, which adds the
+      slow closing, the leaflets' drift with the falling gradient during ejection.
+
+    NaN if the valve does not open and close in the beat.
+    """
+    t, tr = _beat(t, traces)
+    period = float(params.period)
+    tolerances = _tolerances(params, valve_law, smoothing)
+    closed, distance, dp = _valve_state(tr, params, valve, tolerances)
+    window = _open_window(closed)
+    if window is None:
+        return dict.fromkeys(("opening", "closing", "closing_from_90"), np.nan)
+    t_close, t_open = _valve_events(t, closed, distance, dp, period)
+    dt = t[1] - t[0]
+    t_window = t[window[0]] + dt * np.arange(len(window))  # unrolled past T
+    area = tr[f"A_{valve}"][window]
+    dc = float(getattr(params, valve_parameter("dc", valve)))
+    rise, fall = _level_crossings(t_window, area, dc + KINETICS_FRACTION * (area.max() - dc))
+    q = tr[f"Q_{valve}"][window]
+    down = np.flatnonzero((q[:-1] > 0) & (q[1:] <= 0))
+    if len(down):
+        k = down[-1]
+        end_of_forward = t_window[k] + dt * q[k] / (q[k] - q[k + 1])
+    else:
+        end_of_forward = t_close
+    return {
+        "opening": float(np.mod(rise - t_open, period)),
+        "closing": float(np.mod(t_close - end_of_forward, period)),
+        "closing_from_90": float(np.mod(t_close - fall, period)),
+    }
+
+
+PHYSICAL_SIGNALS = ("V_pu", "V_lv", "V_ao", "V_vc", "V_rv", "V_pa", "V_la", "V_ra",
+                    "A_mt", "A_av", "A_tc", "A_pv")  # fmt: skip
+"""The signals whose range `physical` may check (those of a configuration: its volumes and
+its aperture valves' areas, `physical_signals`)."""
+
+
+def physical_signals(params) -> tuple[str, ...]:
+    """The signals `physical` checks: every chamber volume of the layout and the area of
+    each aperture valve."""
+    areas = tuple(f"A_{v}" for v in VALVES if params.valve_model(v) == "aperture")
+    return layout_of(params).volumes + areas
+
+
+def extremes(t, traces, names=None, xp=np):
+    """name -> (min, t at min, max, t at max) of sampled signals (`xp`: numpy or
+    jax.numpy); `names` default: those of `PHYSICAL_SIGNALS` in `traces`."""
+    names = [n for n in PHYSICAL_SIGNALS if n in traces] if names is None else names
     out = {}
     for name in names:
         x = traces[name]
@@ -208,35 +472,43 @@ AMAX_SLACK = 1e-9
 """Relative round-off allowed above Amax before an aperture counts as nonphysical."""
 
 
+def _areas(params):
+    """(A_v, its Amax) of each aperture valve."""
+    return [(f"A_{v}", getattr(params, valve_parameter("Amax", v)))
+            for v in VALVES if params.valve_model(v) == "aperture"]  # fmt: skip
+
+
 def physical(ranges, params):
     """Whether a beat is physical, from `extremes` (traceable, with `xp=jax.numpy`): every
-    chamber volume > 0 ml and the mitral aperture within [0, Amax] [cm^2]."""
-    ok = jnp.all(jnp.stack([jnp.asarray(ranges[name][0]) > 0 for name in VOLUMES]), axis=0)
-    if params.mitral == "aperture":
-        low, high = jnp.asarray(ranges["A_mt"][0]), jnp.asarray(ranges["A_mt"][2])
-        ok = ok & (low >= 0) & (high <= params.Amax * (1 + AMAX_SLACK))
+    chamber volume of the layout > 0 ml and each aperture valve's area within [0, its
+    Amax] [cm^2]."""
+    volumes = layout_of(params).volumes
+    ok = jnp.all(jnp.stack([jnp.asarray(ranges[name][0]) > 0 for name in volumes]), axis=0)
+    for name, amax in _areas(params):
+        low, high = jnp.asarray(ranges[name][0]), jnp.asarray(ranges[name][2])
+        ok = ok & (low >= 0) & (high <= amax * (1 + AMAX_SLACK))
     return ok
 
 
 def nonphysical_detail(ranges, params) -> str:
     """Why a beat is not `physical` ('' if it is), from `extremes`: a chamber volume <= 0
-    ml, or the mitral aperture below 0 or above Amax [cm^2]."""
-    for name in VOLUMES:
+    ml, or an aperture below 0 or above its Amax [cm^2]."""
+    for name in layout_of(params).volumes:
         low, t_low = (float(v) for v in ranges[name][:2])
         if not low > 0:
             return f"{name} = {low:.4g} ml <= 0 at t = {t_low:.3f} s"
-    if params.mitral == "aperture":
-        low, t_low, high, t_high = (float(v) for v in ranges["A_mt"])
-        amax = float(params.Amax)
+    for name, amax in _areas(params):
+        low, t_low, high, t_high = (float(v) for v in ranges[name])
+        amax = float(amax)
         if low < 0:
-            return f"A_mt = {low:.4g} cm^2 < 0 at t = {t_low:.3f} s"
+            return f"{name} = {low:.4g} cm^2 < 0 at t = {t_low:.3f} s"
         if high > amax * (1 + AMAX_SLACK):
-            return f"A_mt = {high:.4g} cm^2 > Amax = {amax:.4g} at t = {t_high:.3f} s"
+            return f"{name} = {high:.4g} cm^2 > Amax = {amax:.4g} at t = {t_high:.3f} s"
     return ""
 
 
 class TracedMetrics(dict):
-    """The metrics of a traced beat: `WAVEFORM_METRICS` only (the others are events
+    """The metrics of a traced beat: `waveform_metric_names` only (the others are events
     located on the host, without derivatives)."""
 
     def __missing__(self, name):
@@ -244,32 +516,39 @@ class TracedMetrics(dict):
             raise KeyError(
                 f"metric {name!r} is located on the sampled beat on the host and has no "
                 f"derivative: under a trace (jit, vmap, grad) cvsjax.metrics gives only "
-                f"{', '.join(WAVEFORM_METRICS)}"
+                f"{', '.join(self)}"
             )
-        raise KeyError(f"unknown metric {name!r}; metrics: {', '.join(METRIC_NAMES)}")
+        raise KeyError(f"unknown metric {name!r}; metrics: {', '.join(METRIC_UNITS)}")
+
+
+class Metrics(dict):
+    """name -> value of `metrics`; `notes` maps a metric that is NaN to why (e.g. the E
+    and A waves merge)."""
+
+    notes: dict[str, str]
 
 
 def metrics(solution) -> dict:
-    """Every metric of docs/model.md section 10 of a `Solution`'s last beat.
+    """Every metric of `metric_names(solution.params)` (docs/model.md sections 10, 11.3) of a
+    `Solution`'s last beat.
 
-    Returns name -> float (units in `METRIC_UNITS`); `pv_corners` maps each valve event
-    (mv_close, av_open, av_close, mv_open) to {"V_lv": ml, "P_lv": mmHg}. Timings are
-    times within the beat (t mod T) [s]; NaN where an event does not occur (e.g.
-    t_A_max of a Heaviside mitral valve). Under a trace (a `Solution` of
-    `cvsjax.simulate` inside jit, vmap or grad) it returns the differentiable
-    `WAVEFORM_METRICS` as arrays (a `TracedMetrics`).
+    Returns a `Metrics` (a dict) of name -> float (units in `METRIC_UNITS`) with `notes`
+    (metric -> why it is NaN); `pv_corners` maps each valve event (mv_close, av_open,
+    av_close, mv_open) to {"V_lv": ml, "P_lv": mmHg}. Timings are times within the beat
+    (t mod T) [s]; NaN where an event does not occur (e.g. t_A_max of a Heaviside mitral
+    valve). Under a trace (a `Solution` of `cvsjax.simulate` inside jit, vmap or grad) it
+    returns the differentiable `waveform_metric_names` as arrays (a `TracedMetrics`).
     """
+    params = solution.params
     if solution.is_traced:
-        wave = waveform_metrics(solution.t, solution.traces, solution.params.HR,
-                                mitral_backflow=solution.params.mitral == "aperture")  # fmt: skip
-        return TracedMetrics(wave)
+        return TracedMetrics(waveform_metrics(solution.t, solution.traces, params))
     wave = waveform_metrics(
-        jnp.asarray(solution.t), {k: jnp.asarray(v) for k, v in solution.traces.items()},
-        solution.params.HR, mitral_backflow=solution.params.mitral == "aperture",
-    )  # fmt: skip
-    out = {k: float(v) for k, v in wave.items()}
-    events = event_metrics(
-        solution.t, solution.traces, solution.params, solution.valve_law, solution.smoothing
+        jnp.asarray(solution.t), {k: jnp.asarray(v) for k, v in solution.traces.items()}, params
     )
+    out = {k: float(v) for k, v in wave.items()}
+    events = event_metrics(solution.t, solution.traces, params, solution.valve_law,
+                           solution.smoothing)  # fmt: skip
     out.update({k: v for k, v in events.items() if k in METRIC_UNITS})
-    return {k: out[k] for k in METRIC_NAMES}
+    result = Metrics({k: out[k] for k in metric_names(params)})
+    result.notes = events["notes"]
+    return result

@@ -42,7 +42,9 @@ from cvsjax.metrics import (
     METRIC_NAMES,
     beat_metrics,
     event_metrics,
+    event_signals,
     extremes,
+    metric_names,
     nonphysical_detail,
     physical,
 )
@@ -74,10 +76,16 @@ RETRY_RTOL = 1e-6
 FIRST_PASS_BEATS = 20
 """From the warm start a member steadies in 8-15 beats at `COHORT_RTOL` (IMI)."""
 COHORT_METRICS = tuple(m for m in METRIC_NAMES if m != "pv_corners")
-"""Metric columns of a cohort table: docs/model.md section 10 except the PV corners."""
+"""Metric columns of a cohort table of the paper's configurations: docs/model.md section 10
+except the PV corners (any configuration's: `cohort_metrics`)."""
 CHUNK_PER_DEVICE = 64
 """Default members per device in a chunk: past ~64 lanes a CPU gains little throughput."""
-_EVENT_SIGNALS = ("P_pu", "P_lv", "P_ao", "A_mt", "Q_mt", "Q_av", "V_lv")
+
+
+def cohort_metrics(base) -> tuple[str, ...]:
+    """Metric columns of a cohort on `base`'s configuration: `cvsjax.metrics.metric_names`
+    except the PV corners (`COHORT_METRICS` for the paper's configurations)."""
+    return tuple(m for m in metric_names(base) if m != "pv_corners")
 
 
 class ConfigError(ValueError):
@@ -368,7 +376,7 @@ def _solve_chunk(base, theta, y_ref, starts, given, solver, tol, beat_limit, smo
             change=found.change, beats=found.beats, best_y=found.best_y,
             result=with_physical_check(found.result, physical(ranges, p)),
             metrics=beat_metrics(p, last.ts, last.trace),
-            signals={k: sig[k] for k in _EVENT_SIGNALS}, ranges=ranges,
+            signals={k: sig[k] for k in event_signals(base)}, ranges=ranges,
         )  # fmt: skip
 
     return jax.vmap(member)(theta, starts, given)
@@ -475,21 +483,22 @@ def _run_chunk(base, names, values, y_ref, smoothing, solver, tol, max_beats, n_
     rows = []
     for i in range(m):
         row = {n: float(v) for n, v in zip(names, values[i])}
-        metrics = dict.fromkeys(COHORT_METRICS, math.nan)
+        metrics = dict.fromkeys(cohort_metrics(base), math.nan)
         status, note = "invalid_parameters", detail[i]
         if valid[i]:
             status = str(results[i])
             if status == "solver_failure":
                 note = "the integrator failed or a state was not finite"
             else:
+                member = with_values(base, **row)
                 metrics.update({k: float(v[i]) for k, v in out["metrics"].items()})
-                metrics.update(_event_metrics(base, row, out, i, n_points, smoothing))
+                metrics.update(_event_metrics(member, out, i, n_points, smoothing))
                 missing = [k for k, v in metrics.items() if not math.isfinite(v)]
                 if status == "max_beats":
                     note = f"not steady after {int(out['beats'][i])} beats; last beat's metrics"
                 elif status == "nonphysical":
                     ranges = {k: tuple(x[i] for x in v) for k, v in out["ranges"].items()}
-                    note = nonphysical_detail(ranges, _member(base, row))
+                    note = nonphysical_detail(ranges, member)
                 elif missing:
                     note = "no value (event not found): " + ", ".join(missing)
                 if retry[i]:
@@ -507,27 +516,12 @@ def _lanes(mask, a):
     return mask.reshape(mask.shape + (1,) * (a.ndim - 1))
 
 
-def _member(base, row):
-    """What `event_metrics` and `nonphysical_detail` read of a member (no validation)."""
-    get = lambda n: row.get(n, float(getattr(base, n)))  # noqa: E731
-    return _MemberView(mitral=base.mitral, dc=get("dc"), period=60.0 / get("HR"),
-                       Amax=get("Amax"))  # fmt: skip
-
-
-def _event_metrics(base, row, out, i, n_points, smoothing):
-    member = _member(base, row)
-    ts = np.linspace(0.0, member.period, n_points)
+def _event_metrics(member, out, i, n_points, smoothing):
+    """The located metrics of member `i` (its `Parameters`) from its sampled signals."""
+    ts = np.linspace(0.0, float(member.period), n_points)
     traces = {k: v[i] for k, v in out["signals"].items()}
     events = event_metrics(ts, traces, member, "smooth", smoothing)
-    return {k: float(events[k]) for k in COHORT_METRICS if k in events}
-
-
-@dataclasses.dataclass(frozen=True)
-class _MemberView:  # the values `event_metrics` and `nonphysical_detail` read of a member
-    mitral: str
-    dc: float
-    period: float
-    Amax: float
+    return {k: float(events[k]) for k in cohort_metrics(member) if k in events}
 
 
 def simulate_cohort(
@@ -561,7 +555,7 @@ def simulate_cohort(
     - `on_chunk(index, rows)`: called after each chunk (checkpoints); chunks whose index
       is in `skip_chunks` are not run (already done).
 
-    **Returns:** a DataFrame: `member`, the parameters, every metric of `COHORT_METRICS`
+    **Returns:** a DataFrame: `member`, the parameters, every metric of `cohort_metrics(base)`
     (units `cvsjax.METRIC_UNITS`), `status` (`STATUSES`), `beats`, `change`, `detail`.
     """
     table = pd.DataFrame(members)
@@ -594,11 +588,11 @@ def simulate_cohort(
         bar.update(hi - lo)
         bar.set_postfix(failed=sum(r["status"] != "converged" for r in rows))
     bar.close()
-    return _ordered(pd.DataFrame(rows), names)
+    return _ordered(pd.DataFrame(rows), names, base)
 
 
-def _ordered(df: pd.DataFrame, names) -> pd.DataFrame:
-    cols = ["member", *names, *COHORT_METRICS, "status", "beats", "change", "detail"]
+def _ordered(df: pd.DataFrame, names, base) -> pd.DataFrame:
+    cols = ["member", *names, *cohort_metrics(base), "status", "beats", "change", "detail"]
     if df.empty:
         return pd.DataFrame(columns=cols)
     return df[cols].sort_values("member").reset_index(drop=True)
@@ -664,7 +658,7 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
     def save(index, rows):
         if not writer:
             return
-        frame = _ordered(pd.DataFrame(rows), tuple(members.columns))
+        frame = _ordered(pd.DataFrame(rows), tuple(members.columns), base)
         atomic_write(os.path.join(chunk_dir, f"chunk_{index:05d}.csv"),
                      lambda tmp: frame.to_csv(tmp, index=False))  # fmt: skip
 
