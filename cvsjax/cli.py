@@ -117,6 +117,8 @@ def cmd_simulate(args) -> int:
     sol = _simulate(params, args, args.preset)
     m = cvsjax.metrics(sol)
     out = {**m, "beats": sol.beats, "result": sol.result}
+    if m.notes:
+        out["notes"] = m.notes
     os.makedirs(args.out, exist_ok=True)
     atomic_write_text(os.path.join(args.out, "trace.csv"), trace_csv(sol))
     atomic_write_text(
@@ -126,8 +128,27 @@ def cmd_simulate(args) -> int:
     plotting.save_figure(fig, os.path.join(args.out, "pv_loop.png"))
     for k in ("EDV", "ESV", "SV", "EF", "CO", "regurgitant_fraction", "P_ao_sys", "P_ao_dia"):
         print(f"{k:22s} {m[k]:10.4g} {cvsjax.METRIC_UNITS[k]}")
-    print(f"wrote {args.out}/trace.csv, metrics.json, pv_loop.png")
+    written = "trace.csv, metrics.json, pv_loop.png"
+    if params.atria == "active" and sol.result == "converged":
+        _write_targets(sol, args)
+        written += ", targets.csv"
+    print(f"wrote {args.out}/{written}")
     return 0 if sol.result == "converged" else 1
+
+
+def _write_targets(sol, args):
+    """Print the table of docs/model.md 11.4's targets and write it to targets.csv; the
+    operating point's reference, the `healthy` preset, is simulated with the same law."""
+    from cvsjax import targets
+
+    reference = targets.reference_metrics(args.valve_law, tol=args.tol, max_beats=args.max_beats)
+    rows = targets.target_table(sol, reference)
+    print(targets.format_table({args.preset: rows}))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, targets.COLUMNS, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(os.path.join(args.out, "targets.csv"), buf.getvalue())
 
 
 REPRODUCE_CASES = ("healthy_heaviside", "healthy", "imi")
@@ -222,7 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
         "simulate",
         help="simulate one preset to periodic steady state",
         description="Simulate to steady state; write trace.csv (1 ms), "
-        "metrics.json and pv_loop.png to --out.",
+        "metrics.json and pv_loop.png to --out; with active atria also targets.csv (the "
+        "calibration targets of docs/model.md 11.4, also printed).",
     )
     add_param_args(p)
     _add_solver_args(p, "smooth")
