@@ -59,7 +59,6 @@ from cvsjax.smoothing import Smoothing
 from cvsjax.solver import Solver, resolve
 from identification.fit import finite_or_none, fit
 from identification.problem import (
-    SCALAR_FITTABLE,
     SCALAR_REL_SIGMA,
     STARTS,
     Observations,
@@ -67,6 +66,7 @@ from identification.problem import (
     Transform,
     batched,
     check_fitted_names,
+    fittable_scalars,
     observations_of,
 )
 from identification.synth import synthesize
@@ -399,7 +399,7 @@ def observation_jacobian(
     tol: float = STEADY_TOL,
 ) -> Sensitivity:
     """dr / d ln(theta) of `names` at `params`, for `signals` sampled at `rate` [Hz] over
-    `beats` beats with sigma = `noise` x range, and `scalars` (`fit.SCALAR_FITTABLE`) with
+    `beats` beats with sigma = `noise` x range, and `scalars` (`problem.fittable_scalars`) with
     sigma = 2 % of their value, as a `Sensitivity`: one forward-mode Jacobian (the fit's
     compiled `batched(STARTS).jacobian`, with the implicit-function-theorem steady state)
     from the steady state of one residual call. Every fitted value must be > 0 (log).
@@ -410,11 +410,12 @@ def observation_jacobian(
         raise ValueError("identifiability: no parameters to analyse")
     if not signals and not scalars:
         raise ValueError("identifiability: no signals and no scalar observations")
+    fittable = fittable_scalars(params)
     for n in scalars:
-        if n not in SCALAR_FITTABLE:
+        if n not in fittable:
             raise ValueError(
-                f"identifiability: scalar observation {n!r} has no derivative; "
-                f"expected one of {', '.join(SCALAR_FITTABLE)}"
+                f"identifiability: scalar observation {n!r} has no derivative in this "
+                f"configuration; expected one of {', '.join(fittable)}"
             )
     if not noise > 0:
         raise ValueError(f"identifiability: noise = {noise}: expected > 0 (sigma = noise x range)")

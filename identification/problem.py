@@ -25,7 +25,7 @@ import numpy as np
 
 from cvsjax.data import Dataset
 from cvsjax.integrate import beat
-from cvsjax.metrics import beat_metrics
+from cvsjax.metrics import WAVEFORM_METRICS, beat_metrics, waveform_metric_names
 from cvsjax.model import signals_on_grid
 from cvsjax.parameters import (
     VALVE_OPTIONS,
@@ -56,7 +56,9 @@ SCALAR_FITTABLE = (
 """Scalar observations with derivatives (`cvsjax.metrics.waveform_metrics`); valve timings
 and EDP are located on the sampled beat and have none, so they cannot be fitted."""
 ATRIAL_SCALARS = ("E_over_A", "V_la_max", "V_la_min", "LA_EF")
-"""Echo scalars a patient may state that only a model with atria has (MODEL.md 11.3)."""
+"""Echo scalars a patient may state that only a model with atria has (MODEL.md 11.3); of
+them V_la_max, V_la_min and LA_EF can be fitted (E/A is located on the beat: no
+derivative)."""
 SCALAR_REL_SIGMA = 0.02
 """Default sigma of a scalar observation: 2 % of its value."""
 
@@ -491,21 +493,31 @@ def check_start(names, params: Parameters, start, bounds, caller: str, context: 
     return names, start, Transform.for_names(names, bounds)
 
 
-def fitted_scalars(observed: Mapping, path: str, caller: str) -> tuple[str, ...]:
+def fittable_scalars(params: Parameters) -> tuple[str, ...]:
+    """The scalar observations a fit of `params`' configuration can use: `SCALAR_FITTABLE`,
+    and the differentiable metrics the configuration adds (the atria's LA volumes and
+    pressures, the regurgitant volumes of aperture valves; `waveform_metric_names`)."""
+    extra = tuple(n for n in waveform_metric_names(params) if n not in WAVEFORM_METRICS)
+    return SCALAR_FITTABLE + extra
+
+
+def fitted_scalars(observed: Mapping, path: str, caller: str, params: Parameters):
     """The scalar observations of `observed` that are fitted (all but HR); ValueError for
-    one without a derivative."""
+    one the configuration has not, or one without a derivative."""
+    fittable = fittable_scalars(params)
     scalars = tuple(n for n in observed if n != "HR")
     for n in scalars:
-        if n in ATRIAL_SCALARS:
+        if n in fittable:
+            continue
+        if n in ATRIAL_SCALARS and params.atria != "active":
             raise ValueError(
                 f"{caller}: scalar observation {n!r} of {path} needs the model with active "
-                "atria (docs/model.md section 11), which cvsjax does not implement yet"
+                "atria (docs/model.md section 11: --preset healthy_atria or --set atria=active)"
             )
-        if n not in SCALAR_FITTABLE:
-            raise ValueError(
-                f"{caller}: scalar observation {n!r} of {path} cannot be fitted (no "
-                f"derivative); fittable: {', '.join(SCALAR_FITTABLE)}"
-            )
+        raise ValueError(
+            f"{caller}: scalar observation {n!r} of {path} cannot be fitted (no "
+            f"derivative); fittable: {', '.join(fittable)}"
+        )
     return scalars
 
 
@@ -530,7 +542,7 @@ def prepare(
     names, start, transform = check_start(names, params, start, bounds, caller, context)
     if "HR" not in names and "HR" in data.scalars:
         params = with_values(params, HR=float(data.scalars["HR"]))
-    scalars = fitted_scalars(data.scalars, data.path, caller)
+    scalars = fitted_scalars(data.scalars, data.path, caller, params)
     if not data.names and not scalars:
         raise ValueError(f"{caller}: {data.path} has neither signals nor scalar observations")
     check_model_signals(data.path, data.names, params)
@@ -552,5 +564,5 @@ __all__ = [
     "Observations", "sigmas_of", "observations_of", "scalar_observations", "Problem",
     "project_off", "curves", "BatchAxes", "STARTS", "PATIENTS", "Batched", "batched",
     "check_fitted_names", "MIN_RATE", "check_sampling", "Setup", "check_start",
-    "fitted_scalars", "prepare",
+    "fitted_scalars", "fittable_scalars", "prepare",
 ]  # fmt: skip

@@ -331,7 +331,7 @@ def _observations(patient, signals, rows, index, onset, heart_rates, scalar_sigm
             basis[i, :, :, 0] = w
             if BASELINES[baselines[s]] == 2:
                 basis[i, :, :, 1] = w * (abs_t[:, r] - centre) / half
-    scalars = fitted_scalars(_observed_scalars(patient), patient.path, "fit")
+    scalars = tuple(n for n in _observed_scalars(patient) if n != "HR")  # checked by the caller
     orthonormal = np.zeros_like(basis)
     for i in range(len(signals)):
         cols = int(np.sum(np.any(basis[i] != 0, axis=(0, 1))))
@@ -376,7 +376,7 @@ def prepare_recording(
                          "own RR interval)")  # fmt: skip
     if "HR" not in names:
         params = with_values(params, HR=float(np.mean(hrs)))
-    scalars = fitted_scalars(_observed_scalars(patient), patient.path, "fit")
+    scalars = fitted_scalars(_observed_scalars(patient), patient.path, "fit", params)
     fixed = tuple(i for i, s in enumerate(patient.sources) if not s.fit_offset)
     shift_names = (SHIFT,) if len(patient.sources) == 1 else tuple(
         f"{SHIFT}_{s.name}" for i, s in enumerate(patient.sources) if i not in fixed
