@@ -124,9 +124,10 @@ def cmd_simulate(args) -> int:
     )
     fig = plotting.single_pv_loop(sol, f"{args.preset} ({args.valve_law} valve law)")
     plotting.save_figure(fig, os.path.join(args.out, "pv_loop.png"))
+    extra = plotting.family_figures(sol, args.out, f"{args.preset} ({args.valve_law} valve law)")
     for k in ("EDV", "ESV", "SV", "EF", "CO", "regurgitant_fraction", "P_ao_sys", "P_ao_dia"):
         print(f"{k:22s} {m[k]:10.4g} {cvsjax.METRIC_UNITS[k]}")
-    print(f"wrote {args.out}/trace.csv, metrics.json, pv_loop.png")
+    print(f"wrote {args.out}/{', '.join(['trace.csv', 'metrics.json', 'pv_loop.png', *extra])}")
     return 0 if sol.result == "converged" else 1
 
 
@@ -222,7 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
         "simulate",
         help="simulate one preset to periodic steady state",
         description="Simulate to steady state; write trace.csv (1 ms), "
-        "metrics.json and pv_loop.png to --out.",
+        "metrics.json and pv_loop.png to --out; with active atria also atria.png, "
+        "la_pv_loop.png and valve_areas.png (the latter also with an aperture aortic, "
+        "tricuspid or pulmonary valve).",
     )
     add_param_args(p)
     _add_solver_args(p, "smooth")
