@@ -13,10 +13,11 @@ NOTEBOOK_DIR = os.path.join(
 NOTEBOOKS = sorted(glob.glob(os.path.join(NOTEBOOK_DIR, "*.ipynb")))
 
 
-def test_there_are_four_notebooks():
+def test_there_are_five_notebooks():
     names = [os.path.basename(p) for p in NOTEBOOKS]
     assert names == ["01_reproduce_paeme2011.ipynb", "02_fit_a_patient.ipynb",
-                     "03_cohort_and_sensitivity.ipynb", "04_explore.ipynb"]  # fmt: skip
+                     "03_cohort_and_sensitivity.ipynb", "04_explore.ipynb",
+                     "05_atria_and_valves.ipynb"]  # fmt: skip
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=os.path.basename)
