@@ -9,6 +9,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from .files import atomic_write
+from .metrics import event_metrics
 from .options import VALVE_OPTIONS, VALVES, valve_parameter
 
 # The paper's convention: reference red dotted, new model blue solid.
@@ -150,35 +151,16 @@ A_WAVE_LEVEL = float(np.exp(-2.0))
 window of docs/model.md 11.3, shaded as atrial systole."""
 
 
+FILLING_MARKS = ("t_mv_open", "t_mv_close", "t_E_peak", "t_A_peak", "E_peak", "A_peak")
+
+
 def filling_marks(sol) -> dict:
-    """Mitral opening and closing and the E and A waves of a beat with active atria:
-    t_mv_open, t_mv_close, t_E_peak, t_A_peak [s, mod T], E_peak, A_peak [ml/s]; NaN where
-    there is none (no A wave without atrial contraction or when the waves merge)."""
-    p = sol.params
-    t, q = np.asarray(sol.t)[:-1], np.asarray(sol["Q_mt"])[:-1]
-    nan = float("nan")
-    out = dict.fromkeys(("t_mv_open", "t_mv_close", "t_E_peak", "t_A_peak", "E_peak",
-                         "A_peak"), nan)  # fmt: skip
-    if p.mitral == "aperture":
-        is_open = np.asarray(sol["A_mt"])[:-1] > float(p.dc) + 1e-3 * float(p.Amax)
-    else:
-        is_open = q > 1e-6
-    opens = np.flatnonzero(is_open & ~np.roll(is_open, 1))
-    closes = np.flatnonzero(~is_open & np.roll(is_open, 1))
-    if len(opens) != 1 or len(closes) != 1:
-        return out
-    i_open, i_close = int(opens[0]), int(closes[0])
-    out["t_mv_open"], out["t_mv_close"] = float(t[i_open]), float(t[i_close])
-    window = np.arange(i_open, i_open + (i_close - i_open) % len(t)) % len(t)
-    w = q[window]
-    peaks = np.flatnonzero((w[1:-1] > w[:-2]) & (w[1:-1] >= w[2:]) & (w[1:-1] > 0.05 * w.max()))
-    if len(peaks):
-        k = window[peaks[0] + 1]
-        out["t_E_peak"], out["E_peak"] = float(t[k]), float(q[k])
-    if len(peaks) > 1 and float(p.E_act_la) > 0:
-        k = window[peaks[-1] + 1]
-        out["t_A_peak"], out["A_peak"] = float(t[k]), float(q[k])
-    return out
+    """Mitral opening and closing and the E and A waves of a beat with active atria, as
+    `cvsjax.metrics` locates them (`metrics.event_metrics`): t_mv_open, t_mv_close,
+    t_E_peak, t_A_peak [s, mod T], E_peak, A_peak [ml/s]; NaN where there is none (no A
+    wave without atrial contraction or when the waves merge)."""
+    ev = event_metrics(sol.t, sol.traces, sol.params, sol.valve_law, sol.smoothing)
+    return {k: float(ev.get(k, np.nan)) for k in FILLING_MARKS}
 
 
 def family_start(sol) -> float:

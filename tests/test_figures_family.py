@@ -21,7 +21,7 @@ def _png(path):
 
 
 def test_each_family_figure_draws_a_png(steady, tmp_path):
-    base = steady("healthy_dynamic_valves", "smooth")
+    base = steady("healthy_dynamic_valves", "exact")
     figures = {
         "atria": plotting.atrial_filling(base),
         "la_pv_loop": plotting.la_pv_loop(base),
