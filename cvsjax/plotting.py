@@ -237,7 +237,7 @@ def atrial_filling(sol, title=None, marks=None):
         note = f"E/A = {m['E_peak'] / m['A_peak']:.2f}; MC {lag:.2f} s after the A peak"
     else:
         note = "no A wave (no atrial contraction)" if float(sol.params.E_act_la) == 0 else ""
-    bottom.text(0.01, 0.04, note, ha="left", va="bottom", transform=bottom.transAxes, fontsize=9)
+    bottom.set_title(note, loc="left", fontsize=9)
     bottom.set_ylim(top=1.25 * max(q.max(), 1.0))
     top.legend(fontsize=8, loc="upper center")
     top.set_title(title or "Atrial filling: LA and LV pressures, E and A waves")
