@@ -8,7 +8,8 @@ name and needs no name <-> path table; the per-part structure lives in the equat
 `OPTIONS`, configure the model and select a compiled variant: a valve model per valve
 (``mitral``, ``aortic``, ``tricuspid``, ``pulmonary``: "heaviside", Smith's law, or
 "aperture", Paeme's; "smith" is read as "heaviside"), ``atria`` ("none" or "active",
-docs/model.md section 11) and ``rl_form`` ("scaled" or "poiseuille", the mitral aperture's).
+docs/model.md section 11), ``rl_form`` ("scaled" or "poiseuille", the mitral aperture's) and
+``aperture_stop`` ("none", or "amax": every aperture stops at its Amax).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from jaxtyping import Array, Float
 from .files import atomic_write_text
 from .options import (  # noqa: F401  (re-exported: the options belong to the parameters)
     APERTURE_PARAMETERS,
+    APERTURE_STOPS,
     ATRIA,
     MITRAL_MODELS,
     OPTIONS,
@@ -223,6 +225,7 @@ class Parameters(eqx.Module):
     tricuspid: str = eqx.field(static=True, default="heaviside", converter=_valve_model)
     pulmonary: str = eqx.field(static=True, default="heaviside", converter=_valve_model)
     atria: str = eqx.field(static=True, default="none")
+    aperture_stop: str = eqx.field(static=True, default="none")
 
     def __check_init__(self):
         for option, choices in OPTIONS.items():
@@ -375,7 +378,7 @@ _HEALTHY = {
     "mu": 0.004,
     "rho": 1060.0,
     "l_mt": 0.01,
-    # active atria (docs/model.md section 11.1; unused while atria = "none")
+    # active atria (docs/model.md section 11.2; unused while atria = "none")
     "E_act_la": 0.29,
     "E_pass_la": 0.12,
     "V0_la": 4.0,
@@ -386,7 +389,7 @@ _HEALTHY = {
     "AV_delay": 0.25,
     "R_pula": 0.024,
     "R_vcra": 0.01,
-    # the aperture law on the other valves (section 11.2; unused while they are Smith's),
+    # the aperture law on the other valves (section 11.3; unused while they are Smith's),
     # calibrated to 11.4 (docs/calibration.md): the semilunar valves a stiffer, lower-gain
     # leaflet than the mitral's (rapid opening 25 ms, closing 37 ms, 1-2 % closing backflow);
     # the tricuspid, the other atrioventricular valve, the mitral's values (Paeme 2011)
