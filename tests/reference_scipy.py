@@ -1,19 +1,34 @@
 """Independent NumPy/SciPy reference of the specified model (exact valve law).
 
 Test oracle and speed baseline for cvsjax. It does not import cvsjax and shares no code with it:
-it is written from the specification's sections 1-8 and 10 alone (MODEL.md, whose numbering
-docs/model.md keeps).
+it is written from the specification's sections 1-8, 10 and 11.1-11.2 alone (MODEL.md, whose
+numbering docs/model.md keeps): the paper's model, and its extension by active atria and the
+aperture law on any valve.
 
-The exact law has hard switches. Each valve carries a mode (Smith valves: open/closed; the
-Paeme mitral aperture: moving/frozen); between mode changes the right-hand side is smooth and is
-integrated by `scipy.integrate.solve_ivp` (implicit method, analytic Jacobian) with terminal
-events, one event function per valve for the transition its current mode allows. At an event the
-integration stops, the reset of that transition is applied (closing Smith valve: Q = 0; freezing
-aperture: A = dc, dA_mt = 0), the modes of all valves are re-derived from the state with the
-start-of-beat rule, and integration restarts. solve_ivp orders the roots found in one step by
-time and stops at the earliest terminal one, so simultaneous sign changes are handled in order;
-the re-derivation of all modes at a restart also catches a second crossing that fell within the
+The configuration comes from the parameter dict's options: `atria` ("none" or "active") and a
+law per valve, `mitral`, `aortic`, `tricuspid`, `pulmonary` ("smith" or its synonym
+"heaviside", or "aperture"). The states are, in order (`state_names`): the 12 of section 2;
+V_la, V_ra with active atria (section 11.1); A_v, dA_v of each aperture valve v other than the
+mitral, in the order av, tc, pv (section 11.2). A Heaviside mitral valve keeps its A_mt, dA_mt
+states, unused (their rates are 0).
+
+The exact law has hard switches. Each valve carries a mode (Smith valves: open/closed; aperture
+valves: moving/frozen); between mode changes the right-hand side is smooth and is integrated by
+`scipy.integrate.solve_ivp` (implicit method, analytic Jacobian) with terminal events, one event
+function per valve for the transition its current mode allows. At an event the integration
+stops, the reset of that transition is applied (closing Smith valve: Q = 0; freezing aperture:
+A = dc, dA = 0), the modes of all valves are re-derived from the state with the start-of-beat
+rule, and integration restarts. solve_ivp orders the roots found in one step by time and stops
+at the earliest terminal one, so simultaneous sign changes are handled in order; the
+re-derivation of all modes at a restart also catches a second crossing that fell within the
 root tolerance of the first.
+
+Readings of the specification made here:
+- With active atria both activations are periodic: e = exp(-B d^2) and a = exp(-B_a d_a^2) with
+  d = ((tau - C + T/2) mod T) - T/2 and d_a the same about C - AV_delay (11.1); without atria
+  the ventricular driver is the literal exp(-B (tau - C)^2) of section 3.
+- The R/L form `poiseuille` has a length for the mitral valve only (l_mt): the other aperture
+  valves always use the scaled form R_v0 (Amax_v / (A + eps))^2, L_v0 Amax_v / (A + eps).
 
 The RHS works on Python floats (the solver calls it with one state at a time): at this size
 scalar `math` is several times faster than NumPy. Parameters are the flat dict of
@@ -43,11 +58,12 @@ STATE_NAMES = (
     "A_mt",
     "dA_mt",
 )
+"""The 12 states of the paper's configurations (section 2), the first 12 of every one."""
 I_VPU, I_QMT, I_VLV, I_QAV, I_VAO, I_VVC, I_QTC, I_VRV, I_QPV, I_VPA, I_A, I_DA = range(12)
 VOLUME_IDX = (I_VPU, I_VLV, I_VAO, I_VVC, I_VRV, I_VPA)
 FLOW_IDX = (I_QMT, I_QAV, I_QTC, I_QPV)
 
-# Scale of the steady-state test: 1 for volumes and flows, 0.01 for A_mt and dA_mt.
+# Scale of the steady-state test: 1 for volumes and flows, 0.01 for areas and their rates.
 STATE_SCALE = np.array([1.0] * 10 + [0.01, 0.01])
 
 MMHG_PA = 133.322  # Pa per mmHg
@@ -62,35 +78,86 @@ SMITH_VOLUMES = {
     "V_pa": 43.0123,
     "V_pu": 808.4579,
 }
+# Active atria start with 50 ml each, taken from the veins that feed them (the split is free:
+# the steady state does not depend on it, section 11.1).
+ATRIAL_START = {"V_la": ("V_pu", 50.0), "V_ra": ("V_vc", 50.0)}
 
-# Smith valves: state index of their flow
-_SMITH = {
-    "mt": I_QMT,
-    "av": I_QAV,
-    "tc": I_QTC,
-    "pv": I_QPV,
-}
+VALVES = ("mt", "av", "tc", "pv")
+LAW_OPTION = {"mt": "mitral", "av": "aortic", "tc": "tricuspid", "pv": "pulmonary"}
+LAW_NAMES = {"smith": "smith", "heaviside": "smith", "aperture": "aperture"}
+
+
+def _law(params: dict, valve: str) -> str:
+    name = params.get(LAW_OPTION[valve], "heaviside")
+    if name not in LAW_NAMES:
+        raise ValueError(f"{LAW_OPTION[valve]} = {name!r}")
+    return LAW_NAMES[name]
+
+
+def _atria(params: dict) -> bool:
+    atria = params.get("atria", "none")
+    if atria not in ("none", "active"):
+        raise ValueError(f"atria = {atria!r}")
+    return atria == "active"
+
+
+def aperture_name(name: str, valve: str) -> str:
+    """The mitral's aperture parameters keep section 8's names (Ks), the others carry the
+    valve's suffix (Ks_av), section 11.2."""
+    return name if valve == "mt" else f"{name}_{valve}"
+
+
+def state_names(params: dict) -> tuple[str, ...]:
+    """The states of the configuration of `params`, in order (see the module's docstring)."""
+    names = STATE_NAMES + (("V_la", "V_ra") if _atria(params) else ())
+    for v in VALVES[1:]:
+        if _law(params, v) == "aperture":
+            names += (f"A_{v}", f"dA_{v}")
+    return names
+
+
+def volume_names(params: dict) -> tuple[str, ...]:
+    """The chamber volumes (six, eight with atria): their sum is V_total."""
+    return tuple(n for n in state_names(params) if n.startswith("V_"))
+
+
+def state_scale(names) -> np.ndarray:
+    """1 for volumes and flows, 0.01 for areas and their rates."""
+    return np.array([0.01 if n.startswith(("A_", "dA_")) else 1.0 for n in names])
 
 
 def initial_state(params: dict) -> np.ndarray:
-    """Smith's volumes scaled to V_total, flows 0, A = dc, dA = 0 (MODEL.md section 8)."""
-    y = np.zeros(12)
+    """Smith's volumes scaled to V_total, flows 0, A = dc, dA = 0 (MODEL.md section 8); active
+    atria take ATRIAL_START's volumes from the veins."""
+    names = state_names(params)
+    volumes = dict(SMITH_VOLUMES)
+    for atrium, (vein, v) in ATRIAL_START.items():
+        if atrium in names:
+            volumes[atrium] = v
+            volumes[vein] -= v
+    y = np.zeros(len(names))
     scale = float(params["V_total"]) / 1500.0
-    for name, v in SMITH_VOLUMES.items():
-        y[STATE_NAMES.index(name)] = v * scale
-    y[I_A] = float(params["dc"])
+    for name, v in volumes.items():
+        y[names.index(name)] = v * scale
+    for valve in VALVES:
+        if f"A_{valve}" in names:
+            y[names.index(f"A_{valve}")] = float(params[aperture_name("dc", valve)])
     return y
 
 
 class _Model:
-    """Equations of MODEL.md sections 3-7 for one parameter set, scalar float arithmetic."""
+    """Equations of MODEL.md sections 3-7 and 11.1-11.2 for one parameter set, scalar float
+    arithmetic."""
 
     def __init__(self, params: dict):
         p = {k: (v if isinstance(v, str) else float(v)) for k, v in params.items()}
         self.p = p
-        self.aperture = p.get("mitral", "heaviside") == "aperture"
-        if p.get("mitral", "heaviside") not in ("aperture", "heaviside"):
-            raise ValueError(f"mitral = {p['mitral']!r}")
+        self.names = state_names(p)
+        self.n = len(self.names)
+        self.i = {name: k for k, name in enumerate(self.names)}
+        self.law = {v: _law(p, v) for v in VALVES}
+        self.aperture = self.law["mt"] == "aperture"
+        self.atria = _atria(p)
         self.T = 60.0 / p["HR"]
         self.B, self.C = p["B"], p["C"]
         for x in ("lvf", "rvf", "spt"):
@@ -102,28 +169,71 @@ class _Model:
         self.V0_pcd, self.lam_pcd, self.P0_pcd = p["V0_pcd"], p["lambda_pcd"], p["P0_pcd"]
         self.E_ao, self.E_vc, self.E_pa, self.E_pu = p["E_ao"], p["E_vc"], p["E_pa"], p["E_pu"]
         self.R_sys, self.R_pul, self.P_th = p["R_sys"], p["R_pul"], p["P_th"]
-        self.R = {v: p[f"R_{v}"] for v in ("mt", "av", "tc", "pv")}
-        self.L = {v: p[f"L_{v}"] for v in ("mt", "av", "tc", "pv")}
-        # Aperture: R(A) = r / (A+eps)^2, L(A) = l / (A+eps) in both forms.
-        self.Ks, self.Amax, self.omega, self.D = p["Ks"], p["Amax"], p["omega"], p["D"]
-        self.dc, self.eps = p["dc"], p["eps"]
+        self.R = {v: p[f"R_{v}"] for v in VALVES}
+        self.L = {v: p[f"L_{v}"] for v in VALVES}
+        self.eps = p["eps"]
+        # The chambers at each valve's ends (the atria, when active, sit before mt and tc).
+        left, right = ("la", "ra") if self.atria else ("pu", "vc")
+        self.ends = {
+            "mt": (left, "lv"),
+            "av": ("lv", "ao"),
+            "tc": (right, "rv"),
+            "pv": ("rv", "pa"),
+        }
+        self.iq = {v: self.i[f"Q_{v}"] for v in VALVES}
+        # Aperture valves: R(A) = r / (A+eps)^2, L(A) = l / (A+eps) in both forms.
+        self.ap = {}
         form = p.get("rl_form", "scaled")
-        if form == "scaled":
-            self.r_ap = p["R_mt"] * p["Amax"] ** 2
-            self.l_ap = p["L_mt"] * p["Amax"]
-        elif form == "poiseuille":
-            # R = 8 pi mu l / A_m2^2 [Pa s/m^3], A_m2 = 1e-4 A_cm2; L = rho l / A_m2 [Pa s^2/m^3]
-            self.r_ap = 8.0 * math.pi * p["mu"] * p["l_mt"] * 1e8 / MMHG_S_PER_ML_SI
-            self.l_ap = p["rho"] * p["l_mt"] * 1e4 / MMHG_S_PER_ML_SI
-        else:
+        if form not in ("scaled", "poiseuille"):
             raise ValueError(f"rl_form = {form!r}")
+        for v in VALVES:
+            if self.law[v] != "aperture":
+                continue
+            Ks, Amax, omega, D, dc = (
+                p[aperture_name(n, v)] for n in ("Ks", "Amax", "omega", "D", "dc")
+            )
+            if form == "poiseuille" and v == "mt":
+                # R = 8 pi mu l / A_m2^2 [Pa s/m^3], A_m2 = 1e-4 A_cm2;
+                # L = rho l / A_m2 [Pa s^2/m^3]
+                r = 8.0 * math.pi * p["mu"] * p["l_mt"] * 1e8 / MMHG_S_PER_ML_SI
+                ell = p["rho"] * p["l_mt"] * 1e4 / MMHG_S_PER_ML_SI
+            else:
+                r, ell = self.R[v] * Amax**2, self.L[v] * Amax
+            self.ap[v] = dict(Ks=Ks, Amax=Amax, omega=omega, D=D, dc=dc, r=r, l=ell,
+                              ia=self.i[f"A_{v}"], ida=self.i[f"dA_{v}"])  # fmt: skip
+        if self.atria:
+            self.C_a, self.B_a = p["C"] - p["AV_delay"], p["B_a"]
+            self.atrium = {
+                x: (p[f"E_pass_{x}"], p[f"E_act_{x}"], p[f"V0_{x}"], self.i[f"V_{x}"])
+                for x in ("la", "ra")
+            }
+            self.R_pula, self.R_vcra = p["R_pula"], p["R_vcra"]
+        # Resistive connections: (name, up, down, R)
+        self.resistances = [("Q_sys", "ao", "vc", self.R_sys), ("Q_pul", "pa", "pu", self.R_pul)]
+        if self.atria:
+            self.resistances += [
+                ("Q_pula", "pu", "la", self.R_pula),
+                ("Q_vcra", "vc", "ra", self.R_vcra),
+            ]
+        self.iv = {x: self.i[f"V_{x}"] for x in ("pu", "lv", "ao", "vc", "rv", "pa")}
+        if self.atria:
+            self.iv.update(la=self.i["V_la"], ra=self.i["V_ra"])
         self._s = 0.5 * (self.V0_spt + self.Vd_spt)  # warm start of the septum solve
         self._dps_key, self._dps = None, None
         self._newton_iters = 100
 
-    # ---- driver and ventricles ------------------------------------------------------------
+    # ---- drivers and ventricles -----------------------------------------------------------
+    def _wrapped(self, tau, centre):
+        """tau - centre on the beat's circle, in [-T/2, T/2)."""
+        return (tau - centre + 0.5 * self.T) % self.T - 0.5 * self.T
+
     def driver(self, tau):
+        if self.atria:  # periodic with active atria (section 11.1)
+            return math.exp(-self.B * self._wrapped(tau, self.C) ** 2)
         return math.exp(-self.B * (tau - self.C) ** 2)
+
+    def atrial_activation(self, tau):
+        return math.exp(-self.B_a * self._wrapped(tau, self.C_a) ** 2)
 
     def septum(self, V_lv, V_rv, e):
         """V_spt and the free-wall pressures with their slopes; Newton to round-off."""
@@ -209,21 +319,27 @@ class _Model:
         return s, P_l, P_r, dP_l, dP_r, dF
 
     def pressures(self, tau, y):
-        """(P_pu, P_lv, P_ao, P_vc, P_rv, P_pa, V_spt, e) at beat time tau."""
+        """Chamber name -> pressure at beat time tau, with V_spt and the drivers e, e_a."""
         e = self.driver(tau)
         V_lv, V_rv = y[I_VLV], y[I_VRV]
         s, P_lvf, P_rvf = self.septum(V_lv, V_rv, e)[:3]
         P_peri = self.P0_pcd * math.expm1(self.lam_pcd * (V_lv + V_rv - self.V0_pcd)) + self.P_th
-        return (
-            self.E_pu * y[I_VPU] + self.P_th,
-            P_lvf + P_peri,
-            self.E_ao * y[I_VAO],
-            self.E_vc * y[I_VVC],
-            P_rvf + P_peri,
-            self.E_pa * y[I_VPA] + self.P_th,
-            s,
-            e,
-        )
+        P = {
+            "pu": self.E_pu * y[I_VPU] + self.P_th,
+            "lv": P_lvf + P_peri,
+            "ao": self.E_ao * y[I_VAO],
+            "vc": self.E_vc * y[I_VVC],
+            "rv": P_rvf + P_peri,
+            "pa": self.E_pa * y[I_VPA] + self.P_th,
+            "V_spt": s,
+            "e": e,
+        }
+        if self.atria:
+            a = self.atrial_activation(tau)
+            for x, (E_pass, E_act, V0, iv) in self.atrium.items():
+                P[x] = (E_pass + E_act * a) * (y[iv] - V0) + self.P_th
+            P["e_a"] = a
+        return P
 
     def valve_dps(self, tau, y):
         """Pressure differences dP = P_up - P_down of mt, av, tc, pv.
@@ -231,60 +347,54 @@ class _Model:
         The event functions of one step all ask for the same (tau, y): keep the last answer."""
         key = (tau, np.asarray(y, dtype=float).tobytes())
         if key != self._dps_key:
-            P_pu, P_lv, P_ao, P_vc, P_rv, P_pa = self.pressures(tau, y)[:6]
-            self._dps = (P_pu - P_lv, P_lv - P_ao, P_vc - P_rv, P_rv - P_pa)
+            P = self.pressures(tau, y)
+            self._dps = tuple(P[self.ends[v][0]] - P[self.ends[v][1]] for v in VALVES)
             self._dps_key = key
         return self._dps
 
     # ---- right-hand side and Jacobian for fixed modes -------------------------------------
     def rhs(self, tau, y, modes):
-        """modes: dict valve -> bool (Smith: open; 'ap': aperture moving)."""
+        """modes: dict valve -> bool (Smith valve: open; aperture valve: moving)."""
         y = [float(v) for v in y]
-        P_pu, P_lv, P_ao, P_vc, P_rv, P_pa = self.pressures(tau, y)[:6]
-        Q_sys = (P_ao - P_vc) / self.R_sys
-        Q_pul = (P_pa - P_pu) / self.R_pul
-        dy = [0.0] * 12
+        P = self.pressures(tau, y)
+        dy = [0.0] * self.n
         q = {}
-        for v, iq, dP in (
-            ("av", I_QAV, P_lv - P_ao),
-            ("tc", I_QTC, P_vc - P_rv),
-            ("pv", I_QPV, P_rv - P_pa),
-        ):
-            if modes[v]:
-                Q = y[iq]
+        for v in VALVES:
+            up, dn = self.ends[v]
+            dP = P[up] - P[dn]
+            iq = self.iq[v]
+            Q = y[iq]
+            if self.law[v] == "aperture":
+                ap = self.ap[v]
+                A, dA = y[ap["ia"]], y[ap["ida"]]
+                Ae = A + self.eps
+                flow = (dP * Ae - ap["r"] * Q / Ae) / ap["l"]
+                if modes[v]:
+                    w = ap["omega"]
+                    w2 = w * w
+                    dy[ap["ia"]] = dA
+                    dy[ap["ida"]] = (
+                        w2 * (ap["Amax"] - A) * ap["Ks"] * MMHG_PA * dP
+                        - 2.0 * ap["D"] * w * dA
+                        - w2 * A
+                    )
+                    flow += Q * dA / Ae
+                dy[iq] = flow
+                q[v] = Q  # not gated: the chambers see the signed flow
+            elif modes[v]:
                 dy[iq] = (dP - self.R[v] * Q) / self.L[v]
                 q[v] = Q if Q > 0.0 else 0.0
             else:
                 q[v] = 0.0
-        dP = P_pu - P_lv
-        Q = y[I_QMT]
-        if self.aperture:
-            A, dA = y[I_A], y[I_DA]
-            Ae = A + self.eps
-            if modes["ap"]:
-                w2 = self.omega * self.omega
-                dy[I_A] = dA
-                dy[I_DA] = (
-                    w2 * (self.Amax - A) * self.Ks * MMHG_PA * dP
-                    - 2.0 * self.D * self.omega * dA
-                    - w2 * A
-                )
-                dy[I_QMT] = (dP * Ae - self.r_ap * Q / Ae) / self.l_ap + Q * dA / Ae
-            else:
-                dy[I_QMT] = (dP * Ae - self.r_ap * Q / Ae) / self.l_ap
-            q["mt"] = Q
-        else:
-            if modes["mt"]:
-                dy[I_QMT] = (dP - self.R["mt"] * Q) / self.L["mt"]
-                q["mt"] = Q if Q > 0.0 else 0.0
-            else:
-                q["mt"] = 0.0
-        dy[I_VPU] = Q_pul - q["mt"]
-        dy[I_VLV] = q["mt"] - q["av"]
-        dy[I_VAO] = q["av"] - Q_sys
-        dy[I_VVC] = Q_sys - q["tc"]
-        dy[I_VRV] = q["tc"] - q["pv"]
-        dy[I_VPA] = q["pv"] - Q_pul
+        iv = self.iv
+        for v in VALVES:
+            up, dn = self.ends[v]
+            dy[iv[up]] -= q[v]
+            dy[iv[dn]] += q[v]
+        for _, up, dn, R in self.resistances:
+            f = (P[up] - P[dn]) / R
+            dy[iv[up]] -= f
+            dy[iv[dn]] += f
         return np.array(dy)
 
     def jac(self, tau, y, modes):
@@ -298,7 +408,7 @@ class _Model:
         # gradients of P_lv and P_rv w.r.t. (V_lv, V_rv)
         Plv_l, Plv_r = dPl * (1.0 - ds_l) + dpcd, -dPl * ds_r + dpcd
         Prv_l, Prv_r = dPr * ds_l + dpcd, dPr * (1.0 + ds_r) + dpcd
-        J = np.zeros((12, 12))
+        J = np.zeros((self.n, self.n))
         # d(pressure)/d(state) as sparse dicts
         gP = {
             "pu": {I_VPU: self.E_pu},
@@ -308,6 +418,10 @@ class _Model:
             "lv": {I_VLV: Plv_l, I_VRV: Plv_r},
             "rv": {I_VLV: Prv_l, I_VRV: Prv_r},
         }
+        if self.atria:
+            a = self.atrial_activation(tau)
+            for x, (E_pass, E_act, _, iv) in self.atrium.items():
+                gP[x] = {iv: E_pass + E_act * a}
 
         def gdiff(up, dn):
             g = dict(gP[up])
@@ -315,71 +429,52 @@ class _Model:
                 g[k] = g.get(k, 0.0) - v
             return g
 
-        # q-derivatives: dq_v/dQ_v
-        dq = {}
-        for v, iq, up, dn in (
-            ("av", I_QAV, "lv", "ao"),
-            ("tc", I_QTC, "vc", "rv"),
-            ("pv", I_QPV, "rv", "pa"),
-        ):
-            if modes[v]:
-                for k, val in gdiff(up, dn).items():
+        dps = (
+            self.valve_dps(tau, y) if any(law == "aperture" for law in self.law.values()) else None
+        )
+        # flow seen by the chambers through each valve: gradient as a sparse dict
+        seen = {}
+        for k_v, v in enumerate(VALVES):
+            up, dn = self.ends[v]
+            g = gdiff(up, dn)
+            iq = self.iq[v]
+            if self.law[v] == "aperture":
+                ap = self.ap[v]
+                ia, ida, r, ell = ap["ia"], ap["ida"], ap["r"], ap["l"]
+                dP = dps[k_v]
+                Q, A, dA = y[iq], y[ia], y[ida]
+                Ae = A + self.eps
+                mv = 1.0 if modes[v] else 0.0
+                for k, val in g.items():
+                    J[iq, k] += val * Ae / ell
+                J[iq, iq] = -r / (ell * Ae) + mv * dA / Ae
+                J[iq, ia] = dP / ell + r * Q / (ell * Ae * Ae) - mv * Q * dA / (Ae * Ae)
+                J[iq, ida] = mv * Q / Ae
+                if mv:
+                    w = ap["omega"]
+                    w2 = w * w
+                    c = w2 * (ap["Amax"] - A) * ap["Ks"] * MMHG_PA
+                    J[ia, ida] = 1.0
+                    for k, val in g.items():
+                        J[ida, k] += c * val
+                    J[ida, ia] = -w2 * ap["Ks"] * MMHG_PA * dP - w2
+                    J[ida, ida] = -2.0 * ap["D"] * w
+                seen[v] = {iq: 1.0}
+            elif modes[v]:
+                for k, val in g.items():
                     J[iq, k] += val / self.L[v]
                 J[iq, iq] = -self.R[v] / self.L[v]
-                dq[v] = 1.0 if y[iq] > 0.0 else 0.0
+                seen[v] = {iq: 1.0 if y[iq] > 0.0 else 0.0}
             else:
-                dq[v] = 0.0
-        g_mt = gdiff("pu", "lv")
-        if self.aperture:
-            P_pu = self.E_pu * y[I_VPU] + self.P_th
-            P_peri = (
-                self.P0_pcd * math.expm1(self.lam_pcd * (V_lv + V_rv - self.V0_pcd)) + self.P_th
-            )
-            dP = P_pu - (P_lvf + P_peri)
-            Q, A, dA = y[I_QMT], y[I_A], y[I_DA]
-            Ae = A + self.eps
-            mv = 1.0 if modes["ap"] else 0.0
-            for k, val in g_mt.items():
-                J[I_QMT, k] += val * Ae / self.l_ap
-            J[I_QMT, I_QMT] = -self.r_ap / (self.l_ap * Ae) + mv * dA / Ae
-            J[I_QMT, I_A] = (
-                dP / self.l_ap + self.r_ap * Q / (self.l_ap * Ae * Ae) - mv * Q * dA / (Ae * Ae)
-            )
-            J[I_QMT, I_DA] = mv * Q / Ae
-            if mv:
-                w2 = self.omega * self.omega
-                c = w2 * (self.Amax - A) * self.Ks * MMHG_PA
-                J[I_A, I_DA] = 1.0
-                for k, val in g_mt.items():
-                    J[I_DA, k] += c * val
-                J[I_DA, I_A] = -w2 * self.Ks * MMHG_PA * dP - w2
-                J[I_DA, I_DA] = -2.0 * self.D * self.omega
-            dq["mt"] = 1.0
-        else:
-            if modes["mt"]:
-                for k, val in g_mt.items():
-                    J[I_QMT, k] += val / self.L["mt"]
-                J[I_QMT, I_QMT] = -self.R["mt"] / self.L["mt"]
-                dq["mt"] = 1.0 if y[I_QMT] > 0.0 else 0.0
-            else:
-                dq["mt"] = 0.0
-        # Q_sys = (E_ao V_ao - E_vc V_vc)/R_sys, Q_pul = (E_pa V_pa - E_pu V_pu)/R_pul
-        gs = {I_VAO: self.E_ao / self.R_sys, I_VVC: -self.E_vc / self.R_sys}
-        gp = {I_VPA: self.E_pa / self.R_pul, I_VPU: -self.E_pu / self.R_pul}
-        for k, v in gp.items():
-            J[I_VPU, k] += v
-            J[I_VPA, k] -= v
-        for k, v in gs.items():
-            J[I_VAO, k] -= v
-            J[I_VVC, k] += v
-        J[I_VPU, I_QMT] -= dq["mt"]
-        J[I_VLV, I_QMT] += dq["mt"]
-        J[I_VLV, I_QAV] -= dq["av"]
-        J[I_VAO, I_QAV] += dq["av"]
-        J[I_VVC, I_QTC] -= dq["tc"]
-        J[I_VRV, I_QTC] += dq["tc"]
-        J[I_VRV, I_QPV] -= dq["pv"]
-        J[I_VPA, I_QPV] += dq["pv"]
+                seen[v] = {}
+        iv = self.iv
+        flows = [(seen[v], *self.ends[v]) for v in VALVES]
+        for _, up, dn, R in self.resistances:
+            flows.append(({k: val / R for k, val in gdiff(up, dn).items()}, up, dn))
+        for g, up, dn in flows:
+            for k, val in g.items():
+                J[iv[up], k] -= val
+                J[iv[dn], k] += val
         return J
 
     # ---- modes and events -----------------------------------------------------------------
@@ -387,49 +482,34 @@ class _Model:
         """Start-of-beat rule, also applied at every restart: Smith valve open iff dP > 0 or
         Q > 0 (a closed valve gets Q = 0); aperture moves iff dP > 0 or A > dc."""
         y = np.array(y, dtype=float)
-        dps = dict(zip(("mt", "av", "tc", "pv"), self.valve_dps(tau, y)))
+        dps = dict(zip(VALVES, self.valve_dps(tau, y)))
         modes = {}
-        for v in ("av", "tc", "pv") + (() if self.aperture else ("mt",)):
-            modes[v] = bool(dps[v] > 0.0 or y[_SMITH[v]] > 0.0)
-            if not modes[v]:
-                y[_SMITH[v]] = 0.0
-        if self.aperture:
-            modes["ap"] = bool(dps["mt"] > 0.0 or y[I_A] > self.dc)
+        for v in VALVES:
+            if self.law[v] == "aperture":
+                modes[v] = bool(dps[v] > 0.0 or y[self.ap[v]["ia"]] > self.ap[v]["dc"])
+            else:
+                modes[v] = bool(dps[v] > 0.0 or y[self.iq[v]] > 0.0)
+                if not modes[v]:
+                    y[self.iq[v]] = 0.0
         return modes, y
 
     def event_list(self, modes):
         """[(valve, kind, g(t, y), direction, crossed(g))] for the transitions now possible."""
         out = []
-        idx = {"mt": 0, "av": 1, "tc": 2, "pv": 3}
-        for v in ("av", "tc", "pv") + (() if self.aperture else ("mt",)):
-            iq = _SMITH[v]
-            if modes[v]:  # open -> closed when Q falls to 0
+        for k, v in enumerate(VALVES):
+            dp = lambda t, y, k=k: self.valve_dps(t, y)[k]  # noqa: E731
+            if self.law[v] == "aperture":
+                ia, dc = self.ap[v]["ia"], self.ap[v]["dc"]
+                if modes[v]:  # moving -> frozen when max(dP, A - dc) falls to 0
+                    g = lambda t, y, dp=dp, ia=ia, dc=dc: max(dp(t, y), y[ia] - dc)  # noqa: E731
+                    out.append((v, "freeze", g, -1.0, lambda g: g <= 0.0))
+                else:  # frozen -> moving when dP crosses 0 upwards
+                    out.append((v, "unfreeze", dp, 1.0, lambda g: g > 0.0))
+            elif modes[v]:  # open -> closed when Q falls to 0
+                iq = self.iq[v]
                 out.append((v, "close", (lambda t, y, iq=iq: y[iq]), -1.0, lambda g: g <= 0.0))
             else:  # closed -> open when dP crosses 0 upwards
-                out.append(
-                    (
-                        v,
-                        "open",
-                        (lambda t, y, i=idx[v]: self.valve_dps(t, y)[i]),
-                        1.0,
-                        lambda g: g > 0.0,
-                    )
-                )
-        if self.aperture:
-            if modes["ap"]:  # moving -> frozen when max(dP, A - dc) falls to 0
-                out.append(
-                    (
-                        "ap",
-                        "freeze",
-                        lambda t, y: max(self.valve_dps(t, y)[0], y[I_A] - self.dc),
-                        -1.0,
-                        lambda g: g <= 0.0,
-                    )
-                )
-            else:  # frozen -> moving when dP crosses 0 upwards
-                out.append(
-                    ("ap", "unfreeze", lambda t, y: self.valve_dps(t, y)[0], 1.0, lambda g: g > 0.0)
-                )
+                out.append((v, "open", dp, 1.0, lambda g: g > 0.0))
         return out
 
 
@@ -444,9 +524,11 @@ def _make_event(g, direction):
 
 def _beat(params, y0, t_eval, rtol, atol, method, max_segments=200):
     m = _Model(params)
+    if len(y0) != m.n:
+        raise ValueError(f"y0 has {len(y0)} states; this configuration has {m.n}: {m.names}")
     T = m.T
     t_eval = np.asarray([] if t_eval is None else t_eval, dtype=float)
-    ys = np.full((t_eval.size, 12), np.nan)
+    ys = np.full((t_eval.size, m.n), np.nan)
     filled = np.zeros(t_eval.size, dtype=bool)
     modes, y = m.modes_from_state(0.0, y0)
     t = 0.0
@@ -495,10 +577,10 @@ def _beat(params, y0, t_eval, rtol, atol, method, max_segments=200):
                 n += 1
             y_star = np.array(y_star, dtype=float)
             if kind == "close":
-                y_star[_SMITH[valve]] = 0.0
+                y_star[m.iq[valve]] = 0.0
             elif kind == "freeze":
-                y_star[I_A] = m.dc
-                y_star[I_DA] = 0.0
+                y_star[m.ap[valve]["ia"]] = m.ap[valve]["dc"]
+                y_star[m.ap[valve]["ida"]] = 0.0
             t_seg_end = t_star
         else:
             t_seg_end = T
@@ -528,10 +610,11 @@ def _beat(params, y0, t_eval, rtol, atol, method, max_segments=200):
 def reference_beat(
     params: dict, y0, t_eval, rtol=1e-10, atol=1e-10, method="Radau"
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Integrate ONE beat (beat-local time tau from 0 to T = 60/HR; the driver is
-    exp(-B (tau - C)^2)) of the EXACT law from the start-of-beat state y0 (12,).
+    """Integrate ONE beat (beat-local time tau from 0 to T = 60/HR) of the EXACT law from the
+    start-of-beat state y0 (`state_names(params)` order: 12 states for the paper's
+    configurations).
 
-    Returns (y_end (12,), ys (len(t_eval), 12) on t_eval (times within [0, T]), number of RHS
+    Returns (y_end (n,), ys (len(t_eval), n) on t_eval (times within [0, T]), number of RHS
     evaluations; the finite-difference Jacobian is not used: an analytic Jacobian is given to
     the implicit methods). Use `reference_beat_info` for steps, segments and the event log.
     """
@@ -545,10 +628,11 @@ def reference_beat_info(params: dict, y0, t_eval=None, rtol=1e-10, atol=1e-10, m
     return _beat(params, np.asarray(y0, dtype=float), t_eval, rtol, atol, method)
 
 
-def state_change(y0, y1) -> float:
-    """max_i |y1_i - y0_i| / (|y0_i| + s_i), s = 1 (volumes, flows), 0.01 (A_mt, dA_mt)."""
+def state_change(y0, y1, names=STATE_NAMES) -> float:
+    """max_i |y1_i - y0_i| / (|y0_i| + s_i), s = 1 (volumes, flows), 0.01 (areas and their
+    rates); `names` the states (`state_names(params)`)."""
     y0 = np.asarray(y0, dtype=float)
-    return float(np.max(np.abs(np.asarray(y1) - y0) / (np.abs(y0) + STATE_SCALE)))
+    return float(np.max(np.abs(np.asarray(y1) - y0) / (np.abs(y0) + state_scale(names))))
 
 
 def reference_steady_state(
@@ -559,25 +643,39 @@ def reference_steady_state(
     Returns (the start-of-beat state of that last beat, beats used). If max_beats pass without
     convergence, warns and returns the start of the last beat with beats = max_beats.
     """
+    names = state_names(params)
     y = np.asarray(y0, dtype=float)
     for n in range(1, max_beats + 1):
         y1, _, _ = _beat(params, y, None, rtol, atol, method)
-        if state_change(y, y1) < tol:
+        if state_change(y, y1, names) < tol:
             return y, n
         if n < max_beats:
             y = y1
     warnings.warn(
-        f"steady state not reached in {max_beats} beats (last change {state_change(y, y1):.3g})",
+        "steady state not reached in "
+        f"{max_beats} beats (last change {state_change(y, y1, names):.3g})",
         stacklevel=2,
     )
     return y, max_beats
 
 
 def signals(params: dict, tau, y) -> dict:
-    """Pressures, V_spt and the driver at beat times tau (1-D) for states y (n, 12)."""
+    """Pressures (P_pu, P_lv, P_ao, P_vc, P_rv, P_pa; P_la, P_ra with atria), V_spt and the
+    drivers (e; e_a with atria) at beat times tau (1-D) for states y (n, len(state_names))."""
     m = _Model(params)
-    rows = np.array(
-        [m.pressures(float(t), row) for t, row in zip(np.atleast_1d(tau), np.atleast_2d(y))]
-    )
-    names = ("P_pu", "P_lv", "P_ao", "P_vc", "P_rv", "P_pa", "V_spt", "e")
-    return {k: rows[:, i] for i, k in enumerate(names)}
+    out = {}
+    for t, row in zip(np.atleast_1d(tau), np.atleast_2d(y)):
+        for k, v in m.pressures(float(t), [float(x) for x in row]).items():
+            name = k if k in ("V_spt", "e", "e_a") else f"P_{k}"
+            out.setdefault(name, []).append(v)
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def reference_rhs(params: dict, tau, y, modes=None):
+    """(dy/dt, modes, y) of the exact law at beat time tau and state y: the modes by the
+    start-of-beat rule unless given (dict valve -> bool), y with the flows of closed Smith
+    valves set to 0 as that rule does."""
+    m = _Model(params)
+    derived, y = m.modes_from_state(float(tau), np.asarray(y, dtype=float))
+    modes = derived if modes is None else modes
+    return m.rhs(float(tau), y, modes), modes, y
