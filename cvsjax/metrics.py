@@ -10,7 +10,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from .layout import layout_of
 from .model import VOLUMES
+from .options import valve_parameter
 
 METRIC_UNITS = {
     "EDV": "ml", "ESV": "ml", "SV": "ml", "EF": "-", "SV_forward": "ml", "CO": "l/min",
@@ -159,17 +161,20 @@ def event_metrics(t, traces, params, valve_law="exact", smoothing=None):
     tr = {k: np.asarray(v)[:-1] for k, v in traces.items()}
     period = float(params.period)
     q_tol, a_tol = _tolerances(params, valve_law, smoothing)
-    dp_mt = tr["P_pu"] - tr["P_lv"]
-    if params.mitral == "aperture":
-        distance = tr["A_mt"] - (float(params.dc) + a_tol)
-        closed_mt = (distance <= 0) & (dp_mt <= 0)
-    else:
-        distance = tr["Q_mt"] - q_tol
-        closed_mt = (distance <= 0) & (dp_mt <= 0)
-    mv_close, mv_open = _valve_events(t, closed_mt, distance, dp_mt, period)
-    dp_av = tr["P_lv"] - tr["P_ao"]
-    q_av = tr["Q_av"] - q_tol
-    av_close, av_open = _valve_events(t, (q_av <= 0) & (dp_av <= 0), q_av, dp_av, period)
+    ends = layout_of(params).valve_connection
+
+    def valve_events(v):
+        # a valve's own drop (the mitral's is P_la - P_lv with active atria); closed while
+        # dP <= 0 and Q <= 0 (Smith) or A <= dc (aperture: the freeze)
+        dp = tr[f"P_{ends[v].up}"] - tr[f"P_{ends[v].down}"]
+        if params.valve_model(v) == "aperture":
+            distance = tr[f"A_{v}"] - (float(getattr(params, valve_parameter("dc", v))) + a_tol)
+        else:
+            distance = tr[f"Q_{v}"] - q_tol
+        return _valve_events(t, (distance <= 0) & (dp <= 0), distance, dp, period)
+
+    mv_close, mv_open = valve_events("mt")
+    av_close, av_open = valve_events("av")
 
     def at(name, time):
         if not np.isfinite(time):
