@@ -1,0 +1,59 @@
+"""The paper's four presets are unchanged by the model family (issue 15): their steady
+states, traces and metrics equal those stored from the code before it, to round-off
+(tests/data/presets_before_issue15.json, written by tests/data/store_presets_before_issue15.py
+with `cvsjax.simulate(p, valve_law=law, n_points=201)`)."""
+
+import json
+import math
+import os
+
+import equinox as eqx
+import numpy as np
+import pytest
+
+import cvsjax
+
+STORED = os.path.join(os.path.dirname(__file__), "data", "presets_before_issue15.json")
+PAPER_PRESETS = ("smith2004", "healthy_heaviside", "healthy", "imi")
+
+
+@pytest.fixture(scope="module")
+def stored():
+    with open(STORED) as f:
+        return json.load(f)
+
+
+def _on_stored_grid(sol):
+    """The Solution on the stored grid: the session's steady states are sampled at 1001
+    points, every fifth of which is one of the stored 201 (the steady state itself does not
+    depend on the sampling)."""
+    t = np.linspace(0.0, float(sol.params.period), 201)
+    np.testing.assert_allclose(sol.t[::5], t, rtol=0, atol=1e-15)
+    traces = {k: v[::5] for k, v in sol.traces.items()}
+    return eqx.tree_at(lambda s: (s.t, s.traces), sol, (sol.t[::5], traces))
+
+
+def test_the_stored_file_holds_every_paper_preset_and_law(stored):
+    assert set(stored) == {f"{p}/{law}" for p in PAPER_PRESETS for law in ("smooth", "exact")}
+    assert set(PAPER_PRESETS) < set(cvsjax.PRESETS)
+
+
+@pytest.mark.parametrize("preset", PAPER_PRESETS)
+@pytest.mark.parametrize("law", ("smooth", "exact"))
+def test_paper_presets_are_unchanged(steady, stored, preset, law):
+    before = stored[f"{preset}/{law}"]
+    sol = steady(preset, law)
+    assert sol.result == before["result"] and sol.beats == before["beats"]
+    y_before = np.array(before["y_start"])
+    assert sol.y_start.shape == y_before.shape  # the same 12 states
+    np.testing.assert_allclose(sol.y_start, y_before, rtol=1e-12, atol=1e-14)
+    grid = _on_stored_grid(sol)
+    for name, atol in (("P_lv", 1e-11), ("Q_mt", 1e-10), ("A_mt", 1e-13)):
+        np.testing.assert_allclose(grid[name], before[name], rtol=1e-12, atol=atol, err_msg=name)
+    now = cvsjax.metrics(grid)
+    assert set(before["metrics"]) <= set(now)
+    for name, value in before["metrics"].items():
+        if value is None or (isinstance(value, float) and math.isnan(value)):
+            assert math.isnan(now[name]), name
+        else:
+            assert now[name] == pytest.approx(value, rel=1e-10, abs=1e-12), name
