@@ -2,11 +2,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from configurations import ONE_PER_CONFIGURATION
 
 import cvsjax
-from cvsjax import heart, smoothing, valves
-from cvsjax.model import IDX, VOLUME_IDX, apply_switches, modes_from_state
+from cvsjax import heart, model, smoothing, valves
+from cvsjax.layout import layout_of
+from cvsjax.model import IDX, apply_switches, modes_from_state
 from cvsjax.model import vector_field as _vector_field
+from cvsjax.options import VALVES, valve_parameter
 
 vector_field = jax.jit(_vector_field, static_argnums=(3,))
 modes_from_state = jax.jit(modes_from_state)
@@ -52,25 +55,91 @@ def test_surrogates_tend_to_the_exact_law(width):
 
 
 def _states(preset, n=20, seed=0):
+    """n random states of `preset`'s layout around its start (volumes +-20 %, flows of any
+    sign, areas in [dc, Amax], area rates of any sign) and times in [0, T]."""
     p = cvsjax.preset(preset)
+    lay = layout_of(p)
     y0 = np.asarray(cvsjax.initial_state(p))
     rng = np.random.default_rng(seed)
-    ys = y0 * (1 + 0.2 * rng.uniform(-1, 1, (n, 12)))
+    ys = y0 * (1 + 0.2 * rng.uniform(-1, 1, (n, lay.n)))
     ys[:, [1, 3, 6, 8]] = rng.uniform(-50, 400, (n, 4))
     ys[:, 10] = rng.uniform(float(p.dc), float(p.Amax), n)
     ys[:, 11] = rng.uniform(-20, 20, n)
+    for v in VALVES[1:]:  # the other aperture valves (none in the paper's configurations)
+        if f"A_{v}" in lay.idx:
+            dc, amax = (float(getattr(p, valve_parameter(k, v))) for k in ("dc", "Amax"))
+            ys[:, lay.idx[f"A_{v}"]] = rng.uniform(dc, amax, n)
+            ys[:, lay.idx[f"dA_{v}"]] = rng.uniform(-20, 20, n)
     return p, ys, rng.uniform(0, float(p.period), n)
 
 
-@pytest.mark.parametrize("preset", ["healthy_heaviside", "imi"])
+@pytest.mark.parametrize("preset", ONE_PER_CONFIGURATION)
 @pytest.mark.parametrize("law", ["smooth", "exact"])
 def test_volume_derivatives_sum_to_zero(preset, law):
     p, ys, ts = _states(preset)
+    volumes = jnp.array(layout_of(p).volume_idx)
+    assert len(volumes) == (8 if p.atria == "active" else 6)
     for t, y in zip(ts, ys):
         modes = modes_from_state(t, jnp.asarray(y), p)
         dy = vector_field(t, jnp.asarray(y), p, law, cvsjax.Smoothing(), modes)
-        total = float(jnp.sum(dy[jnp.array(VOLUME_IDX)]))
+        total = float(jnp.sum(dy[volumes]))
         assert abs(total) < 1e-10 * float(jnp.max(jnp.abs(dy)))
+
+
+def _wrapped_gaussian(tau, centre, width, period):
+    """MODEL.md 11.1 written out: exp(-B d^2), d = ((tau - centre + T/2) mod T) - T/2."""
+    d = np.mod(tau - centre + period / 2, period) - period / 2
+    return np.exp(-width * d**2)
+
+
+def test_atrial_equations_are_those_of_model_md_11_1():
+    p = cvsjax.preset("healthy_atria")
+    period, c, delay, b_a = (float(getattr(p, n)) for n in ("period", "C", "AV_delay", "B_a"))
+    taus = np.linspace(0.0, period, 4001)
+    a = np.asarray(heart.atrial_activation(jnp.asarray(taus), p))
+    np.testing.assert_allclose(a, _wrapped_gaussian(taus, c - delay, b_a, period), rtol=1e-13)
+    # C - AV_delay = 0.02 s: the pulse straddles tau = 0, and it is the same at 0 and T
+    assert c - delay == pytest.approx(0.02)
+    assert float(a[0]) == pytest.approx(np.exp(-b_a * 0.02**2), rel=1e-13)  # 0.89, not ~0
+    assert float(a[0]) == pytest.approx(float(a[-1]), rel=1e-12)
+    # a longer delay puts the peak in the previous beat: at C - AV_delay mod T
+    late = cvsjax.with_values(p, AV_delay=0.35)
+    a_late = np.asarray(heart.atrial_activation(jnp.asarray(taus), late))
+    assert taus[np.argmax(a_late)] == pytest.approx(np.mod(c - 0.35, period), abs=taus[1])
+    assert float(heart.atrial_activation(np.mod(c - 0.35, period), late)) == pytest.approx(1.0)
+    assert float(a_late[0]) == pytest.approx(float(a_late[-1]), rel=1e-12)
+    # the ventricular driver is periodic with active atria, literal without (section 3)
+    e = np.asarray(heart.driver(jnp.asarray(taus), p))
+    np.testing.assert_allclose(e, _wrapped_gaussian(taus, c, float(p.B), period), rtol=1e-13)
+    assert float(e[0]) == pytest.approx(float(e[-1]), rel=1e-12)
+    e_paper = heart.driver(jnp.asarray([0.0, period]), cvsjax.preset("healthy"))
+    assert float(e_paper[0]) == pytest.approx(np.exp(-80 * 0.27**2))
+    assert float(e_paper[1]) == pytest.approx(np.exp(-80 * 0.73**2))  # jumps at the boundary
+    # P_la, P_ra, the venous flows and the valves' drops at random states
+    lay = layout_of(p)
+    _, ys, ts = _states("healthy_atria", n=10, seed=3)
+
+    @jax.jit
+    def at(t, y, q):
+        s = model.signals(t, y, q)
+        return s, model.pressure_drops(s, q)
+
+    sig, drops = jax.vmap(at, in_axes=(0, 0, None))(jnp.asarray(ts), jnp.asarray(ys), p)
+    a_t = _wrapped_gaussian(ts, c - delay, b_a, period)
+    for x in ("la", "ra"):
+        e_pass, e_act, v0 = (float(getattr(p, f"{n}_{x}")) for n in ("E_pass", "E_act", "V0"))
+        p_ref = (e_pass + e_act * a_t) * (ys[:, lay.idx[f"V_{x}"]] - v0) + float(p.P_th)
+        np.testing.assert_allclose(sig[f"P_{x}"], p_ref, rtol=1e-12, atol=1e-12)
+    p_pu = float(p.E_pu) * ys[:, lay.idx["V_pu"]] + float(p.P_th)
+    p_vc = float(p.E_vc) * ys[:, lay.idx["V_vc"]]
+    np.testing.assert_allclose(sig["Q_pula"], (p_pu - sig["P_la"]) / float(p.R_pula), rtol=1e-12)
+    np.testing.assert_allclose(sig["Q_vcra"], (p_vc - sig["P_ra"]) / float(p.R_vcra), rtol=1e-12)
+    np.testing.assert_allclose(drops[0], sig["P_la"] - sig["P_lv"], rtol=1e-14)  # mitral
+    np.testing.assert_allclose(drops[2], sig["P_ra"] - sig["P_rv"], rtol=1e-14)  # tricuspid
+    # the atria are intrathoracic: P_th moves P_la one for one
+    shifted = cvsjax.with_values(p, P_th=float(p.P_th) - 1.0)
+    moved = jax.vmap(at, in_axes=(0, 0, None))(jnp.asarray(ts), jnp.asarray(ys), shifted)[0]
+    np.testing.assert_allclose(moved["P_la"] - sig["P_la"], -1.0, rtol=1e-12)
 
 
 def test_smooth_vector_field_tends_to_exact_away_from_switches():
