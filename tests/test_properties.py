@@ -15,6 +15,7 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
+from configurations import PAPER_PRESETS, slow_beyond
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -124,7 +125,8 @@ def _cohort_check(preset, seed, n=50):
     return df
 
 
-@pytest.mark.parametrize("preset", cvsjax.PRESETS)
+# a cohort of 50 costs 3-10 minutes a preset: the model family's in the slow suite
+@pytest.mark.parametrize("preset", slow_beyond(PAPER_PRESETS))
 @settings(max_examples=1, **SETTINGS)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_fifty_random_sets_per_preset_in_one_cohort(preset, seed):

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from configurations import PAPER_PRESETS, slow_beyond
 
 import cvsjax
 from cvsjax.parameters import NAMES
@@ -23,7 +24,8 @@ def _compare(p, law, tol):
     return fast, brute, state, worst
 
 
-@pytest.mark.parametrize("preset", cvsjax.PRESETS)
+# brute force to 1e-8 costs 2-4 minutes a preset: the model family's in the slow suite
+@pytest.mark.parametrize("preset", slow_beyond(PAPER_PRESETS))
 def test_anderson_matches_brute_force_exact_law(preset):
     fast, brute, state, worst = _compare(cvsjax.preset(preset), "exact", 1e-8)
     assert fast.method == "anderson" and fast.beats < brute.beats / 5
