@@ -17,12 +17,24 @@ import datetime
 import os
 import sys
 
-from bench_steady_state import LAWS, ROOT, code_version, machine, time_cvsjax, time_scipy
+import statistics
+
+from bench_steady_state import LAWS, ROOT, code_version, machine, simulate, time_scipy
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _results import update_section  # noqa: E402
 
 PRESETS = ("healthy", "imi", "healthy_atria", "imi_atria", "healthy_dynamic_valves")
+
+
+def time_cvsjax(name, law, repeats):
+    """Median steady-state time after one full warm-up run (which compiles the beat and the
+    Anderson loop at the same static arguments)."""
+    simulate(name, law)
+    sols = [simulate(name, law) for _ in range(repeats)]
+    s = sols[-1]
+    return dict(seconds=statistics.median(x.seconds for x in sols), beats=s.beats,
+                steps=s.steps_per_beat, result=f"{s.result} ({s.method})")  # fmt: skip
 
 
 def rows(repeats):
@@ -41,15 +53,15 @@ def rows(repeats):
 def table(rows) -> str:
     lines = [
         "| preset | law | cvsjax [s] | beats | steps/beat | us/step | SciPy [s] | SciPy beats "
-        "| SciPy steps/beat | SciPy / cvsjax |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| SciPy steps/beat | SciPy / cvsjax | result |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         per_step = 1e6 * r["seconds"] / max(r["beats"] * r["steps"], 1)
         lines.append(
             f"| {r['name']} | {r['law']} | {r['seconds']:.3f} | {r['beats']} | {r['steps']} | "
             f"{per_step:.0f} | {r['ref']['seconds']:.2f} | {r['ref']['beats']} | "
-            f"{r['ref']['steps']} | {r['ref']['seconds'] / r['seconds']:.1f}x |"
+            f"{r['ref']['steps']} | {r['ref']['seconds'] / r['seconds']:.1f}x | {r['result']} |"
         )
     return "\n".join(lines)
 
