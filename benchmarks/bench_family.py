@@ -15,9 +15,8 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import sys
-
 import statistics
+import sys
 
 from bench_steady_state import LAWS, ROOT, code_version, machine, simulate, time_scipy
 
