@@ -387,15 +387,16 @@ _HEALTHY = {
     "R_pula": 0.024,
     "R_vcra": 0.01,
     # the aperture law on the other valves (section 11.2; unused while they are Smith's),
-    # calibrated to 11.4 (docs/calibration.md): the semilunar valves a stiffer, lower-gain
-    # leaflet than the mitral's (rapid opening 25 ms, closing 37 ms, 1-2 % closing backflow);
-    # the tricuspid, the other atrioventricular valve, the mitral's values (Paeme 2011)
+    # calibrated to 11.4 (docs/calibration.md): the semilunar valves a faster, lower-gain
+    # leaflet than the mitral's (aortic: rapid opening 25 ms, closing 37 ms, 1.8 % closing
+    # backflow; the pulmonary twice the gain for its lower gradients); the tricuspid, the
+    # other atrioventricular valve, the mitral's values (Paeme 2011)
     **{
         f"{k}_{v}": x
         for v, ks, omega, amax in (
             ("av", 0.005, 150.0, 3.0),
             ("tc", 0.05, 30.0, 5.0),
-            ("pv", 0.005, 150.0, 3.0),
+            ("pv", 0.01, 150.0, 3.0),
         )
         for k, x in (("Ks", ks), ("Amax", amax), ("omega", omega), ("D", 10.0), ("dc", 0.0))
     },  # fmt: skip
