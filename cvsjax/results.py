@@ -26,7 +26,7 @@ class RESULTS(eqx.Enumeration):
     )
     invalid_parameters = "a parameter value outside the model's ranges (not simulated)"
     nonphysical = (
-        "steady, but a chamber volume <= 0 or the mitral aperture outside [0, Amax] in the beat"
+        "steady, but a chamber volume <= 0 or a valve aperture outside [0, its Amax] in the beat"
     )
 
 

@@ -48,7 +48,7 @@ class Solution(eqx.Module):
       `state_change`.
     - `status`: the `cvsjax.RESULTS` item; `result` (a property) its name: "converged",
       "max_beats", "solver_failure" or "nonphysical" (a steady state with a chamber volume
-      <= 0 or the aperture outside [0, Amax]; `detail` says which and when).
+      <= 0 or a valve aperture outside [0, its Amax]; `detail` says which and when).
     - `method`: "brute", "anderson" or "anderson+brute" (the acceleration stalled, brute
       force finished).
     - `steps_per_beat`: solver steps (accepted and rejected) of the last beat.

@@ -10,7 +10,7 @@ device (and every host, after `jax.distributed.initialize()`). Each member gets 
 - "solver_failure": the integrator failed or produced non-finite values (metrics NaN);
 - "invalid_parameters": the values are outside the model's ranges (not simulated;
   `detail` says which value);
-- "nonphysical": steady, but a chamber volume <= 0 or the aperture outside [0, Amax] in
+- "nonphysical": steady, but a chamber volume <= 0 or an aperture outside [0, its Amax] in
   the beat (`detail` says which and when; metrics of that beat).
 
 A failing member never takes the batch down. `run_sweep` is `cvsjax sweep`: a TOML
