@@ -120,8 +120,9 @@ def target_table(solution, reference) -> list[dict]:
         ref = reference[name]
         low, high = (1 - OPERATING_TOLERANCE) * ref, (1 + OPERATING_TOLERANCE) * ref
         unit = "ml" if name in ("SV", "ESV") else "mmHg"
-        rows.append(dict(quantity=name, target=f"{ref:.4g} {unit} +- 15 %", value=m[name],
-                         unit=unit, met=_met(m[name], low, high)))  # fmt: skip
+        target = f"{ref:.4g} {unit} +- {100 * OPERATING_TOLERANCE:g} %"
+        rows.append(dict(quantity=name, target=target, value=m[name], unit=unit,
+                         met=_met(m[name], low, high)))  # fmt: skip
     return rows
 
 
