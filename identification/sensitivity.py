@@ -21,7 +21,7 @@ import pandas as pd
 
 from cvsjax.files import atomic_write
 from cvsjax.integrate import beat
-from cvsjax.metrics import METRIC_UNITS, WAVEFORM_METRICS, beat_metrics
+from cvsjax.metrics import METRIC_UNITS, WAVEFORM_METRICS, beat_metrics, waveform_metric_names
 from cvsjax.model import SIGNAL_UNITS, signals_on_grid
 from cvsjax.parameters import check_names, suggest, with_values
 from cvsjax.plotting import new_figure, save_figure
@@ -30,7 +30,7 @@ from cvsjax.solver import resolve
 from cvsjax.steady import steady_state
 
 from . import global_sensitivity as gsa
-from .cohort import COHORT_METRICS, simulate_cohort
+from .cohort import COHORT_METRICS, cohort_metrics, simulate_cohort
 
 METHODS = ("local", "sobol", "morris")
 DIFFERENTIABLE_METRICS = WAVEFORM_METRICS
@@ -38,18 +38,21 @@ DIFFERENTIABLE_METRICS = WAVEFORM_METRICS
 WAVEFORM_SIGNALS = ("P_lv", "P_ao", "V_lv", "Q_mt", "A_mt")
 
 
-def check_request(names, metrics, method):
-    """`ValueError` naming an unknown parameter, metric or method (with a suggestion)."""
+def check_request(names, metrics, method, params=None):
+    """`ValueError` naming an unknown parameter, metric or method (with a suggestion); the
+    metrics valid for `params`' configuration (default: the paper's)."""
     if method not in METHODS:
         raise ValueError(f"method {method!r}{suggest(method, METHODS)}: expected one of "
                          f"{', '.join(METHODS)}")  # fmt: skip
     if not names:
         raise ValueError("no parameters given: name at least one, e.g. Ks,dc")
     check_names(dict.fromkeys(names))
-    valid = DIFFERENTIABLE_METRICS if method == "local" else COHORT_METRICS
+    located = COHORT_METRICS if params is None else cohort_metrics(params)
+    differentiable = DIFFERENTIABLE_METRICS if params is None else waveform_metric_names(params)
+    valid = differentiable if method == "local" else located
     for m in metrics:
         if m not in valid:
-            why = " (no derivative: use --method sobol or morris)" if m in COHORT_METRICS else ""
+            why = " (no derivative: use --method sobol or morris)" if m in located else ""
             raise ValueError(f"metric {m!r}{why or suggest(m, valid)}: expected one of "
                              f"{', '.join(valid)}")  # fmt: skip
 
@@ -80,7 +83,7 @@ def local(params, names, metrics=DIFFERENTIABLE_METRICS, *, smoothing=None, n_po
     `SIGNAL:PARAMETER` = parameter * d signal / d parameter [the signal's unit].
     """
     names, metrics, signals = tuple(names), tuple(metrics), tuple(signals)
-    check_request(names, metrics, "local")
+    check_request(names, metrics, "local", params)
     smoothing = Smoothing() if smoothing is None else smoothing
     theta = jnp.asarray([float(getattr(params, n)) for n in names])
     values, (d_metrics, d_signals), ok, ts = _local_jacobian(
@@ -144,7 +147,7 @@ def sobol(params, names, metrics, *, n=64, spread=0.3, bounds=None, seed=0, prog
     and the cohort of design points.
     """
     names, metrics = tuple(names), tuple(metrics)
-    check_request(names, metrics, "sobol")
+    check_request(names, metrics, "sobol", params)
     unit = gsa.saltelli_sample(len(names), n, seed)
     cohort = _evaluate(params, names, unit, spread, bounds, progress, chunk_size, solver, tol)
     idx = gsa.sobol_indices(_outputs(cohort, metrics), len(names), seed=seed)
@@ -162,7 +165,7 @@ def morris(params, names, metrics, *, r=20, levels=4, spread=0.3, bounds=None, s
     **Returns:** `(table, cohort)` as `sobol`.
     """
     names, metrics = tuple(names), tuple(metrics)
-    check_request(names, metrics, "morris")
+    check_request(names, metrics, "morris", params)
     unit = gsa.morris_sample(len(names), r, levels, seed)
     cohort = _evaluate(params, names, unit, spread, bounds, progress, chunk_size, solver, tol)
     idx = gsa.morris_indices(unit, _outputs(cohort, metrics), r, seed=seed)
@@ -236,7 +239,7 @@ def run(params, names, metrics, method, out, *, n=64, spread=0.3, seed=0,
     """`cvsjax sensitivity`: compute and write `out/sensitivity.csv` and `.png` (local also
     `waveforms.csv`, `waveforms.png`; global also `cohort.csv` of the design points).
     Returns name -> path of what was written."""
-    check_request(tuple(names), tuple(metrics), method)
+    check_request(tuple(names), tuple(metrics), method, params)
     os.makedirs(out, exist_ok=True)
     path = lambda name: os.path.join(out, name)  # noqa: E731
     written = {"table": path("sensitivity.csv"), "figure": path("sensitivity.png")}

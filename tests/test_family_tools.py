@@ -69,3 +69,15 @@ def test_a_fit_of_atrial_and_valve_parameters_recovers_the_truth():
     for n in FIVE:
         lo, hi = result.ci95[n]
         assert lo <= truth[n] <= hi, (n, truth[n], (lo, hi))
+
+
+def test_sensitivity_requests_follow_the_configuration():
+    from identification.sensitivity import check_request
+
+    atria = cvsjax.preset("healthy_atria")
+    check_request(("E_act_la",), ("V_la_max", "SV"), "local", atria)  # differentiable there
+    check_request(("AV_delay",), ("E_over_A",), "sobol", atria)  # located: global only
+    with pytest.raises(ValueError, match="no derivative"):
+        check_request(("AV_delay",), ("E_over_A",), "local", atria)
+    with pytest.raises(ValueError, match="V_la_max"):
+        check_request(("Ks",), ("V_la_max",), "local", cvsjax.preset("imi"))
