@@ -55,5 +55,7 @@ def test_under_a_trace_the_solution_is_traced_and_events_refused():
     status, p_lv = jax.jit(inspect)(0.05)
     assert names_of(status) == "converged"
     # the same steady state to within its tolerance (1e-6 of the state): Anderson's
-    # least squares amplifies the round-off of a differently compiled loop
-    np.testing.assert_allclose(np.asarray(p_lv), cvsjax.simulate(P)["P_lv"], rtol=1e-5)
+    # least squares amplifies the round-off of a differently compiled loop (atol: where
+    # P_lv crosses 0 a relative tolerance means nothing; 1e-4 mmHg is 1e-6 of its range)
+    np.testing.assert_allclose(np.asarray(p_lv), cvsjax.simulate(P)["P_lv"], rtol=1e-5,
+                               atol=1e-4)  # fmt: skip
