@@ -25,6 +25,13 @@ def test_options_are_set_like_parameters(tmp_path):
     assert json.loads(path.read_text())["pulmonary"] == "aperture"
 
 
+def test_the_command_line_knows_every_option():
+    from cvsjax.cli import OPTION_NAMES
+    from cvsjax.parameters import OPTIONS
+
+    assert OPTION_NAMES == tuple(OPTIONS)  # --set NAME=VALUE keeps these as strings
+
+
 def test_a_sweep_config_sets_an_option(tmp_path):
     from identification.cohort import load_sweep_config
 
