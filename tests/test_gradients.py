@@ -100,3 +100,40 @@ def test_ift_gradient_equals_the_derivative_of_a_long_brute_force_run(steady):
     np.testing.assert_allclose(np.asarray(long_run), ift, rtol=1e-4)
     few = jax.jit(jax.jacfwd(lambda th: esv_after(th, 5)))(theta)
     assert np.max(np.abs(np.asarray(few) - ift) / np.abs(ift)) > 1e-2
+
+
+# The model family (MODEL.md 11), per new configuration: an atrial parameter and a
+# non-mitral one (a venous connection's; the aortic aperture's Ks). Steady states by the
+# compiled Anderson loop of the session's steady states (tol 1e-10: no new compilation,
+# ~5-15 s each, where Newton shooting costs minutes); one metric each, one compilation of
+# the IFT. Amax_av would be a poor choice: with the scaled R/L form (Aref = Amax) the
+# aperture equations depend on A / Amax only, so Amax_av moves nothing but eps's share
+# (elasticities ~1e-5).
+FAMILY = [
+    ("imi_atria", ("AV_delay", "R_pula"), "ESV"),
+    # the IFT through four aperture valves costs ~3.5 minutes (compilation included)
+    pytest.param("healthy_dynamic_valves", ("E_act_la", "Ks_av"), "SV_forward",
+                 marks=pytest.mark.slow),
+]  # fmt: skip
+
+
+def _anderson(p, y0):
+    sol = cvsjax.simulate(p, solver=SOLVER, y0=y0, tol=1e-10)
+    assert sol.converged
+    return sol
+
+
+@pytest.mark.parametrize("preset,names,metric", FAMILY)
+def test_model_family_gradients_match_central_differences(steady, preset, names, metric):
+    p = cvsjax.preset(preset)
+    base = _anderson(p, steady(preset, "smooth").y_start)
+    value, grads = steady_metric_gradient(p, names, base.y_start, metric=metric, solver=SOLVER)
+    assert value == pytest.approx(cvsjax.metrics(base)[metric], rel=1e-12)  # the same beat
+    for name in names:
+        x = float(getattr(p, name))
+        h = 1e-3 * x
+        q = [cvsjax.with_values(p, **{name: x + sign * h}) for sign in (1, -1)]
+        up, down = (cvsjax.metrics(_anderson(qq, base.y_start))[metric] for qq in q)
+        fd = (up - down) / (2 * h)
+        assert abs(fd * x / value) > 1e-2  # the metric depends on the parameter
+        assert grads[name] == pytest.approx(fd, rel=1e-4), (name, grads[name], fd)
