@@ -6,7 +6,8 @@ Smith et al. 2004 closed loop with the Paeme et al. 2011 mitral aperture; see do
 ...) are loaded, all together, on first use, so that the command line builds its parser
 and answers `--help` without JAX. float64 holds throughout all the same: set now when
 JAX is already loaded, else through JAX's `JAX_ENABLE_X64` switch, which it reads when it
-loads (before any array exists).
+loads (before any array exists). So does JAX's persistent compilation cache
+(`compilation_cache_dir`, moved or switched off by `CVSJAX_CACHE_DIR`).
 """
 
 import os as _os
@@ -39,10 +40,47 @@ def _version() -> str:
 
 __version__: str = _version()
 
-if "jax" in _sys.modules:
-    _sys.modules["jax"].config.update("jax_enable_x64", True)
-else:
-    _os.environ["JAX_ENABLE_X64"] = "1"
+CACHE_ENV = "CVSJAX_CACHE_DIR"
+"""Environment variable: where JAX's persistent compilation cache lives (a folder), or
+`off` to switch it off. Unset: `$XDG_CACHE_HOME/cvsjax/jax` (`~/.cache/cvsjax/jax`).
+A `JAX_COMPILATION_CACHE_DIR` the user set wins over both."""
+CACHE_MAX_BYTES = 1 << 30
+"""The cache's size limit (bytes; JAX evicts the least recently used entries beyond it),
+unless `JAX_COMPILATION_CACHE_MAX_SIZE` says otherwise."""
+
+
+def compilation_cache_dir() -> str | None:
+    """The folder of JAX's persistent compilation cache as cvsjax sets it, or None (off).
+
+    A fresh process then loads the model's compiled functions from disk instead of
+    compiling them again (the second `cvsjax simulate` or `fit` of a session). Results do
+    not depend on it: a cached executable is the one the compiler would build."""
+    chosen = _os.environ.get(CACHE_ENV)
+    if chosen is not None:
+        return None if chosen.strip().lower() in ("", "off", "0", "none") else chosen
+    base = _os.environ.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
+    return _os.path.join(base, "cvsjax", "jax")
+
+
+def _configure_jax() -> None:
+    """float64, and the compilation cache: on JAX's config when JAX is already loaded, else
+    through the environment variables JAX reads when it loads (before any array exists)."""
+    cache = None if "JAX_COMPILATION_CACHE_DIR" in _os.environ else compilation_cache_dir()
+    jax = _sys.modules.get("jax")
+    if jax is None:
+        _os.environ["JAX_ENABLE_X64"] = "1"
+        if cache is not None:
+            _os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
+            _os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(CACHE_MAX_BYTES))
+        return
+    jax.config.update("jax_enable_x64", True)
+    if cache is not None and jax.config.jax_compilation_cache_dir is None:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        if jax.config.jax_compilation_cache_max_size == -1:
+            jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+
+
+_configure_jax()
 
 # public name -> the submodule that defines it (imported in this order, as before)
 # fmt: off
@@ -59,7 +97,7 @@ _EXPORTS = {
 }
 # fmt: on
 _PUBLIC = frozenset(n for names in _EXPORTS.values() for n in names)
-__all__ = sorted(_PUBLIC) + ["__version__"]
+__all__ = sorted(_PUBLIC) + ["CACHE_ENV", "__version__", "compilation_cache_dir"]
 
 
 def _load() -> None:

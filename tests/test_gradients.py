@@ -46,6 +46,7 @@ def test_steady_state_gradients_match_central_differences(imi_fixed_point):
             assert grads[m][name] == pytest.approx(fd, rel=1e-4), (m, name)
 
 
+@pytest.mark.slow  # ~85 s; the default suite's test_front_door checks jax.grad of this path
 def test_forward_derivative_through_traceable_steady_state(imi_fixed_point):
     """jax.jacfwd of a loss through steady.steady_state (custom IFT rule) equals the
     IFT gradient checked against finite differences above."""
@@ -110,7 +111,8 @@ def test_ift_gradient_equals_the_derivative_of_a_long_brute_force_run(steady):
 # aperture equations depend on A / Amax only, so Amax_av moves nothing but eps's share
 # (elasticities ~1e-5).
 FAMILY = [
-    ("imi_atria", ("AV_delay", "R_pula"), "ESV"),
+    # ~50 s: in the slow suite with the other (the default suite is over its budget)
+    pytest.param("imi_atria", ("AV_delay", "R_pula"), "ESV", marks=pytest.mark.slow),
     # the IFT through four aperture valves costs ~3.5 minutes (compilation included)
     pytest.param("healthy_dynamic_valves", ("E_act_la", "Ks_av"), "SV_forward",
                  marks=pytest.mark.slow),

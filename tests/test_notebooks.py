@@ -29,7 +29,14 @@ def test_committed_without_outputs(path):
             assert cell.outputs == [] and cell.execution_count is None, cell.source[:60]
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=os.path.basename)
+# the fit (02, 132 s) and the cohort (03, 246 s) notebooks run in the slow suite; their
+# computations are tested in-process (test_fit, test_cohort, test_sensitivity)
+HEAVY = ("02_fit_a_patient.ipynb", "03_cohort_and_sensitivity.ipynb")
+EXECUTED = [pytest.param(p, marks=pytest.mark.slow) if os.path.basename(p) in HEAVY else p
+            for p in NOTEBOOKS]  # fmt: skip
+
+
+@pytest.mark.parametrize("path", EXECUTED, ids=os.path.basename)
 def test_notebook_executes_and_draws(path):
     book = nbformat.read(path, as_version=4)
     client = NotebookClient(book, timeout=600, kernel_name="python3",

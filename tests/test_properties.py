@@ -15,13 +15,13 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
-from configurations import PAPER_PRESETS, slow_beyond
+from configurations import slow_beyond
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import cvsjax
+from cvsjax.layout import layout_of
 from cvsjax.metrics import WAVEFORM_METRICS
-from cvsjax.model import VOLUMES
 from cvsjax.parameters import NAMES
 from cvsjax.simulate import RESULT_NAMES
 
@@ -51,7 +51,7 @@ def _check(preset, factors):
         return sol.result
     traces = np.array([sol[k] for k in sol.traces])
     assert np.isfinite(traces).all()
-    volumes = np.array([sol[v] for v in VOLUMES])
+    volumes = np.array([sol[v] for v in layout_of(params).volumes])  # atria included
     assert (volumes > 0).all(), "a chamber volume went negative"
     v_total = float(params.V_total)
     np.testing.assert_allclose(volumes.sum(axis=0), v_total, rtol=1e-9)  # every sample
@@ -125,8 +125,9 @@ def _cohort_check(preset, seed, n=50):
     return df
 
 
-# a cohort of 50 costs 3-10 minutes a preset: the model family's in the slow suite
-@pytest.mark.parametrize("preset", slow_beyond(PAPER_PRESETS))
+# a cohort of 50 costs 25-50 s a paper preset (3-10 minutes a family one): the default
+# suite runs a preset of each of the paper's two mitral laws, the slow suite every preset
+@pytest.mark.parametrize("preset", slow_beyond(("healthy_heaviside", "imi")))
 @settings(max_examples=1, **SETTINGS)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_fifty_random_sets_per_preset_in_one_cohort(preset, seed):

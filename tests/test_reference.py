@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from configurations import ONE_PER_CONFIGURATION
+from configurations import ONE_PER_CONFIGURATION, slow_beyond
 from reference_scipy import (
     initial_state,
     reference_beat,
@@ -45,7 +45,7 @@ def _valve_times(events, valve):
     return opens, closes
 
 
-@pytest.mark.parametrize("preset", cvsjax.PRESETS)
+@pytest.mark.parametrize("preset", slow_beyond(ONE_PER_CONFIGURATION))
 def test_exact_law_matches_scipy_on_one_beat(steady, preset):
     sol = steady(preset, "exact")
     p, y0 = sol.params, sol.y_start

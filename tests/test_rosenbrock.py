@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from configurations import ONE_PER_CONFIGURATION, slow_beyond
 
 import cvsjax
 from cvsjax import rosenbrock
@@ -52,7 +53,7 @@ def test_colouring_is_valid(name):
         assert (rows.sum(axis=1) <= 1).all()  # structurally orthogonal columns
 
 
-@pytest.mark.parametrize("name", cvsjax.PRESETS)
+@pytest.mark.parametrize("name", slow_beyond(ONE_PER_CONFIGURATION))
 def test_coloured_jacobian_equals_the_dense_one(name, beats):
     p, ts, trace = beats(name)
     lay = layout_of(p)
@@ -69,11 +70,12 @@ def test_coloured_jacobian_equals_the_dense_one(name, beats):
     assert np.all(np.asarray(dense[1][1])[np.broadcast_to(outside, dense[1][1].shape)] == 0)
 
 
-@pytest.mark.parametrize("name", cvsjax.PRESETS)
+@pytest.mark.parametrize("name", slow_beyond(ONE_PER_CONFIGURATION))
 def test_inverse_without_pivoting_is_as_good_as_lapack(name, beats):
     """W = I / (gamma h) - J on the steady beat for h from 1e-8 s to 3 s: the residual is
-    below the 1e-8 of rosenbrock.inverse_without_pivoting's docstring, and below 1e-9 for
-    the steps a beat can take (h <= T)."""
+    below the 1e-8 of rosenbrock.inverse_without_pivoting's docstring, and, for the steps a
+    beat can take (h <= T), below 1e-9 or 3 x LAPACK's own residual (W's condition number
+    reaches 4e10 on healthy_dynamic_valves' beat, LAPACK's residual 8e-10)."""
     p, ts, trace = beats(name)
     jac = _jacobians(layout_of(p), False)(p, ts, trace)[1][1]
     eye = jnp.eye(trace.shape[-1])
@@ -84,5 +86,7 @@ def test_inverse_without_pivoting_is_as_good_as_lapack(name, beats):
         res = jnp.max(jnp.abs(w @ ours - eye), axis=(1, 2))
         res_lapack = jnp.max(jnp.abs(w @ lapack - eye), axis=(1, 2))
         assert jnp.all(jnp.isfinite(ours)), h
-        assert float(jnp.max(res)) < (1e-9 if h <= float(p.period) else 1e-8), h
+        if h <= float(p.period):  # LAPACK's own residual reaches 8e-10 on the family's beats
+            assert float(jnp.max(res)) < max(1e-9, 3 * float(jnp.max(res_lapack))), h
+        assert float(jnp.max(res)) < 1e-8, h
         assert float(jnp.max(res / (res_lapack + 1e-16))) < 1e3, h

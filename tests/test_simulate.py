@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from configurations import ONE_PER_CONFIGURATION, slow_beyond
 
 import cvsjax
 from cvsjax.integrate import compiled_beat
@@ -10,7 +11,7 @@ from cvsjax.simulate import _anderson_jit
 LAWS = ("exact", "smooth")
 
 
-@pytest.mark.parametrize("preset", cvsjax.PRESETS)
+@pytest.mark.parametrize("preset", slow_beyond(ONE_PER_CONFIGURATION))
 @pytest.mark.parametrize("law", LAWS)
 def test_steady_state_is_reached_with_every_signal(steady, preset, law):
     sol = steady(preset, law)
@@ -79,7 +80,7 @@ def _disagreement(a, b):
     return vol, prs, flow, max(times)
 
 
-@pytest.mark.parametrize("preset", cvsjax.PRESETS)
+@pytest.mark.parametrize("preset", slow_beyond(ONE_PER_CONFIGURATION))
 def test_smooth_law_matches_exact_law(steady, preset):
     smooth = cvsjax.metrics(steady(preset, "smooth"))
     exact = cvsjax.metrics(steady(preset, "exact"))
