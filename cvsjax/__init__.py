@@ -43,10 +43,9 @@ __version__: str = _version()
 CACHE_ENV = "CVSJAX_CACHE_DIR"
 """Environment variable: where JAX's persistent compilation cache lives (a folder), or
 `off` to switch it off. Unset: `$XDG_CACHE_HOME/cvsjax/jax` (`~/.cache/cvsjax/jax`).
-A `JAX_COMPILATION_CACHE_DIR` the user set wins over both."""
-CACHE_MAX_BYTES = 1 << 30
-"""The cache's size limit (bytes; JAX evicts the least recently used entries beyond it),
-unless `JAX_COMPILATION_CACHE_MAX_SIZE` says otherwise."""
+A `JAX_COMPILATION_CACHE_DIR` the user set wins over both. JAX sets no size limit (its
+`jax_compilation_cache_max_size` needs the `filelock` package): the folder can be deleted
+at any time."""
 
 
 def compilation_cache_dir() -> str | None:
@@ -71,13 +70,10 @@ def _configure_jax() -> None:
         _os.environ["JAX_ENABLE_X64"] = "1"
         if cache is not None:
             _os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
-            _os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(CACHE_MAX_BYTES))
         return
     jax.config.update("jax_enable_x64", True)
     if cache is not None and jax.config.jax_compilation_cache_dir is None:
         jax.config.update("jax_compilation_cache_dir", cache)
-        if jax.config.jax_compilation_cache_max_size == -1:
-            jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
 
 
 _configure_jax()

@@ -29,9 +29,12 @@ def test_committed_without_outputs(path):
             assert cell.outputs == [] and cell.execution_count is None, cell.source[:60]
 
 
-# the fit (02, 132 s) and the cohort (03, 246 s) notebooks run in the slow suite; their
-# computations are tested in-process (test_fit, test_cohort, test_sensitivity)
-HEAVY = ("02_fit_a_patient.ipynb", "03_cohort_and_sensitivity.ipynb")
+# the default suite runs the explorer (04, ~20 s); the others (01 ~45 s, 02 ~130 s, 03
+# ~250 s, 05 ~60 s) run in the slow suite, their computations and figures tested
+# in-process (test_cli's reproduce, test_fit, test_cohort, test_sensitivity,
+# test_figures_family)
+HEAVY = ("01_reproduce_paeme2011.ipynb", "02_fit_a_patient.ipynb",
+         "03_cohort_and_sensitivity.ipynb", "05_atria_and_valves.ipynb")  # fmt: skip
 EXECUTED = [pytest.param(p, marks=pytest.mark.slow) if os.path.basename(p) in HEAVY else p
             for p in NOTEBOOKS]  # fmt: skip
 

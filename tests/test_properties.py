@@ -1,8 +1,8 @@
 """Property tests (hypothesis): random parameter sets either reach a steady state whose
 signals are finite, volumes positive and blood volume conserved, or say why not.
 
-Drawn: every parameter of a preset scaled by a factor in [0.6, 1.4]: 12 sets through
-`cvsjax.simulate` (every signal checked) and 4 x 50 through the vmapped cohort (statuses
+Drawn: every parameter of a preset scaled by a factor in [0.6, 1.4]: 8 sets through
+`cvsjax.simulate` (every signal checked) and 50 (imi) through the vmapped cohort (statuses
 and metrics checked) by default, 500 through `simulate` in the slow suite; and, slow, the
 valve and ventricle parameters log-uniform over [1/4, 4] x the preset. Allowed outcomes:
 `ValueError` naming a parameter (the set is outside the model's ranges), or a result
@@ -71,7 +71,7 @@ PRESET = st.sampled_from(cvsjax.PRESETS)
 ALL = _factors(NAMES, 0.6, 1.4)
 
 
-@settings(max_examples=12, **SETTINGS)
+@settings(max_examples=8, **SETTINGS)
 @given(preset=PRESET, factors=ALL)
 def test_random_sets_within_40_percent(preset, factors):
     _check(preset, factors)
@@ -125,9 +125,9 @@ def _cohort_check(preset, seed, n=50):
     return df
 
 
-# a cohort of 50 costs 25-50 s a paper preset (3-10 minutes a family one): the default
-# suite runs a preset of each of the paper's two mitral laws, the slow suite every preset
-@pytest.mark.parametrize("preset", slow_beyond(("healthy_heaviside", "imi")))
+# a cohort of 50 costs 25-75 s a paper preset (3-10 minutes a family one): the default
+# suite runs imi's, the slow suite every preset's
+@pytest.mark.parametrize("preset", slow_beyond(("imi",)))
 @settings(max_examples=1, **SETTINGS)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_fifty_random_sets_per_preset_in_one_cohort(preset, seed):

@@ -99,6 +99,7 @@ def _single_beat_observations(obs, g):
     )  # fmt: skip
 
 
+@pytest.mark.slow  # ~65 s: a fit per heart rate; the default suite fits a record at one rate
 def test_several_heart_rates_are_single_rate_fits_of_the_same_beats(patient_dir):
     """The objective of a fit of several beats, each at its own RR, is the sum of the
     objectives of single-rate fits of each beat alone (residuals equal, beat by beat)."""

@@ -35,6 +35,7 @@ def test_simulate_and_its_traced_path_agree(members):
         assert bool(sol.detail) == (expected == "nonphysical")
 
 
+@pytest.mark.slow  # ~35 s; test_cohort checks the cohort's statuses in the default suite
 def test_a_cohort_classifies_as_simulate(members):
     base, _ = members
     df = cohort.simulate_cohort(base, MEMBERS, solver=SOLVER, chunk_size=3, progress=False)

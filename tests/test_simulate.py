@@ -4,8 +4,9 @@ from configurations import ONE_PER_CONFIGURATION, slow_beyond
 
 import cvsjax
 from cvsjax.integrate import compiled_beat
+from cvsjax.layout import layout_of
 from cvsjax.metrics import PV_EVENTS
-from cvsjax.model import VOLUME_IDX
+from cvsjax.model import signal_names
 from cvsjax.simulate import _anderson_jit
 
 LAWS = ("exact", "smooth")
@@ -18,18 +19,51 @@ def test_steady_state_is_reached_with_every_signal(steady, preset, law):
     assert sol.result == "converged" and sol.change < 1e-6
     assert sol.method == "anderson" and sol.beats <= 40  # brute force: 75-100 beats
     assert sol.steps_per_beat > 50
-    for name in cvsjax.SIGNAL_NAMES:
+    for name in signal_names(sol.params):  # the configuration's: atria, aperture areas
         assert sol[name].shape == sol.t.shape and np.isfinite(sol[name]).all()
     assert sol.t[0] == 0.0 and sol.t[-1] == pytest.approx(60 / float(sol.params.HR))
 
 
-@pytest.mark.parametrize("law", LAWS)
-def test_blood_volume_is_conserved_over_100_beats(law):
-    p = cvsjax.preset("imi")
+# 100 beats cost 15-70 s a configuration and law: by default the paper's aperture model
+# (both laws); the model family's in the slow suite. Every configuration's volume
+# derivatives sum to zero (test_equations) and every preset's steady beat conserves the
+# volume (below; one preset per configuration by default).
+CONSERVATION = [
+    ("imi", "smooth"),
+    ("imi", "exact"),
+    pytest.param("healthy_dynamic_valves", "exact", marks=pytest.mark.slow),
+    pytest.param("imi_atria", "exact", marks=pytest.mark.slow),
+    pytest.param("imi_atria", "smooth", marks=pytest.mark.slow),
+    pytest.param("healthy_dynamic_valves", "smooth", marks=pytest.mark.slow),
+]
+
+
+@pytest.mark.parametrize("preset,law", CONSERVATION)
+def test_blood_volume_is_conserved_over_100_beats(preset, law):
+    """The chamber volumes (six; eight with atria) sum to V_total over 100 plain beats from
+    Smith's start, at every sample of the last one."""
+    p = cvsjax.preset(preset)
     sol = cvsjax.simulate(p, valve_law=law, method="brute", tol=0.0, max_beats=100)
     assert sol.beats == 100 and sol.result == "max_beats"
-    drift = abs(sol.y_final[list(VOLUME_IDX)].sum() - 1500.0) / 1500.0
+    volumes = layout_of(p).volumes
+    assert len(volumes) == (8 if p.atria == "active" else 6)
+    v_total = float(p.V_total)
+    drift = abs(sol.y_final[list(layout_of(p).volume_idx)].sum() - v_total) / v_total
     assert drift < 1e-9
+    samples = np.sum([sol[v] for v in volumes], axis=0)
+    assert np.max(np.abs(samples - v_total)) / v_total < 1e-9
+
+
+@pytest.mark.parametrize("preset", slow_beyond(ONE_PER_CONFIGURATION))
+@pytest.mark.parametrize("law", LAWS)
+def test_steady_beat_conserves_blood_volume(steady, preset, law):
+    sol = steady(preset, law)
+    lay = layout_of(sol.params)
+    v_total = float(sol.params.V_total)
+    assert abs(sol.y_start[list(lay.volume_idx)].sum() - v_total) / v_total < 1e-12
+    samples = np.sum([sol[v] for v in lay.volumes], axis=0)
+    assert np.max(np.abs(samples - v_total)) / v_total < 1e-9
+    assert abs(sol.total_volume - v_total) / v_total < 1e-9
 
 
 def test_status_and_throw():
@@ -88,17 +122,27 @@ def test_smooth_law_matches_exact_law(steady, preset):
     assert vol < 0.2 and prs < 0.2 and flow < 0.005 and dt < 0.002, (vol, prs, flow, dt)
 
 
-def test_disagreement_shrinks_with_the_widths(steady):
-    exact_sol = steady("imi", "exact")
+@pytest.mark.parametrize(
+    "preset", slow_beyond(("imi",), ("imi", "imi_atria", "healthy_dynamic_valves"))
+)
+def test_disagreement_shrinks_with_the_widths(steady, preset):
+    """Per configuration with an aperture valve (the paper's; active atria; four aperture
+    valves): the smooth law tends to the exact one, about linearly in the widths.
+
+    Below the default widths the integrator's noise at its default tolerance (1e-6) stalls
+    the four-aperture iteration near a change of 1e-4: those beats are solved at 1e-8."""
+    exact_sol = steady(preset, "exact")
     exact = cvsjax.metrics(exact_sol)
     vols = []
     for factor in (8.0, 2.0, 0.5):
         sm = cvsjax.Smoothing().scaled(factor)
-        sol = cvsjax.simulate(exact_sol.params, smoothing=sm, y0=exact_sol.y_start, tol=1e-7)
-        assert sol.converged
+        solver = cvsjax.Rodas4(rtol=1e-8, atol=1e-8) if factor < 1 else None
+        sol = cvsjax.simulate(exact_sol.params, smoothing=sm, y0=exact_sol.y_start, tol=1e-7,
+                              solver=solver)  # fmt: skip
+        assert sol.converged, (factor, sol.result)
         vols.append(_disagreement(cvsjax.metrics(sol), exact)[0])
-    assert vols[0] > vols[1] > vols[2]
-    assert vols[0] / vols[2] > 8  # roughly linear in the width (16x)
+    assert vols[0] > vols[1] > vols[2], vols
+    assert vols[0] / vols[2] > 8, vols  # roughly linear in the width (16x)
 
 
 def _isovolumic_time(sol):

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from configurations import PAPER_PRESETS, slow_beyond
+from configurations import slow_beyond
 
 import cvsjax
 from cvsjax.parameters import NAMES
@@ -24,8 +24,9 @@ def _compare(p, law, tol):
     return fast, brute, state, worst
 
 
-# brute force to 1e-8 costs 2-4 minutes a preset: the model family's in the slow suite
-@pytest.mark.parametrize("preset", slow_beyond(PAPER_PRESETS))
+# brute force to 1e-8 costs 10-40 s a paper preset, 2-4 minutes a family one: the default
+# suite runs one preset of each of the paper's mitral laws, the slow suite every preset
+@pytest.mark.parametrize("preset", slow_beyond(("healthy_heaviside", "imi")))
 def test_anderson_matches_brute_force_exact_law(preset):
     fast, brute, state, worst = _compare(cvsjax.preset(preset), "exact", 1e-8)
     assert fast.method == "anderson" and fast.beats < brute.beats / 5
@@ -46,13 +47,13 @@ def _random_sets(n_fast, n_slow):
     ]
 
 
-@pytest.mark.parametrize("seed", _random_sets(4, 50))
+@pytest.mark.parametrize("seed", _random_sets(2, 50))
 def test_anderson_matches_brute_force_random_imi(seed):
     fast, brute, state, worst = _compare(_random_imi(seed), "exact", 1e-8)
     assert state < 1e-6 and worst < 1e-5
 
 
-@pytest.mark.parametrize("preset", ["healthy", "imi"])
+@pytest.mark.parametrize("preset", slow_beyond(("imi",), ("healthy", "imi")))
 def test_anderson_smooth_law_reaches_the_newton_fixed_point(preset):
     from cvsjax.steady import periodic_state
 
