@@ -42,7 +42,7 @@ __version__: str = _version()
 
 CACHE_ENV = "CVSJAX_CACHE_DIR"
 """Environment variable: where JAX's persistent compilation cache lives (a folder), or
-`off` to switch it off. Unset: `$XDG_CACHE_HOME/cvsjax/jax` (`~/.cache/cvsjax/jax`).
+`off` (or empty) to switch it off. Unset: `$XDG_CACHE_HOME/cvsjax/jax` (`~/.cache/cvsjax/jax`).
 A `JAX_COMPILATION_CACHE_DIR` the user set wins over both. JAX sets no size limit (its
 `jax_compilation_cache_max_size` needs the `filelock` package): the folder can be deleted
 at any time."""
@@ -56,7 +56,7 @@ def compilation_cache_dir() -> str | None:
     not depend on it: a cached executable is the one the compiler would build."""
     chosen = _os.environ.get(CACHE_ENV)
     if chosen is not None:
-        return None if chosen.strip().lower() in ("", "off", "0", "none") else chosen
+        return None if chosen.strip().lower() in ("", "off") else chosen
     base = _os.environ.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
     return _os.path.join(base, "cvsjax", "jax")
 

@@ -21,6 +21,7 @@ import os
 import sys
 import types
 
+from . import CACHE_ENV
 from .files import atomic_write_text
 
 ENTRY_POINT_GROUP = "cvsjax.commands"
@@ -240,7 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(Smith 2004, Paeme 2011).",
         epilog="Compiled functions are kept in JAX's persistent compilation cache, so that "
         "a second run skips most compilation: by default in $XDG_CACHE_HOME/cvsjax/jax "
-        "(~/.cache/cvsjax/jax); set CVSJAX_CACHE_DIR to another folder, or to 'off'.",
+        f"(~/.cache/cvsjax/jax); set {CACHE_ENV} to another folder, or to 'off'.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser(
