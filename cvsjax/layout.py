@@ -126,6 +126,25 @@ class Layout:
         return tuple(self.keep.index(i) for i in self.volume_idx if i != eliminated)
 
     @cached_property
+    def unmoved(self) -> tuple[int, ...]:
+        """Reduced coordinates that no beat moves: A_mt, dA_mt of a Heaviside mitral valve
+        (carried, unused). The beat map has eigenvalue 1 along them, so a fixed point is
+        not unique there and its derivative is taken as 0 (`pin_unmoved`)."""
+        if self.models[VALVES.index("mt")] == "aperture":
+            return ()
+        return tuple(self.keep.index(self.idx[n]) for n in ("A_mt", "dA_mt"))
+
+    def pin_unmoved(self, matrix, rhs):
+        """The linear system `matrix @ x = rhs` of a fixed point's derivative (reduced
+        coordinates; `rhs` a vector or columns) with x = 0 along `unmoved`: their rows of
+        `matrix` (zero rows of I - dPhi/dz) become identity rows, their `rhs` rows zero."""
+        if not self.unmoved:
+            return matrix, rhs
+        rows = jnp.array(self.unmoved)
+        matrix = matrix.at[rows].set(jnp.eye(matrix.shape[-1], dtype=matrix.dtype)[rows])
+        return matrix, rhs.at[rows].set(0.0)
+
+    @cached_property
     def scale(self) -> np.ndarray:
         """Per-state scale of `state_change`: 1 ml, 1 ml/s; 0.01 cm^2, 0.01 cm^2/s."""
         return np.array([1.0 if n[0] in "VQ" else 0.01 for n in self.names])

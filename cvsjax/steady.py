@@ -3,8 +3,11 @@
 The beat map Phi (start-of-beat state -> state one beat later) conserves total volume, so
 it has an eigenvalue 1 along it: the fixed point is sought in the 11 reduced coordinates
 z of `cvsjax.layout.Layout.reduce`.
-Derivatives use forward mode through the smooth law's solve; the exact law's event
-times carry no sensitivities there, so only the smooth law is differentiated.
+Derivatives (forward and reverse mode) follow the implicit function theorem at the fixed
+point, with the beat map's Jacobians taken in forward mode through the smooth law's solve
+from the primal values only: the rules are linear in the tangents, so `jax.grad` transposes
+them (and costs what `jax.jacfwd` over the perturbed parameters costs). The exact law's
+event times carry no sensitivities there, so only the smooth law is differentiated.
 """
 
 from __future__ import annotations
@@ -38,7 +41,8 @@ class SteadyState(eqx.Module):
 
     **Fields:**
     - `y_start`: the start-of-beat state whose beat changes it by `change` (< `tol` when
-      converged); differentiable (smooth law, forward mode) by the implicit function theorem.
+      converged); differentiable (smooth law, forward and reverse mode) by the implicit
+      function theorem.
     - `change`: the last beat's `cvsjax.integrate.state_change`; `beats`: beats integrated.
     - `result`: a `cvsjax.RESULTS` item (converged, max_beats or solver_failure; the
       nonphysical check needs the sampled beat: `cvsjax.metrics.physical`).
@@ -120,7 +124,7 @@ def periodic_state(
         res, jac, ok = _newton_pieces(params, smoothing, z, solver)
         if not bool(ok):
             return lay.full(z, params.V_total), it, False
-        step = jnp.linalg.solve(jac, -res)
+        step = jnp.linalg.solve(*lay.pin_unmoved(jac, -res))
         z = z + step
         size = float(jnp.max(jnp.abs(step) / scale))
         if size < tol or (size > 0.5 * last and size < 1e3 * tol):
@@ -152,7 +156,7 @@ def steady_metric_gradient(
     value, ((f_z, f_theta), (m_z, m_theta)) = _metric_jacobians(
         params, smoothing, z_star, theta, solver, names, metric
     )
-    dz_dtheta = -jnp.linalg.solve(f_z, f_theta)
+    dz_dtheta = -jnp.linalg.solve(*layout_of(params).pin_unmoved(f_z, f_theta))
     grad = m_theta + m_z @ dz_dtheta
     return float(value), {n: float(g) for n, g in zip(names, grad)}
 
@@ -198,7 +202,7 @@ def steady_state(
     throw: bool = False,
 ) -> SteadyState:
     """Periodic steady state by Anderson acceleration, traceable: jit it, vmap it, and
-    (smooth law) differentiate it in forward mode (`jax.jvp`, `jax.jacfwd`).
+    (smooth law) differentiate it in forward or reverse mode (`jax.jacfwd`, `jax.grad`).
 
     4 plain beats, then type-II Anderson (memory 5) on the volume-constrained beat map;
     after a failed beat it restarts from the best state seen. One `lax.while_loop` with
@@ -287,15 +291,60 @@ def _steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats):
     return out.y_start, out.change, out.beats, out.result, out.history, out.best_y
 
 
-@_steady_state.defjvp
+def _float0_zeros(x):
+    return np.zeros(jnp.shape(x), jax.dtypes.float0)
+
+
+def _live_leaves(params, t_params):
+    """The parameter leaves, their tangents and the indices of those not symbolically zero
+    (the only ones a derivative rule differentiates with respect to)."""
+    from jax.custom_derivatives import SymbolicZero
+
+    leaves, treedef = jax.tree.flatten(params)
+    t_leaves = treedef.flatten_up_to(t_params)
+    live = tuple(i for i, t in enumerate(t_leaves) if not isinstance(t, SymbolicZero))
+    return leaves, t_leaves, live
+
+
+def _with_leaves(params, live, values):
+    leaves, treedef = jax.tree.flatten(params)
+    for i, v in zip(live, values):
+        leaves[i] = v
+    return jax.tree.unflatten(treedef, leaves)
+
+
+def _contract(jacobians, leaves, t_leaves, live, like):
+    """Tangents of the outputs `like` from their Jacobians with respect to the `live` leaves:
+    linear in the tangents, with no solve inside, so that reverse mode transposes it."""
+    if not live:
+        return [jnp.zeros_like(x) for x in like]
+    return [sum(jnp.tensordot(j[k], jnp.asarray(t_leaves[i]), axes=jnp.ndim(leaves[i]))
+                for k, i in enumerate(live)) for j in jacobians]  # fmt: skip
+
+
+@functools.partial(jax.jit, static_argnames=("live", "valve_law"))
+def _fixed_point_jacobian(params, y_star, smoothing, solver, live, valve_law):
+    """dy*/d(the parameter leaves numbered `live`) at the fixed point `y_star`: the implicit
+    function theorem's rule in forward mode, one tangent per element of a live leaf."""
+    leaves = jax.tree.leaves(params)
+    fixed_point = lambda values: _at_fixed_point(  # noqa: E731
+        _with_leaves(params, live, values), y_star, smoothing, solver, valve_law
+    )
+    return jax.jacfwd(fixed_point)(tuple(leaves[i] for i in live))
+
+
 def _steady_state_jvp(valve_law, max_beats, primals, tangents):
     params, y0, smoothing, solver, tol = primals
     out = _steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats)
-    dy = _ift_tangent(params, tangents[0], out[0], smoothing, solver, valve_law)
-    zero = lambda x: np.zeros(jnp.shape(x), jax.dtypes.float0)  # noqa: E731
-    t_result = jax.tree.map(zero, out[3])
-    return out, (dy, jnp.zeros_like(out[1]), zero(out[2]), t_result, jnp.zeros_like(out[4]),
-                 jnp.zeros_like(out[5]))  # fmt: skip
+    leaves, t_leaves, live = _live_leaves(params, tangents[0])
+    jac = _fixed_point_jacobian(params, out[0], smoothing, solver, live, valve_law) if live else ()
+    (dy,) = _contract([jac], leaves, t_leaves, live, [out[0]])
+    t_result = jax.tree.map(_float0_zeros, out[3])
+    return out, (dy, jnp.zeros_like(out[1]), _float0_zeros(out[2]), t_result,
+                 jnp.zeros_like(out[4]), jnp.zeros_like(out[5]))  # fmt: skip
+
+
+_steady_state.defjvp(_steady_state_jvp, symbolic_zeros=True)
 
 
 def _ift_tangent(params, t_params, y_star, smoothing, solver, valve_law):
@@ -318,7 +367,7 @@ def _ift_tangent(params, t_params, y_star, smoothing, solver, valve_law):
 
     jac = jax.jacfwd(reduced_map)(z_star, params)
     _, rhs = jax.jvp(lambda p: reduced_map(z_star, p), (params,), (t_params,))
-    dz = jnp.linalg.solve(jnp.eye(jac.shape[0]) - jac, rhs)
+    dz = jnp.linalg.solve(*lay.pin_unmoved(jnp.eye(jac.shape[0]) - jac, rhs))
     return jax.jvp(lay.full, (z_star, params.V_total), (dz, t_params.V_total))[1]
 
 
@@ -385,13 +434,10 @@ def _steady_beat(params, y0, smoothing, solver, tol, valve_law, max_beats, n_poi
 def _steady_beat_jacobian(params, y_star, smoothing, solver, live, valve_law, n_points):
     """d(y*, y_end, ts, trace) / d(the parameter leaves numbered `live`), forward mode at the
     fixed point `y_star` (the IFT rule, then the sampled beat)."""
-    leaves, treedef = jax.tree.flatten(params)
+    leaves = jax.tree.leaves(params)
 
     def differentiable(values):
-        new = list(leaves)
-        for i, v in zip(live, values):
-            new[i] = v
-        p = jax.tree.unflatten(treedef, new)
+        p = _with_leaves(params, live, values)
         y = _at_fixed_point(p, y_star, smoothing, solver, valve_law)
         b = _sampled_beat(p, y, smoothing, solver, valve_law, n_points)
         return y, b.y_end, b.ts, b.trace
@@ -400,24 +446,15 @@ def _steady_beat_jacobian(params, y_star, smoothing, solver, live, valve_law, n_
 
 
 def _steady_beat_jvp(valve_law, max_beats, n_points, primals, tangents):
-    from jax.custom_derivatives import SymbolicZero
-
     params, y0, smoothing, solver, tol = primals
     out = _steady_beat(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points)
-    leaves, treedef = jax.tree.flatten(params)
-    t_leaves = treedef.flatten_up_to(tangents[0])
-    live = tuple(i for i, t in enumerate(t_leaves) if not isinstance(t, SymbolicZero))
+    leaves, t_leaves, live = _live_leaves(params, tangents[0])
     steady, b = out
-    if live:  # the Jacobian from the primal values only: the tangent map is linear in t,
-        # so reverse mode transposes it
-        jac = _steady_beat_jacobian(params, steady[0], smoothing, solver, live, valve_law,
-                                    n_points)  # fmt: skip
-        d = [sum(jnp.tensordot(j[k], jnp.asarray(t_leaves[i]), axes=jnp.ndim(leaves[i]))
-                 for k, i in enumerate(live)) for j in jac]  # fmt: skip
-    else:
-        d = [jnp.zeros_like(x) for x in (steady[0], b.y_end, b.ts, b.trace)]
-    dy, dy_end, d_ts, d_trace = d
-    zero = lambda x: np.zeros(jnp.shape(x), jax.dtypes.float0)  # noqa: E731
+    jac = (_steady_beat_jacobian(params, steady[0], smoothing, solver, live, valve_law, n_points)
+           if live else ())  # fmt: skip
+    dy, dy_end, d_ts, d_trace = _contract(jac, leaves, t_leaves, live,
+                                          [steady[0], b.y_end, b.ts, b.trace])  # fmt: skip
+    zero = _float0_zeros
     t_steady = (dy, jnp.zeros_like(steady[1]), zero(steady[2]), jax.tree.map(zero, steady[3]),
                 jnp.zeros_like(steady[4]), jnp.zeros_like(steady[5]))  # fmt: skip
     t_beat = Beat(dy, dy_end, d_ts, d_trace, zero(b.steps), zero(b.ok), zero(b.segments), b.layout)

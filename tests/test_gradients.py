@@ -139,3 +139,58 @@ def test_model_family_gradients_match_central_differences(steady, preset, names,
         fd = (up - down) / (2 * h)
         assert abs(fd * x / value) > 1e-2  # the metric depends on the parameter
         assert grads[name] == pytest.approx(fd, rel=1e-4), (name, grads[name], fd)
+
+
+# Reverse mode (jax.grad) through steady_state, per preset: two parameters each, one of
+# them the configuration's own (aperture, atrium, aortic aperture). The loss weighs every
+# state of y* (a fixed random projection), so a whole row of dy*/dtheta is checked.
+REVERSE = {
+    "smith2004": ("Ees_lvf", "R_sys"),
+    "healthy_heaviside": ("Ees_lvf", "R_sys"),
+    "healthy": ("Ks", "Ees_lvf"),
+    "imi": ("Ks", "Ees_lvf"),
+    "healthy_atria": ("E_act_la", "Ees_lvf"),
+    "imi_atria": ("AV_delay", "R_pula"),
+    "healthy_dynamic_valves": ("Ks_av", "E_act_la"),
+}
+# one compilation of the rule each (~60-90 s): imi by default, the others slow
+REVERSE_PRESETS = [p if p == "imi" else pytest.param(p, marks=pytest.mark.slow) for p in REVERSE]
+REVERSE_SOLVER = cvsjax.Rodas4(rtol=1e-10, atol=1e-10)
+"""At rtol 1e-8 the derivative of the scheme on its step sequence and the differences of
+solves that choose their own steps part by 1e-5 on smith2004 (R_sys)."""
+
+
+@pytest.mark.parametrize("preset", REVERSE_PRESETS)
+def test_reverse_mode_through_the_steady_state_matches_central_differences(steady, preset):
+    """jax.grad of a projection of steady_state's y* equals central differences of steady
+    states at tol 1e-10 (rtol 1e-10 solves, Richardson-extrapolated: plain ones at 1e-3
+    steps are 1-3e-5 off on smith2004 and imi_atria) to 1e-5 relative."""
+    import jax
+    import jax.numpy as jnp
+
+    from cvsjax.steady import steady_state
+
+    p, names = cvsjax.preset(preset), REVERSE[preset]
+    y_ref = jnp.asarray(steady(preset, "smooth").y_start)
+    weights = jnp.asarray(np.random.default_rng(0).uniform(0.5, 1.5, y_ref.shape))
+
+    @jax.jit
+    def loss(theta):
+        q = cvsjax.with_values(p, **dict(zip(names, theta)))
+        s = steady_state(q, y_ref, solver=REVERSE_SOLVER, tol=1e-10)
+        return weights @ s.y_start, s.converged
+
+    theta = jnp.array([float(getattr(p, n)) for n in names])
+    grad = np.asarray(jax.grad(lambda th: loss(th)[0])(theta))
+    for k, name in enumerate(names):
+
+        def central(h):
+            ends = [loss(theta.at[k].add(sign * h)) for sign in (1, -1)]
+            assert all(bool(ok) for _, ok in ends), name
+            return (float(ends[0][0]) - float(ends[1][0])) / (2 * h)
+
+        h = 1e-3 * float(theta[k])
+        fd = (4 * central(h / 2) - central(h)) / 3  # Richardson: the h^2 error removed
+        # it does depend: the noise of tol-1e-10 steady states is ~5e-4 on fd * theta
+        assert abs(fd * float(theta[k])) > 1e-2, (preset, name, fd)
+        assert grad[k] == pytest.approx(fd, rel=1e-5), (preset, name)
