@@ -105,9 +105,13 @@ def cmd_fit(args, h) -> int:
 
 
 def cmd_sweep(args, h) -> int:
+    import jax
+
     from identification.cohort import STATUSES, run_sweep
 
     cohort = run_sweep(args.config, args.out, resume=args.resume)
+    if jax.process_index() != 0:  # several processes: process 0 wrote the files
+        return 0
     counts = ", ".join(f"{s} {int((cohort['status'] == s).sum())}" for s in STATUSES)
     print(f"{len(cohort)} members: {counts}")
     print(f"wrote {args.out}/cohort.csv, cohort.png")

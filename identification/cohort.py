@@ -3,7 +3,8 @@
 `simulate_cohort` runs the members in fixed-size chunks (one compilation for the whole
 cohort), each chunk one `jax.jit(jax.vmap(...))` of the Anderson steady state of
 `cvsjax.steady.anderson_loop` (smooth law), with the batch axis sharded over every JAX
-device (and every host, after `jax.distributed.initialize()`). Each member gets a status:
+device. After `jax.distributed.initialize()` each process solves its share of every chunk
+on its own devices and the results are gathered on all. Each member gets a status:
 
 - "converged": the steady state was reached (change < `tol`);
 - "max_beats": `max_beats` beats without convergence (metrics of the last beat);
@@ -392,21 +393,36 @@ def _solve_chunk(base, theta, y_ref, starts, given, solver, tol, beat_limit, smo
 
 
 def _mesh():
-    return jax.sharding.Mesh(np.array(jax.devices()), ("members",))
+    """This process's devices. Each process solves its own share of a chunk's lanes: over
+    a mesh of every process's devices each step's while-loop predicate is a collective
+    between processes (measured, 4 members in two local processes: 8 min that way, 1.7 min
+    this way, one process 45 s)."""
+    if jax.device_count() != jax.process_count() * jax.local_device_count():
+        raise RuntimeError("cohorts on several processes need the same number of devices "
+                           "on each process")  # fmt: skip
+    return jax.sharding.Mesh(np.array(jax.local_devices()), ("members",))
+
+
+def _share(a: np.ndarray) -> np.ndarray:
+    """This process's rows of a chunk's array (contiguous, in process order)."""
+    k = len(a) // jax.process_count()
+    return a[jax.process_index() * k : (jax.process_index() + 1) * k]
 
 
 def _sharded(theta: np.ndarray, mesh):
-    """`theta` (chunk, k) as a global array split along the members over `mesh`."""
+    """`theta` (lanes, k) split along the members over `mesh`."""
     sharding = NamedSharding(mesh, PartitionSpec("members"))
     return jax.make_array_from_callback(theta.shape, sharding, lambda index: theta[index])
 
 
 def _gather(tree):
+    """Every process's share as the whole chunk (numpy), on every process."""
+    tree = jax.tree.map(np.asarray, tree)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
         tree = multihost_utils.process_allgather(tree, tiled=True)
-    return jax.tree.map(np.asarray, tree)
+    return tree
 
 
 def _check_members(base, names, values: np.ndarray):
@@ -471,10 +487,9 @@ def _run_chunk(base, names, values, y_ref, smoothing, solver, tol, max_beats, n_
     sm_np = jax.tree.map(np.asarray, smoothing)
 
     def solve(theta, starts, given, solver, beat_limit):
-        return _gather(_solve_chunk(
-            base_np, _sharded(theta, mesh), y_ref, _sharded(starts, mesh), _sharded(given, mesh),
-            solver, tol, beat_limit, sm_np, names, max_beats, n_points,
-        ))  # fmt: skip
+        lanes = [_sharded(_share(a), mesh) for a in (theta, starts, given)]
+        return _gather(_solve_chunk(base_np, lanes[0], y_ref, lanes[1], lanes[2], solver, tol,
+                                    beat_limit, sm_np, names, max_beats, n_points))  # fmt: skip
 
     first_rtol = float(solver.rtol)
     retrying = first_rtol > RETRY_RTOL
@@ -628,7 +643,8 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
     Each finished chunk is saved (atomically) to `out/chunks/`; `resume=True` continues
     a killed run of the same config, running only the chunks not saved, so the final
     table has every member exactly once and equals an uninterrupted run's. On several
-    hosts (`jax.distributed`), every process runs this and process 0 writes the files.
+    processes (`jax.distributed`), every process runs this; process 0 alone reads and writes
+    `out` (it need not be shared) and tells the others which chunks are done.
     """
     config = load_sweep_config(config_path)
     base = config.base()
@@ -638,23 +654,22 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
              "chunk_size": chunk_size, "columns": list(members.columns)}  # fmt: skip
     state_path = os.path.join(out, STATE_FILE)
     chunk_dir = os.path.join(out, CHUNK_DIR)
-    done: set[int] = set()  # chunks saved by an earlier run
-    if os.path.exists(state_path):
-        if not resume:
-            raise ConfigError(f"{out} holds a sweep already ({state_path}): pass --resume to "
-                              "continue it, or choose another --out")  # fmt: skip
-        with open(state_path) as f:
-            old = json.load(f)
-        if old != state:
-            what = [k for k in state if old.get(k) != state[k]]
-            raise ConfigError(f"{out}: --resume with a different sweep ({', '.join(what)} "
-                              f"changed since {state_path} was written)")  # fmt: skip
-        for name in sorted(os.listdir(chunk_dir)) if os.path.isdir(chunk_dir) else []:
-            if name.startswith("chunk_") and name.endswith(".csv"):
-                done.add(int(name[6:-4]))
-    elif resume and progress:
-        sys.stderr.write(f"sweep: nothing to resume in {out}; starting\n")
-    writer = jax.process_index() == 0  # on several hosts, process 0 writes the files
+    writer = jax.process_index() == 0  # on several processes, process 0 alone reads and writes
+    progress = progress and writer
+    found = None
+    if writer:
+        try:
+            found = {"done": sorted(_saved_chunks(out, state, resume, progress))}
+        except ConfigError as err:
+            found = {"error": str(err)}
+        found["config_sha256"] = config.text_sha256
+    found = _from_process_0(found)
+    if "error" in found:
+        raise ConfigError(found["error"])
+    if found["config_sha256"] != config.text_sha256:
+        raise ConfigError(f"{config_path}: process {jax.process_index()} read a different config "
+                          "from process 0's")  # fmt: skip
+    done = set(found["done"])  # chunks saved by an earlier run
     if writer:
         os.makedirs(chunk_dir, exist_ok=True)
         atomic_write_text(state_path, json.dumps(state, indent=2) + "\n")
@@ -678,20 +693,59 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
             skip_chunks=tuple(done),
         )  # fmt: skip
     except KeyboardInterrupt:
+        if not writer:
+            raise
         n_done = len([n for n in os.listdir(chunk_dir) if n.endswith(".csv")])
         sys.stderr.write(f"\nsweep: interrupted; {n_done} chunk(s) saved in {chunk_dir}: "
                          "run again with --resume to finish\n")  # fmt: skip
         raise
     if not writer:
-        return ours  # this process's view: the chunks it ran (all of them, gathered)
+        return ours  # the chunks run now (every process gets all their rows)
     frames = [pd.read_csv(os.path.join(chunk_dir, n), keep_default_na=False, na_values=[""])
               for n in sorted(os.listdir(chunk_dir)) if n.endswith(".csv")]  # fmt: skip
     cohort = pd.concat(frames).sort_values("member").reset_index(drop=True)
     if list(cohort["member"]) != list(range(len(members))):
         raise RuntimeError(f"sweep: {chunk_dir} does not hold every member exactly once")
-    cohort["detail"] = cohort["detail"].fillna("")
+    cohort["detail"] = cohort["detail"].astype(object).fillna("")  # all empty: read as NaN
     write_cohort(cohort, out)
     return cohort
+
+
+def _saved_chunks(out, state, resume, progress) -> set[int]:
+    """Indices of the chunks an earlier run of the same sweep saved in `out` (`ConfigError`
+    when `out` holds another sweep, or this one without `resume`)."""
+    state_path = os.path.join(out, STATE_FILE)
+    chunk_dir = os.path.join(out, CHUNK_DIR)
+    if not os.path.exists(state_path):
+        if resume and progress:
+            sys.stderr.write(f"sweep: nothing to resume in {out}; starting\n")
+        return set()
+    if not resume:
+        raise ConfigError(f"{out} holds a sweep already ({state_path}): pass --resume to "
+                          "continue it, or choose another --out")  # fmt: skip
+    with open(state_path) as f:
+        old = json.load(f)
+    if old != state:
+        what = [k for k in state if old.get(k) != state[k]]
+        raise ConfigError(f"{out}: --resume with a different sweep ({', '.join(what)} "
+                          f"changed since {state_path} was written)")  # fmt: skip
+    names = sorted(os.listdir(chunk_dir)) if os.path.isdir(chunk_dir) else []
+    return {int(n[6:-4]) for n in names if n.startswith("chunk_") and n.endswith(".csv")}
+
+
+def _from_process_0(value):
+    """Process 0's `value` (JSON-ready) on every process: what it read from `--out`, so
+    that all run the same chunks whether or not `--out` is on a shared file system."""
+    if jax.process_count() == 1:
+        return value
+    from jax.experimental import multihost_utils
+
+    data = np.frombuffer(json.dumps(value).encode(), np.uint8)
+    n = int(multihost_utils.broadcast_one_to_all(np.int64(len(data))))
+    buf = np.zeros(n, np.uint8)
+    if jax.process_index() == 0:
+        buf[:] = data
+    return json.loads(bytes(multihost_utils.broadcast_one_to_all(buf)).decode())
 
 
 def write_cohort(cohort: pd.DataFrame, out) -> None:
