@@ -122,6 +122,81 @@ def test_two_host_devices_give_the_one_device_results(imi_cohort, tmp_path):
         np.testing.assert_allclose(two[name], imi_cohort[name], err_msg=name, **tols)
 
 
+PROCESS = """
+import sys, jax
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+jax.distributed.initialize(sys.argv[1], num_processes=2, process_id=int(sys.argv[2]))
+from cvsjax.cli import main
+sys.exit(main(["sweep", *sys.argv[3:]]))
+"""
+TWO_PROCESSES = """preset = "imi"
+n = 4
+seed = 3
+chunk_size = {chunk}
+max_beats = 30
+[parameters]
+Ks = {{ dist = "uniform", low = 0.035, high = 0.065 }}
+Ees_lvf = {{ dist = "normal", mean = 1.44, std = 0.15 }}
+"""
+
+
+def _two_processes(config, outs, *extra):
+    """Start `cvsjax sweep` in two processes of a loopback `jax.distributed` (Gloo on CPU)."""
+    import socket
+
+    with socket.socket() as s:  # a free port for the coordinator
+        s.bind(("127.0.0.1", 0))
+        address = f"127.0.0.1:{s.getsockname()[1]}"
+    procs = [subprocess.Popen([sys.executable, "-c", PROCESS, address, str(i), str(config),
+                               "--out", str(outs[i]), *extra], cwd=ROOT, text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+             for i in (0, 1)]  # fmt: skip
+    return procs
+
+
+def _wait(procs):
+    try:
+        done = [p.communicate(timeout=600) for p in procs]
+    finally:
+        for p in procs:  # a process left alone would wait for its peer until JAX's timeout
+            p.kill()
+    for p, (_, err) in zip(procs, done):
+        assert p.returncode == 0, err[-2000:]
+
+
+@pytest.mark.slow
+def test_two_processes_give_the_one_process_cohort(tmp_path):
+    """A real multi-process sweep: two `jax.distributed` processes on this machine, each
+    solving half of every chunk's lanes; process 0 alone writes, and tells process 1 (whose
+    `--out` is another, unshared directory) which chunks a `--resume` skips.
+
+    The one-process run uses chunk_size 1, the lanes per call of each of the two processes
+    (2 per chunk, split 1 + 1): each lane runs the same compiled program, so the tables are
+    byte-identical. Against one process at the same chunk_size 2 (2-lane calls) the numbers
+    differ in the last digits, as batch widths do (docs/numerics.md section 8): measured,
+    same statuses and beats, metrics within 6e-6 relative (Q_mt_peak; the rest 1e-7),
+    event times within 7e-5 s."""
+    two_config, one_config = tmp_path / "two.toml", tmp_path / "one.toml"
+    two_config.write_text(TWO_PROCESSES.format(chunk=2))
+    one_config.write_text(TWO_PROCESSES.format(chunk=1))
+    outs = tmp_path / "out0", tmp_path / "out1"
+    procs = _two_processes(two_config, outs)
+    one = cohort.run_sweep(one_config, tmp_path / "one", progress=False)  # meanwhile
+    _wait(procs)
+    assert not outs[1].exists()  # process 1 writes nothing
+    assert len(one) == 4 and (one["status"] == "converged").all()
+    expected = (tmp_path / "one" / "cohort.csv").read_bytes()
+    assert (outs[0] / "cohort.csv").read_bytes() == expected
+    assert sorted(os.listdir(outs[0] / cohort.CHUNK_DIR)) == ["chunk_00000.csv",
+                                                              "chunk_00001.csv"]  # fmt: skip
+    # a killed run's files: chunk 0 saved on process 0's side only
+    (outs[0] / cohort.CHUNK_DIR / "chunk_00001.csv").unlink()
+    (outs[0] / "cohort.csv").unlink()
+    _wait(_two_processes(two_config, outs, "--resume"))
+    assert (outs[0] / "cohort.csv").read_bytes() == expected
+    assert not outs[1].exists()
+
+
 # --- sweep configs ----------------------------------------------------------------------
 
 GOOD = """preset = "imi"
