@@ -1,0 +1,670 @@
+"""Native (numba) baseline of cvsjax's smooth valve law: the same vector field, its analytic
+Jacobian and a Rodas4 integrator, compiled to machine code, no Python call per step.
+
+Speed baseline for benchmarks/bench_native.py; tests/test_native.py checks it against
+cvsjax. It is written from cvsjax's equations (cvsjax/model.py, heart.py, valves.py,
+smoothing.py, layout.py; the smooth surrogates are cvsjax's, not MODEL.md's) and imports
+neither cvsjax nor JAX: parameters are the flat dict of `cvsjax.preset(name).to_dict()`,
+the smoothing widths a dict of `cvsjax.Smoothing`'s fields. Every configuration of
+cvsjax is covered: the valve model of each valve (heaviside or aperture), atria none or
+active, the mitral's rl_form scaled or poiseuille, aperture_stop none or amax; the state
+order is `cvsjax.layout_of(params).names`.
+
+The integrator is cvsjax/rosenbrock.py's Rodas4 (Hairer's rodas.f coefficients, the same
+error norm, step-size controller, first step and step count of accepted and rejected
+steps), with an analytic Jacobian and an LU factorisation with partial pivoting instead of
+forward mode and a Gauss-Jordan inverse. The steady state is brute force beat by beat, or
+the same type-II Anderson acceleration as `cvsjax.steady.anderson_loop` (a Python loop
+over native beats: one Python call per beat, none per step).
+
+Requires numba (the `bench` extra of pyproject.toml). Units: mmHg, ml, ml/s, s, cm^2.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+VALVES = ("mt", "av", "tc", "pv")
+BASE_STATES = ("V_pu", "Q_mt", "V_lv", "Q_av", "V_ao", "V_vc",
+               "Q_tc", "V_rv", "Q_pv", "V_pa", "A_mt", "dA_mt")  # fmt: skip
+WALLS = ("lvf", "rvf", "spt")
+WALL_FIELDS = ("Ees", "Vd", "V0", "lambda", "P0")
+VALVE_FIELDS = ("R", "L", "Ks", "omega", "D", "Amax", "dc")
+SCALARS = (
+    "V0_pcd", "lambda_pcd", "P0_pcd", "E_ao", "E_vc", "E_pa", "E_pu", "R_sys", "R_pul",
+    "HR", "P_th", "B", "C", "V_total", "eps", "mu", "rho", "l_mt",
+    "E_act_la", "E_pass_la", "V0_la", "E_act_ra", "E_pass_ra", "V0_ra", "B_a", "AV_delay",
+    "R_pula", "R_vcra",
+    "w_pressure", "w_flow", "w_area", "offset", "relax",
+)  # fmt: skip
+(V0_PCD, LAMBDA_PCD, P0_PCD, E_AO, E_VC, E_PA, E_PU, R_SYS, R_PUL, HR, P_TH, B, C, V_TOTAL,
+ EPS, MU, RHO, L_MT, E_ACT_LA, E_PASS_LA, V0_LA, E_ACT_RA, E_PASS_RA, V0_RA, B_A, AV_DELAY,
+ R_PULA, R_VCRA, W_PRESSURE, W_FLOW, W_AREA, OFFSET, RELAX) = range(len(SCALARS))  # fmt: skip
+EES, VD, V0, LAM, P0 = range(5)
+VR, VL, VKS, VOMEGA, VD_, VAMAX, VDC = range(7)
+# configuration codes (cfg array): atria, poiseuille mitral, stop at Amax, n, then per valve
+# its model (1 aperture) and the state indices of A_v, dA_v
+ATRIA, POISEUILLE, STOP, NSTATE, MODEL0, IA0, IDA0 = 0, 1, 2, 3, 4, 8, 12
+# chambers (rows of the pressure arrays) and the state index of each chamber's volume
+PU, LV, AO, VC, RV, PA, LA, RA = range(8)
+CHAMBER_NAMES = ("pu", "lv", "ao", "vc", "rv", "pa", "la", "ra")
+VOLUME_STATE = np.array([0, 2, 4, 5, 7, 9, 12, 13])
+Q_STATE = np.array([1, 3, 6, 8])  # Q_mt, Q_av, Q_tc, Q_pv
+
+PA_PER_MMHG = 133.322
+SI_PER_MMHG_S_PER_ML = 1.33322e8
+CM2_TO_M2 = 1e-4
+SEPTUM_MAX_ITER = 60
+SEPTUM_TOL = 1e-13
+MAX_EXPONENT = 60.0
+SMOOTHING = {"pressure": 0.1, "flow": 0.1, "area": 5e-5, "offset": 10.0, "relax": 1e-3}
+"""cvsjax.Smoothing()'s defaults: widths [mmHg, ml/s, cm^2], offset [widths], relax [s]."""
+SMITH_VOLUMES = {"V_pu": 808.4579, "V_lv": 94.6812, "V_ao": 133.3381, "V_vc": 329.7803,
+                 "V_rv": 90.7302, "V_pa": 43.0123}  # fmt: skip
+ATRIAL_START = {"V_la": ("V_pu", 40.0), "V_ra": ("V_vc", 40.0)}
+
+
+# ---- configuration and parameters -----------------------------------------------------
+
+
+def _model(params: dict, option: str) -> int:
+    return 1 if params.get(option, "heaviside") == "aperture" else 0
+
+
+def state_names(params: dict) -> tuple[str, ...]:
+    """The states in cvsjax's order: the 12 of the paper, V_la, V_ra with active atria,
+    then A_v, dA_v of each aperture valve av, tc, pv."""
+    names = BASE_STATES + (("V_la", "V_ra") if params.get("atria") == "active" else ())
+    for v, option in zip(VALVES[1:], ("aortic", "tricuspid", "pulmonary")):
+        if _model(params, option):
+            names += (f"A_{v}", f"dA_{v}")
+    return names
+
+
+def _aperture_name(name: str, valve: str) -> str:
+    return name if valve == "mt" else f"{name}_{valve}"
+
+
+class Model:
+    """Packed parameters of one configuration for the compiled functions.
+
+    `params`: flat name -> value (and the options), `smoothing`: `SMOOTHING`'s keys.
+    Fields: `scalars`, `walls` (3, 5), `valves` (4, 7), `cfg` (int64 codes), `names`, `n`.
+    """
+
+    def __init__(self, params: dict, smoothing: dict | None = None):
+        sm = {**SMOOTHING, **(smoothing or {})}
+        values = {**{k: float(v) for k, v in params.items() if not isinstance(v, str)},
+                  **{f"w_{k}": float(sm[k]) for k in ("pressure", "flow", "area")},
+                  "offset": float(sm["offset"]), "relax": float(sm["relax"])}  # fmt: skip
+        self.scalars = np.array([values[k] for k in SCALARS])
+        self.walls = np.array([[values[f"{f}_{w}"] for f in WALL_FIELDS] for w in WALLS])
+        self.valves = np.array(
+            [[values[f"R_{v}"], values[f"L_{v}"]]
+             + [values[_aperture_name(f, v)] for f in VALVE_FIELDS[2:]] for v in VALVES]
+        )  # fmt: skip
+        self.names = state_names(params)
+        self.n = len(self.names)
+        cfg = np.zeros(16, np.int64)
+        cfg[ATRIA] = params.get("atria") == "active"
+        cfg[POISEUILLE] = params.get("rl_form", "scaled") == "poiseuille"
+        cfg[STOP] = params.get("aperture_stop", "none") == "amax"
+        cfg[NSTATE] = self.n
+        for k, option in enumerate(("mitral", "aortic", "tricuspid", "pulmonary")):
+            cfg[MODEL0 + k] = _model(params, option)
+            v = VALVES[k]
+            if f"A_{v}" in self.names:
+                cfg[IA0 + k] = self.names.index(f"A_{v}")
+                cfg[IDA0 + k] = self.names.index(f"dA_{v}")
+        self.cfg = cfg
+        self.period = 60.0 / values["HR"]
+        self.v_total = values["V_total"]
+        self.volume_idx = np.array([i for i, n in enumerate(self.names) if n.startswith("V_")])
+        self.scale = np.array([1.0 if n[0] in "VQ" else 0.01 for n in self.names])
+        self.args = (self.scalars, self.walls, self.valves, self.cfg)
+
+
+def initial_state(params: dict) -> np.ndarray:
+    """`cvsjax.initial_state`: Smith's volumes scaled to V_total, flows 0, A = dc, dA = 0;
+    active atria 40 ml each [at 1500 ml] taken from V_pu and V_vc."""
+    names = state_names(params)
+    start = dict(SMITH_VOLUMES)
+    for atrium, (vein, volume) in ATRIAL_START.items():
+        if atrium in names:
+            start[atrium], start[vein] = volume, start[vein] - volume
+    scale = float(params["V_total"]) / 1500.0
+    y = np.array([start[n] * scale if n in start else 0.0 for n in names])
+    for v in VALVES:
+        if f"A_{v}" in names:
+            y[names.index(f"A_{v}")] = float(params[_aperture_name("dc", v)])
+    return y
+
+
+# ---- the vector field -----------------------------------------------------------------
+
+_jit = numba.njit(cache=True, fastmath=False, error_model="numpy")
+
+
+@_jit
+def _step(x, w):
+    """Smooth Heaviside 0.5 (1 + tanh(x / w)) and its derivative in x."""
+    th = math.tanh(x / w)
+    return 0.5 * (1.0 + th), 0.5 * (1.0 + th) * (1.0 - th) / w
+
+
+@_jit
+def _positive_part(x, w):
+    """w softplus(x / w) (as jax.nn.softplus: max(u, 0) + log1p(exp(-|u|))), its derivative."""
+    u = x / w
+    sp = max(u, 0.0) + math.log1p(math.exp(-abs(u)))
+    if u >= 0.0:
+        sig = 1.0 / (1.0 + math.exp(-u))
+    else:
+        eu = math.exp(u)
+        sig = eu / (1.0 + eu)
+    return w * sp, sig
+
+
+@_jit
+def _wall(v, e, wp):
+    """Wall pressure [mmHg], its dP/dV with the exponent's cap, dP/de, and the Newton slope
+    (cvsjax.heart.wall_stiffness: no cap indicator)."""
+    u = wp[LAM] * (v - wp[V0])
+    capped = u < MAX_EXPONENT
+    em1 = math.expm1(u if capped else MAX_EXPONENT)
+    ex = em1 + 1.0
+    p = e * wp[EES] * (v - wp[VD]) + (1.0 - e) * wp[P0] * em1
+    slope = e * wp[EES] + (1.0 - e) * wp[P0] * wp[LAM] * ex
+    dpdv = e * wp[EES] + ((1.0 - e) * wp[P0] * wp[LAM] * ex if capped else 0.0)
+    dpde = wp[EES] * (v - wp[VD]) - wp[P0] * em1
+    return p, dpdv, dpde, slope
+
+
+@_jit
+def _septum(v_lv, v_rv, e, walls):
+    """V_spt [ml] as cvsjax.heart.septum_volume: Newton from V0_spt (steps clipped to 10 ml)
+    to a step below 1e-13 relative, NaN if not converged to 1e-6, then one more step."""
+    lvf, rvf, spt = walls[0], walls[1], walls[2]
+    s = spt[V0]
+    ds = math.inf
+    i = 0
+    while abs(ds) > SEPTUM_TOL * (1.0 + abs(s)) and i < SEPTUM_MAX_ITER:
+        a = _wall(s, e, spt)
+        b = _wall(v_lv - s, e, lvf)
+        c = _wall(v_rv + s, e, rvf)
+        ds = (a[0] - b[0] + c[0]) / (a[3] + b[3] + c[3])
+        ds = min(max(ds, -10.0), 10.0)
+        s = s - ds
+        i += 1
+    if not abs(ds) <= 1e-6 * (1.0 + abs(s)):
+        s = math.nan
+    a = _wall(s, e, spt)
+    b = _wall(v_lv - s, e, lvf)
+    c = _wall(v_rv + s, e, rvf)
+    return s - (a[0] - b[0] + c[0]) / (a[3] + b[3] + c[3])
+
+
+@_jit
+def _wrapped(tau, centre, period):
+    return (tau - centre + 0.5 * period) % period - 0.5 * period
+
+
+@_jit
+def _pressures(tau, y, sc, walls, cfg, P, G, jac):
+    """Chamber pressures P[8] [mmHg] and, if `jac`, their gradients G[8, 1 + n] (column 0
+    d/dtau, column 1 + i d/dy_i)."""
+    atria = cfg[ATRIA] == 1
+    period = 60.0 / sc[HR]
+    if atria:
+        d = _wrapped(tau, sc[C], period)
+    else:
+        d = tau - sc[C]
+    e = math.exp(-sc[B] * d * d)
+    de = -2.0 * sc[B] * d * e
+    v_lv, v_rv = y[2], y[7]
+    s = _septum(v_lv, v_rv, e, walls)
+    a = _wall(s, e, walls[2])
+    lf = _wall(v_lv - s, e, walls[0])
+    rf = _wall(v_rv + s, e, walls[1])
+    u = sc[LAMBDA_PCD] * (v_lv + v_rv - sc[V0_PCD])
+    capped = u < MAX_EXPONENT
+    uc = u if capped else MAX_EXPONENT
+    p_peri = sc[P0_PCD] * math.expm1(uc) + sc[P_TH]
+    P[LV] = lf[0] + p_peri
+    P[RV] = rf[0] + p_peri
+    P[AO] = sc[E_AO] * y[4]
+    P[VC] = sc[E_VC] * y[5]
+    P[PA] = sc[E_PA] * y[9] + sc[P_TH]
+    P[PU] = sc[E_PU] * y[0] + sc[P_TH]
+    if atria:
+        da = _wrapped(tau, sc[C] - sc[AV_DELAY], period)
+        ea = math.exp(-sc[B_A] * da * da)
+        dea = -2.0 * sc[B_A] * da * ea
+        P[LA] = (sc[E_PASS_LA] + sc[E_ACT_LA] * ea) * (y[12] - sc[V0_LA]) + sc[P_TH]
+        P[RA] = (sc[E_PASS_RA] + sc[E_ACT_RA] * ea) * (y[13] - sc[V0_RA]) + sc[P_TH]
+    if not jac:
+        return
+    G[:, :] = 0.0
+    # septum by the implicit function theorem: F = P_spt(s) - P_lvf(V_lv - s) + P_rvf(V_rv + s)
+    k = a[3] + lf[3] + rf[3]
+    ds_dlv = lf[1] / k
+    ds_drv = -rf[1] / k
+    ds_de = -(a[2] - lf[2] + rf[2]) / k
+    kp = sc[P0_PCD] * sc[LAMBDA_PCD] * math.exp(uc) if capped else 0.0
+    G[LV, 0] = (lf[2] - lf[1] * ds_de) * de
+    G[LV, 3] = lf[1] * (1.0 - ds_dlv) + kp
+    G[LV, 8] = -lf[1] * ds_drv + kp
+    G[RV, 0] = (rf[2] + rf[1] * ds_de) * de
+    G[RV, 3] = rf[1] * ds_dlv + kp
+    G[RV, 8] = rf[1] * (1.0 + ds_drv) + kp
+    G[AO, 5] = sc[E_AO]
+    G[VC, 6] = sc[E_VC]
+    G[PA, 10] = sc[E_PA]
+    G[PU, 1] = sc[E_PU]
+    if atria:
+        G[LA, 0] = sc[E_ACT_LA] * dea * (y[12] - sc[V0_LA])
+        G[LA, 13] = sc[E_PASS_LA] + sc[E_ACT_LA] * ea
+        G[RA, 0] = sc[E_ACT_RA] * dea * (y[13] - sc[V0_RA])
+        G[RA, 14] = sc[E_PASS_RA] + sc[E_ACT_RA] * ea
+
+
+@_jit
+def _smith(k, dp, gdp, y, vp, sc, f, J, flows, fgrad, jac):
+    """Smith's smooth law on valve k: dQ/dt = g (dP - R Q) / L, the chambers see
+    positive_part(Q)."""
+    iq = Q_STATE[k]
+    q = y[iq]
+    wf = sc[W_FLOW]
+    sp, dsp = _step(dp, sc[W_PRESSURE])
+    sq, dsq = _step(q, wf)
+    gate = sp + sq - sp * sq
+    r = dp - vp[VR] * q
+    f[iq] = gate * r / vp[VL]
+    seen, dseen = _positive_part(q, wf)
+    flows[k] = seen
+    if jac:
+        c_dp = (dsp * (1.0 - sq) * r + gate) / vp[VL]
+        for j in range(gdp.shape[0]):
+            J[iq, j] = c_dp * gdp[j]
+            fgrad[k, j] = 0.0
+        J[iq, 1 + iq] += (dsq * (1.0 - sp) * r - gate * vp[VR]) / vp[VL]
+        fgrad[k, 1 + iq] = dseen
+
+
+@_jit
+def _aperture(k, dp, gdp, y, vp, sc, cfg, f, J, flows, fgrad, jac):
+    """Paeme's aperture on valve k, smooth (cvsjax.valves.ApertureValve.derivatives)."""
+    iq, ia, ida = Q_STATE[k], cfg[IA0 + k], cfg[IDA0 + k]
+    q, area, d_area = y[iq], y[ia], y[ida]
+    wa = sc[W_AREA]
+    om = vp[VOMEGA]
+    w2 = om * om
+    accel = w2 * (vp[VAMAX] - area) * vp[VKS] * dp * PA_PER_MMHG - 2.0 * vp[VD_] * om * d_area
+    accel -= w2 * area
+    acc_dp = w2 * (vp[VAMAX] - area) * vp[VKS] * PA_PER_MMHG
+    acc_a = -w2 * vp[VKS] * dp * PA_PER_MMHG - w2
+    acc_da = -2.0 * vp[VD_] * om
+    sp, dsp = _step(dp, sc[W_PRESSURE])
+    sa, dsa = _step(area - (vp[VDC] + sc[OFFSET] * wa), wa)
+    gate = sp + sa - sp * sa
+    g_dp, g_a = dsp * (1.0 - sa), dsa * (1.0 - sp)
+    relax = sc[RELAX]
+    dd = gate * accel - (1.0 - gate) * d_area / relax
+    dd_dp = g_dp * accel + gate * acc_dp + g_dp * d_area / relax
+    dd_a = g_a * accel + gate * acc_a + g_a * d_area / relax
+    dd_da = gate * acc_da - (1.0 - gate) / relax
+    if cfg[STOP] == 1:
+        near, dnear = _step(area - (vp[VAMAX] - sc[OFFSET] * wa), wa)
+        pp, dpp = _positive_part(d_area, 1e-2 * sc[W_FLOW])
+        dd -= near * pp * pp / wa
+        dd_a -= dnear * pp * pp / wa
+        dd_da -= near * 2.0 * pp * dpp / wa
+    da = gate * d_area
+    a0 = area + sc[EPS]
+    if a0 > 0.01 * sc[EPS]:
+        areg, dareg = a0, 1.0
+    else:
+        areg, dareg = 0.01 * sc[EPS], 0.0
+    if cfg[POISEUILLE] == 1 and k == 0:
+        a_si = areg * CM2_TO_M2
+        r = 8.0 * math.pi * sc[MU] * sc[L_MT] / (a_si * a_si) / SI_PER_MMHG_S_PER_ML
+        ell = sc[RHO] * sc[L_MT] / a_si / SI_PER_MMHG_S_PER_ML
+    else:
+        r = vp[VR] * (vp[VAMAX] / areg) ** 2
+        ell = vp[VL] * vp[VAMAX] / areg
+    rest = dp - r * q
+    f[iq] = rest / ell + q * da / areg
+    f[ia] = da
+    f[ida] = dd
+    flows[k] = q
+    if jac:
+        dr_a = -2.0 * r / areg * dareg
+        dell_a = -ell / areg * dareg
+        c_q, c_a, c_da = 1.0 / ell + q / areg * g_dp * d_area, g_dp * d_area, dd_dp
+        for j in range(gdp.shape[0]):
+            J[iq, j] = c_q * gdp[j]
+            J[ia, j] = c_a * gdp[j]
+            J[ida, j] = c_da * gdp[j]
+            fgrad[k, j] = 0.0
+        J[iq, 1 + iq] += -r / ell + da / areg
+        J[iq, 1 + ia] += (-dr_a * q / ell - rest * dell_a / (ell * ell)
+                          + q * (g_a * d_area / areg - da * dareg / (areg * areg)))  # fmt: skip
+        J[iq, 1 + ida] += q / areg * gate
+        J[ia, 1 + ia] += g_a * d_area
+        J[ia, 1 + ida] += gate
+        J[ida, 1 + ia] += dd_a
+        J[ida, 1 + ida] += dd_da
+        fgrad[k, 1 + iq] = 1.0
+
+
+@_jit
+def _field(tau, y, sc, walls, valves, cfg, f, J, P, G, flows, fgrad, gdp, jac):
+    """dy/dt into f (n,) and, if `jac`, [df/dtau, df/dy] into J (n, 1 + n)."""
+    atria = cfg[ATRIA] == 1
+    _pressures(tau, y, sc, walls, cfg, P, G, jac)
+    if jac:
+        J[:, :] = 0.0
+    left = LA if atria else PU
+    right = RA if atria else VC
+    ups = (left, LV, right, RV)
+    downs = (LV, AO, RV, PA)
+    m = J.shape[1]
+    for k in range(4):
+        up, down = ups[k], downs[k]
+        dp = P[up] - P[down]
+        if jac:
+            for j in range(m):
+                gdp[j] = G[up, j] - G[down, j]
+        if cfg[MODEL0 + k] == 1:
+            _aperture(k, dp, gdp, y, valves[k], sc, cfg, f, J, flows, fgrad, jac)
+        else:
+            _smith(k, dp, gdp, y, valves[k], sc, f, J, flows, fgrad, jac)
+    if cfg[MODEL0] == 0:  # a Heaviside mitral keeps A_mt, dA_mt, unused
+        f[10] = 0.0
+        f[11] = 0.0
+    # resistances: (flow slot, up, down, resistance)
+    n_res = 4 if atria else 2
+    res_up = (AO, PA, PU, VC)
+    res_down = (VC, PU, LA, RA)
+    res_r = (sc[R_SYS], sc[R_PUL], sc[R_PULA], sc[R_VCRA])
+    for j in range(n_res):
+        flows[4 + j] = (P[res_up[j]] - P[res_down[j]]) / res_r[j]
+        if jac:
+            for i in range(m):
+                fgrad[4 + j, i] = (G[res_up[j], i] - G[res_down[j], i]) / res_r[j]
+    # volumes: inflow - outflow, flows in slots mt 0, av 1, tc 2, pv 3, sys 4, pul 5,
+    # pula 6, vcra 7
+    if atria:
+        ins = (5, 0, 1, 4, 2, 3, 6, 7)  # pu, lv, ao, vc, rv, pa, la, ra
+        outs = (6, 1, 4, 7, 3, 5, 0, 2)
+    else:
+        ins = (5, 0, 1, 4, 2, 3, 0, 0)
+        outs = (0, 1, 4, 2, 3, 5, 0, 0)
+    for c in range(8 if atria else 6):
+        iv = VOLUME_STATE[c]
+        f[iv] = flows[ins[c]] - flows[outs[c]]
+        if jac:
+            for i in range(m):
+                J[iv, i] = fgrad[ins[c], i] - fgrad[outs[c], i]
+
+
+@_jit
+def _workspace(n):
+    """Scratch arrays of `_field`: P, G, flows, their gradients, a gradient row."""
+    return (np.zeros(8), np.zeros((8, n + 1)), np.zeros(8), np.zeros((8, n + 1)), np.zeros(n + 1))
+
+
+@_jit
+def _rhs(tau, y, sc, walls, valves, cfg):
+    n = y.shape[0]
+    f = np.zeros(n)
+    J = np.zeros((n, n + 1))
+    _field(tau, y, sc, walls, valves, cfg, f, J, *_workspace(n), True)
+    return f, J
+
+
+def rhs(model: Model, tau: float, y) -> np.ndarray:
+    """dy/dt at beat time `tau` [s] and state `y` (cvsjax's smooth `vector_field`)."""
+    return _rhs(float(tau), np.asarray(y, np.float64), *model.args)[0]
+
+
+def jacobian(model: Model, tau: float, y) -> np.ndarray:
+    """[df/dtau, df/dy] (n, 1 + n), analytic."""
+    return _rhs(float(tau), np.asarray(y, np.float64), *model.args)[1]
+
+
+# ---- Rodas4 -------------------------------------------------------------------------
+
+GAMMA = 0.25
+C_ = np.array([0.0, 0.386, 0.21, 0.63, 1.0, 1.0])
+D_ = np.array([0.25, -0.1043, 0.1035, -0.3620000000000023e-01, 0.0, 0.0])
+A_ = np.zeros((6, 5))
+A_[1, :1] = (1.544,)
+A_[2, :2] = (0.9466785280815826, 0.2557011698983284)
+A_[3, :3] = (3.314825187068521, 2.896124015972201, 0.9986419139977817)
+A_[4, :4] = (1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950)
+A_[5, :5] = (1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950, 1.0)
+CC_ = np.zeros((6, 5))
+CC_[1, :1] = (-5.6688,)
+CC_[2, :2] = (-2.430093356833875, -0.2063599157091915)
+CC_[3, :3] = (-0.1073529058151375, -9.594562251023355, -20.47028614809616)
+CC_[4, :4] = (7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160)
+CC_[5, :5] = (8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136,
+              -6.058818238834054)  # fmt: skip
+SAFETY, GROW, SHRINK = 0.9, 5.0, 1.0 / 6.0
+
+
+@_jit
+def _lu(a, piv):
+    """In-place LU with partial pivoting of a (n, n); False if singular."""
+    n = a.shape[0]
+    for k in range(n):
+        p = k
+        big = abs(a[k, k])
+        for i in range(k + 1, n):
+            if abs(a[i, k]) > big:
+                big, p = abs(a[i, k]), i
+        piv[k] = p
+        if big == 0.0 or not math.isfinite(big):
+            return False
+        if p != k:
+            for j in range(n):
+                a[k, j], a[p, j] = a[p, j], a[k, j]
+        inv = 1.0 / a[k, k]
+        for i in range(k + 1, n):
+            m = a[i, k] * inv
+            a[i, k] = m
+            if m != 0.0:
+                for j in range(k + 1, n):
+                    a[i, j] -= m * a[k, j]
+    return True
+
+
+@_jit
+def _lu_solve(a, piv, b):
+    """Solve in place for b with the factors of `_lu`."""
+    n = a.shape[0]
+    for k in range(n):
+        p = piv[k]
+        if p != k:
+            b[k], b[p] = b[p], b[k]
+    for i in range(n):
+        s = b[i]
+        for j in range(i):
+            s -= a[i, j] * b[j]
+        b[i] = s
+    for i in range(n - 1, -1, -1):
+        s = b[i]
+        for j in range(i + 1, n):
+            s -= a[i, j] * b[j]
+        b[i] = s / a[i, i]
+
+
+@_jit
+def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg):
+    """cvsjax.rosenbrock.solve without dense output: (y(t1), attempted steps, reached t1)."""
+    n = y0.shape[0]
+    f0 = np.zeros(n)
+    fi = np.zeros(n)
+    J = np.zeros((n, n + 1))
+    W = np.zeros((n, n))
+    piv = np.zeros(n, np.int64)
+    ks = np.zeros((6, n))
+    yi = np.zeros(n)
+    y_new = np.zeros(n)
+    P, G, flows, fgrad, gdp = _workspace(n)
+    y = y0.copy()
+    span = t1 - t0
+    h = 1e-4 * span
+    h_min = 1e-14 * span
+    t = t0
+    h_old, err_old, rejected = 0.0, 1.0, False
+    steps = 0
+    while t < t1 and steps < max_steps and h > h_min:
+        h = min(h, t1 - t)
+        _field(t, y, sc, walls, valves, cfg, f0, J, P, G, flows, fgrad, gdp, True)
+        for i in range(n):
+            for j in range(n):
+                W[i, j] = -J[i, 1 + j]
+            W[i, i] += 1.0 / (GAMMA * h)
+        ok = _lu(W, piv)
+        err = math.inf
+        if ok:
+            for s in range(6):
+                if s == 0:
+                    fi[:] = f0
+                else:
+                    for i in range(n):
+                        acc = y[i]
+                        for j in range(s):
+                            acc += A_[s, j] * ks[j, i]
+                        yi[i] = acc
+                    _field(t + C_[s] * h, yi, sc, walls, valves, cfg, fi, J, P, G, flows,
+                           fgrad, gdp, False)  # fmt: skip
+                for i in range(n):
+                    acc = 0.0
+                    for j in range(s):
+                        acc += CC_[s, j] * ks[j, i]
+                    ks[s, i] = fi[i] + h * D_[s] * J[i, 0] + acc / h
+                _lu_solve(W, piv, ks[s])
+            acc2 = 0.0
+            for i in range(n):
+                v = y[i]
+                for j in range(5):
+                    v += A_[5, j] * ks[j, i]
+                y_new[i] = v + ks[5, i]
+                sc_i = atol + rtol * max(abs(y[i]), abs(y_new[i]))
+                acc2 += (ks[5, i] / sc_i) ** 2
+            err = math.sqrt(acc2 / n)
+            if not math.isfinite(err):
+                err = math.inf
+        accept = err <= 1.0
+        fac = min(max(err**0.25 / SAFETY, SHRINK), GROW)
+        if accept and h_old > 0.0:
+            predicted = (h_old / h) * (err**2 / err_old) ** 0.25 / SAFETY
+            fac = max(fac, min(max(predicted, SHRINK), GROW))
+        h_next = min(h / fac, h) if (accept and rejected) else h / fac
+        if accept:
+            t_end = t1 if t1 - (t + h) < 1e-12 * span else t + h
+            t = t_end
+            y[:] = y_new
+            h_old = h
+            err_old = max(err, 1e-2)
+        rejected = not accept
+        h = h_next
+        steps += 1
+    return y, steps, t >= t1
+
+
+def beat(model: Model, y0, rtol=1e-6, atol=1e-6, max_steps=20000):
+    """One beat from `y0` (tau 0 to T): (y(T), attempted steps, ok)."""
+    y, steps, ok = _rodas4(np.asarray(y0, np.float64), 0.0, model.period, rtol, atol,
+                           max_steps, *model.args)  # fmt: skip
+    return y, int(steps), bool(ok)
+
+
+def state_change(model: Model, y_old, y_new) -> float:
+    """max |dy| / (|y_old| + scale), scale 1 ml, 1 ml/s, 0.01 cm^2(/s) (cvsjax's)."""
+    return float(np.max(np.abs(y_new - y_old) / (np.abs(y_old) + model.scale)))
+
+
+@_jit
+def _brute(y0, tol, max_beats, min_beats, period, scale, rtol, atol, max_steps, sc, walls,
+           valves, cfg):  # fmt: skip
+    y = y0.copy()
+    steps = 0
+    for k in range(1, max_beats + 1):
+        y1, s, ok = _rodas4(y, 0.0, period, rtol, atol, max_steps, sc, walls, valves, cfg)
+        steps += s
+        if not ok:
+            return y, k, steps, -1
+        change = np.max(np.abs(y1 - y) / (np.abs(y) + scale))
+        if not math.isfinite(change):
+            return y, k, steps, -1
+        if change < tol and k >= min_beats:
+            return y, k, steps, 1
+        y = y1
+    return y, max_beats, steps, 0
+
+
+def steady_state_brute(model: Model, y0, tol=1e-6, rtol=1e-6, atol=1e-6, max_beats=300,
+                       min_beats=2, max_steps=20000):  # fmt: skip
+    """Brute force in one compiled loop, as `cvsjax.simulate(method="brute")`: beat by beat
+    until a beat changes its start by < `tol`. Returns (that start state, beats, total
+    steps, converged)."""
+    y, k, steps, code = _brute(np.asarray(y0, np.float64), tol, max_beats, min_beats,
+                               model.period, model.scale, rtol, atol, max_steps,
+                               *model.args)  # fmt: skip
+    return y, int(k), int(steps), code == 1
+
+
+ANDERSON_MEMORY, ANDERSON_WARMUP = 5, 4
+
+
+def _anderson_step(xs, gs, count):
+    f = gs - xs
+    d_f, d_g = f[1:] - f[:-1], gs[1:] - gs[:-1]
+    valid = np.arange(d_f.shape[0]) >= d_f.shape[0] - (count - 1)
+    d_f = np.where(valid[:, None], d_f, 0.0)
+    gamma = np.linalg.lstsq(d_f.T, f[-1], rcond=None)[0]
+    return gs[-1] - np.where(valid, gamma, 0.0) @ d_g
+
+
+def steady_state_anderson(model: Model, y0, tol=1e-6, rtol=1e-6, atol=1e-6, max_beats=60,
+                          max_steps=20000):  # fmt: skip
+    """`cvsjax.steady.anderson_loop`'s iteration (4 plain beats, then type-II Anderson of
+    memory 5 on the reduced, scaled beat map; a failed beat restarts from the best state)
+    over native beats. Returns (start state, beats, total steps, converged)."""
+    keep = np.array([i for i in range(model.n) if i != 0])  # V_pu eliminated
+    other = np.array([int(np.where(keep == i)[0][0]) for i in model.volume_idx if i != 0])
+    y = np.asarray(y0, np.float64).copy()
+    scale = np.abs(y[keep]) + model.scale[keep]
+    xs = np.zeros((ANDERSON_MEMORY + 1, keep.size))
+    gs = np.zeros_like(xs)
+    count, steps = 0, 0
+    best_y, best_c = y.copy(), math.inf
+    for k in range(max_beats):
+        y1, s, ok = beat(model, y, rtol, atol, max_steps)
+        steps += s
+        change = state_change(model, y, y1)
+        ok = ok and math.isfinite(change) and bool(np.all(np.isfinite(y1)))
+        if ok and change < tol:
+            return y, k + 1, steps, True
+        if ok and change < best_c:
+            best_y, best_c = y.copy(), change
+        if not ok and math.isinf(best_c):
+            return y, k + 1, steps, False
+        xs = np.concatenate([xs[1:], (y[keep] / scale)[None]])
+        gs = np.concatenate([gs[1:], (y1[keep] / scale)[None]])
+        count = min(count + 1, ANDERSON_MEMORY + 1)
+        g = _anderson_step(xs, gs, count) if k + 1 > ANDERSON_WARMUP else gs[-1]
+        z = g * scale
+        y_next = np.insert(z, 0, model.v_total - np.sum(z[other]))
+        if ok:
+            y = y_next
+        else:
+            y, count = best_y.copy(), 0
+    return y, max_beats, steps, False
