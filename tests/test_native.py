@@ -63,7 +63,7 @@ def test_rhs_and_jacobian_equal_cvsjax(name):
         assert np.max((np.abs(j - j_ref) @ x) / (size + 1e-300)) < 1e-6, tau
 
 
-@pytest.mark.parametrize("name", ["imi", "healthy"])
+@pytest.mark.parametrize("name", ["imi", pytest.param("healthy", marks=pytest.mark.slow)])
 def test_brute_force_steady_state_equals_cvsjax(name):
     """The same Rodas4 beat map, beat by beat to a change < 1e-6: the same beats and state."""
     params = _params(name)
