@@ -350,12 +350,21 @@ def traceable_section(repeats):
         b = beat(q, steady_state(q, tol=1e-6).y_start)
         return beat_metrics(q, b.ts, b.trace)["ESV"]
 
+    def esv_public(theta):  # the front door: simulate's traced path (steady_beat)
+        q = cvsjax.with_values(base, **dict(zip(GRAD_NAMES, theta)))
+        return cvsjax.metrics(cvsjax.simulate(q, tol=1e-6))["ESV"]
+
     theta = jnp.array([float(getattr(base, n)) for n in GRAD_NAMES])
     fwd, grad = jax.jit(esv), jax.jit(jax.jacfwd(esv))
+    fwd_public, reverse = jax.jit(esv_public), jax.jit(jax.grad(esv_public))
     c_fwd, _ = _timed(fwd, theta)
     c_grad, _ = _timed(grad, theta)
+    c_reverse, _ = _timed(reverse, theta)
+    _timed(fwd_public, theta)
     t_fwd = statistics.median(_timed(fwd, theta)[0] for _ in range(repeats))
     t_grad = statistics.median(_timed(grad, theta)[0] for _ in range(repeats))
+    t_fwd_public = statistics.median(_timed(fwd_public, theta)[0] for _ in range(repeats))
+    t_reverse = statistics.median(_timed(reverse, theta)[0] for _ in range(repeats))
     lines = [
         "## Traceable steady state (`cvsjax.steady.steady_state`, IMI, smooth law)",
         "",
@@ -371,6 +380,14 @@ def traceable_section(repeats):
         f"| gradient (6 parameters), median of {repeats} | {t_grad:.2f} |",
         f"| gradient / forward | {t_grad / t_fwd:.2f} |",
         f"| (gradient - forward) / forward | {(t_grad - t_fwd) / t_fwd:.2f} |",
+        f"| first call of reverse mode, `jax.grad` through `simulate` (compile + run) "
+        f"| {c_reverse:.1f} |",
+        f"| forward through `simulate` (1001 samples), median of {repeats} | {t_fwd_public:.2f} |",
+        f"| reverse mode (6 parameters), median of {repeats} | {t_reverse:.2f} |",
+        f"| (reverse - forward) / forward | {(t_reverse - t_fwd_public) / t_fwd_public:.2f} |",
+        "",
+        "Reverse mode transposes the same rule: the Jacobian in the 6 parameters is taken in",
+        "forward mode from the primal values, so `jax.grad` costs what `jax.jacfwd` costs.",
         "",
         "The gradient includes the forward steady state. Its extra cost is one beat with 11",
         "tangents (dPhi/dz) and one with 6 (dPhi/dtheta), plus the metric beat with 6: forward",

@@ -365,12 +365,16 @@ def warm_start(y_ref, base, params):
     return y
 
 
-@functools.partial(jax.jit, static_argnames=("names", "max_beats", "n_points"))
+@functools.partial(jax.jit, static_argnames=("names", "max_beats", "n_points", "mesh"))
 def _solve_chunk(base, theta, y_ref, starts, given, solver, tol, beat_limit, smoothing, names,
-                 max_beats, n_points):  # fmt: skip
+                 max_beats, n_points, mesh):  # fmt: skip
     """The chunk's members, each from `warm_start` or, where `given`, from `starts` (chunk, 12).
     `solver` (its tolerances), `tol` and `beat_limit` are traced: a second pass reuses the
-    compilation. Each member's `result` is classified as `cvsjax.simulate` classifies it."""
+    compilation. Each member's `result` is classified as `cvsjax.simulate` classifies it.
+
+    Each device of `mesh` runs its own lanes in its own loops (`jax.shard_map`): sharding
+    one vmapped loop over the devices instead makes every step's loop predicate a
+    collective between them (measured: 2 devices 8-12x slower than 1 that way)."""
 
     def member(row, start, use_start):
         p = with_values(base, **{n: row[i] for i, n in enumerate(names)})
@@ -389,7 +393,10 @@ def _solve_chunk(base, theta, y_ref, starts, given, solver, tol, beat_limit, smo
             signals={k: sig[k] for k in event_signals(base)}, ranges=ranges,
         )  # fmt: skip
 
-    return jax.vmap(member)(theta, starts, given)
+    lanes = PartitionSpec("members")
+    per_device = jax.shard_map(jax.vmap(member), mesh=mesh, in_specs=lanes, out_specs=lanes,
+                               check_vma=False)  # fmt: skip
+    return per_device(theta, starts, given)
 
 
 def _mesh():
@@ -488,8 +495,9 @@ def _run_chunk(base, names, values, y_ref, smoothing, solver, tol, max_beats, n_
 
     def solve(theta, starts, given, solver, beat_limit):
         lanes = [_sharded(_share(a), mesh) for a in (theta, starts, given)]
-        return _gather(_solve_chunk(base_np, lanes[0], y_ref, lanes[1], lanes[2], solver, tol,
-                                    beat_limit, sm_np, names, max_beats, n_points))  # fmt: skip
+        found = _solve_chunk(base_np, lanes[0], y_ref, lanes[1], lanes[2], solver, tol,
+                             beat_limit, sm_np, names, max_beats, n_points, mesh)  # fmt: skip
+        return _gather(found)
 
     first_rtol = float(solver.rtol)
     retrying = first_rtol > RETRY_RTOL

@@ -163,8 +163,11 @@ solves that choose their own steps part by 1e-5 on smith2004 (R_sys)."""
 @pytest.mark.parametrize("preset", REVERSE_PRESETS)
 def test_reverse_mode_through_the_steady_state_matches_central_differences(steady, preset):
     """jax.grad of a projection of steady_state's y* equals central differences of steady
-    states at tol 1e-10 (rtol 1e-10 solves, Richardson-extrapolated: plain ones at 1e-3
-    steps are 1-3e-5 off on smith2004 and imi_atria) to 1e-5 relative."""
+    states at tol 1e-10 (rtol 1e-10 solves) to 1e-5 relative. The differences are
+    Richardson-extrapolated from steps of 3e-3 and 1.5e-3 relative: plain ones at 1e-3 were
+    1-3e-5 off on smith2004 and imi_atria, and on healthy_dynamic_valves smaller steps
+    drown in the steady states' noise (its Ks_av: 1.7e-5 off at 3e-4, 1.1e-5 at 1e-3,
+    3.6e-6 at 3e-3)."""
     import jax
     import jax.numpy as jnp
 
@@ -189,8 +192,8 @@ def test_reverse_mode_through_the_steady_state_matches_central_differences(stead
             assert all(bool(ok) for _, ok in ends), name
             return (float(ends[0][0]) - float(ends[1][0])) / (2 * h)
 
-        h = 1e-3 * float(theta[k])
+        h = 3e-3 * float(theta[k])
         fd = (4 * central(h / 2) - central(h)) / 3  # Richardson: the h^2 error removed
-        # it does depend: the noise of tol-1e-10 steady states is ~5e-4 on fd * theta
+        # it does depend: the noise of tol-1e-10 steady states is ~2e-4 on fd * theta
         assert abs(fd * float(theta[k])) > 1e-2, (preset, name, fd)
         assert grad[k] == pytest.approx(fd, rel=1e-5), (preset, name)
