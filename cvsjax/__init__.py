@@ -61,6 +61,41 @@ def compilation_cache_dir() -> str | None:
     return _os.path.join(base, "cvsjax", "jax")
 
 
+ONE_CORE_ENV = "CVSJAX_ONE_CORE"
+"""Environment variable: `0` keeps every core for the command line's single-solve
+subcommands, which otherwise run on one core (`pin_to_one_core`)."""
+
+
+def pin_to_one_core() -> int | None:
+    """Run this process on one core from now on (`os.sched_setaffinity`): the core it was
+    last running on, so that processes started side by side keep to different cores.
+    Returns the core, or None (the OS has no affinity, or JAX's backend has started: XLA
+    sizes its thread pool from the cores the process may use when the backend starts).
+
+    XLA's CPU runtime spreads one small solve over every core it may use and is slower
+    for it: its threads keep both cores of this 2-core machine busy (process CPU/wall 1.96)
+    for no gain (docs/numerics.md 7). Results are bit-identical. A cohort wants every core
+    (`identification.cohort`): do not pin a process that runs one."""
+    setaffinity = getattr(_os, "sched_setaffinity", None)
+    jax = _sys.modules.get("jax")
+    if setaffinity is None:
+        return None
+    if jax is not None:
+        from jax._src import xla_bridge
+
+        if xla_bridge.backends_are_initialized():
+            return None
+    allowed = sorted(_os.sched_getaffinity(0))
+    try:  # field 39 of /proc/self/stat: the CPU this process last ran on
+        with open("/proc/self/stat") as f:
+            core = int(f.read().rsplit(")", 1)[1].split()[36])
+    except (OSError, ValueError, IndexError):
+        core = allowed[0]
+    core = core if core in allowed else allowed[0]
+    setaffinity(0, {core})
+    return core
+
+
 def _configure_jax() -> None:
     """float64, and the compilation cache: on JAX's config when JAX is already loaded, else
     through the environment variables JAX reads when it loads (before any array exists)."""
@@ -93,7 +128,8 @@ _EXPORTS = {
 }
 # fmt: on
 _PUBLIC = frozenset(n for names in _EXPORTS.values() for n in names)
-__all__ = sorted(_PUBLIC) + ["CACHE_ENV", "__version__", "compilation_cache_dir"]
+__all__ = sorted(_PUBLIC) + ["CACHE_ENV", "ONE_CORE_ENV", "__version__",
+                              "compilation_cache_dir", "pin_to_one_core"]  # fmt: skip
 
 
 def _load() -> None:

@@ -21,7 +21,7 @@ import os
 import sys
 import types
 
-from . import CACHE_ENV
+from . import CACHE_ENV, ONE_CORE_ENV, pin_to_one_core
 from .files import atomic_write_text
 
 ENTRY_POINT_GROUP = "cvsjax.commands"
@@ -241,7 +241,10 @@ def build_parser() -> argparse.ArgumentParser:
         "(Smith 2004, Paeme 2011).",
         epilog="Compiled functions are kept in JAX's persistent compilation cache, so that "
         "a second run skips most compilation: by default in $XDG_CACHE_HOME/cvsjax/jax "
-        f"(~/.cache/cvsjax/jax); set {CACHE_ENV} to another folder, or to 'off'.",
+        f"(~/.cache/cvsjax/jax); set {CACHE_ENV} to another folder, or to 'off'. "
+        "A single-solve command runs on one core (XLA is slower spread over several for "
+        f"this small model; results are the same); {ONE_CORE_ENV}=0 keeps every core. "
+        "sweep and sensitivity use every core.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser(
@@ -274,6 +277,8 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = argv
+    if getattr(args, "one_core", True) and os.environ.get(ONE_CORE_ENV, "1").strip() != "0":
+        pin_to_one_core()  # before JAX starts: one solve is faster on one core
     try:
         return args.func(args)
     except (ValueError, OSError, RuntimeError) as err:

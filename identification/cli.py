@@ -244,7 +244,7 @@ def register(sub, helpers) -> None:
     w.add_argument("config", help="sweep config (TOML; see the README)")
     w.add_argument("--out", required=True, help="output folder")
     w.add_argument("--resume", action="store_true", help="continue a killed run in --out")
-    w.set_defaults(func=command(cmd_sweep))
+    w.set_defaults(func=command(cmd_sweep), one_core=False)
     e = sub.add_parser(
         "sensitivity",
         help="local, Sobol' or Morris sensitivities of metrics to parameters",
@@ -270,7 +270,7 @@ def register(sub, helpers) -> None:
     e.add_argument("--spread", type=float, default=0.3, help="global ranges +-spread (0.3)")
     e.add_argument("--seed", type=int, default=0, help="design seed (0)")
     e.add_argument("--out", required=True, help="output folder")
-    e.set_defaults(func=command(cmd_sensitivity))
+    e.set_defaults(func=command(cmd_sensitivity), one_core=False)
     i = sub.add_parser(
         "identifiability",
         help="which parameters a set of measured signals can identify (Fisher information)",
