@@ -70,10 +70,18 @@ def _configure_jax() -> None:
         _os.environ["JAX_ENABLE_X64"] = "1"
         if cache is not None:
             _os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
+            _os.environ.setdefault(_MIN_COMPILE_TIME.upper(), "0")
         return
     jax.config.update("jax_enable_x64", True)
     if cache is not None and jax.config.jax_compilation_cache_dir is None:
         jax.config.update("jax_compilation_cache_dir", cache)
+        if _MIN_COMPILE_TIME.upper() not in _os.environ:
+            jax.config.update(_MIN_COMPILE_TIME, 0.0)
+
+
+_MIN_COMPILE_TIME = "jax_persistent_cache_min_compile_time_secs"
+"""JAX caches only compilations longer than this (1 s by default); cvsjax sets 0 with its
+cache, so that the many small functions of a run (post-processing, metrics) load too."""
 
 
 _configure_jax()

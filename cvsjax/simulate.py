@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .integrate import N_POINTS, Beat, compiled_beat
+from .jitcache import cached_jit
 from .layout import layout_of
 from .metrics import extremes, nonphysical_detail, physical
 from .model import signal_names, signals_on_grid
@@ -33,7 +34,7 @@ ANDERSON_MAX_BEATS = 40
 """Beats the compiled Anderson loop may use before brute force takes over."""
 METHODS = ("anderson", "brute")
 
-_signals_on_grid = jax.jit(signals_on_grid)
+_signals_on_grid = cached_jit(signals_on_grid, name="signals_on_grid")
 
 
 class Solution(eqx.Module):
@@ -151,7 +152,8 @@ class _BeatMap:
         self.last = last
 
 
-_anderson_jit = jax.jit(anderson_loop, static_argnames=("valve_law", "max_beats", "n_points"))
+_anderson_jit = cached_jit(anderson_loop, name="anderson_loop",
+                           static_argnames=("valve_law", "max_beats", "n_points"))  # fmt: skip
 
 
 def _brute_force(beats: _BeatMap, y, tol, min_beats) -> str:

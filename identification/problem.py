@@ -25,6 +25,7 @@ import numpy as np
 
 from cvsjax.data import Dataset
 from cvsjax.integrate import beat
+from cvsjax.jitcache import cached_jit
 from cvsjax.metrics import WAVEFORM_METRICS, beat_metrics, waveform_metric_names
 from cvsjax.model import signals_on_grid
 from cvsjax.parameters import (
@@ -354,7 +355,7 @@ def project_off(r, basis):
     return jnp.swapaxes(rs.reshape(s, g, n), 0, 1)
 
 
-@eqx.filter_jit
+@cached_jit(name="curves", filter=True, packages=("identification",))
 def curves(problem: Problem, u, y_start, smoothing, observations: Observations):
     """The model's signals (groups, signals, samples) at the times of `observations` (its
     values are not used): one beat per group from its steady state `y_start` (groups x
@@ -399,9 +400,15 @@ def _residuals_and_jacobian(problem, u, y_guess, observations, smoothing):
 @functools.cache
 def batched(axes: BatchAxes = STARTS) -> Batched:
     """The batched residual calls over `axes`, compiled once per `axes`."""
+    tag = "".join("n" if a is None else str(a) for a in axes)  # STARTS: n00nn
+
+    def compiled(fn, name):
+        return cached_jit(eqx.filter_vmap(fn, in_axes=tuple(axes)), name=f"{name}-{tag}",
+                          filter=True, packages=("identification",))  # fmt: skip
+
     return Batched(
-        residuals=eqx.filter_jit(eqx.filter_vmap(_residuals, in_axes=tuple(axes))),
-        jacobian=eqx.filter_jit(eqx.filter_vmap(_residuals_and_jacobian, in_axes=tuple(axes))),
+        residuals=compiled(_residuals, "residuals"),
+        jacobian=compiled(_residuals_and_jacobian, "residuals_and_jacobian"),
     )
 
 
