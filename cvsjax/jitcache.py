@@ -12,9 +12,10 @@ shapes and dtypes of its arrays, the JAX configuration, the versions of JAX and 
 libraries that trace, and a hash of the source of cvsjax and of the calling package: an
 edit to the code is a new key. Every call goes through the exported function, the first
 one of a configuration included, so a run computes the same numbers whether it traced or
-loaded. With the compilation cache off (`CVSJAX_CACHE_DIR=off`), under an outer trace,
-or for a call it cannot key or export (a static value without a stable repr, a host
-callback), it is the plain jitted function.
+loaded. A configuration that cannot be exported (the exact law: diffrax's checks are host
+callbacks) leaves a `.jit` marker saying why, and is traced in every process, once. With
+the compilation cache off (`CVSJAX_CACHE_DIR=off`), under an outer trace, or for a call
+it cannot key (a static value without a stable repr) it is the plain jitted function.
 """
 
 from __future__ import annotations
@@ -105,18 +106,25 @@ def _is_array(x) -> bool:
 
 
 class _Entry:
-    """One exported configuration: its compiled call and how to rebuild its outputs."""
+    """One configuration's compiled call (`call`, jitted: of the dynamic leaves to the array
+    outputs) and how to rebuild its outputs; `box` when a trace sets them (`_flat`)."""
 
-    def __init__(self, name, exported, out_tree, out_static):
+    def __init__(self, call, out_tree=None, out_static=None, box=None):
+        self.call, self.box = call, box
+        self.out_tree, self.out_static = out_tree, out_static
+
+    @classmethod
+    def exported(cls, name, exported, out_tree, out_static):
         def call(*dynamic):
             return exported.call(*dynamic)
 
         call.__name__ = call.__qualname__ = name.replace("-", "_")  # JAX's logs name it
-        self.call = jax.jit(call)
-        self.out_tree, self.out_static = out_tree, out_static
+        return cls(jax.jit(call), out_tree, out_static)
 
     def __call__(self, dynamic):
         it = iter(self.call(*dynamic))
+        if self.box is not None:  # set by the trace (`CachedJit._flat`)
+            self.out_tree, self.out_static = self.box["tree"], self.box["static"]
         leaves = [next(it) if s is None else s[0] for s in self.out_static]
         return jax.tree.unflatten(self.out_tree, leaves)
 
@@ -126,8 +134,9 @@ class CachedJit:
     `filter=True`: every leaf that is not an array is static), traced once per key and
     process, its export kept on disk (module docstring). `name` names the function in the
     key and the file: unique per function (a vmapped one: per axes). `packages`: the
-    packages whose source is hashed into the key besides cvsjax. `hits` and `misses`
-    count the configurations this process loaded from disk and exported (for tests)."""
+    packages whose source is hashed into the key besides cvsjax. Counters for tests, per
+    configuration this process met: `hits` loaded from disk, `misses` exported and
+    stored, `unexportable` traced each process (a `.jit` marker on disk says why)."""
 
     def __init__(self, fn, *, name, static_argnames=(), filter=False, packages=("cvsjax",)):
         self.fn, self.filter, self.name = fn, filter, name
@@ -136,8 +145,9 @@ class CachedJit:
         self.jitted = (eqx.filter_jit(fn) if filter
                        else jax.jit(fn, static_argnames=self.static_argnames))  # fmt: skip
         self.entries: dict[str, _Entry] = {}
-        self.hits = self.misses = 0
+        self.hits = self.misses = self.unexportable = 0
         self.__wrapped__, self.__doc__ = fn, getattr(fn, "__doc__", None)
+        _ALL.append(self)
 
     def _cache_size(self) -> int:
         """Compiled configurations in this process (exported and plain)."""
@@ -163,31 +173,16 @@ class CachedJit:
         key = hashlib.sha256((described + _context(self.packages)).encode()).hexdigest()
         entry = self.entries.get(key)
         if entry is None:
-            path = os.path.join(where, f"{self.name}-{key[:32]}.bin")
+            path = os.path.join(where, f"{self.name}-{key[:32]}")
             entry = self._load(path)
             if entry is None:
                 entry = self._export(path, treedef, fixed, static, avals)
-                if entry is None:
-                    return self.jitted(*args, **kwargs, **static)
-                self.misses += 1
-            else:
-                self.hits += 1
             self.entries[key] = entry
         return entry(dynamic)
 
-    def _load(self, path) -> _Entry | None:
-        try:
-            with open(path, "rb") as f:
-                stored = _loads(f.read())
-        except FileNotFoundError:
-            return None
-        except Exception as err:  # a damaged or foreign file: export again over it
-            sys.stderr.write(f"cvsjax: ignoring {path}: {type(err).__name__}: {err}\n")
-            return None
-        return _Entry(self.name, stored["exported"], stored["out_tree"], stored["out_static"])
-
-    def _export(self, path, treedef, fixed, static, avals) -> _Entry | None:
-        box = {}
+    def _flat(self, treedef, fixed, static, box):
+        """`fn` as a function of the dynamic leaves to its array outputs; a trace records
+        the output's structure and its other leaves in `box`."""
 
         def flat(*dynamic):
             it = iter(dynamic)
@@ -198,9 +193,32 @@ class CachedJit:
                              for x in out_leaves]  # fmt: skip
             return [x for x, s in zip(out_leaves, box["static"]) if s is None]
 
+        flat.__name__ = flat.__qualname__ = self.name.replace("-", "_")
+        return flat
+
+    def _load(self, path) -> _Entry | None:
+        try:
+            with open(path + ".bin", "rb") as f:
+                stored = _loads(f.read())
+        except FileNotFoundError:
+            return None
+        except Exception as err:  # a damaged or foreign file: export again over it
+            sys.stderr.write(f"cvsjax: ignoring {path}.bin: {type(err).__name__}: {err}\n")
+            return None
+        self.hits += 1
+        return _Entry.exported(self.name, stored["exported"], stored["out_tree"],
+                               stored["out_static"])  # fmt: skip
+
+    def _export(self, path, treedef, fixed, static, avals) -> _Entry:
+        box: dict = {}
+        jitted = jax.jit(self._flat(treedef, fixed, static, box))
+        plain = _Entry(jitted, box=box)
+        if os.path.exists(path + ".jit"):  # known not to export: trace as the first time
+            self.unexportable += 1
+            return plain
         specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in avals]
         try:
-            exported = jax.export.export(jax.jit(flat))(*specs)
+            exported = jax.export.export(jitted)(*specs)
             # pickled (the dataclass less its VJP closure): jax.export's own serialize()
             # needs the flatbuffers package, and the key pins the JAX version anyway
             exported = dataclasses.replace(exported, _get_vjp=None)
@@ -209,19 +227,44 @@ class CachedJit:
             again = _loads(data)
             if again["out_tree"] != box["tree"]:
                 raise ValueError("the output's structure does not survive pickling")
-        except Exception as err:  # not exportable (a host callback, ...): plain jit
-            sys.stderr.write(f"cvsjax: {self.name} not exported: {type(err).__name__}: {err}\n")
-            return None
+        except Exception as err:
+            # not exportable (the exact law's diffrax has host callbacks): the flat function
+            # jitted, whose trace the attempt cached, in this process and every later one
+            self.unexportable += 1
+            _write(path + ".jit", f"{type(err).__name__}: {err}\n".encode())
+            return plain
+        _write(path + ".bin", data)
+        self.misses += 1
+        return _Entry.exported(self.name, again["exported"], again["out_tree"],
+                               again["out_static"])  # fmt: skip
 
-        def write(tmp):
-            with open(tmp, "wb") as f:
-                f.write(data)
 
-        try:
-            atomic_write(path, write)
-        except OSError:
-            pass  # a read-only cache: this process still runs the exported function
-        return _Entry(self.name, again["exported"], again["out_tree"], again["out_static"])
+_ALL: list[CachedJit] = []
+
+
+def stats() -> dict[str, dict[str, int]]:
+    """name -> {"hits", "misses", "unexportable"} of every `CachedJit` this process made
+    (the configurations each loaded, exported, traced without export; for tests)."""
+    out: dict[str, dict[str, int]] = {}
+    for c in _ALL:
+        got = out.setdefault(c.name, {"hits": 0, "misses": 0, "unexportable": 0})
+        for k in got:
+            got[k] += getattr(c, k)
+    return out
+
+
+def _write(path, data: bytes) -> None:
+    """Write `data` to `path` atomically; a read-only cache folder is no error (this
+    process still runs what it would have stored)."""
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            f.write(data)
+
+    try:
+        atomic_write(path, write)
+    except OSError:
+        pass
 
 
 def cached_jit(fn=None, **options):

@@ -15,6 +15,7 @@ import numpy as np
 from cvsjax.data import write_csv
 from cvsjax.files import atomic_write_text
 from cvsjax.integrate import beat
+from cvsjax.jitcache import cached_jit
 from cvsjax.model import SIGNAL_UNITS, signal_names, signals_on_grid
 from cvsjax.parameters import Parameters, suggest, with_values
 from cvsjax.smoothing import Smoothing
@@ -28,7 +29,7 @@ SYNTH_TOL = 1e-8
 """Steady-state tolerance of synthetic data (below any fit's noise floor)."""
 
 
-@jax.jit
+@cached_jit(name="synth_curves", packages=("identification",))
 def _curves(params, smoothing, ts, solver, tol):
     steady = steady_state(params, smoothing=smoothing, solver=solver, tol=tol, max_beats=60)
     tau = jnp.mod(ts, params.period)
@@ -213,7 +214,7 @@ def synthetic_ecg(t: np.ndarray, r_times: np.ndarray, ectopic: np.ndarray, rng,
     return x
 
 
-@jax.jit
+@cached_jit(name="synth_beats_curves", packages=("identification",))
 def _beats_curves(params, hrs, taus, smoothing, solver, tol):
     """Per heart rate: the steady-state beat's signals at model times `taus` (beats, n)."""
 

@@ -2,11 +2,27 @@
 bit-identical files (simulation, noise and file writing; the sweep's kill/resume test in
 test_cohort.py checks the same of cohorts). The first run starts from an empty
 compilation cache and fills it, the second loads from it: results do not depend on
-whether the cache was warm."""
+whether the cache was warm. The second run traces none of the exported functions
+(cvsjax.jitcache) and compiles nothing: every executable comes from the cache."""
 
+import json
 import os
 import subprocess
 import sys
+
+# Runs the command line in this process and prints, as the last line, what came from the
+# caches: JAX's compilation cache events and cvsjax.jitcache's counts.
+_COUNTING = """
+import json, sys
+import jax
+events = {}
+def count(event, **_):
+    events[event] = events.get(event, 0) + 1
+jax.monitoring.register_event_listener(count)
+from cvsjax import cli, jitcache
+rc = cli.main(sys.argv[1:])
+print(json.dumps({"rc": rc, "events": events, "exports": jitcache.stats()}))
+"""
 
 
 def _run(args, cache, timeout=600):
@@ -19,17 +35,21 @@ def _run(args, cache, timeout=600):
 
 
 def _synth(out, cache):
-    _run(["-m", "cvsjax.cli", "synth", "--preset", "imi", "--set", "dc=0.25",
-          "--signals", "P_lv,P_ao,Q_mt,A_mt", "--noise", "0.02", "--rate", "250", "--beats", "2",
-          "--seed", "7", "--out", str(out)], cache)  # fmt: skip
+    return _counted(["synth", "--preset", "imi", "--set", "dc=0.25",
+                     "--signals", "P_lv,P_ao,Q_mt,A_mt", "--noise", "0.02", "--rate", "250",
+                     "--beats", "2", "--seed", "7", "--out", str(out)], cache)[0]  # fmt: skip
 
 
 def test_same_seed_same_bytes_from_a_cold_and_a_warm_compilation_cache(tmp_path):
     a, b, cache = tmp_path / "a" / "p.csv", tmp_path / "b" / "p.csv", tmp_path / "cache"
-    _synth(a, cache)
+    cold = _synth(a, cache)
     cached = os.listdir(cache)
     assert cached, "the first run wrote nothing to the compilation cache"
-    _synth(b, cache)
+    assert sum(c["misses"] for c in cold["exports"].values()) > 0, cold
+    warm = _synth(b, cache)
+    assert sum(c["hits"] for c in warm["exports"].values()) > 0, warm  # loaded, not traced
+    assert all(c["misses"] == 0 for c in warm["exports"].values()), warm
+    assert warm["events"].get("/jax/compilation_cache/cache_misses", 0) == 0, warm["events"]
     for suffix in (".csv", ".json"):
         assert a.with_suffix(suffix).read_bytes() == b.with_suffix(suffix).read_bytes(), suffix
     assert len(a.read_bytes().splitlines()) > 100
@@ -39,3 +59,28 @@ def test_the_compilation_cache_is_moved_or_switched_off_by_its_variable(tmp_path
     code = "import cvsjax, jax; cvsjax.preset; print(jax.config.jax_compilation_cache_dir)"
     assert _run(["-c", code], tmp_path / "here").strip() == str(tmp_path / "here")
     assert _run(["-c", code], "off").strip() == "None"
+
+
+def _counted(args, cache):
+    """Run `cvsjax ARGS` in a fresh process: (its cache counts, stdout less their line)."""
+    out = _run(["-c", _COUNTING, *args], cache).rstrip("\n").rsplit("\n", 1)
+    counts = json.loads(out[-1])
+    assert counts["rc"] == 0, counts
+    return counts, out[0] if len(out) > 1 else ""
+
+
+def test_a_warm_simulate_loads_its_traced_functions_and_compiles_nothing(tmp_path):
+    """The second `cvsjax simulate` neither traces the Anderson loop nor compiles anything:
+    every function comes from jitcache's exports and JAX's cache, and the files are the same."""
+    cache = tmp_path / "cache"
+    args = ["simulate", "--preset", "imi", "--out"]
+    cold, _ = _counted([*args, str(tmp_path / "a")], cache)
+    assert cold["exports"]["anderson_loop"] == {"hits": 0, "misses": 1, "unexportable": 0}
+    assert cold["events"].get("/jax/compilation_cache/cache_misses", 0) > 0
+    warm, _ = _counted([*args, str(tmp_path / "b")], cache)
+    for name in ("anderson_loop", "signals_on_grid"):
+        assert warm["exports"][name] == {"hits": 1, "misses": 0, "unexportable": 0}, name
+    assert warm["events"].get("/jax/compilation_cache/cache_hits", 0) > 0
+    assert warm["events"].get("/jax/compilation_cache/cache_misses", 0) == 0, warm["events"]
+    for name in ("trace.csv", "metrics.json"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
