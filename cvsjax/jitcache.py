@@ -166,8 +166,9 @@ class CachedJit:
         dynamic = [x for x, d in zip(leaves, dynamic_at) if d]
         avals = [jax.api_util.shaped_abstractify(x) for x in dynamic]
         fixed = [None if d else x for x, d in zip(leaves, dynamic_at)]
-        described = repr((self.name, str(treedef), fixed, sorted(static.items()),
-                          [(a.shape, str(a.dtype), a.weak_type) for a in avals]))  # fmt: skip
+        with np.printoptions(threshold=sys.maxsize, floatmode="unique"):  # arrays in full
+            described = repr((self.name, str(treedef), fixed, sorted(static.items()),
+                              [(a.shape, str(a.dtype), a.weak_type) for a in avals]))  # fmt: skip
         if " at 0x" in described:  # a static value without a stable repr: no key
             return self.jitted(*args, **kwargs, **static)
         key = hashlib.sha256((described + _context(self.packages)).encode()).hexdigest()
