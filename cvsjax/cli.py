@@ -239,8 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="cvsjax",
         description="Differentiable cardiovascular model with mitral valve dynamics "
         "(Smith 2004, Paeme 2011).",
-        epilog="Compiled functions are kept in JAX's persistent compilation cache, so that "
-        "a second run skips most compilation: by default in $XDG_CACHE_HOME/cvsjax/jax "
+        epilog="Compiled functions (and their traced form) are kept in JAX's persistent "
+        "compilation cache, so that a second run neither traces nor compiles them again: "
+        "by default in $XDG_CACHE_HOME/cvsjax/jax "
         f"(~/.cache/cvsjax/jax); set {CACHE_ENV} to another folder, or to 'off'.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
