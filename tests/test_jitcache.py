@@ -1,7 +1,7 @@
 """cvsjax.jitcache: a function exported once is loaded by a later instance (as a fresh
 process would), with the same numbers; a new static value or shape is a new key; a
-function that cannot be exported runs jitted, with a marker; with no cache folder it is
-the plain jitted function. Small functions, a few seconds."""
+function that cannot be exported runs jitted, with a marker; a damaged file is exported
+again; with no cache folder it is the plain jitted function. Small functions, seconds."""
 
 import equinox as eqx
 import jax
@@ -83,3 +83,14 @@ def test_without_a_cache_folder_it_is_the_plain_jitted_function(monkeypatch):
     size = c.jitted._cache_size()
     c(_Tree(jnp.ones(7), "a"), np.ones(1), 1.0, power=2)
     assert (c.hits, c.misses, c.jitted._cache_size()) == (0, 0, size + 1)
+
+
+def test_a_damaged_file_is_exported_again(folder, capsys):
+    tree, y = _Tree(jnp.ones(3), "a"), np.ones(2)
+    a = _make()(tree, y, 1.0, power=2)
+    (path,) = folder.glob("f-*.bin")
+    path.write_bytes(b"not a pickle")
+    again = _make()
+    b = again(tree, y, 1.0, power=2)
+    assert (again.hits, again.misses) == (0, 1) and "ignoring" in capsys.readouterr().err
+    assert np.array_equal(a[0].x, b[0].x) and _make()(tree, y, 1.0, power=2)[1]["n"] == b[1]["n"]
