@@ -96,6 +96,11 @@ def pin_to_one_core() -> int | None:
     return core
 
 
+_MIN_COMPILE_TIME = "jax_persistent_cache_min_compile_time_secs"
+"""JAX caches only compilations longer than this (1 s by default); cvsjax sets 0 with its
+cache, so that the many small functions of a run (post-processing, metrics) load too."""
+
+
 def _configure_jax() -> None:
     """float64, and the compilation cache: on JAX's config when JAX is already loaded, else
     through the environment variables JAX reads when it loads (before any array exists)."""
@@ -112,11 +117,6 @@ def _configure_jax() -> None:
         jax.config.update("jax_compilation_cache_dir", cache)
         if _MIN_COMPILE_TIME.upper() not in _os.environ:
             jax.config.update(_MIN_COMPILE_TIME, 0.0)
-
-
-_MIN_COMPILE_TIME = "jax_persistent_cache_min_compile_time_secs"
-"""JAX caches only compilations longer than this (1 s by default); cvsjax sets 0 with its
-cache, so that the many small functions of a run (post-processing, metrics) load too."""
 
 
 _configure_jax()

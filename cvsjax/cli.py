@@ -273,12 +273,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv=None) -> int:
+def main(argv=None, *, pin: bool = False) -> int:
+    """Run a command (`argv`, default the process's arguments) and return its exit status.
+    `pin`: run a single-solve command on one core (`cvsjax.pin_to_one_core`, unless
+    `CVSJAX_ONE_CORE=0`); the `cvsjax` program does, a caller in Python (a notebook, a
+    test) keeps its process as it is unless it asks."""
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = argv
-    if getattr(args, "one_core", True) and os.environ.get(ONE_CORE_ENV, "1").strip() != "0":
+    one_core = getattr(args, "one_core", True)
+    if pin and one_core and os.environ.get(ONE_CORE_ENV, "1").strip() != "0":
         pin_to_one_core()  # before JAX starts: one solve is faster on one core
     try:
         return args.func(args)
@@ -287,5 +292,10 @@ def main(argv=None) -> int:
         return 2
 
 
+def program() -> int:
+    """The `cvsjax` program (and `python -m cvsjax.cli`): `main` with `pin=True`."""
+    return main(pin=True)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(program())

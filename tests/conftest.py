@@ -4,7 +4,6 @@ compiled-executable guard that keeps one long pytest process under Linux's map l
 import jax
 
 jax.config.update("jax_enable_x64", True)
-jax.devices()  # JAX's backend up now: a command line run in this process never pins it to one core
 
 import gc  # noqa: E402
 import os  # noqa: E402

@@ -22,7 +22,7 @@ def count(event, **_):
     events[event] = events.get(event, 0) + 1
 jax.monitoring.register_event_listener(count)
 from cvsjax import cli, jitcache
-rc = cli.main(sys.argv[1:])
+rc = cli.main(sys.argv[1:], pin=True)  # as the cvsjax program runs it
 print(json.dumps({"rc": rc, "events": events, "exports": jitcache.stats(),
                   "cores": sorted(os.sched_getaffinity(0))}))
 """
