@@ -62,8 +62,9 @@ def compilation_cache_dir() -> str | None:
 
 
 ONE_CORE_ENV = "CVSJAX_ONE_CORE"
-"""Environment variable: `0` keeps every core for the command line's single-solve
-subcommands, which otherwise run on one core (`pin_to_one_core`)."""
+"""Environment variable: `1` runs the command line's single-solve subcommands on one core
+(`pin_to_one_core`): faster solves, slower compilation (measured: the README's fit cold
+188 s pinned against 144 s on both cores), so it is off by default."""
 
 
 def pin_to_one_core() -> int | None:

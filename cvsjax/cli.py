@@ -243,9 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
         "compilation cache, so that a second run neither traces nor compiles them again: "
         "by default in $XDG_CACHE_HOME/cvsjax/jax "
         f"(~/.cache/cvsjax/jax); set {CACHE_ENV} to another folder, or to 'off'. "
-        "A single-solve command runs on one core (XLA is slower spread over several for "
-        f"this small model; results are the same); {ONE_CORE_ENV}=0 keeps every core. "
-        "sweep and sensitivity use every core.",
+        f"{ONE_CORE_ENV}=1 runs a single-solve command on one core: its solves are faster "
+        "(XLA is slower spread over several cores for this small model; results are the "
+        "same), but compiling is slower, so it pays once the cache is warm. sweep and "
+        "sensitivity always use every core.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser(
@@ -275,15 +276,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None, *, pin: bool = False) -> int:
     """Run a command (`argv`, default the process's arguments) and return its exit status.
-    `pin`: run a single-solve command on one core (`cvsjax.pin_to_one_core`, unless
-    `CVSJAX_ONE_CORE=0`); the `cvsjax` program does, a caller in Python (a notebook, a
-    test) keeps its process as it is unless it asks."""
+    `pin`: with `CVSJAX_ONE_CORE=1`, run a single-solve command on one core
+    (`cvsjax.pin_to_one_core`); the `cvsjax` program passes it, a caller in Python (a
+    notebook, a test) keeps its process as it is unless it asks."""
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = argv
     one_core = getattr(args, "one_core", True)
-    if pin and one_core and os.environ.get(ONE_CORE_ENV, "1").strip() != "0":
+    if pin and one_core and os.environ.get(ONE_CORE_ENV, "0").strip() == "1":
         pin_to_one_core()  # before JAX starts: one solve is faster on one core
     try:
         return args.func(args)

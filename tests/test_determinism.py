@@ -4,8 +4,8 @@ test_cohort.py checks the same of cohorts). The first run starts from an empty
 compilation cache and fills it, the second loads from it: results do not depend on
 whether the cache was warm. The second run traces none of the exported functions
 (cvsjax.jitcache) and compiles nothing: every executable comes from the cache. The first
-synth also keeps every core (CVSJAX_ONE_CORE=0), the second runs on one (the command
-line's default): results do not depend on that either."""
+synth keeps every core (the default), the second runs on one (CVSJAX_ONE_CORE=1):
+results do not depend on that either."""
 
 import json
 import os
@@ -46,11 +46,11 @@ def _synth(out, cache, **variables):
 
 def test_same_seed_same_bytes_from_a_cold_and_a_warm_compilation_cache(tmp_path):
     a, b, cache = tmp_path / "a" / "p.csv", tmp_path / "b" / "p.csv", tmp_path / "cache"
-    cold = _synth(a, cache, CVSJAX_ONE_CORE="0")
+    cold = _synth(a, cache)
     cached = os.listdir(cache)
     assert cached, "the first run wrote nothing to the compilation cache"
     assert sum(c["misses"] for c in cold["exports"].values()) > 0, cold
-    warm = _synth(b, cache)
+    warm = _synth(b, cache, CVSJAX_ONE_CORE="1")
     assert sum(c["hits"] for c in warm["exports"].values()) > 0, warm  # loaded, not traced
     assert all(c["misses"] == 0 for c in warm["exports"].values()), warm
     assert warm["events"].get("/jax/compilation_cache/cache_misses", 0) == 0, warm["events"]
