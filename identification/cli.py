@@ -104,6 +104,34 @@ def cmd_fit(args, h) -> int:
     return 0 if result.converged else 1
 
 
+def cmd_posterior(args, h) -> int:
+    from identification.posterior import CHECKPOINT, load_priors, posterior
+
+    data = _load_patient(args, h)
+    params = h.params_from_args(args)
+    names = list(h.names(args.fit, "fit"))
+    priors, noise = load_priors(args.priors) if args.priors else ({}, {})
+    if args.noise_unknown:
+        signals = getattr(data, "signal_names", None) or data.names
+        noise = {**dict.fromkeys(h.names(args.noise_unknown, "noise-unknown")), **noise}
+        for s in noise:
+            if s not in signals:
+                raise ValueError(f"--noise-unknown {s}: not a signal of the data "
+                                 f"({', '.join(signals)})")  # fmt: skip
+    checkpoint = os.path.join(args.out, CHECKPOINT)
+    if args.resume and not os.path.exists(checkpoint):
+        raise ValueError(f"--resume: no checkpoint {checkpoint} to resume")
+    result = posterior(
+        data, params, names, priors=priors, noise=noise, chains=args.chains, draws=args.draws,
+        warmup=args.warmup, seed=args.seed, checkpoint=checkpoint, resume=args.resume,
+        beats=args.beats,
+    )  # fmt: skip
+    written = result.save(args.out)
+    print(result.summary_text())
+    print("wrote " + ", ".join(os.path.basename(p) for p in written.values()) + f" to {args.out}")
+    return 0
+
+
 def cmd_sweep(args, h) -> int:
     import jax
 
@@ -234,6 +262,36 @@ def register(sub, helpers) -> None:
         "iteration (the same command otherwise)",
     )
     f.set_defaults(func=command(cmd_fit))
+    p = sub.add_parser(
+        "posterior",
+        help="posterior of fitted parameters by NUTS (trace, pair and predictive figures)",
+        description="Fit the named parameters to DATA (as cvsjax fit), then sample their "
+        "posterior with NUTS from the fit's optimum; write posterior.nc (ArviZ), "
+        "posterior.csv (mean, sd, 94 % HDI, MCSE, ESS, R-hat), posterior.json, trace.png, "
+        "pair.png and predictive.png to --out, checkpointing every 10 draws.",
+    )
+    p.add_argument("data", nargs="+", help="as for cvsjax fit")
+    helpers.add_param_args(p)
+    p.add_argument("--fit", required=True, help="comma-separated parameters, e.g. Ks,omega,dc")
+    p.add_argument(
+        "--priors",
+        help="TOML file: [priors] NAME = { dist = ..., ... } and "
+        "[noise] SIGNAL = { ... } (docs/posterior.md); default weakly informative",
+    )
+    p.add_argument("--noise-unknown", metavar="SIGNALS",
+                   help="comma-separated signals whose noise std is sampled (default: the "
+                   "sidecar's sigma is taken as known)")  # fmt: skip
+    p.add_argument("--chains", type=int, default=4, help="chains, run vmapped (4)")
+    p.add_argument("--draws", type=int, default=250, help="draws kept per chain (250)")
+    p.add_argument("--warmup", type=int, default=200, help="adaptation draws per chain (200)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the starts and chains (0)")
+    p.add_argument("--beats", choices=("auto", "record", "ensemble", "each"),
+                   help="as for cvsjax fit")  # fmt: skip
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--resume", action="store_true",
+                   help="go on from OUT/posterior_checkpoint.npz after a kill (the same "
+                   "command otherwise): the same draws as a run never stopped")  # fmt: skip
+    p.set_defaults(func=command(cmd_posterior), average_beats=False, baseline=None)
     w = sub.add_parser(
         "sweep",
         help="simulate a virtual cohort described by a TOML config",

@@ -1,0 +1,168 @@
+"""Figures of a posterior (`identification.posterior.PosteriorResult`): trace plots, a pair
+(corner) plot with the Laplace ellipse of the fit over the draws, and posterior-predictive
+bands of every fitted signal over the data. PNGs; the matplotlib backend is left alone."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cvsjax.plotting import new_figure, save_figure
+
+CHI2_95_2D = 5.991464547107979
+"""95 % quantile of chi-square with 2 degrees of freedom (a 2-D 95 % ellipse)."""
+DEPARTS = 0.25
+"""A label's posterior departs from the Laplace approximation when its sd differs from the
+Laplace sd by more than this fraction, or its mean by more than this many Laplace sds."""
+
+
+def _label(result, n: str) -> str:
+    unit = result.units()[n]
+    return f"{n} [{unit}]" if unit else n
+
+
+def departures(result) -> dict[str, str]:
+    """Label -> how its draws depart from the Laplace approximation (`DEPARTS`); empty when
+    they agree."""
+    mean, cov = result.laplace()
+    out = {}
+    for i, n in enumerate(result.labels):
+        x = result.draws[n].reshape(-1)
+        sd = float(np.sqrt(cov[i, i]))
+        ratio = float(np.std(x)) / sd if sd > 0 else np.inf
+        shift = abs(float(np.mean(x)) - mean[n]) / sd if sd > 0 else np.inf
+        if abs(ratio - 1) > DEPARTS or shift > DEPARTS:
+            out[n] = f"sd {ratio:.2f}x Laplace's, mean off by {shift:.2f} sd"
+    return out
+
+
+def plot_trace(result, path) -> None:
+    """Per label: each chain's draws against iteration, and each chain's histogram."""
+    labels = result.labels
+    k = len(labels)
+    fig, axes = new_figure(
+        k, 2, figsize=(9, 1.5 * k + 0.6), squeeze=False, gridspec_kw=dict(width_ratios=(3, 1))
+    )
+    for i, n in enumerate(labels):
+        x = result.draws[n]
+        for c in range(x.shape[0]):
+            axes[i, 0].plot(x[c], lw=0.5, color=f"C{c}", alpha=0.8)
+            axes[i, 1].hist(x[c], bins=30, histtype="step", color=f"C{c}", density=True)
+        axes[i, 0].set_ylabel(_label(result, n), fontsize=8)
+        axes[i, 1].set_yticks([])
+        div = np.flatnonzero(result.chains.diverging.any(axis=0))
+        if div.size:
+            axes[i, 0].plot(div, np.full(div.size, x.min()), "|", color="k", ms=6)
+    axes[-1, 0].set_xlabel("draw (after warmup)")
+    ch = result.chains
+    fig.suptitle(
+        f"NUTS: {ch.lp.shape[0]} chains x {ch.lp.shape[1]} draws, "
+        f"{result.divergences} divergent (ticks)",
+        fontsize=10,
+    )
+    save_figure(fig, path)
+
+
+def _ellipse(mean2, cov2, n=200):
+    w, v = np.linalg.eigh(cov2)
+    a = np.linspace(0, 2 * np.pi, n)
+    circle = np.stack([np.cos(a), np.sin(a)])
+    return mean2[:, None] + v @ (np.sqrt(np.maximum(w, 0) * CHI2_95_2D)[:, None] * circle)
+
+
+def plot_pair(result, path, max_points: int = 2000) -> None:
+    """Corner plot of the draws (lower triangle), histograms on the diagonal with the
+    Laplace normal density, and the Laplace 95 % ellipse of each pair; the title names the
+    labels whose draws depart from it (`departures`)."""
+    labels = result.labels
+    k = len(labels)
+    mean, cov = result.laplace()
+    pooled = np.stack([result.draws[n].reshape(-1) for n in labels], axis=1)
+    pick = np.linspace(0, len(pooled) - 1, min(max_points, len(pooled))).astype(int)
+    pts = pooled[pick]
+    m = np.array([mean[n] for n in labels])
+    fig, axes = new_figure(k, k, figsize=(1.7 * k + 1, 1.7 * k + 1), squeeze=False)
+    for i in range(k):
+        for j in range(k):
+            ax = axes[i, j]
+            if j > i:
+                ax.set_axis_off()
+                continue
+            if i == j:
+                ax.hist(pooled[:, i], bins=40, density=True, color="0.6")
+                sd = np.sqrt(cov[i, i])
+                xs = np.linspace(pooled[:, i].min(), pooled[:, i].max(), 200)
+                ax.plot(
+                    xs,
+                    np.exp(-0.5 * ((xs - m[i]) / sd) ** 2) / (sd * np.sqrt(2 * np.pi)),
+                    color="C3",
+                    lw=1,
+                )
+                ax.set_yticks([])
+            else:
+                ax.plot(pts[:, j], pts[:, i], ".", ms=1, color="0.35", alpha=0.5)
+                e = _ellipse(m[[j, i]], cov[np.ix_([j, i], [j, i])])
+                ax.plot(e[0], e[1], color="C3", lw=1)
+            if i == k - 1:
+                ax.set_xlabel(_label(result, labels[j]), fontsize=7)
+            else:
+                ax.set_xticklabels([])
+            if j == 0 and i > 0:
+                ax.set_ylabel(_label(result, labels[i]), fontsize=7)
+            elif j > 0:
+                ax.set_yticklabels([])
+            ax.tick_params(labelsize=6)
+    off = departures(result)
+    title = "draws (grey) and the fit's Laplace approximation (red: density, 95 % ellipse)"
+    if off:
+        title += "\nfar from Laplace: " + "; ".join(f"{n} ({v})" for n, v in off.items())
+    else:
+        title += "\nthe draws agree with the Laplace approximation"
+    fig.suptitle(title, fontsize=9)
+    save_figure(fig, path)
+
+
+def plot_predictive(result, path, n: int = 100) -> None:
+    """Per fitted signal: the data (dots), the model's 90 % band over `n` posterior draws
+    (dark) and the 90 % band of new data (model plus the noise, light), groups (beats)
+    one after another."""
+    from cvsjax.model import SIGNAL_UNITS
+
+    from .posterior import predictive_curves
+
+    model_curves, noise = predictive_curves(result, n)
+    problem, obs = result.model.problem, result.model.setup.observations
+    t = np.asarray(obs.t)
+    values, sig = np.asarray(obs.values), np.asarray(obs.sigmas)
+    rng = np.random.default_rng(0)
+    signals = problem.signals
+    fig, axes = new_figure(len(signals), 1, figsize=(8, 1.9 * len(signals) + 0.6), squeeze=False)
+    for i, s in enumerate(signals):
+        ax = axes[i, 0]
+        row = problem.row_of_signal[i]
+        offset = 0.0
+        for g in range(t.shape[0]):
+            used = np.isfinite(sig[g, i])
+            tt = t[g, row][used] + offset
+            curves = model_curves[:, g, i][:, used]
+            new = curves + noise[:, i, None] * rng.standard_normal(curves.shape)
+            lo, hi = np.quantile(new, [0.05, 0.95], axis=0)
+            ax.fill_between(
+                tt, lo, hi, color="C0", alpha=0.2, lw=0, label="90 % new data" if g == 0 else None
+            )
+            lo, hi = np.quantile(curves, [0.05, 0.95], axis=0)
+            ax.fill_between(
+                tt, lo, hi, color="C0", alpha=0.6, lw=0, label="90 % model" if g == 0 else None
+            )
+            ax.plot(
+                tt, values[g, i][used], ".", ms=1.5, color="0.3", label="data" if g == 0 else None
+            )
+            if tt.size:
+                offset = tt[-1] + (tt[-1] - tt[0]) / max(tt.size - 1, 1)
+        ax.set_ylabel(f"{s} [{SIGNAL_UNITS[s]}]", fontsize=8)
+    axes[0, 0].legend(loc="upper right", fontsize=7)
+    axes[-1, 0].set_xlabel("t [s]" + (" (beats one after another)" if t.shape[0] > 1 else ""))
+    fig.suptitle(f"posterior predictive over {model_curves.shape[0]} draws", fontsize=10)
+    save_figure(fig, path)
+
+
+__all__ = ["departures", "plot_trace", "plot_pair", "plot_predictive"]

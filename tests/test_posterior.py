@@ -1,0 +1,262 @@
+"""Posteriors by NUTS: the sampler on problems whose posterior is known exactly, the custom
+gradient against finite differences, resume after a kill, priors and their transforms; a
+short real run on the README's patient (slow)."""
+
+import json
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+import cvsjax
+from cvsjax.data import load_csv
+from identification.distributions import ConfigError, Distribution
+from identification.nuts import Likelihood, log_density_fn, sample
+from identification.posterior import build, default_priors, load_priors
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+class LinearGaussian:
+    """y = A x + noise (sigma), prior x ~ N(m0, s0^2 I): the posterior is Gaussian with
+    precision A^T A / sigma^2 + I / s0^2. Two of the three columns nearly collinear (a
+    correlation of ~0.99, like omega and D)."""
+
+    def __init__(self, seed=0, d=3, n=20, sigma=0.5, m0=0.0, s0=3.0):
+        rng = np.random.default_rng(seed)
+        a = rng.normal(size=(n, d))
+        a[:, 1] = a[:, 0] + 0.1 * a[:, 1]
+        self.a, self.sigma, self.m0, self.s0 = a, sigma, m0, s0
+        self.b = a @ np.array([1.0, -0.5, 2.0]) + sigma * rng.normal(size=n)
+        precision = a.T @ a / sigma**2 + np.eye(d) / s0**2
+        self.cov = np.linalg.inv(precision)
+        self.mean = self.cov @ (a.T @ self.b / sigma**2 + m0 / s0**2)
+
+    def sums(self, z, y):
+        r = (z @ self.a.T - self.b) / self.sigma
+        grad = 2 * r @ self.a / self.sigma
+        return (r**2).sum(1, keepdims=True), grad[:, None, :], np.ones(len(z), bool)
+
+    def likelihood(self):
+        return Likelihood(
+            sums=self.sums,
+            advance=lambda z, y: y + 1.0,
+            counts=(len(self.b),),
+            scale_index=(-1,),
+            state_size=1,
+        )
+
+    def log_prior(self, z):
+        return -0.5 * jnp.sum(((z - self.m0) / self.s0) ** 2)
+
+    def starts(self, chains, seed=1):
+        rng = np.random.default_rng(seed)
+        return self.mean + rng.normal(size=(chains, 3)) @ np.linalg.cholesky(self.cov).T
+
+
+def _run(problem, **kw):
+    options = dict(warmup=100, draws=400, seed=3, block=20, progress=False)
+    options.update(kw)
+    return sample(
+        problem.likelihood(),
+        problem.log_prior,
+        problem.starts(4),
+        np.zeros((4, 1)),
+        problem.cov,
+        **options,
+    )
+
+
+@pytest.fixture(scope="module")
+def linear_chains():
+    problem = LinearGaussian()
+    return problem, _run(problem)
+
+
+def test_nuts_recovers_the_exact_gaussian_posterior(linear_chains):
+    import arviz as az
+
+    problem, ch = linear_chains
+    x = ch.positions.reshape(-1, 3)
+    ess = float(np.min(az.ess(az.convert_to_dataset(ch.positions)).to_array()))
+    assert ess > 400  # effective draws of the worst coordinate, of 1600
+    sd = np.sqrt(np.diag(problem.cov))
+    # Monte Carlo errors, each allowed 4.5 of its standard errors
+    np.testing.assert_array_less(np.abs(x.mean(0) - problem.mean), 4.5 * sd / np.sqrt(ess))
+    np.testing.assert_allclose(x.std(0), sd, rtol=4.5 / np.sqrt(2 * ess))
+    exact = problem.cov / np.outer(sd, sd)
+    fisher = np.arctanh(np.clip(np.corrcoef(x.T), -0.999999, 0.999999))
+    off = ~np.eye(3, dtype=bool)
+    np.testing.assert_array_less(
+        np.abs(fisher - np.arctanh(np.where(off, exact, 0.0)))[off], 4.5 / np.sqrt(ess)
+    )
+    assert abs(exact[0, 1]) > 0.95  # the hard, correlated direction is checked
+    assert ch.diverging.sum() == 0 and 0.6 < ch.accept.mean() < 0.98
+
+
+def test_warm_start_state_follows_each_accepted_draw(linear_chains):
+    _, ch = linear_chains
+    # advance() adds 1 per draw: after warmup (100) the k-th kept draw has y = 101 + k
+    np.testing.assert_array_equal(ch.states[:, :, 0], np.tile(101.0 + np.arange(400), (4, 1)))
+
+
+def test_the_host_gradient_is_the_gradient_of_the_log_density():
+    problem = LinearGaussian(seed=2)
+    density = log_density_fn(problem.likelihood(), problem.log_prior, 3)
+    z = jnp.asarray(problem.mean + 0.3)
+    y = jnp.zeros(1)
+    f = jax.vmap(density, in_axes=(0, None))
+    g = jax.vmap(jax.grad(density), in_axes=(0, None))(z[None], y)[0]
+    h = 1e-5
+    fd = [(f((z + h * e)[None], y)[0] - f((z - h * e)[None], y)[0]) / (2 * h) for e in np.eye(3)]
+    np.testing.assert_allclose(np.asarray(g), np.asarray(fd), rtol=1e-7)
+    exact = -np.linalg.inv(problem.cov) @ (np.asarray(z) - problem.mean)
+    np.testing.assert_allclose(np.asarray(g), exact, rtol=1e-9)
+
+
+CHILD = """
+import sys, time
+import jax
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, {tests!r})
+import test_posterior as t
+problem = t.LinearGaussian()
+sums = problem.sums
+problem.sums = lambda z, y: (time.sleep(0.002), sums(z, y))[1]  # slow enough to be killed
+t._run(problem, checkpoint={path!r})
+"""
+
+
+def test_a_killed_run_resumes_to_the_same_draws(linear_chains, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    problem, ref = linear_chains
+    path = tmp_path / "ck.npz"
+    code = CHILD.format(tests=os.path.dirname(__file__), path=str(path))
+    child = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT)
+    done = 0
+    try:
+        for _ in range(1200):  # until a third of the draws are checkpointed, then kill -9
+            time.sleep(0.1)
+            if path.exists():
+                with np.load(path) as f:
+                    done = int(f["done"])
+                if done >= 160 or child.poll() is not None:
+                    break
+        child.send_signal(signal.SIGKILL)
+    finally:
+        child.wait()
+    assert 0 < done < 500, done
+    again = _run(LinearGaussian(), checkpoint=path, resume=True)
+    np.testing.assert_array_equal(again.positions, ref.positions)
+    np.testing.assert_array_equal(again.n_steps, ref.n_steps)
+    np.testing.assert_array_equal(again.step_size, ref.step_size)
+    with pytest.raises(ValueError, match="another run"):
+        _run(LinearGaussian(), checkpoint=path, resume=True, seed=4)
+
+
+def test_free_noise_scale_is_sampled_with_its_exact_posterior():
+    """Known mean, unknown sigma: n residuals of sum of squares S at the stated sigma 1;
+    with a flat prior on v = log sigma the posterior of sigma^-2 is Gamma(n / 2, S / 2)."""
+    rng = np.random.default_rng(5)
+    n, true_sigma = 50, 1.7
+    e = true_sigma * rng.normal(size=n)
+    s = float(e @ e)
+
+    def sums(z, y):
+        return np.full((len(z), 1), s), np.zeros((len(z), 1, 1)), np.ones(len(z), bool)
+
+    lik = Likelihood(sums=sums, advance=lambda z, y: y, counts=(n,), scale_index=(0,), state_size=1)
+    sd = 1 / math.sqrt(2 * n)
+    z0 = np.log(math.sqrt(s / n)) + sd * rng.normal(size=(4, 1))
+    ch = sample(
+        lik,
+        lambda z: 0.0 * z[0],
+        z0,
+        np.zeros((4, 1)),
+        np.array([[sd**2]]),
+        warmup=100,
+        draws=500,
+        seed=0,
+        block=20,
+        progress=False,
+    )
+    precision = np.exp(-2 * ch.positions.reshape(-1))
+    exact = stats.gamma(a=n / 2, scale=2 / s)
+    for q in (0.1, 0.5, 0.9):
+        assert np.quantile(precision, q) == pytest.approx(exact.ppf(q), rel=0.05), q
+
+
+# ---------------------------------------------- priors, transforms and the model's density
+
+
+def test_priors_with_their_transforms_sample_the_prior():
+    """With a likelihood of zero the draws are the prior's: checks the transforms'
+    Jacobian terms (log for Ks, a logistic onto the support for dc and Amax)."""
+    data = load_csv(os.path.join(ROOT, "data", "imi_a_clean.csv"))
+    priors = {
+        "dc": Distribution("uniform", (("high", 0.4), ("low", 0.05))),
+        "Amax": Distribution("loguniform", (("high", 2.0), ("low", 0.5))),
+    }
+    model = build(data, cvsjax.preset("imi"), ("Ks", "dc", "Amax"), priors=priors)
+    assert model.bounds == {"dc": (0.05, 0.4), "Amax": (0.5, 2.0)}
+    d = len(model.labels)  # Ks, dc, Amax, shift
+
+    def sums(z, y):
+        return np.zeros((len(z), 1)), np.zeros((len(z), 1, d)), np.ones(len(z), bool)
+
+    lik = Likelihood(
+        sums=sums, advance=lambda z, y: y, counts=(1.0,), scale_index=(-1,), state_size=1
+    )
+    z0 = np.zeros((4, d)) + np.array([math.log(0.05), 0.0, 0.0, 0.0])
+    ch = sample(
+        lik,
+        model.log_prior,
+        z0,
+        np.zeros((4, 1)),
+        np.diag([0.25, 1.0, 1.0, 0.0025]),
+        warmup=100,
+        draws=1000,
+        seed=1,
+        block=50,
+        progress=False,
+    )
+    v = model.values(ch.positions)
+    assert set(v) == {"Ks", "dc", "Amax", "shift"}
+    ks = stats.kstest
+    assert ks(np.log(v["Ks"].ravel() / 0.05), stats.norm(0, 0.5).cdf).statistic < 0.05
+    assert ks(v["dc"].ravel(), stats.uniform(0.05, 0.35).cdf).statistic < 0.05
+    assert ks(np.log(v["Amax"].ravel()), stats.uniform(np.log(0.5), np.log(4)).cdf).statistic < 0.05
+    assert ks(v["shift"].ravel(), stats.norm(0, 0.05).cdf).statistic < 0.05
+
+
+def test_default_priors_are_centred_on_the_preset():
+    p = cvsjax.preset("imi")
+    pri = default_priors(p, ("Ks", "dc"))
+    assert pri["Ks"] == Distribution("lognormal", (("median", p.Ks), ("sigma", 0.5)))
+    assert pri["dc"].kind == "uniform" and pri["dc"].support == (0.0, 1.0)
+
+
+def test_priors_file_is_read_and_checked(tmp_path):
+    f = tmp_path / "p.toml"
+    f.write_text(
+        '[priors]\nKs = { dist = "normal", mean = 0.04, std = 0.01, low = 0.0, '
+        'high = 0.1 }\n[noise]\nP_lv = { dist = "lognormal", median = 2, sigma = 1 }\n'
+    )
+    priors, noise = load_priors(f)
+    assert priors["Ks"].support == (0.0, 0.1) and set(noise) == {"P_lv"}
+    data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
+    model = build(data, cvsjax.preset("imi"), ("Ks",), priors=priors, noise=noise)
+    assert model.labels == ("Ks", "shift", "sigma_P_lv")
+    assert model.stated_sigma["P_lv"] == pytest.approx(
+        json.load(open(os.path.join(ROOT, "data", "imi_a_noisy.json")))["noise"]["P_lv"]
+    )
+    with pytest.raises(ConfigError, match="'omega', which is not fitted"):
+        build(data, cvsjax.preset("imi"), ("Ks",), priors={"omega": priors["Ks"]})
