@@ -385,6 +385,35 @@ class Sensitivity:
         )  # fmt: skip
 
 
+def _jacobian_in_ln_theta(problem: Problem, u, y_star, observations, smoothing):
+    """(r, dr / d ln(theta), (steady state, ok)) of the log-space `problem` at `u` = ln(theta),
+    warm from its steady state `y_star` (1 x states). Where every value lies well inside
+    the bounds of `fit`'s transforms, by the compiled Jacobian of a fit of these names and
+    observations: the problem as `identification.problem.prepare` builds it (its bounded
+    transforms, a time shift held at 0, its beat limit, which a converged warm start does
+    not reach), the columns scaled by d u / d ln(theta) and the shift's dropped; one
+    compilation then serves fits and analyses alike. Otherwise by `problem`'s own."""
+    calls = batched(STARTS)
+    k = len(problem.names)
+    theta = np.exp(np.asarray(u, float))
+    fitted = Transform.for_names(problem.names)
+    lo, hi = np.asarray(fitted.lows), np.asarray(fitted.highs)
+    margin = 1e-2 * (hi - lo)
+    inside = ~fitted.bounded | ((theta > lo + margin) & (theta < hi - margin))
+    if not inside.all():
+        r, jac, aux = calls.jacobian(problem, jnp.asarray(u)[None], y_star, observations,
+                                     smoothing)  # fmt: skip
+        return np.asarray(r[0]), np.asarray(jac[0]), aux
+    shift = bool(problem.signals)
+    fit_problem = Problem(problem.base, problem.names, problem.signals, fitted, shift,
+                          problem.scalars, problem.tol, solver=problem.solver)  # fmt: skip
+    v = np.concatenate([fitted.to_u(theta), [0.0] if shift else []])
+    r, jac, aux = calls.jacobian(fit_problem, jnp.asarray(v)[None], y_star, observations,
+                                 smoothing)  # fmt: skip
+    du_dln = theta / fitted.dtheta_du(v[:k])  # 1 for a log transform
+    return np.asarray(r[0]), np.asarray(jac[0])[:, :k] * du_dln, aux
+
+
 def observation_jacobian(
     params: Parameters,
     names: Sequence[str],
@@ -455,8 +484,7 @@ def observation_jacobian(
     _, (y_star, ok) = calls.residuals(
         problem, u1, initial_state(params)[None], observations, smoothing
     )
-    r, jac, (y_star, ok_jac) = calls.jacobian(problem, u1, y_star, observations, smoothing)
-    r, jac = np.asarray(r[0]), np.asarray(jac[0])
+    r, jac, (y_star, ok_jac) = _jacobian_in_ln_theta(problem, u, y_star, observations, smoothing)
     ok = bool(ok[0]) and bool(ok_jac[0])
     if not (ok and np.isfinite(r).all() and np.isfinite(jac).all()):
         raise RuntimeError(
