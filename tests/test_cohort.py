@@ -306,8 +306,10 @@ def _sweep(config, out, *extra):
 
 
 def test_sweep_killed_then_resumed_equals_an_uninterrupted_run(tmp_path):
+    """The uninterrupted run starts once the killed one has saved a chunk, beside the
+    resumed one: both then load the compiled sweep that the killed one exported, where two
+    runs started together compiled it twice on the same cores."""
     config = _write(tmp_path, GOOD)  # 6 members, 3 chunks of 2
-    whole = _sweep(config, tmp_path / "whole")
     killed_dir = tmp_path / "killed"
     killed = _sweep(config, killed_dir)
     first = killed_dir / cohort.CHUNK_DIR / "chunk_00000.csv"
@@ -319,6 +321,7 @@ def test_sweep_killed_then_resumed_equals_an_uninterrupted_run(tmp_path):
     saved = sorted(os.listdir(killed_dir / cohort.CHUNK_DIR))
     assert killed.returncode == -signal.SIGKILL and 1 <= len(saved) < 3, saved
     assert not (killed_dir / "cohort.csv").exists()
+    whole = _sweep(config, tmp_path / "whole")
     resumed = _sweep(config, killed_dir, "--resume")
     for proc in (whole, resumed):
         _, err = proc.communicate(timeout=600)
