@@ -10,7 +10,17 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from cvsjax.files import atomic_write_text  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS.md")
-ORDER = ("targets", "house", "steady_state", "native", "model_family", "profile", "fit", "cohort")
+ORDER = (
+    "targets",
+    "house",
+    "steady_state",
+    "native",
+    "model_family",
+    "profile",
+    "fit",
+    "posterior",
+    "cohort",
+)
 
 
 def update_section(name: str, text: str, path: str = RESULTS) -> None:

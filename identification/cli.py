@@ -124,9 +124,12 @@ def cmd_posterior(args, h) -> int:
     result = posterior(
         data, params, names, priors=priors, noise=noise, chains=args.chains, draws=args.draws,
         warmup=args.warmup, seed=args.seed, checkpoint=checkpoint, resume=args.resume,
-        beats=args.beats,
+        beats=args.beats, where=f"posterior: {args.priors}" if args.priors else "posterior",
     )  # fmt: skip
     written = result.save(args.out)
+    for path in (checkpoint, checkpoint + ".fit.npz"):  # the outputs hold everything now
+        if os.path.exists(path):
+            os.remove(path)
     print(result.summary_text())
     print("wrote " + ", ".join(os.path.basename(p) for p in written.values()) + f" to {args.out}")
     return 0
@@ -282,8 +285,8 @@ def register(sub, helpers) -> None:
                    help="comma-separated signals whose noise std is sampled (default: the "
                    "sidecar's sigma is taken as known)")  # fmt: skip
     p.add_argument("--chains", type=int, default=4, help="chains, run vmapped (4)")
-    p.add_argument("--draws", type=int, default=250, help="draws kept per chain (250)")
-    p.add_argument("--warmup", type=int, default=200, help="adaptation draws per chain (200)")
+    p.add_argument("--draws", type=int, default=200, help="draws kept per chain (200)")
+    p.add_argument("--warmup", type=int, default=150, help="adaptation draws per chain (150)")
     p.add_argument("--seed", type=int, default=0, help="seed of the starts and chains (0)")
     p.add_argument("--beats", choices=("auto", "record", "ensemble", "each"),
                    help="as for cvsjax fit")  # fmt: skip

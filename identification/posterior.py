@@ -471,8 +471,8 @@ def posterior(
     priors: Mapping[str, Distribution] | None = None,
     noise: Mapping[str, Distribution] | Sequence[str] = (),
     chains: int = 4,
-    draws: int = 250,
-    warmup: int = 200,
+    draws: int = 200,
+    warmup: int = 150,
     seed: int = 0,
     block: int = 10,
     fit_result: FitResult | None = None,
@@ -480,15 +480,17 @@ def posterior(
     resume: bool = False,
     progress: bool = True,
     beats: str | None = None,
+    where: str = "posterior",
 ) -> PosteriorResult:
     """NUTS posterior of `names` given `data` (module docstring): `chains` chains (run
     vmapped), each `warmup` adaptation draws and `draws` kept, from Laplace draws around
     the optimum of `fit_result` (default: a fit run here, `identification.fit.fit`, with
     the priors' bounds); `seed` sets the starts and the chains. `checkpoint`, `resume`:
     as `identification.nuts.sample`; the fit's optimum is kept in the checkpoint's
-    folder so that a resumed run does not fit again."""
+    folder so that a resumed run does not fit again. `where` starts the errors about the
+    priors (e.g. "posterior: priors.toml")."""
     t0 = time.perf_counter()
-    model = build(data, params, names, priors=priors, noise=noise, beats=beats)
+    model = build(data, params, names, priors=priors, noise=noise, beats=beats, where=where)
     problem = model.problem
     if fit_result is None:
         fit_result = _fit_once(data, params, names, model, checkpoint, resume, progress, beats)

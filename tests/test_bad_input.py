@@ -16,6 +16,7 @@ import cvsjax
 from cvsjax.data import DataError, load_csv
 from cvsjax.patient import load_patient
 from identification.cohort import ConfigError, load_sweep_config
+from identification.posterior import build, load_priors
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOC = os.path.join(ROOT, "docs", "bad_input.md")
@@ -108,6 +109,27 @@ CONFIGS = [
     ("sweep-set-option-number", "[set] of an option to a number", TOML_OK + "[set]\natria = 1\n",
      ConfigError, ["s.toml", "[set] atria = 1", "none, active"]),
 ]  # fmt: skip
+
+PRIOR_OK = '[priors]\nKs = { dist = "lognormal", median = 0.05, sigma = 0.5 }\n'
+
+PRIORS = [
+    ("priors-not-toml", "priors file that is not TOML", "[priors]\nKs = lognormal\n", ConfigError,
+     ["p.toml", "not valid TOML"]),
+    ("priors-unknown-table", "a table other than [priors] and [noise]", "[prior]\nKs = 1\n", ConfigError,
+     ["p.toml", "[prior]", "did you mean 'priors'"]),
+    ("priors-unknown-dist", "a distribution that does not exist", PRIOR_OK.replace('"lognormal"', '"lognorm"'), ConfigError,
+     ["p.toml", "[priors] Ks", "'lognorm'", "did you mean 'lognormal'"]),
+    ("priors-missing-key", "a distribution without its parameters", '[priors]\nKs = { dist = "normal", mean = 0.05 }\n', ConfigError,
+     ["p.toml", "[priors] Ks", "needs std"]),
+    ("priors-not-fitted", "a prior for a parameter that is not fitted", PRIOR_OK.replace("Ks =", "omega ="), ConfigError,
+     ["p.toml", "'omega', which is not fitted", "Ks"]),
+    ("priors-negative-support", "a normal prior below 0 on a positive parameter", '[priors]\nKs = { dist = "normal", mean = 0.05, std = 0.1 }\n', ConfigError,
+     ["p.toml", "prior of Ks", "mean = 0.05", "below 0", "low >= 0"]),
+    ("priors-noise-unknown-signal", "a noise prior for a signal that is not fitted", '[noise]\nP_ra = { dist = "lognormal", median = 1, sigma = 1 }\n', ConfigError,
+     ["p.toml", "noise of 'P_ra'", "not a fitted signal", "P_lv"]),
+]  # fmt: skip
+"""Priors files given to `cvsjax posterior --fit Ks` on data/imi_a_noisy.csv: (id, what,
+file text, error, must appear)."""
 
 CATH = "t [s],P_lv [mmHg],P_ao [mmHg]\n0,5,80\n0.002,6,81\n0.004,7,82\n"
 ECHO = "t [s],v_mt [cm/s],A_mt [cm^2]\n0,10,2\n0.002,11,\n0.004,12,2.1\n"
@@ -227,6 +249,10 @@ CLI = [
      ["fit", "data/imi_atria_noisy.csv", "--preset", "imi", "--fit", "Ks"], ["imi_atria_noisy.csv", "'P_la'", "active atria", "--set atria=active"]),
     ("cli-no-a-wave-without-atria", "identifiability --without-a-wave of a model without atria",
      ["identifiability", "--preset", "imi", "--signals", "P_lv,Q_mt", "--names", "Ks", "--without-a-wave"], ["without_a_wave", "active atria"]),
+    ("cli-posterior-priors-missing", "posterior --priors naming a file that does not exist",
+     ["posterior", "data/imi_a_noisy.csv", "--preset", "imi", "--fit", "Ks", "--priors", "missing.toml"], ["missing.toml", "cannot read"]),
+    ("cli-posterior-noise-unknown", "posterior --noise-unknown of a signal the data has not",
+     ["posterior", "data/imi_a_noisy.csv", "--preset", "imi", "--fit", "Ks", "--noise-unknown", "P_ra"], ["--noise-unknown P_ra", "not a signal of the data", "P_lv"]),
 ]  # fmt: skip
 
 
@@ -257,7 +283,7 @@ RECORDINGS = [
 ]  # fmt: skip
 """Recordings given to `cvsjax fit`: (id, what, files, fit arguments, must appear)."""
 
-CASES = [c[0] for c in PARAMS + DATA + CONFIGS + PATIENTS + CLI + RECORDINGS]
+CASES = [c[0] for c in PARAMS + DATA + CONFIGS + PRIORS + PATIENTS + CLI + RECORDINGS]
 
 
 @pytest.mark.parametrize("case", PARAMS, ids=[c[0] for c in PARAMS])
@@ -303,6 +329,24 @@ def test_sweep_configs(case, tmp_path):
     (tmp_path / "s.toml").write_text(text)
     with pytest.raises(error) as info:
         load_sweep_config(tmp_path / "s.toml")
+    _names_all(str(info.value), needles)
+
+
+@pytest.mark.parametrize("case", PRIORS, ids=[c[0] for c in PRIORS])
+def test_priors_files(case, tmp_path):
+    _, _, text, error, needles = case
+    (tmp_path / "p.toml").write_text(text)
+    data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
+    with pytest.raises(error) as info:
+        priors, noise = load_priors(tmp_path / "p.toml")
+        build(
+            data,
+            cvsjax.preset("imi"),
+            ("Ks",),
+            priors=priors,
+            noise=noise,
+            where=f"posterior: {tmp_path / 'p.toml'}",
+        )
     _names_all(str(info.value), needles)
 
 
@@ -369,7 +413,7 @@ def _table():
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for case in PARAMS + DATA + CONFIGS + PATIENTS + CLI + RECORDINGS:
+        for case in PARAMS + DATA + CONFIGS + PRIORS + PATIENTS + CLI + RECORDINGS:
             cid, what = case[0], case[1]
             try:
                 if case in PARAMS:
@@ -378,6 +422,8 @@ def _table():
                     test_data_files(case, _fresh(tmp, cid))
                 elif case in CONFIGS:
                     test_sweep_configs(case, _fresh(tmp, cid))
+                elif case in PRIORS:
+                    test_priors_files(case, _fresh(tmp, cid))
                 elif case in PATIENTS:
                     test_patient_files(case, _fresh(tmp, cid))
                 message = _message(case, _fresh(tmp, cid + "-m"))
@@ -411,6 +457,18 @@ def _message(case, tmp_path):
         elif case in CONFIGS:
             (tmp_path / "s.toml").write_text(case[2])
             load_sweep_config(tmp_path / "s.toml")
+        elif case in PRIORS:
+            (tmp_path / "p.toml").write_text(case[2])
+            priors, noise = load_priors(tmp_path / "p.toml")
+            data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
+            build(
+                data,
+                cvsjax.preset("imi"),
+                ("Ks",),
+                priors=priors,
+                noise=noise,
+                where=f"posterior: {tmp_path / 'p.toml'}",
+            )
         elif case in PATIENTS:
             _write_patient_files(case, tmp_path)
             load_patient(tmp_path / case[3])
@@ -434,6 +492,7 @@ DOC_HEAD = """# Bad input: what cvsjax says
 Every case below is a test (`tests/test_bad_input.py`): the error type is asserted and
 the message must name the offending file, line, column, key or parameter. Regenerate
 this table with `python tests/test_bad_input.py > docs/bad_input.md` after adding a case.
+Priors files (`cvsjax posterior --priors`) are checked by `identification.posterior`.
 Command-line errors exit with status 2 and write no output files. Patient files (manifests,
 their sources, WFDB records) are checked through `cvsjax.patient.load_patient`, recordings
 given to a fit (beats, clocks, sampling) through `cvsjax fit`; the tests assert that nothing

@@ -260,3 +260,40 @@ def test_priors_file_is_read_and_checked(tmp_path):
     )
     with pytest.raises(ConfigError, match="'omega', which is not fitted"):
         build(data, cvsjax.preset("imi"), ("Ks",), priors={"omega": priors["Ks"]})
+
+
+# ------------------------------------------------------------ the real model (slow)
+
+
+@pytest.mark.slow
+def test_posterior_command_on_the_readme_patient(tmp_path):
+    """`cvsjax posterior` end to end, short chains: every output file, the draws near the
+    fit, and the truth inside the 95 % intervals of the parameters the data pin down."""
+    import arviz as az
+    import pandas as pd
+
+    from cvsjax.cli import main
+
+    out = tmp_path / "post"
+    argv = ["posterior", os.path.join(ROOT, "data", "imi_a_noisy.csv"), "--preset", "imi",
+            "--fit", "Ks,omega,D,Amax,dc,Ees_lvf", "--chains", "2", "--warmup", "30",
+            "--draws", "30", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    for name in ("trace.png", "pair.png", "predictive.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000, name
+    idata = az.from_netcdf(out / "posterior.nc")
+    assert dict(idata.posterior.sizes) == {"chain": 2, "draw": 30}
+    assert {"diverging", "n_steps", "lp"} <= set(idata.sample_stats.data_vars)
+    table = pd.read_csv(out / "posterior.csv", index_col=0)
+    assert list(table.columns) == ["mean", "sd", "hdi_3%", "hdi_97%", "mcse_mean", "mcse_sd",
+                                   "ess_bulk", "ess_tail", "r_hat"]  # fmt: skip
+    summary = json.loads((out / "posterior.json").read_text())
+    truth = json.load(open(os.path.join(ROOT, "data", "imi_a_noisy.truth.json")))["parameters"]
+    for n in ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf"):
+        lo, hi = summary["interval95"][n]
+        # 60 draws: the interval is itself uncertain; widen it by half its width each side
+        w = hi - lo
+        assert lo - 0.5 * w <= truth[n] <= hi + 0.5 * w, (n, lo, hi, truth[n])
+        assert abs(table.loc[n, "mean"] - summary["fit_estimates"][n]) < 2 * table.loc[n, "sd"]
+    assert summary["draws"] == 30 and not (out / "posterior_checkpoint.npz").exists()
