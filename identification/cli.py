@@ -285,8 +285,8 @@ def register(sub, helpers) -> None:
                    help="comma-separated signals whose noise std is sampled (default: the "
                    "sidecar's sigma is taken as known)")  # fmt: skip
     p.add_argument("--chains", type=int, default=4, help="chains, run vmapped (4)")
-    p.add_argument("--draws", type=int, default=200, help="draws kept per chain (200)")
-    p.add_argument("--warmup", type=int, default=150, help="adaptation draws per chain (150)")
+    p.add_argument("--draws", type=int, default=150, help="draws kept per chain (150)")
+    p.add_argument("--warmup", type=int, default=100, help="adaptation draws per chain (100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the starts and chains (0)")
     p.add_argument("--beats", choices=("auto", "record", "ensemble", "each"),
                    help="as for cvsjax fit")  # fmt: skip

@@ -11,9 +11,10 @@ times the stated one, so its log likelihood is -exp(-2 v) S_j / 2 - n_j v; the o
 gradient, so reverse mode (blackjax's `jax.value_and_grad`) never differentiates the model:
 the model's own derivatives (forward mode through the steady state) give it.
 
-Warmup: dual averaging of each chain's step size (target acceptance 0.8) with the inverse
-mass matrix given (a Gauss-Newton covariance), re-estimated once from the pooled first
-half of warmup (shrunk towards the given one) when `adapt_mass`. Draws are made in blocks
+Warmup: dual averaging of one step size for all chains (their mean acceptance, target 0.8;
+vmapped chains move in lockstep, so a chain of smaller step would set the pace of all),
+with the inverse mass matrix given (a Gauss-Newton covariance), re-estimated once from the
+pooled first half of warmup (shrunk towards the given one) when `adapt_mass`. Draws are made in blocks
 of `block` (one compiled `lax.scan`); after each block the state is checkpointed, and a
 resumed run gives the same draws as one never stopped.
 """
@@ -143,8 +144,8 @@ def sample(
     y0: np.ndarray,
     inverse_mass: np.ndarray,
     *,
-    warmup: int = 150,
-    draws: int = 200,
+    warmup: int = 100,
+    draws: int = 150,
     seed: int = 0,
     block: int = 10,
     adapt_mass: bool = True,
@@ -182,14 +183,11 @@ def sample(
     def init(z, y):
         return jax.vmap(lambda zi, yi: blackjax.nuts.init(zi, lambda q: density(q, yi)))(z, y)
 
-    def one_chain(k, state, y, da, step, inv_mass, adapt):
+    def one_chain(k, state, y, step, inv_mass):
         state, info = kernel(
             k, state, lambda q: density(q, y), step, inv_mass, max_num_doublings=MAX_DOUBLINGS
         )
         y = jnp.where(jnp.isfinite(state.logdensity), advance(state.position, y)[0], y)
-        if adapt:
-            da = da_update(da, info.acceptance_rate)
-            step = jnp.exp(da.log_step_size)
         stats = (
             info.acceptance_rate,
             info.is_divergent,
@@ -197,15 +195,17 @@ def sample(
             info.num_trajectory_expansions,
             info.energy,
         )
-        return state, y, da, step, stats
+        return state, y, stats
 
     def run_block(keys, state, y, da, step, inv_mass, adapt):
         def body(carry, k):
             state, y, da, step = carry
-            out = jax.vmap(one_chain, in_axes=(0, 0, 0, 0, 0, None, None))(
-                k, state, y, da, step, inv_mass, adapt
+            state, y, stats = jax.vmap(one_chain, in_axes=(0, 0, 0, 0, None))(
+                k, state, y, step, inv_mass
             )
-            state, y, da, step, stats = out
+            if adapt:  # one step size for all chains: the slowest chain sets a block's pace
+                da = da_update(da, jnp.mean(stats[0]))
+                step = jnp.full_like(step, jnp.exp(da.log_step_size))
             return (state, y, da, step), (state.position, y, state.logdensity, *stats)
 
         return jax.lax.scan(body, (state, y, da, step), keys)
@@ -220,7 +220,7 @@ def sample(
 
     total = warmup + draws
     half = block * max(1, warmup // (2 * block))  # the first warmup window
-    step0 = np.full(chains, 1.0 / d**0.25)
+    step0 = np.full(chains, 1.0 / d**0.25)  # one value, per chain for the kernel
     state = dict(
         done=0,
         z=z0,
@@ -256,18 +256,26 @@ def sample(
             state["inv_mass"] = _shrunk(state["first"], state["inv_mass"])
             state["da"] = _da_array(da_init, state["step"])
         da = type(da_init(step0))(*[jnp.asarray(x) for x in state["da"]])
-        (hmc, y, da, step), out = blocks[adapt](
-            keys_for(i),
-            hmc,
-            jnp.asarray(state["y"]),
-            da,
-            jnp.asarray(state["step"]),
-            jnp.asarray(state["inv_mass"]),
-            adapt,
-        )
+        try:
+            (hmc, y, da, step), out = blocks[adapt](
+                keys_for(i),
+                hmc,
+                jnp.asarray(state["y"]),
+                da,
+                jnp.asarray(state["step"]),
+                jnp.asarray(state["inv_mass"]),
+                adapt,
+            )
+        except Exception as err:  # Ctrl-C inside the host call reaches us wrapped by XLA
+            if "KeyboardInterrupt" not in str(err):
+                raise
+            bar.close()
+            where = f"; {i} draws saved in {checkpoint}: --resume goes on" if checkpoint else ""
+            sys.stderr.write(f"\nposterior: interrupted{where}\n")
+            raise KeyboardInterrupt from None
         pos, ys, lp, acc, div, n, depth, energy = (np.asarray(x) for x in out)
         if adapt and i + block == warmup:  # the averaged step of dual averaging from now on
-            step = da_final(da)
+            step = jnp.full(chains, da_final(da))
         state.update(
             y=np.asarray(y),
             step=np.asarray(step),
@@ -309,9 +317,8 @@ def sample(
 
 
 def _da_array(da_init, step) -> np.ndarray:
-    """Dual averaging started at each chain's `step`, as a (fields, chains) float array."""
-    da = jax.vmap(da_init)(jnp.asarray(step))
-    return np.stack([np.asarray(x, float) for x in da])
+    """Dual averaging started at the chains' (common) `step`, as a (fields,) float array."""
+    return np.array([float(x) for x in da_init(float(np.asarray(step).reshape(-1)[0]))])
 
 
 def _shrunk(first: np.ndarray, given: np.ndarray) -> np.ndarray:

@@ -254,10 +254,14 @@ def build(
     smoothing: Smoothing | None = None,
     beats: str | None = None,
     where: str = "posterior",
+    tol: float = 1e-6,
+    solver=None,
 ) -> Model:
     """The `Model` of the posterior of `names` given `data` (as `fit` takes them). `priors`:
     name -> Distribution replacing `default_priors` (a fitted shift "shift"); `noise`: the
-    signals whose noise std is unknown, a sequence (default priors) or signal -> prior."""
+    signals whose noise std is unknown, a sequence (default priors) or signal -> prior.
+    `tol`, `solver`: the steady state's tolerance and integrator (as `fit`; both traced, so
+    other values reuse the compiled model)."""
     names = tuple(names)
     given = dict(priors or {})
     for n in given:
@@ -267,7 +271,7 @@ def build(
             )
     all_priors = {**default_priors(params, names), SHIFT: SHIFT_PRIOR, **given}
     bounds = _bounds_of(all_priors, names, where)
-    options = dict(bounds=bounds)
+    options = dict(bounds=bounds, tol=tol, solver=solver)
     if isinstance(data, Patient):
         setup = prepare_recording(data, params, names, beats=beats, **options)
     else:
@@ -471,8 +475,8 @@ def posterior(
     priors: Mapping[str, Distribution] | None = None,
     noise: Mapping[str, Distribution] | Sequence[str] = (),
     chains: int = 4,
-    draws: int = 200,
-    warmup: int = 150,
+    draws: int = 150,
+    warmup: int = 100,
     seed: int = 0,
     block: int = 10,
     fit_result: FitResult | None = None,

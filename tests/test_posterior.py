@@ -267,8 +267,8 @@ def test_priors_file_is_read_and_checked(tmp_path):
 
 @pytest.mark.slow
 def test_posterior_command_on_the_readme_patient(tmp_path):
-    """`cvsjax posterior` end to end, short chains: every output file, the draws near the
-    fit, and the truth inside the 95 % intervals of the parameters the data pin down."""
+    """`cvsjax posterior` end to end, short chains, Q_mt's noise std sampled: every output
+    file, the draws near the fit, the truth inside the 95 % intervals."""
     import arviz as az
     import pandas as pd
 
@@ -277,7 +277,7 @@ def test_posterior_command_on_the_readme_patient(tmp_path):
     out = tmp_path / "post"
     argv = ["posterior", os.path.join(ROOT, "data", "imi_a_noisy.csv"), "--preset", "imi",
             "--fit", "Ks,omega,D,Amax,dc,Ees_lvf", "--chains", "2", "--warmup", "30",
-            "--draws", "30", "--out", str(out)]  # fmt: skip
+            "--draws", "30", "--noise-unknown", "Q_mt", "--out", str(out)]  # fmt: skip
     assert main(argv) == 0
     for name in ("trace.png", "pair.png", "predictive.png"):
         data = (out / name).read_bytes()
@@ -297,3 +297,39 @@ def test_posterior_command_on_the_readme_patient(tmp_path):
         assert lo - 0.5 * w <= truth[n] <= hi + 0.5 * w, (n, lo, hi, truth[n])
         assert abs(table.loc[n, "mean"] - summary["fit_estimates"][n]) < 2 * table.loc[n, "sd"]
     assert summary["draws"] == 30 and not (out / "posterior_checkpoint.npz").exists()
+    # the sampled noise std of Q_mt against the one the synthetic data were made with
+    stated = json.load(open(os.path.join(ROOT, "data", "imi_a_noisy.json")))["noise"]["Q_mt"]
+    lo, hi = summary["interval95"]["sigma_Q_mt"]
+    assert lo - 0.5 * (hi - lo) <= stated <= hi + 0.5 * (hi - lo), (lo, hi, stated)
+    assert table.loc["sigma_Q_mt", "mean"] == pytest.approx(stated, rel=0.1)
+
+
+def test_the_model_log_density_gradient_matches_central_differences():
+    """The sampler's gradient (host Jacobian through the custom JVP, reverse mode) against
+    central differences of the log density computed from the fit's residuals directly, at
+    tight tolerances (traced: the fit's compiled functions are reused)."""
+    from cvsjax.solver import Rodas4
+    from identification.nuts import log_density_fn
+    from identification.problem import STARTS, batched
+
+    six = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
+    data = load_csv(os.path.join(ROOT, "data", "imi_a_clean.csv"))
+    model = build(data, cvsjax.preset("imi"), six, tol=1e-11,
+                  solver=Rodas4(rtol=1e-10, atol=1e-10))  # fmt: skip
+    truth = json.load(open(os.path.join(ROOT, "data", "imi_a_clean.truth.json")))["parameters"]
+    z = np.concatenate([model.problem.transform.to_u([truth[n] for n in six]), [0.0]])
+    z = z + 0.01 * np.array([1, -1, 1, -1, 1, -1, 0.1])  # off the optimum: a real gradient
+    y = np.asarray(cvsjax.simulate(model.problem.params_at(z), tol=1e-11, max_beats=400).y_start)
+    density = log_density_fn(model.likelihood(), model.log_prior, len(z))
+    grad = jax.vmap(jax.grad(density))(jnp.asarray(z[None]), jnp.asarray(y[None]))[0]
+    residuals = batched(STARTS).residuals
+
+    def log_density(v):
+        r, _ = residuals(model.problem, jnp.asarray(v[None]), jnp.asarray(y[None]),
+                         model.setup.observations, model.smoothing)  # fmt: skip
+        return -0.5 * float(np.sum(np.asarray(r) ** 2)) + float(model.log_prior(jnp.asarray(v)))
+
+    h = 1e-5
+    fd = np.array([(log_density(z + h * e) - log_density(z - h * e)) / (2 * h)
+                   for e in np.eye(len(z))])  # fmt: skip
+    np.testing.assert_allclose(np.asarray(grad), fd, rtol=1e-5, atol=1e-5 * np.abs(fd).max())
