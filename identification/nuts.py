@@ -14,9 +14,9 @@ the model's own derivatives (forward mode through the steady state) give it.
 Warmup: dual averaging of one step size for all chains (their mean acceptance, target 0.8;
 vmapped chains move in lockstep, so a chain of smaller step would set the pace of all),
 with the inverse mass matrix given (a Gauss-Newton covariance), re-estimated once from the
-pooled first half of warmup (shrunk towards the given one) when `adapt_mass`. Draws are made in blocks
-of `block` (one compiled `lax.scan`); after each block the state is checkpointed, and a
-resumed run gives the same draws as one never stopped.
+pooled first half of warmup (shrunk towards the given one) when `adapt_mass`. Draws are
+made in blocks of `block` (one compiled `lax.scan`); after each block the state is
+checkpointed, and a resumed run gives the same draws as one never stopped.
 """
 
 from __future__ import annotations
