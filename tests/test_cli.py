@@ -118,7 +118,7 @@ def test_fit_command_names_a_missing_file(tmp_path, capsys):
 
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-PLUGIN_COMMANDS = ("synth", "fit", "sweep", "sensitivity", "identifiability")
+PLUGIN_COMMANDS = ("synth", "fit", "posterior", "sweep", "sensitivity", "identifiability")
 
 
 def test_the_parser_and_help_load_no_jax():
