@@ -319,7 +319,8 @@ def test_the_model_log_density_gradient_matches_central_differences():
     truth = json.load(open(os.path.join(ROOT, "data", "imi_a_clean.truth.json")))["parameters"]
     z = np.concatenate([model.problem.transform.to_u([truth[n] for n in six]), [0.0]])
     z = z + 0.01 * np.array([1, -1, 1, -1, 1, -1, 0.1])  # off the optimum: a real gradient
-    y = np.asarray(cvsjax.simulate(model.problem.params_at(z), tol=1e-11, max_beats=400).y_start)
+    p = model.problem.params_at(z)  # the warm start: the smooth law, as the likelihood
+    y = np.asarray(cvsjax.simulate(p, valve_law="smooth", tol=1e-10, max_beats=400).y_start)
     density = log_density_fn(model.likelihood(), model.log_prior, len(z))
     grad = jax.vmap(jax.grad(density))(jnp.asarray(z[None]), jnp.asarray(y[None]))[0]
     residuals = batched(STARTS).residuals
