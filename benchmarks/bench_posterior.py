@@ -57,7 +57,7 @@ def gradient_costs(summary):
     est = summary["fit_estimates"]
     u = np.concatenate([problem.transform.to_u([est[n] for n in SIX]), [est["shift"]]])
     params = problem.params_at(u)
-    y = np.asarray(cvsjax.simulate(params).y_start)
+    y = np.asarray(cvsjax.simulate(params, valve_law="smooth").y_start)
     out = {}
     rng = np.random.default_rng(0)
     for chains in (4, 1):
