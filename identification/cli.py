@@ -105,7 +105,7 @@ def cmd_fit(args, h) -> int:
 
 
 def cmd_posterior(args, h) -> int:
-    from identification.posterior import CHECKPOINT, load_priors, posterior
+    from identification.posterior import CHECKPOINT, checkpoint_files, load_priors, posterior
 
     data = _load_patient(args, h)
     params = h.params_from_args(args)
@@ -127,7 +127,7 @@ def cmd_posterior(args, h) -> int:
         beats=args.beats, where=f"posterior: {args.priors}" if args.priors else "posterior",
     )  # fmt: skip
     written = result.save(args.out)
-    for path in (checkpoint, checkpoint + ".fit.npz"):  # the outputs hold everything now
+    for path in checkpoint_files(checkpoint):  # the outputs hold everything now
         if os.path.exists(path):
             os.remove(path)
     print(result.summary_text())

@@ -231,7 +231,7 @@ def sample(
         warm_div=0,
         record=np.zeros((chains, draws, d)),
         record_y=np.zeros((chains, draws, y0.shape[1])),
-        stats=np.zeros((7, chains, draws)),
+        stats=np.zeros((6, chains, draws)),  # lp, accept, diverging, n_steps, depth, energy
         first=np.zeros((chains, half, d)),
         seconds=0.0,
     )

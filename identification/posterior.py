@@ -381,18 +381,17 @@ class PosteriorResult:
 
     def laplace(self) -> tuple[dict[str, float], np.ndarray]:
         """The Laplace approximation in the labels' values: means and covariance, the z
-        covariance mapped by the transforms' derivatives."""
-        z = self.laplace_z
-        vals = self.model.values(z)
-        eps = 1e-6
-        d = len(z)
-        jac = np.zeros((d, d))
-        for j in range(d):
-            dz = np.zeros(d)
-            dz[j] = eps
-            up, down = self.model.values(z + dz), self.model.values(z - dz)
-            jac[:, j] = [(up[n] - down[n]) / (2 * eps) for n in self.labels]
-        return {n: float(vals[n]) for n in self.labels}, jac @ self.laplace_cov_z @ jac.T
+        covariance mapped by the transforms' derivatives (each label depends on its own z:
+        a diagonal Jacobian)."""
+        model, z = self.model, self.laplace_z
+        vals = model.values(z)
+        k = len(model.problem.names)
+        scale = np.ones(len(z))
+        scale[:k] = model.problem.transform.dtheta_du(z[:k])
+        for j, s in enumerate(model.noise_signals, start=model.n_u):
+            scale[j] = vals[f"sigma_{s}"]  # sigma = stated exp(v)
+        cov = scale[:, None] * self.laplace_cov_z * scale[None, :]
+        return {n: float(vals[n]) for n in self.labels}, cov
 
     def save(self, out) -> dict[str, str]:
         """Write posterior.nc, posterior.csv, posterior.json, trace.png, pair.png and
@@ -540,6 +539,13 @@ def posterior(
     )
 
 
+def checkpoint_files(checkpoint) -> tuple[str, str]:
+    """The files a run with `checkpoint` keeps until its outputs are written: the sampler's
+    state and the fit's optimum beside it."""
+    checkpoint = os.fspath(checkpoint)
+    return checkpoint, checkpoint + ".fit.npz"
+
+
 def _describe(model: Model) -> str:
     """What the checkpoint must match beyond the sampler's arguments: labels and priors."""
     return "|".join(f"{n}:{model.priors[n].describe()}" for n in model.labels)
@@ -548,7 +554,7 @@ def _describe(model: Model) -> str:
 def _fit_once(data, params, names, model, checkpoint, resume, progress, beats) -> FitResult:
     """The fit the chains start from; with a checkpoint, its optimum is saved beside it
     (fit.json-like) and reused by a resumed run."""
-    saved = None if checkpoint is None else os.fspath(checkpoint) + ".fit.npz"
+    saved = None if checkpoint is None else checkpoint_files(checkpoint)[1]
     if resume and saved is not None and os.path.exists(saved):
         with np.load(saved) as f:
             est = json.loads(str(f["estimates"]))

@@ -336,18 +336,17 @@ def test_sweep_configs(case, tmp_path):
 def test_priors_files(case, tmp_path):
     _, _, text, error, needles = case
     (tmp_path / "p.toml").write_text(text)
-    data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
     with pytest.raises(error) as info:
-        priors, noise = load_priors(tmp_path / "p.toml")
-        build(
-            data,
-            cvsjax.preset("imi"),
-            ("Ks",),
-            priors=priors,
-            noise=noise,
-            where=f"posterior: {tmp_path / 'p.toml'}",
-        )
+        _posterior_of_priors(tmp_path / "p.toml")
     _names_all(str(info.value), needles)
+
+
+def _posterior_of_priors(path):
+    """What `cvsjax posterior data/imi_a_noisy.csv --fit Ks --priors PATH` checks first."""
+    priors, noise = load_priors(path)
+    data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
+    build(data, cvsjax.preset("imi"), ("Ks",), priors=priors, noise=noise,
+          where=f"posterior: {path}")  # fmt: skip
 
 
 def _run_cli(argv, out):
@@ -459,16 +458,7 @@ def _message(case, tmp_path):
             load_sweep_config(tmp_path / "s.toml")
         elif case in PRIORS:
             (tmp_path / "p.toml").write_text(case[2])
-            priors, noise = load_priors(tmp_path / "p.toml")
-            data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
-            build(
-                data,
-                cvsjax.preset("imi"),
-                ("Ks",),
-                priors=priors,
-                noise=noise,
-                where=f"posterior: {tmp_path / 'p.toml'}",
-            )
+            _posterior_of_priors(tmp_path / "p.toml")
         elif case in PATIENTS:
             _write_patient_files(case, tmp_path)
             load_patient(tmp_path / case[3])
