@@ -285,7 +285,7 @@ def register(sub, helpers) -> None:
                    help="comma-separated signals whose noise std is sampled (default: the "
                    "sidecar's sigma is taken as known)")  # fmt: skip
     p.add_argument("--chains", type=int, default=4, help="chains, run vmapped (4)")
-    p.add_argument("--draws", type=int, default=150, help="draws kept per chain (150)")
+    p.add_argument("--draws", type=int, default=300, help="draws kept per chain (300)")
     p.add_argument("--warmup", type=int, default=100, help="adaptation draws per chain (100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the starts and chains (0)")
     p.add_argument("--beats", choices=("auto", "record", "ensemble", "each"),
@@ -294,7 +294,8 @@ def register(sub, helpers) -> None:
     p.add_argument("--resume", action="store_true",
                    help="go on from OUT/posterior_checkpoint.npz after a kill (the same "
                    "command otherwise): the same draws as a run never stopped")  # fmt: skip
-    p.set_defaults(func=command(cmd_posterior), average_beats=False, baseline=None)
+    # one_core=False: CVSJAX_ONE_CORE=1 would leave XLA one thread (identification.nuts)
+    p.set_defaults(func=command(cmd_posterior), average_beats=False, baseline=None, one_core=False)
     w = sub.add_parser(
         "sweep",
         help="simulate a virtual cohort described by a TOML config",

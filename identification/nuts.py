@@ -22,6 +22,7 @@ checkpointed, and a resumed run gives the same draws as one never stopped.
 from __future__ import annotations
 
 import dataclasses
+import glob
 import hashlib
 import os
 import sys
@@ -137,6 +138,51 @@ def _fingerprint(*items) -> str:
     return h.hexdigest()[:16]
 
 
+def xla_cpu_threads() -> int | None:
+    """The threads of XLA's CPU intra-op pool in this process (Linux: the threads named
+    tf_XLAEigen), None where that cannot be read. XLA sizes the pool from the cores the
+    process may use when its backend starts."""
+    jax.devices()  # the backend (and its pool) starts here if it has not yet
+    try:
+        names = [open(f).read().strip() for f in glob.glob("/proc/self/task/*/comm")]
+    except OSError:
+        return None
+    return names.count("tf_XLAEigen") or None
+
+
+def check_threads() -> None:
+    """`RuntimeError` where XLA's CPU pool has one thread: the model call runs on that
+    thread, inside the sampler's compiled loop, and its own computation would wait for a
+    free thread forever."""
+    threads = xla_cpu_threads()
+    if threads == 1:
+        raise RuntimeError(
+            "posterior: XLA's CPU thread pool has 1 thread in this process (it started on one "
+            "core: taskset -c N, CVSJAX_ONE_CORE=1 or a 1-CPU cpuset); the sampler calls the "
+            "model from inside its compiled loop and needs a second thread for it, or it "
+            "would wait forever. Start the process with at least 2 cores allowed (it may be "
+            "pinned to one core after JAX has started: docs/posterior.md)"
+        )
+
+
+def check_lengths(chains: int, warmup: int, draws: int, block: int = 10) -> None:
+    """`ValueError` naming the argument unless there is at least one chain, `warmup` and
+    `draws` are multiples of `block` and the warmup spans at least two blocks (the mass
+    matrix is re-estimated after the first half)."""
+    if chains < 1 or draws < block:
+        raise ValueError(
+            f"posterior: chains = {chains}, draws = {draws}: expected at least 1 chain and "
+            f"{block} draws"
+        )
+    if warmup % block or draws % block:
+        raise ValueError(
+            f"posterior: warmup = {warmup} and draws = {draws} must be multiples "
+            f"of the block of {block} draws"
+        )
+    if warmup < 2 * block:
+        raise ValueError(f"posterior: warmup = {warmup}: expected at least {2 * block}")
+
+
 def sample(
     likelihood: Likelihood,
     log_prior: Callable,
@@ -162,13 +208,8 @@ def sample(
     divergences, time left)."""
     z0, y0 = np.asarray(z0, float), np.asarray(y0, float)
     chains, d = z0.shape
-    if warmup % block or draws % block:
-        raise ValueError(
-            f"posterior: warmup = {warmup} and draws = {draws} must be multiples "
-            f"of the block of {block} draws"
-        )
-    if warmup < 2 * block:
-        raise ValueError(f"posterior: warmup = {warmup}: expected at least {2 * block}")
+    check_lengths(chains, warmup, draws, block)
+    check_threads()
     density = log_density_fn(likelihood, log_prior, d)
     advance = _host(likelihood.advance, (likelihood.state_size,))
     kernel = blackjax.nuts.build_kernel()
@@ -361,4 +402,12 @@ class _Progress:
             self.bar.close()
 
 
-__all__ = ["TARGET_ACCEPT", "MAX_DOUBLINGS", "Likelihood", "Chains", "log_density_fn", "sample"]
+__all__ = [
+    "TARGET_ACCEPT",
+    "MAX_DOUBLINGS",
+    "Likelihood",
+    "Chains",
+    "log_density_fn",
+    "check_lengths",
+    "sample",
+]

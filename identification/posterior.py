@@ -40,7 +40,7 @@ from cvsjax.smoothing import Smoothing
 
 from .distributions import ConfigError, Distribution
 from .fit import FitResult, finite_or_none, fit
-from .nuts import Chains, Likelihood, sample
+from .nuts import Chains, Likelihood, check_lengths, check_threads, sample
 from .problem import DEFAULT_BOUNDS, SHIFT, STARTS, batched, curves, prepare
 from .recording import prepare_recording
 
@@ -54,6 +54,11 @@ NOISE_PRIOR_SIGMA = 1.0
 default) sigma, this sigma of log."""
 CHECKPOINT = "posterior_checkpoint.npz"
 """The sampler's state in the output folder, after every block of draws (`--resume`)."""
+SAMPLER_SOLVER = cvsjax.Rodas4(rtol=1e-5, atol=1e-5)
+"""The integrator of the sampler's log density: Rodas4 at 1e-5 (the fit's default is 1e-6).
+1.7x faster per gradient; the log likelihood moves by at most ~0.01 against 1e-8 at draws of
+imi_a_noisy's posterior (docs/posterior.md), against differences of order 1 between draws
+(`tests/test_posterior.py` checks it)."""
 HDI_PROB = 0.94
 """Probability of the highest-density interval in `posterior.csv` (ArviZ's default)."""
 
@@ -255,13 +260,13 @@ def build(
     beats: str | None = None,
     where: str = "posterior",
     tol: float = 1e-6,
-    solver=None,
+    solver=SAMPLER_SOLVER,
 ) -> Model:
     """The `Model` of the posterior of `names` given `data` (as `fit` takes them). `priors`:
     name -> Distribution replacing `default_priors` (a fitted shift "shift"); `noise`: the
     signals whose noise std is unknown, a sequence (default priors) or signal -> prior.
-    `tol`, `solver`: the steady state's tolerance and integrator (as `fit`; both traced, so
-    other values reuse the compiled model)."""
+    `tol`, `solver`: the steady state's tolerance and integrator (default `SAMPLER_SOLVER`;
+    both traced, so other values reuse the compiled model)."""
     names = tuple(names)
     given = dict(priors or {})
     for n in given:
@@ -474,7 +479,7 @@ def posterior(
     priors: Mapping[str, Distribution] | None = None,
     noise: Mapping[str, Distribution] | Sequence[str] = (),
     chains: int = 4,
-    draws: int = 150,
+    draws: int = 300,
     warmup: int = 100,
     seed: int = 0,
     block: int = 10,
@@ -484,6 +489,7 @@ def posterior(
     progress: bool = True,
     beats: str | None = None,
     where: str = "posterior",
+    solver=SAMPLER_SOLVER,
 ) -> PosteriorResult:
     """NUTS posterior of `names` given `data` (module docstring): `chains` chains (run
     vmapped), each `warmup` adaptation draws and `draws` kept, from Laplace draws around
@@ -491,9 +497,13 @@ def posterior(
     the priors' bounds); `seed` sets the starts and the chains. `checkpoint`, `resume`:
     as `identification.nuts.sample`; the fit's optimum is kept in the checkpoint's
     folder so that a resumed run does not fit again. `where` starts the errors about the
-    priors (e.g. "posterior: priors.toml")."""
+    priors (e.g. "posterior: priors.toml"); `solver`: the log density's integrator (the fit
+    keeps its own default)."""
     t0 = time.perf_counter()
-    model = build(data, params, names, priors=priors, noise=noise, beats=beats, where=where)
+    check_lengths(chains, warmup, draws, block)  # before the fit, not after it
+    check_threads()
+    model = build(data, params, names, priors=priors, noise=noise, beats=beats, where=where,
+                  solver=solver)  # fmt: skip
     problem = model.problem
     if fit_result is None:
         fit_result = _fit_once(data, params, names, model, checkpoint, resume, progress, beats)
@@ -547,8 +557,11 @@ def checkpoint_files(checkpoint) -> tuple[str, str]:
 
 
 def _describe(model: Model) -> str:
-    """What the checkpoint must match beyond the sampler's arguments: labels and priors."""
-    return "|".join(f"{n}:{model.priors[n].describe()}" for n in model.labels)
+    """What the checkpoint must match beyond the sampler's arguments: labels, priors and the
+    integrator's tolerances."""
+    solver = model.problem.solver
+    tolerances = f"|{type(solver).__name__}:{float(solver.rtol):g},{float(solver.atol):g}"
+    return "|".join(f"{n}:{model.priors[n].describe()}" for n in model.labels) + tolerances
 
 
 def _fit_once(data, params, names, model, checkpoint, resume, progress, beats) -> FitResult:

@@ -334,3 +334,87 @@ def test_the_model_log_density_gradient_matches_central_differences():
     fd = np.array([(log_density(z + h * e) - log_density(z - h * e)) / (2 * h)
                    for e in np.eye(len(z))])  # fmt: skip
     np.testing.assert_allclose(np.asarray(grad), fd, rtol=1e-5, atol=1e-5 * np.abs(fd).max())
+
+
+def test_the_sampler_integrator_moves_the_log_likelihood_by_little():
+    """The log likelihood the sampler uses (`SAMPLER_SOLVER`, rtol 1e-5) against a tight
+    integration (rtol 1e-9, steady state 1e-10) at points around the truth of the README's
+    patient: far below the changes of order 1 that set the posterior's width."""
+    from cvsjax.solver import Rodas4
+    from identification.posterior import SAMPLER_SOLVER
+    from identification.problem import STARTS, batched
+
+    six = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
+    data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
+    fast = build(data, cvsjax.preset("imi"), six)
+    assert fast.problem.solver is SAMPLER_SOLVER
+    tight = build(data, cvsjax.preset("imi"), six, tol=1e-10,
+                  solver=Rodas4(rtol=1e-9, atol=1e-9))  # fmt: skip
+    truth = json.load(open(os.path.join(ROOT, "data", "imi_a_noisy.truth.json")))["parameters"]
+    z0 = np.concatenate([fast.problem.transform.to_u([truth[n] for n in six]), [0.0]])
+    y = np.asarray(cvsjax.simulate(fast.problem.params_at(z0), valve_law="smooth").y_start)
+    residuals = batched(STARTS).residuals
+    rng = np.random.default_rng(0)
+    moved = []
+    for z in z0 + 0.003 * rng.standard_normal((3, len(z0))):
+        chi2 = []
+        for m in (fast, tight):
+            r, _ = residuals(m.problem, jnp.asarray(z[None]), jnp.asarray(y[None]),
+                             m.setup.observations, m.smoothing)  # fmt: skip
+            chi2.append(float(np.sum(np.asarray(r) ** 2)))
+        moved.append(0.5 * abs(chi2[0] - chi2[1]))
+    assert max(moved) < 0.05, moved
+
+
+def test_laplace_in_values_and_departures_from_it():
+    """`PosteriorResult.laplace` maps the z covariance to the labels' values (delta method):
+    against the moments of Gaussian z draws pushed through the transforms; `departures`
+    names exactly the labels whose draws are wider, or shifted, by more than `DEPARTS`."""
+    from identification.posterior import PosteriorResult
+    from identification.posterior_plots import DEPARTS, departures
+
+    data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
+    model = build(data, cvsjax.preset("imi"), ("Ks", "dc"))
+    assert model.labels == ("Ks", "dc", "shift")
+    z_opt = np.concatenate([model.problem.transform.to_u([0.04, 0.16]), [0.0]])
+    sd = np.array([0.01, 0.02, 1e-4])
+    corr = np.array([[1.0, 0.6, 0.0], [0.6, 1.0, -0.3], [0.0, -0.3, 1.0]])
+    cov = sd[:, None] * corr * sd[None, :]
+    rng = np.random.default_rng(3)
+
+    def result_of(z):
+        draws = {n: v.reshape(4, -1) for n, v in model.values(z).items()}
+        return PosteriorResult(model=model, labels=model.labels, draws=draws, chains=None,
+                               fit=None, z_start=z_opt[None], laplace_z=z_opt,
+                               laplace_cov_z=cov, seconds=0.0)  # fmt: skip
+
+    z = rng.multivariate_normal(z_opt, cov, size=8000)
+    res = result_of(z)
+    mean, cov_values = res.laplace()
+    x = np.stack([res.draws[n].reshape(-1) for n in model.labels], axis=1)
+    se = np.sqrt(np.diag(cov_values) / len(x))  # Monte Carlo standard error of the means
+    assert np.all(np.abs([mean[n] for n in model.labels] - x.mean(axis=0)) < 4 * se)
+    np.testing.assert_allclose(np.sqrt(np.diag(cov_values)), x.std(axis=0), rtol=0.04)
+    np.testing.assert_allclose(np.corrcoef(x.T), cov_values / np.sqrt(
+        np.outer(np.diag(cov_values), np.diag(cov_values))), atol=0.05)  # fmt: skip
+    assert departures(res) == {}
+    wide = z_opt + (z - z_opt) * np.array([1.0, 1 + 2 * DEPARTS, 1.0])
+    assert set(departures(result_of(wide))) == {"dc"}
+    shifted = z + np.array([0.0, 0.0, 2 * DEPARTS * sd[2]])
+    assert set(departures(result_of(shifted))) == {"shift"}
+
+
+def test_a_process_started_on_one_core_is_refused_not_left_waiting():
+    """XLA sizes its CPU pool from the cores allowed when JAX starts; with one thread the
+    sampler's model call would wait on itself forever (docs/posterior.md, Threads), so
+    `check_threads` refuses with a message that says what to do."""
+    import subprocess
+    import sys
+
+    code = ("import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
+            "from identification.nuts import check_threads; check_threads()")  # fmt: skip
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)  # fmt: skip
+    assert run.returncode != 0
+    assert "XLA's CPU thread pool has 1 thread" in run.stderr
+    assert "at least 2 cores" in run.stderr
