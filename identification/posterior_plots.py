@@ -37,6 +37,8 @@ def departures(result) -> dict[str, str]:
 
 def plot_trace(result, path) -> None:
     """Per label: each chain's draws against iteration, and each chain's histogram."""
+    from matplotlib.ticker import MaxNLocator
+
     labels = result.labels
     k = len(labels)
     fig, axes = new_figure(
@@ -49,6 +51,7 @@ def plot_trace(result, path) -> None:
             axes[i, 1].hist(x[c], bins=30, histtype="step", color=f"C{c}", density=True)
         axes[i, 0].set_ylabel(_label(result, n), fontsize=8)
         axes[i, 1].set_yticks([])
+        axes[i, 1].xaxis.set_major_locator(MaxNLocator(3))
         div = np.flatnonzero(result.chains.diverging.any(axis=0))
         if div.size:
             axes[i, 0].plot(div, np.full(div.size, x.min()), "|", color="k", ms=6)
@@ -121,10 +124,14 @@ def plot_pair(result, path, max_points: int = 2000) -> None:
     save_figure(fig, path)
 
 
-def plot_predictive(result, path, n: int = 100) -> None:
-    """Per fitted signal: the data (dots), the model's 90 % band over `n` posterior draws
-    (dark) and the 90 % band of new data (model plus the noise, light), groups (beats)
-    one after another."""
+def plot_predictive(result, path, n: int = 100, noise_draws: int = 20) -> None:
+    """Per fitted signal, three panels, groups (beats) one after another: the data (dots)
+    and the posterior median model (line); the residuals (data minus that median) inside
+    the 90 % band of new data (each of `n` posterior draws plus `noise_draws` draws of the
+    noise); and the model's own 90 % band about its median, on its own scale (at the
+    data's noise it is far narrower than the noise)."""
+    from matplotlib.ticker import MaxNLocator
+
     from cvsjax.model import SIGNAL_UNITS
 
     from .posterior import predictive_curves
@@ -135,33 +142,57 @@ def plot_predictive(result, path, n: int = 100) -> None:
     values, sig = np.asarray(obs.values), np.asarray(obs.sigmas)
     rng = np.random.default_rng(0)
     signals = problem.signals
-    fig, axes = new_figure(len(signals), 1, figsize=(8, 1.9 * len(signals) + 0.6), squeeze=False)
+    fig, axes = new_figure(
+        len(signals), 3, figsize=(13, 1.9 * len(signals) + 0.8), squeeze=False,
+        gridspec_kw=dict(width_ratios=(3, 2, 2)),
+    )  # fmt: skip
     for i, s in enumerate(signals):
-        ax = axes[i, 0]
+        ax, res, band = axes[i]
         row = problem.row_of_signal[i]
         offset = 0.0
+        inside = total = 0
         for g in range(t.shape[0]):
+            first = g == 0
             used = np.isfinite(sig[g, i])
             tt = t[g, row][used] + offset
             curves = model_curves[:, g, i][:, used]
-            new = curves + noise[:, i, None] * rng.standard_normal(curves.shape)
-            lo, hi = np.quantile(new, [0.05, 0.95], axis=0)
-            ax.fill_between(
-                tt, lo, hi, color="C0", alpha=0.2, lw=0, label="90 % new data" if g == 0 else None
-            )
-            lo, hi = np.quantile(curves, [0.05, 0.95], axis=0)
-            ax.fill_between(
-                tt, lo, hi, color="C0", alpha=0.6, lw=0, label="90 % model" if g == 0 else None
-            )
-            ax.plot(
-                tt, values[g, i][used], ".", ms=1.5, color="0.3", label="data" if g == 0 else None
-            )
+            median = np.median(curves, axis=0)
+            eps = rng.standard_normal((noise_draws, *curves.shape))
+            new = (curves + noise[:, i, None] * eps).reshape(-1, curves.shape[-1])
+            data = values[g, i][used]
+            ax.plot(tt, data, ".", ms=1.5, color="0.55", label="data" if first else None)
+            ax.plot(tt, median, color="C3", lw=0.8, label="median model" if first else None)
+            lo, hi = np.quantile(new - median, [0.05, 0.95], axis=0)
+            res.fill_between(tt, lo, hi, color="C0", alpha=0.3, lw=0,
+                             label="90 % new data" if first else None)  # fmt: skip
+            res.plot(tt, data - median, ".", ms=1.5, color="0.4")
+            inside += int(np.sum((data - median >= lo) & (data - median <= hi)))
+            total += data.size
+            lo, hi = np.quantile(curves - median, [0.05, 0.95], axis=0)
+            band.fill_between(tt, lo, hi, color="C0", alpha=0.8, lw=0,
+                              label="90 % model" if first else None)  # fmt: skip
             if tt.size:
                 offset = tt[-1] + (tt[-1] - tt[0]) / max(tt.size - 1, 1)
-        ax.set_ylabel(f"{s} [{SIGNAL_UNITS[s]}]", fontsize=8)
-    axes[0, 0].legend(loc="upper right", fontsize=7)
-    axes[-1, 0].set_xlabel("t [s]" + (" (beats one after another)" if t.shape[0] > 1 else ""))
-    fig.suptitle(f"posterior predictive over {model_curves.shape[0]} draws", fontsize=10)
+        for a in (res, band):
+            a.axhline(0.0, color="C3", lw=0.6)
+            a.yaxis.set_major_locator(MaxNLocator(4))
+        unit = SIGNAL_UNITS[s]
+        ax.set_ylabel(f"{s} [{unit}]", fontsize=8)
+        res.set_ylabel(f"data - median [{unit}]", fontsize=8)
+        band.set_ylabel(f"model - median [{unit}]", fontsize=8)
+        if total:
+            res.set_title(f"{inside / total:.0%} of the data inside the 90 % band", fontsize=8)
+    axes[0, 0].legend(loc="upper right", fontsize=7, markerscale=4)
+    axes[0, 1].legend(loc="lower right", fontsize=7)
+    axes[0, 2].legend(loc="lower right", fontsize=7)
+    label = "t [s]" + (" (beats one after another)" if t.shape[0] > 1 else "")
+    for a in axes[-1]:
+        a.set_xlabel(label)
+    fig.suptitle(
+        f"posterior predictive over {model_curves.shape[0]} draws: data and median model; "
+        "residuals and new data; the model's own spread",
+        fontsize=10,
+    )
     save_figure(fig, path)
 
 
