@@ -19,6 +19,7 @@ ORDER = (
     "profile",
     "fit",
     "posterior",
+    "coverage",
     "cohort",
 )
 
