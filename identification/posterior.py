@@ -37,6 +37,7 @@ from cvsjax.files import atomic_write, atomic_write_text
 from cvsjax.parameters import Parameters, suggest
 from cvsjax.patient import Patient
 from cvsjax.smoothing import Smoothing
+from cvsjax.solver import Rodas4
 
 from .distributions import ConfigError, Distribution
 from .fit import FitResult, finite_or_none, fit
@@ -54,7 +55,7 @@ NOISE_PRIOR_SIGMA = 1.0
 default) sigma, this sigma of log."""
 CHECKPOINT = "posterior_checkpoint.npz"
 """The sampler's state in the output folder, after every block of draws (`--resume`)."""
-SAMPLER_SOLVER = cvsjax.Rodas4(rtol=1e-5, atol=1e-5)
+SAMPLER_SOLVER = Rodas4(rtol=1e-5, atol=1e-5)
 """The integrator of the sampler's log density: Rodas4 at 1e-5 (the fit's default is 1e-6).
 1.7x faster per gradient; the log likelihood moves by at most ~0.01 against 1e-8 at draws of
 imi_a_noisy's posterior (docs/posterior.md), against differences of order 1 between draws
