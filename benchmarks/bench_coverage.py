@@ -168,8 +168,9 @@ def write_results(folder: str, args) -> list[str]:
         f"Per patient: {np.median(minutes):.1f} min (median; {min(minutes):.1f}-"
         f"{max(minutes):.1f}) for the fit and the chains; lowest bulk ESS "
         f"{min(o['min_ess_bulk'] for o in outcomes):.0f}, highest R-hat "
-        f"{max(o['max_r_hat'] for o in outcomes):.3f} over all patients (short chains: their "
-        "intervals are good to a few percent of their probability); "
+        f"{max(o['max_r_hat'] for o in outcomes):.3f} over all patients (short chains, far from "
+        "the default command's 300 draws: each patient's intervals carry Monte Carlo error, "
+        "which adds to the spread of the counts); "
         f"{sum(o['divergences'] for o in outcomes)} divergent draws; "
         f"{sum(o['rejected_draws'] for o in outcomes)} prior draws rejected for a failed "
         "synthetic steady state.",
