@@ -34,7 +34,10 @@ from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
 from cvsjax.data import load_csv  # noqa: E402
+from cvsjax.files import atomic_write_text  # noqa: E402
 from identification.distributions import Distribution  # noqa: E402
+from identification.posterior import posterior  # noqa: E402
+from identification.synth import write_synthetic  # noqa: E402
 
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 SIGNALS = ("P_lv", "P_ao", "P_pu", "Q_mt", "A_mt")
@@ -59,8 +62,6 @@ def study_priors(params) -> dict[str, Distribution]:
 def draw_patient(k: int, params, priors, folder: str):
     """The truth and dataset of patient `k`: draws from `priors` (seed k) until the synthetic
     steady state converges. Returns (truth, dataset, rejected draws)."""
-    from identification.synth import write_synthetic
-
     rng = np.random.default_rng(1000 + k)
     for rejected in range(20):
         truth = {n: float(priors[n].ppf(rng.uniform())) for n in SIX}
@@ -75,8 +76,6 @@ def draw_patient(k: int, params, priors, folder: str):
 
 
 def run_patient(k: int, args, params, priors) -> dict:
-    from identification.posterior import posterior
-
     truth, data, rejected = draw_patient(k, params, priors, args.out)
     t0 = time.perf_counter()
     ckpt = os.path.join(args.out, f"patient_{k:02d}.checkpoint.npz")
@@ -104,8 +103,6 @@ def run_patient(k: int, args, params, priors) -> dict:
             lo, hi = np.quantile(x, [(1 - p) / 2, (1 + p) / 2])
             out["intervals"][n][str(p)] = [float(lo), float(hi)]
             out["inside"][n][str(p)] = bool(lo <= truth[n] <= hi)
-    from cvsjax.files import atomic_write_text
-
     atomic_write_text(os.path.join(args.out, f"outcome_{k:02d}.json"),
                       json.dumps(out, indent=2) + "\n")  # fmt: skip
     for f in (ckpt, ckpt + ".fit.npz"):

@@ -409,5 +409,7 @@ __all__ = [
     "Chains",
     "log_density_fn",
     "check_lengths",
+    "check_threads",
+    "xla_cpu_threads",
     "sample",
 ]
