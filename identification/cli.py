@@ -118,13 +118,16 @@ def cmd_posterior(args, h) -> int:
             if s not in signals:
                 raise ValueError(f"--noise-unknown {s}: not a signal of the data "
                                  f"({', '.join(signals)})")  # fmt: skip
+    where = f"posterior: {args.priors}" if args.priors else "posterior"
+    if args.along:
+        return _posterior_along(args, h, data, params, names, priors, noise, where)
     checkpoint = os.path.join(args.out, CHECKPOINT)
     if args.resume and not os.path.exists(checkpoint):
         raise ValueError(f"--resume: no checkpoint {checkpoint} to resume")
     result = posterior(
         data, params, names, priors=priors, noise=noise, chains=args.chains, draws=args.draws,
         warmup=args.warmup, seed=args.seed, checkpoint=checkpoint, resume=args.resume,
-        beats=args.beats, where=f"posterior: {args.priors}" if args.priors else "posterior",
+        beats=args.beats, where=where,
     )  # fmt: skip
     written = result.save(args.out)
     for path in checkpoint_files(checkpoint):  # the outputs hold everything now
@@ -132,6 +135,31 @@ def cmd_posterior(args, h) -> int:
             os.remove(path)
     print(result.summary_text())
     print("wrote " + ", ".join(os.path.basename(p) for p in written.values()) + f" to {args.out}")
+    return 0
+
+
+def _posterior_along(args, h, data, params, names, priors, noise, where) -> int:
+    """`cvsjax posterior --along NAMES`: the fit, then the posterior along each name."""
+    from identification.along import along, write
+    from identification.posterior import start
+    from identification.posterior_plots import DEPARTS
+
+    wanted = list(h.names(args.along, "along"))
+    for n in wanted:  # before the fit, not after it
+        if n not in names and not n.startswith("shift"):
+            raise ValueError(f"--along {n}: not fitted ({', '.join(names)}, shift)")
+    model, _, z, y, cov = start(data, params, names, priors=priors, noise=noise,
+                                beats=args.beats, where=where)  # fmt: skip
+    for n in wanted:
+        result = along(model, n, z, y, cov, where=f"--along {n}")
+        paths = write(result, args.out)
+        lo, hi = result.interval()
+        llo, lhi = result.interval(laplace=True)
+        off = result.departure(DEPARTS)
+        print(f"{n}: 95 % interval [{lo:.4g}, {hi:.4g}] along the grid, "
+              f"[{llo:.4g}, {lhi:.4g}] by the fit's Laplace: "
+              f"{off or 'agrees with Laplace'} ({result.seconds:.0f} s)")  # fmt: skip
+        print("wrote " + ", ".join(os.path.basename(p) for p in paths.values()) + f" to {args.out}")
     return 0
 
 
@@ -291,6 +319,10 @@ def register(sub, helpers) -> None:
     p.add_argument("--beats", choices=("auto", "record", "ensemble", "each"),
                    help="as for cvsjax fit")  # fmt: skip
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--along", metavar="NAMES",
+                   help="instead of sampling: the posterior along each named parameter, "
+                   "the others at their conditional modes (along_NAME.png, along_NAME.csv; "
+                   "minutes, where NUTS on a thin ridge takes hours)")  # fmt: skip
     p.add_argument("--resume", action="store_true",
                    help="go on from OUT/posterior_checkpoint.npz after a kill (the same "
                    "command otherwise): the same draws as a run never stopped")  # fmt: skip

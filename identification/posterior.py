@@ -165,6 +165,18 @@ class Model:
             lp = lp + self.priors[f"sigma_{s}"].log_pdf(sigma) + z[j]
         return lp
 
+    def units(self) -> dict[str, str]:
+        """Label -> its unit (a parameter's, the shift's s, a noise std its signal's)."""
+        from cvsjax.model import SIGNAL_UNITS
+
+        out = {}
+        for n in self.labels:
+            if n.startswith("sigma_"):
+                out[n] = SIGNAL_UNITS.get(n[len("sigma_") :], "")
+            else:
+                out[n] = cvsjax.UNITS.get(n, "s")
+        return out
+
     def values(self, z: np.ndarray) -> dict[str, np.ndarray]:
         """Label -> values [its unit] of positions `z` (..., d)."""
         problem = self.problem
@@ -262,12 +274,14 @@ def build(
     where: str = "posterior",
     tol: float = 1e-6,
     solver=SAMPLER_SOLVER,
+    fit_shift: bool = True,
 ) -> Model:
     """The `Model` of the posterior of `names` given `data` (as `fit` takes them). `priors`:
     name -> Distribution replacing `default_priors` (a fitted shift "shift"); `noise`: the
     signals whose noise std is unknown, a sequence (default priors) or signal -> prior.
     `tol`, `solver`: the steady state's tolerance and integrator (default `SAMPLER_SOLVER`;
-    both traced, so other values reuse the compiled model)."""
+    both traced, so other values reuse the compiled model); `fit_shift`: sample the time
+    shift (else 0)."""
     names = tuple(names)
     given = dict(priors or {})
     for n in given:
@@ -277,7 +291,7 @@ def build(
             )
     all_priors = {**default_priors(params, names), SHIFT: SHIFT_PRIOR, **given}
     bounds = _bounds_of(all_priors, names, where)
-    options = dict(bounds=bounds, tol=tol, solver=solver)
+    options = dict(bounds=bounds, tol=tol, solver=solver, fit_shift=fit_shift)
     if isinstance(data, Patient):
         setup = prepare_recording(data, params, names, beats=beats, **options)
     else:
@@ -359,15 +373,7 @@ class PosteriorResult:
         )
 
     def units(self) -> dict[str, str]:
-        from cvsjax.model import SIGNAL_UNITS
-
-        out = {}
-        for n in self.labels:
-            if n.startswith("sigma_"):
-                out[n] = SIGNAL_UNITS.get(n[len("sigma_") :], "")
-            else:
-                out[n] = cvsjax.UNITS.get(n, "s")
-        return out
+        return self.model.units()
 
     def summary(self):
         """pandas DataFrame per label: mean, sd, 94 % HDI, MCSE, ESS bulk and tail, R-hat."""
@@ -503,21 +509,11 @@ def posterior(
     t0 = time.perf_counter()
     check_lengths(chains, warmup, draws, block)  # before the fit, not after it
     check_threads()
-    model = build(data, params, names, priors=priors, noise=noise, beats=beats, where=where,
-                  solver=solver)  # fmt: skip
-    problem = model.problem
-    if fit_result is None:
-        fit_result = _fit_once(data, params, names, model, checkpoint, resume, progress, beats)
-    z_opt = np.concatenate([np.asarray(fit_result.u, float), np.zeros(len(model.noise_signals))])
-    if len(fit_result.u) != model.n_u or tuple(fit_result.names) != problem.names:
-        raise ValueError(
-            f"posterior: fit_result is not a fit of {', '.join(problem.names)} to these data"
-        )
-    z_opt[: len(problem.names)] = problem.transform.to_u(
-        [fit_result.estimates[n] for n in problem.names]
-    )
-    y_opt = np.asarray(fit_result.y_start, float)
-    cov = model.laplace(z_opt, y_opt)
+    model, fit_result, z_opt, y_opt, cov = start(
+        data, params, names, priors=priors, noise=noise, fit_result=fit_result,
+        checkpoint=checkpoint, resume=resume, progress=progress, beats=beats, where=where,
+        solver=solver,
+    )  # fmt: skip
     rng = np.random.default_rng(seed)
     z0 = z_opt + rng.standard_normal((chains, len(z_opt))) @ np.linalg.cholesky(cov).T
     y0 = np.tile(y_opt, (chains, 1))
@@ -550,6 +546,43 @@ def posterior(
     )
 
 
+def start(
+    data: Dataset | Patient,
+    params: Parameters,
+    names: Sequence[str],
+    *,
+    priors: Mapping[str, Distribution] | None = None,
+    noise: Mapping[str, Distribution] | Sequence[str] = (),
+    fit_result: FitResult | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    beats: str | None = None,
+    where: str = "posterior",
+    solver=SAMPLER_SOLVER,
+    fit_shift: bool = True,
+):
+    """Where a posterior starts (arguments as `posterior`; `fit_shift` as `build`): (the
+    `Model`, the fit, its optimum z (d,) with free noise scales at 0, the steady state there,
+    the Laplace covariance of z (d, d))."""
+    model = build(data, params, names, priors=priors, noise=noise, beats=beats, where=where,
+                  solver=solver, fit_shift=fit_shift)  # fmt: skip
+    problem = model.problem
+    if fit_result is None:
+        fit_result = _fit_once(data, params, names, model, checkpoint, resume, progress, beats,
+                               fit_shift)  # fmt: skip
+    z_opt = np.concatenate([np.asarray(fit_result.u, float), np.zeros(len(model.noise_signals))])
+    if len(fit_result.u) != model.n_u or tuple(fit_result.names) != problem.names:
+        raise ValueError(
+            f"{where}: fit_result is not a fit of {', '.join(problem.names)} to these data"
+        )
+    z_opt[: len(problem.names)] = problem.transform.to_u(
+        [fit_result.estimates[n] for n in problem.names]
+    )
+    y_opt = np.asarray(fit_result.y_start, float)
+    return model, fit_result, z_opt, y_opt, model.laplace(z_opt, y_opt)
+
+
 def checkpoint_files(checkpoint) -> tuple[str, str]:
     """The files a run with `checkpoint` keeps until its outputs are written: the sampler's
     state and the fit's optimum beside it."""
@@ -565,7 +598,9 @@ def _describe(model: Model) -> str:
     return "|".join(f"{n}:{model.priors[n].describe()}" for n in model.labels) + tolerances
 
 
-def _fit_once(data, params, names, model, checkpoint, resume, progress, beats) -> FitResult:
+def _fit_once(
+    data, params, names, model, checkpoint, resume, progress, beats, fit_shift=True
+) -> FitResult:
     """The fit the chains start from; with a checkpoint, its optimum is saved beside it
     (fit.json-like) and reused by a resumed run."""
     saved = None if checkpoint is None else checkpoint_files(checkpoint)[1]
@@ -575,7 +610,8 @@ def _fit_once(data, params, names, model, checkpoint, resume, progress, beats) -
             return dataclasses.replace(
                 _EMPTY, names=model.problem.names, estimates=est, u=f["u"], y_start=f["y"]
             )
-    result = fit(data, params, names, bounds=model.bounds, progress=progress, beats=beats)
+    result = fit(data, params, names, bounds=model.bounds, progress=progress, beats=beats,
+                 fit_shift=fit_shift)  # fmt: skip
     if saved is not None:
 
         def write(tmp):
@@ -654,5 +690,6 @@ __all__ = [
     "build",
     "PosteriorResult",
     "posterior",
+    "start",
     "predictive_curves",
 ]

@@ -196,4 +196,73 @@ def plot_predictive(result, path, n: int = 100, noise_draws: int = 20) -> None:
     save_figure(fig, path)
 
 
-__all__ = ["departures", "plot_trace", "plot_pair", "plot_predictive"]
+def plot_along(along, path, draws=None) -> None:
+    """The posterior along one parameter (`identification.along.Along`): its marginal
+    density (Laplace along the grid, black) against the fit's Laplace approximation (red),
+    and per other label its conditional mode against the Laplace conditional mean with the
+    Laplace 95 % contour (mapped to the units); NUTS `draws` (label -> array) in grey when
+    given. The title says whether the marginal departs from Laplace's (`DEPARTS`)."""
+    model, name, p = along.model, along.name, along.index
+    others = [n for n in model.labels if n != name]
+    units = {n: (f" [{u}]" if u else "") for n, u in model.units().items()}
+    x = along.values
+    fig, axes = new_figure(
+        1, 1 + len(others), figsize=(3.1 * (1 + len(others)), 3.3), squeeze=False
+    )
+    ax = axes[0, 0]
+    if draws is not None:
+        ax.hist(np.ravel(draws[name]), bins=40, density=True, color="0.8", label="NUTS draws")
+    ax.plot(x, along.density, color="k", lw=1.3, label="along the grid")
+    ax.plot(x, along.laplace_density, color="C3", lw=1, ls="--", label="fit's Laplace")
+    ax.set_xlabel(name + units[name], fontsize=8)
+    ax.set_ylabel("density", fontsize=8)
+    ax.legend(fontsize=7)
+    modes, lap = along.modes(), along.laplace_modes()
+    kept = along.converged | (along.density >= 1e-6 * np.max(along.density))
+    m, c = along.laplace_z, along.laplace_cov_z
+    for ax, n in zip(axes[0, 1:], others):
+        q = model.labels.index(n)
+        if draws is not None:
+            ax.plot(np.ravel(draws[name]), np.ravel(draws[n]), ".", ms=1, color="0.6", alpha=0.5)
+        e = _ellipse(m[[p, q]], c[np.ix_([p, q], [p, q])])
+        z = np.tile(m, (e.shape[1], 1))
+        z[:, p], z[:, q] = e[0], e[1]
+        contour = model.values(z)
+        ax.plot(contour[name], contour[n], color="C3", lw=0.8)
+        ax.plot(x, lap[n], color="C3", lw=1, ls="--")
+        ax.plot(x[kept], modes[n][kept], color="k", lw=1.3)
+        shown = np.concatenate([modes[n][kept], contour[n]])  # not the Laplace line's tails
+        lo, hi = np.min(shown), np.max(shown)
+        ax.set_ylim(lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo))
+        ax.set_xlabel(name + units[name], fontsize=8)
+        ax.set_ylabel(n + units[n], fontsize=8)
+    for ax in axes[0]:
+        ax.tick_params(labelsize=7)
+    off = along.departure(DEPARTS)
+    lo, hi = along.interval()
+    llo, lhi = along.interval(laplace=True)
+    title = (
+        f"posterior along {name} (black: conditional modes, Laplace in the others; red: the "
+        f"fit's Laplace, dashed, and its 95 % contour)\n95 % interval of {name}: "
+        f"[{lo:.3g}, {hi:.3g}] along the grid, [{llo:.3g}, {lhi:.3g}] by Laplace; "
+        + (f"far from Laplace: {off}" if off else "the marginal agrees with Laplace's")
+    )
+    notes = []
+    if along.edge() > 0.01:
+        notes.append(f"the grid cuts the density (its ends at {100 * along.edge():.1f} % of "
+                     "the peak in z)")  # fmt: skip
+    stuck = ~along.converged
+    faint = stuck & (along.density < 1e-6 * np.max(along.density))
+    if faint.any():
+        notes.append(f"{int(faint.sum())} grid values did not converge where the density is "
+                     "below 1e-6 of its peak (e.g. beyond a prior's bound)")  # fmt: skip
+    if (stuck & ~faint).any():
+        notes.append(f"{int((stuck & ~faint).sum())} grid values did not converge: the "
+                     "density there is a lower bound")  # fmt: skip
+    if notes:
+        title += "\n" + "; ".join(notes)
+    fig.suptitle(title, fontsize=8)
+    save_figure(fig, path)
+
+
+__all__ = ["departures", "plot_trace", "plot_pair", "plot_predictive", "plot_along"]

@@ -253,6 +253,8 @@ CLI = [
      ["posterior", "data/imi_a_noisy.csv", "--preset", "imi", "--fit", "Ks", "--priors", "missing.toml"], ["missing.toml", "cannot read"]),
     ("cli-posterior-noise-unknown", "posterior --noise-unknown of a signal the data has not",
      ["posterior", "data/imi_a_noisy.csv", "--preset", "imi", "--fit", "Ks", "--noise-unknown", "P_ra"], ["--noise-unknown P_ra", "not a signal of the data", "P_lv"]),
+    ("cli-posterior-along-unfitted", "posterior --along a parameter that is not fitted",
+     ["posterior", "data/imi_a_noisy.csv", "--preset", "imi", "--fit", "Ks,dc", "--along", "Amax"], ["--along Amax", "not fitted", "Ks, dc, shift"]),
 ]  # fmt: skip
 
 
