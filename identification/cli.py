@@ -141,7 +141,7 @@ def cmd_posterior(args, h) -> int:
 def _posterior_along(args, h, data, params, names, priors, noise, where) -> int:
     """`cvsjax posterior --along NAMES`: the fit, then the posterior along each name."""
     from identification.along import along, write
-    from identification.posterior import start
+    from identification.posterior import read_draws, start
     from identification.posterior_plots import DEPARTS
 
     wanted = list(h.names(args.along, "along"))
@@ -150,9 +150,11 @@ def _posterior_along(args, h, data, params, names, priors, noise, where) -> int:
             raise ValueError(f"--along {n}: not fitted ({', '.join(names)}, shift)")
     model, _, z, y, cov = start(data, params, names, priors=priors, noise=noise,
                                 beats=args.beats, where=where)  # fmt: skip
+    earlier = os.path.join(args.out, "posterior.nc")  # NUTS draws of this posterior, if any
+    draws = read_draws(earlier, model.labels) if os.path.exists(earlier) else None
     for n in wanted:
         result = along(model, n, z, y, cov, where=f"--along {n}")
-        paths = write(result, args.out)
+        paths = write(result, args.out, draws=draws)
         lo, hi = result.interval()
         llo, lhi = result.interval(laplace=True)
         off = result.departure(DEPARTS)
@@ -322,7 +324,8 @@ def register(sub, helpers) -> None:
     p.add_argument("--along", metavar="NAMES",
                    help="instead of sampling: the posterior along each named parameter, "
                    "the others at their conditional modes (along_NAME.png, along_NAME.csv; "
-                   "minutes, where NUTS on a thin ridge takes hours)")  # fmt: skip
+                   "minutes, where NUTS on a thin ridge takes hours); the draws of an "
+                   "OUT/posterior.nc of the same posterior are drawn over it")  # fmt: skip
     p.add_argument("--resume", action="store_true",
                    help="go on from OUT/posterior_checkpoint.npz after a kill (the same "
                    "command otherwise): the same draws as a run never stopped")  # fmt: skip

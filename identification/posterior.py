@@ -583,6 +583,22 @@ def start(
     return model, fit_result, z_opt, y_opt, model.laplace(z_opt, y_opt)
 
 
+def read_draws(path, labels: Sequence[str]) -> dict[str, np.ndarray]:
+    """The draws (chains, draws) of `labels` from a `posterior.nc` that `PosteriorResult.save`
+    wrote; an error names the file and the labels it lacks."""
+    import arviz as az
+
+    try:
+        post = az.from_netcdf(os.fspath(path), engine="h5netcdf").posterior
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path}: cannot read it as a posterior ({err})") from None
+    missing = [n for n in labels if n not in post]
+    if missing:
+        raise ValueError(f"{path}: no draws of {', '.join(missing)} (it has "
+                         f"{', '.join(post.data_vars)})")  # fmt: skip
+    return {n: np.asarray(post[n].values) for n in labels}
+
+
 def checkpoint_files(checkpoint) -> tuple[str, str]:
     """The files a run with `checkpoint` keeps until its outputs are written: the sampler's
     state and the fit's optimum beside it."""
@@ -691,5 +707,6 @@ __all__ = [
     "PosteriorResult",
     "posterior",
     "start",
+    "read_draws",
     "predictive_curves",
 ]

@@ -175,3 +175,23 @@ def test_laplace_across_the_ridge_matches_brute_force_quadrature(no_area):
     brute = np.log(np.trapezoid(np.exp(lp - res.lp[lanes][:, None]), offsets * sd[:, None]))
     laplace = 0.5 * np.log(2 * np.pi) - 0.5 * res.log_det[lanes]
     np.testing.assert_allclose(brute, laplace, atol=0.02)
+
+
+def test_draws_of_an_earlier_posterior_are_read_back(tmp_path):
+    """`--along` draws the NUTS draws of OUT/posterior.nc over its figure."""
+    import arviz as az
+
+    from identification.posterior import read_draws
+
+    a = np.random.default_rng(1).normal(size=(4, 30))
+    path = tmp_path / "posterior.nc"
+    az.from_dict(posterior={"a": a, "b": 2 * a}).to_netcdf(str(path), engine="h5netcdf")
+    got = read_draws(path, ("a", "b"))
+    np.testing.assert_array_equal(got["a"], a)
+    np.testing.assert_array_equal(got["b"], 2 * a)
+    with pytest.raises(ValueError, match=r"posterior.nc: no draws of c \(it has a, b\)"):
+        read_draws(path, ("a", "c"))
+    bad = tmp_path / "bad.nc"
+    bad.write_text("not netcdf")
+    with pytest.raises(ValueError, match="bad.nc: cannot read it as a posterior"):
+        read_draws(bad, ("a",))
