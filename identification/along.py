@@ -135,8 +135,9 @@ class Along:
                 "decrement"]  # fmt: skip
         head += [f"{n}_mode" for n in others] + [f"{n}_laplace" for n in others]
         rows = [",".join(head)]
+        x = self.values
         for i in range(len(self.lp)):
-            cells = [self.values[i], self.density[i], self.laplace_density[i], self.lp[i],
+            cells = [x[i], self.density[i], self.laplace_density[i], self.lp[i],
                      self.log_det[i], int(self.converged[i]), self.decrement[i]]  # fmt: skip
             cells += [modes[n][i] for n in others] + [lap[n][i] for n in others]
             rows.append(",".join(f"{c:.10g}" for c in cells))

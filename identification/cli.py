@@ -301,7 +301,8 @@ def register(sub, helpers) -> None:
         description="Fit the named parameters to DATA (as cvsjax fit), then sample their "
         "posterior with NUTS from the fit's optimum; write posterior.nc (ArviZ), "
         "posterior.csv (mean, sd, 94 % HDI, MCSE, ESS, R-hat), posterior.json, trace.png, "
-        "pair.png and predictive.png to --out, checkpointing every 10 draws.",
+        "pair.png and predictive.png to --out, checkpointing every 10 draws. With --along, "
+        "the posterior along each named parameter instead, without sampling.",
     )
     p.add_argument("data", nargs="+", help="as for cvsjax fit")
     helpers.add_param_args(p)
