@@ -304,10 +304,13 @@ def test_posterior_command_on_the_readme_patient(tmp_path):
     assert table.loc["sigma_Q_mt", "mean"] == pytest.approx(stated, rel=0.1)
 
 
+@pytest.mark.slow
 def test_the_model_log_density_gradient_matches_central_differences():
     """The sampler's gradient (host Jacobian through the custom JVP, reverse mode) against
     central differences of the log density computed from the fit's residuals directly, at
-    tight tolerances (traced: the fit's compiled functions are reused)."""
+    tight tolerances (traced: the fit's compiled functions are reused). Slow (~4-7 min):
+    the default suite checks the same custom JVP on a toy
+    (`test_the_host_gradient_is_the_gradient_of_the_log_density`)."""
     from cvsjax.solver import Rodas4
     from identification.nuts import log_density_fn
     from identification.problem import STARTS, batched
