@@ -60,6 +60,8 @@ SAMPLER_SOLVER = Rodas4(rtol=1e-5, atol=1e-5)
 1.7x faster per gradient; the log likelihood moves by at most ~0.01 against 1e-8 at draws of
 imi_a_noisy's posterior (docs/posterior.md), against differences of order 1 between draws
 (`tests/test_posterior.py` checks it)."""
+R_HAT_MAX = 1.01
+"""Chains whose R-hat exceeds this disagree: their draws are not yet the posterior."""
 HDI_PROB = 0.94
 """Probability of the highest-density interval in `posterior.csv` (ArviZ's default)."""
 
@@ -458,6 +460,16 @@ class PosteriorResult:
             )
         )
 
+    def not_converged(self, table=None) -> str | None:
+        """What says the chains disagree (the largest R-hat above `R_HAT_MAX`), or None."""
+        table = self.summary() if table is None else table
+        worst = table["r_hat"].idxmax()
+        if not table.loc[worst, "r_hat"] > R_HAT_MAX:
+            return None
+        return (f"not converged: R-hat {table.loc[worst, 'r_hat']:.3f} > {R_HAT_MAX} on "
+                f"{worst}, the draws are not yet the posterior (longer chains: --warmup, "
+                "--draws; a thin ridge: --along)")  # fmt: skip
+
     def summary_text(self) -> str:
         table = self.summary()
         lines = [
@@ -475,6 +487,9 @@ class PosteriorResult:
             f"divergent ({ch.warmup_divergences} in warmup), "
             f"{ch.n_steps.mean():.1f} leapfrog steps per draw, {self.seconds:.0f} s"
         )
+        warning = self.not_converged(table)
+        if warning:
+            lines.append(warning)
         return "\n".join(lines)
 
 
@@ -699,6 +714,7 @@ __all__ = [
     "SHIFT_PRIOR",
     "NOISE_PRIOR_SIGMA",
     "CHECKPOINT",
+    "R_HAT_MAX",
     "HDI_PROB",
     "default_priors",
     "load_priors",

@@ -75,7 +75,8 @@ def _ellipse(mean2, cov2, n=200):
 def plot_pair(result, path, max_points: int = 2000) -> None:
     """Corner plot of the draws (lower triangle), histograms on the diagonal with the
     Laplace normal density, and the Laplace 95 % ellipse of each pair; the title names the
-    labels whose draws depart from it (`departures`)."""
+    labels whose draws depart from it (`departures`), and says when the chains disagree
+    (`PosteriorResult.not_converged`)."""
     labels = result.labels
     k = len(labels)
     mean, cov = result.laplace()
@@ -120,6 +121,9 @@ def plot_pair(result, path, max_points: int = 2000) -> None:
         title += "\nfar from Laplace: " + "; ".join(f"{n} ({v})" for n, v in off.items())
     else:
         title += "\nthe draws agree with the Laplace approximation"
+    warning = result.not_converged()
+    if warning:
+        title += "\n" + warning
     fig.suptitle(title, fontsize=9)
     save_figure(fig, path)
 

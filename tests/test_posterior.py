@@ -407,6 +407,22 @@ def test_laplace_in_values_and_departures_from_it():
     assert set(departures(result_of(shifted))) == {"shift"}
 
 
+def test_chains_that_disagree_are_said_to_be_not_converged():
+    """R-hat above 1.01 (chains about different means) gives the warning the summary and
+    pair.png show, naming the worst label; chains of one distribution give none."""
+    import arviz as az
+
+    from identification.posterior import PosteriorResult
+
+    rng = np.random.default_rng(0)
+    same = {"Ks": rng.normal(size=(4, 300)), "dc": rng.normal(size=(4, 300))}
+    apart = {**same, "dc": same["dc"] + np.arange(4)[:, None]}
+    res = PosteriorResult(*([None] * 9))
+    assert res.not_converged(az.summary(az.from_dict(posterior=same))) is None
+    warning = res.not_converged(az.summary(az.from_dict(posterior=apart)))
+    assert warning.startswith("not converged: R-hat") and "on dc" in warning
+
+
 def test_a_process_started_on_one_core_is_refused_not_left_waiting():
     """XLA sizes its CPU pool from the cores allowed when JAX starts; with one thread the
     sampler's model call would wait on itself forever (docs/posterior.md, Threads), so
