@@ -214,10 +214,15 @@ def plot_along(along, path, draws=None) -> None:
         1, 1 + len(others), figsize=(3.1 * (1 + len(others)), 3.3), squeeze=False
     )
     ax = axes[0, 0]
+    top = 1.3 * max(np.max(along.density), np.max(along.laplace_density))
     if draws is not None:
-        ax.hist(np.ravel(draws[name]), bins=40, density=True, color="0.8", label="NUTS draws")
+        heights, _, _ = ax.hist(np.ravel(draws[name]), bins=40, density=True, color="0.8")
+        clipped = np.max(heights) > top  # draws far narrower than the curves: keep the curves
+        ax.patches[0].set_label("NUTS draws" + (" (bars clipped)" if clipped else ""))
+        top = top if clipped else max(top, 1.05 * np.max(heights))
     ax.plot(x, along.density, color="k", lw=1.3, label="along the grid")
     ax.plot(x, along.laplace_density, color="C3", lw=1, ls="--", label="fit's Laplace")
+    ax.set_ylim(0, top)
     ax.set_xlabel(name + units[name], fontsize=8)
     ax.set_ylabel("density", fontsize=8)
     ax.legend(fontsize=7)
