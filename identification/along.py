@@ -44,6 +44,8 @@ Newton stalls (measured: lanes stuck at decrements 4e-3 and 6e-3 for 30 iteratio
 marginal needs the log density to ~1e-2."""
 MAX_ITER = 30
 """Newton iterations at most."""
+NEGLIGIBLE = 1e-6
+"""A grid value's density is negligible below this fraction of the peak."""
 EDGE = 1e-3
 """The grid is extended past an end while the density (in z) there exceeds this fraction
 of its peak..."""
@@ -118,6 +120,24 @@ class Along:
         if abs(ratio - 1) > threshold or shift > threshold:
             return f"sd {ratio:.2f}x Laplace's, mean off by {shift:.2f} sd"
         return None
+
+    @property
+    def negligible(self) -> np.ndarray:
+        """Grid values where the density is below `NEGLIGIBLE` of its peak (e.g. past a
+        prior's bound, where no mode exists): their modes mean nothing."""
+        return self.density < NEGLIGIBLE * np.max(self.density)
+
+    def summary(self, threshold: float) -> str:
+        """One line: the 95 % interval along the grid and by Laplace, and whether the marginal
+        departs from Laplace's by more than `threshold` (`departure`)."""
+        lo, hi = self.interval()
+        llo, lhi = self.interval(laplace=True)
+        off = self.departure(threshold)
+        return (
+            f"95 % interval of {self.name}: [{lo:.4g}, {hi:.4g}] along the grid, "
+            f"[{llo:.4g}, {lhi:.4g}] by the fit's Laplace; "
+            + (f"far from Laplace: {off}" if off else "the marginal agrees with Laplace's")
+        )
 
     def edge(self) -> float:
         """The density of z_name at the grid's ends relative to its peak (the larger end):
@@ -324,5 +344,6 @@ def write(result: Along, out, draws: Mapping | None = None) -> dict[str, str]:
 
 __all__ = [
     "SPAN", "POINTS", "DECREMENT_TOL", "STALLS", "STALL_TOL", "MAX_ITER", "EDGE", "EXTEND",
+    "NEGLIGIBLE",
     "Along", "conditional_modes", "along", "write",
 ]  # fmt: skip

@@ -155,12 +155,7 @@ def _posterior_along(args, h, data, params, names, priors, noise, where) -> int:
     for n in wanted:
         result = along(model, n, z, y, cov, where=f"--along {n}")
         paths = write(result, args.out, draws=draws)
-        lo, hi = result.interval()
-        llo, lhi = result.interval(laplace=True)
-        off = result.departure(DEPARTS)
-        print(f"{n}: 95 % interval [{lo:.4g}, {hi:.4g}] along the grid, "
-              f"[{llo:.4g}, {lhi:.4g}] by the fit's Laplace: "
-              f"{off or 'agrees with Laplace'} ({result.seconds:.0f} s)")  # fmt: skip
+        print(f"{result.summary(DEPARTS)} ({result.seconds:.0f} s)")
         print("wrote " + ", ".join(os.path.basename(p) for p in paths.values()) + f" to {args.out}")
     return 0
 

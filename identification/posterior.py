@@ -430,7 +430,7 @@ class PosteriorResult:
         atomic_write_text(paths["table"], table.to_csv(index_label="parameter"))
         atomic_write_text(paths["json"], json.dumps(self.to_dict(table), indent=2) + "\n")
         plot_trace(self, paths["trace"])
-        plot_pair(self, paths["pair"])
+        plot_pair(self, paths["pair"], table=table)
         plot_predictive(self, paths["predictive"])
         return paths
 

@@ -72,11 +72,11 @@ def _ellipse(mean2, cov2, n=200):
     return mean2[:, None] + v @ (np.sqrt(np.maximum(w, 0) * CHI2_95_2D)[:, None] * circle)
 
 
-def plot_pair(result, path, max_points: int = 2000) -> None:
+def plot_pair(result, path, max_points: int = 2000, table=None) -> None:
     """Corner plot of the draws (lower triangle), histograms on the diagonal with the
     Laplace normal density, and the Laplace 95 % ellipse of each pair; the title names the
     labels whose draws depart from it (`departures`), and says when the chains disagree
-    (`PosteriorResult.not_converged`)."""
+    (`PosteriorResult.not_converged`; `table`: its `summary()`, if already made)."""
     labels = result.labels
     k = len(labels)
     mean, cov = result.laplace()
@@ -121,7 +121,7 @@ def plot_pair(result, path, max_points: int = 2000) -> None:
         title += "\nfar from Laplace: " + "; ".join(f"{n} ({v})" for n, v in off.items())
     else:
         title += "\nthe draws agree with the Laplace approximation"
-    warning = result.not_converged()
+    warning = result.not_converged(table)
     if warning:
         title += "\n" + warning
     fig.suptitle(title, fontsize=9)
@@ -206,6 +206,8 @@ def plot_along(along, path, draws=None) -> None:
     and per other label its conditional mode against the Laplace conditional mean with the
     Laplace 95 % contour (mapped to the units); NUTS `draws` (label -> array) in grey when
     given. The title says whether the marginal departs from Laplace's (`DEPARTS`)."""
+    from .along import NEGLIGIBLE
+
     model, name, p = along.model, along.name, along.index
     others = [n for n in model.labels if n != name]
     units = {n: (f" [{u}]" if u else "") for n, u in model.units().items()}
@@ -227,7 +229,7 @@ def plot_along(along, path, draws=None) -> None:
     ax.set_ylabel("density", fontsize=8)
     ax.legend(fontsize=7)
     modes, lap = along.modes(), along.laplace_modes()
-    kept = along.converged | (along.density >= 1e-6 * np.max(along.density))
+    kept = along.converged | ~along.negligible
     m, c = along.laplace_z, along.laplace_cov_z
     for ax, n in zip(axes[0, 1:], others):
         q = model.labels.index(n)
@@ -247,24 +249,19 @@ def plot_along(along, path, draws=None) -> None:
         ax.set_ylabel(n + units[n], fontsize=8)
     for ax in axes[0]:
         ax.tick_params(labelsize=7)
-    off = along.departure(DEPARTS)
-    lo, hi = along.interval()
-    llo, lhi = along.interval(laplace=True)
     title = (
         f"posterior along {name} (black: conditional modes, Laplace in the others; red: the "
-        f"fit's Laplace, dashed, and its 95 % contour)\n95 % interval of {name}: "
-        f"[{lo:.3g}, {hi:.3g}] along the grid, [{llo:.3g}, {lhi:.3g}] by Laplace; "
-        + (f"far from Laplace: {off}" if off else "the marginal agrees with Laplace's")
+        f"fit's Laplace, dashed, and its 95 % contour)\n{along.summary(DEPARTS)}"
     )
     notes = []
     if along.edge() > 0.01:
         notes.append(f"the grid cuts the density (its ends at {100 * along.edge():.1f} % of "
                      "the peak in z)")  # fmt: skip
     stuck = ~along.converged
-    faint = stuck & (along.density < 1e-6 * np.max(along.density))
+    faint = stuck & along.negligible
     if faint.any():
         notes.append(f"{int(faint.sum())} grid values did not converge where the density is "
-                     "below 1e-6 of its peak (e.g. beyond a prior's bound)")  # fmt: skip
+                     f"below {NEGLIGIBLE:g} of its peak (e.g. beyond a prior's bound)")  # fmt: skip
     if (stuck & ~faint).any():
         notes.append(f"{int((stuck & ~faint).sum())} grid values did not converge: the "
                      "density there is a lower bound")  # fmt: skip
