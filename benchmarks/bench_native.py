@@ -2,9 +2,9 @@
 
     python benchmarks/bench_native.py [--repeats N] [--presets imi healthy] [--cpu K]
 
-The native baseline is tests/reference_native.py: the same vector field (tested equal to
-cvsjax's to 1e-11, tests/test_native.py), an analytic Jacobian, and the same Rodas4 as
-cvsjax/rosenbrock.py in one compiled loop (no Python call per step). Timed in the same
+The native baseline is cvsjax/native.py (`cvsjax.NativeRodas4`): the same vector field
+(tested equal to cvsjax's to 1e-11, tests/test_native.py), an analytic Jacobian, and the same
+Rodas4 as cvsjax/rosenbrock.py in one compiled loop (no Python call per step). Timed in the same
 run, after compilation, median of N: one beat from the steady state (ms per beat, steps,
 us per step, error against a tight reference), the steady state by brute force and by
 Anderson (seconds, beats), and the SciPy reference of bench_steady_state.py (exact law,
@@ -41,9 +41,10 @@ from cvsjax.integrate import beat  # noqa: E402
 
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-import reference_native as native  # noqa: E402
 from _results import RESULTS, update_section  # noqa: E402
 from bench_steady_state import code_version, machine, time_scipy  # noqa: E402
+
+from cvsjax import native  # noqa: E402
 
 TOL = 1e-6  # steady state; the integrators' rtol = atol unless stated
 RTOLS = (1e-5, 1e-6, 1e-7)
@@ -73,13 +74,15 @@ def per_beat(name, y0, repeats):
     for rtol in RTOLS:
         native.beat(model, y0, rtol, rtol)
         t_n, (y_n, steps_n, _) = _median_time(lambda r=rtol: native.beat(model, y0, r, r), repeats)
-        solver = cvsjax.Rodas4(rtol=rtol, atol=rtol)
-        fn = jax.jit(lambda y, s=solver: beat(params, y, valve_law="smooth", solver=s,
-                                              n_points=2))  # fmt: skip
-        jax.block_until_ready(fn(y0))
-        t_j, out = _median_time(lambda f=fn: f(y0), repeats)
-        rows.append(dict(rtol=rtol, native=(t_n, steps_n, _error(y_n, ref)),
-                         cvsjax=(t_j, int(out.steps), _error(out.y_end, ref))))  # fmt: skip
+        row = dict(rtol=rtol, native=(t_n, steps_n, _error(y_n, ref)))
+        for who, kind in (("cvsjax", cvsjax.Rodas4), ("NativeRodas4", cvsjax.NativeRodas4)):
+            solver = kind(rtol=rtol, atol=rtol)
+            fn = jax.jit(lambda y, s=solver: beat(params, y, valve_law="smooth", solver=s,
+                                                  n_points=2))  # fmt: skip
+            jax.block_until_ready(fn(y0))
+            t_j, out = _median_time(lambda f=fn: f(y0), repeats)
+            row[who] = (t_j, int(out.steps), _error(out.y_end, ref))
+        rows.append(row)
         print(name, rows[-1], flush=True)
     tight = jax.jit(lambda y: beat(params, y, valve_law="smooth", n_points=2,
                                    solver=cvsjax.Rodas4(rtol=1e-10, atol=1e-10)))(y0)  # fmt: skip
@@ -91,22 +94,24 @@ def steady(name, repeats):
     params = cvsjax.preset(name)
     model = native.Model(params.to_dict())
     y0 = native.initial_state(params.to_dict())
-    solver = cvsjax.Rodas4(rtol=TOL, atol=TOL)
     out = {}
     for method in ("brute", "anderson"):
         run = getattr(native, f"steady_state_{method}")
         run(model, y0, tol=TOL, max_beats=1)  # compile
         t, (y, beats, steps, ok) = _median_time(lambda r=run: r(model, y0, tol=TOL), repeats)
         out["native", method] = dict(seconds=t, beats=beats, steps=steps / beats, ok=ok, y=y)
-        sim = lambda m=method: cvsjax.simulate(params, method=m, tol=TOL, solver=solver,  # noqa: E731
-                                               n_points=2)  # fmt: skip
-        sim()  # compiles (max_beats is static in the Anderson loop: warm up the same call)
-        sols = [sim() for _ in range(repeats)]
-        s = sols[-1]
-        out["cvsjax", method] = dict(
-            seconds=statistics.median(x.seconds for x in sols), beats=s.beats,
-            steps=s.steps_per_beat, ok=s.result == "converged", y=np.asarray(s.y_start),
-        )  # fmt: skip
+        for who, kind in (("cvsjax", cvsjax.Rodas4), ("NativeRodas4", cvsjax.NativeRodas4)):
+            solver = kind(rtol=TOL, atol=TOL)
+            sim = lambda m=method, s=solver: cvsjax.simulate(  # noqa: E731
+                params, method=m, tol=TOL, solver=s, n_points=2
+            )
+            sim()  # compiles (max_beats is static in the Anderson loop: warm up the same call)
+            sols = [sim() for _ in range(repeats)]
+            s = sols[-1]
+            out[who, method] = dict(
+                seconds=statistics.median(x.seconds for x in sols), beats=s.beats,
+                steps=s.steps_per_beat, ok=s.result == "converged", y=np.asarray(s.y_start),
+            )  # fmt: skip
         print(name, method, {k: v["seconds"] for k, v in out.items()}, flush=True)
     return out
 
@@ -123,27 +128,31 @@ def section(results, args, load):
         f"{load[1]:.1f}; {'pinned to ' + str(args.cpu) + ' core(s)' if args.cpu else 'not pinned'}"
         " (the native code is single-threaded; XLA's CPU runtime uses every core it may).",
         "",
-        "Native: tests/reference_native.py, cvsjax's smooth vector field with an analytic",
+        "Native: cvsjax/native.py, cvsjax's smooth vector field with an analytic",
         "Jacobian and cvsjax's Rodas4 (same coefficients, error norm, controller and step",
         "count), one compiled loop per beat (brute force: per steady state); tested equal to",
         "cvsjax (right-hand side to 1e-11, brute-force steady state to 1e-7, same beats).",
-        "cvsjax: `cvsjax.integrate.beat` jitted, `cvsjax.simulate` (`Solution.seconds`).",
+        "cvsjax: `cvsjax.integrate.beat` jitted, `cvsjax.simulate` (`Solution.seconds`), with",
+        "the XLA `Rodas4` (cvsjax) and with `NativeRodas4` (the native loop behind one",
+        "`jax.pure_callback` per beat).",
         f"Median of {args.repeats} after compilation. Error: max over the states of",
         "|y(T) - y_ref(T)| / (|y_ref| + 1), y_ref the native beat at rtol = atol = 1e-11.",
         "",
         "## One beat from the steady state",
         "",
         "| preset | rtol | native ms | native steps | native us/step | native error | "
-        "cvsjax ms | cvsjax steps | cvsjax us/step | cvsjax error | cvsjax / native |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "cvsjax ms | cvsjax steps | cvsjax us/step | cvsjax error | cvsjax / native | "
+        "NativeRodas4 ms | NativeRodas4 / native |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results.items():
         for row in r["beat"]:
             (tn, sn, en), (tj, sj, ej) = row["native"], row["cvsjax"]
+            tc = row["NativeRodas4"][0]
             lines.append(
                 f"| {name} | {row['rtol']:.0e} | {1e3 * tn:.2f} | {sn} | {1e6 * tn / sn:.1f} | "
                 f"{en:.1e} | {1e3 * tj:.1f} | {sj} | {1e6 * tj / sj:.1f} | {ej:.1e} | "
-                f"{tj / tn:.1f} |"
+                f"{tj / tn:.1f} | {1e3 * tc:.2f} | {tc / tn:.2f} |"
             )
     lines += [
         "",

@@ -221,16 +221,16 @@ exact law and {rng(ratios["smooth"], "{:.1f}")} for the smooth law; cost per sol
 compile time {rng(comp, "{:.1f}")} s per configuration.
 
 - {beats_note}
-- Within a beat, cvsjax's time is its solver steps: exact law Kvaerno5 (diffrax, implicit,
-  a Newton solve per stage, in ~9 event segments), smooth law Rodas4 (`cvsjax.rosenbrock`,
-  one Jacobian and one 12x12 inverse per step, no Newton iterations). Steps per beat: exact
-  {rng(steps["exact"], "{}")}, smooth {rng(steps["smooth"], "{}")} (Rodas4 is order 4 and takes
-  more, cheaper steps; the steep gates, aperture width 5e-5 cm^2, also cost steps). Summed
+- Within a beat, cvsjax's time is its solver steps, both laws on Rodas4 (`cvsjax.rosenbrock`,
+  one Jacobian and one 12x12 inverse per step, no Newton iterations); the exact law in ~9
+  event segments, each event located by bisection on the event step's continuous extension.
+  Steps per beat: exact {rng(steps["exact"], "{}")}, smooth {rng(steps["smooth"], "{}")} (the
+  smooth law's steep gates, aperture width 5e-5 cm^2, cost steps). Summed
   over the presets, the {fast} law was {t[slow] / t[fast]:.1f}x faster than the {slow} law.
   The per-beat table below compares the integrators at equal tolerance and accuracy.
-- SciPy LSODA runs on Python floats with an analytic Jacobian; it takes more steps per beat
-  but each is cheaper than a Kvaerno5 step (see the cost per step above). Its step counts
-  are accepted steps only (len(sol.t) - 1); cvsjax counts accepted and rejected steps.
+- SciPy LSODA runs on Python floats with an analytic Jacobian (see the cost per step
+  above). Its step counts are accepted steps only (len(sol.t) - 1); cvsjax counts
+  accepted and rejected steps.
 - `anderson` runs as one compiled loop (no host round trip per beat); `brute` dispatches
   one compiled beat per beat, a round trip that is small next to the steps of a beat.
 - This is a shared 2-core machine: timings are noisy, ~1.5x in general, so read ratios within
@@ -242,7 +242,9 @@ compile time {rng(comp, "{:.1f}")} s per configuration.
 
 GRAD_NAMES = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 BATCH_SIZES = (1, 64, 256, 1024)
-INTEGRATOR_CASES = (("exact", "kvaerno5"), ("smooth", "kvaerno5"), ("smooth", "rodas4"))
+INTEGRATOR_CASES = (
+    ("exact", "kvaerno5"), ("exact", "rodas4"), ("smooth", "kvaerno5"), ("smooth", "rodas4"),
+)  # fmt: skip
 
 
 def _timed(fn, *args):
@@ -291,13 +293,14 @@ def per_beat_section(repeats):
             print(lines[-1], flush=True)
     lines += [
         "",
-        "Rodas4 is the smooth law's default: at equal tolerance it is ~1.5-2x faster than",
-        "Kvaerno5 per beat and far more accurate (its error estimate is pessimistic); at equal",
-        "accuracy (Rodas4 at 1e-5 against Kvaerno5 at 1e-6) ~3x. Its forward-mode derivatives",
-        "also match finite differences of the beat map to ~3e-6 at rtol 1e-6, where diffrax's",
-        "Kvaerno5 (`ForwardMode`) is off by ~1 % (one-off check of the 12x12 beat-map Jacobian",
-        "against central differences at rtol 1e-10, 2026-12-14). The exact law stays on",
-        "Kvaerno5: its event handling is diffrax's.",
+        "Rodas4 is the default of both laws: at equal tolerance it is faster than Kvaerno5",
+        "per beat and far more accurate (its error estimate is pessimistic), so faster still",
+        "at equal accuracy (compare Rodas4 at 1e-5 with Kvaerno5 at 1e-6). Its forward-mode",
+        "derivatives also match finite differences of the beat map to ~3e-6 at rtol 1e-6,",
+        "where diffrax's Kvaerno5 (`ForwardMode`) is off by ~1 % (one-off check of the 12x12",
+        "beat-map Jacobian against central differences at rtol 1e-10, 2026-12-14). The exact",
+        "law's events on Rodas4 are located by bisection on the event step's continuous",
+        "extension (`cvsjax.rosenbrock.solve(event=...)`); Kvaerno5's by diffrax.",
     ]
     return "\n".join(lines) + "\n"
 

@@ -1,14 +1,15 @@
 """One beat of the closed loop: integrator settings, the beat map and its change.
 
-One beat is one `diffrax.diffeqsolve` from tau = 0 to T (the driver restarts every beat):
+One beat is one solve from tau = 0 to T (the driver restarts every beat):
 - smooth law: a single stiff solve (the closed aperture has R/L ~ 2e6 /s): Rodas4
   (`cvsjax.rosenbrock`, default) or diffrax's Kvaerno5 with a full Newton root finder;
-- exact law: Kvaerno5, segment by segment between valve events. One event
-  condition, the minimum over the valves of a value that is > 0 while a valve keeps its
-  mode, so the root finder always returns the *earliest* switch of any valve (diffrax
-  reports the first condition in pytree order when several trigger in one step, and
-  the earlier event would be lost). Modes switch, resets apply, and the next segment
-  starts, inside a `lax.while_loop`.
+- exact law: segment by segment between valve events, by Rodas4 (default; each event
+  located by bisection on the event step's continuous extension) or Kvaerno5 (diffrax's
+  events). One event condition, the minimum over the valves of a value that is > 0 while
+  a valve keeps its mode, so the root finder always returns the *earliest* switch of any
+  valve (diffrax reports the first condition in pytree order when several trigger in one
+  step, and the earlier event would be lost). Modes switch, resets apply, and the next
+  segment starts (from the last accepted step size), inside a `lax.while_loop`.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
@@ -27,7 +29,7 @@ from . import rosenbrock
 from .layout import Layout, layout_of
 from .model import apply_switches, event_conditions, modes_from_state, vector_field
 from .smoothing import Smoothing
-from .solver import VALVE_LAWS, Kvaerno5, Rodas4, Solver, resolve
+from .solver import VALVE_LAWS, Kvaerno5, NativeRodas4, Rodas4, Solver, resolve
 
 MAX_SEGMENTS = 48
 """Most valve-event segments in one beat (a beat has about 8-12)."""
@@ -70,15 +72,42 @@ class Beat(eqx.Module):
         return state_change(self.y_start, self.y_end, self.layout)
 
 
+@jax.custom_jvp
+def _native_beat(params, smoothing, y0, ts, solver: NativeRodas4):
+    """`NativeRodas4`'s beat (`cvsjax.native`, imported here: numba only when asked for)."""
+    from . import native
+
+    return native.solve_beat(params, smoothing, y0, ts, solver.rtol, solver.atol,
+                             solver.max_steps)  # fmt: skip
+
+
+@_native_beat.defjvp
+def _native_beat_jvp(primals, tangents):
+    """The native primal; tangents of the XLA Rodas4 at the same tolerances (the JAX model
+    is the one differentiated: the two beats agree to the integrator's tolerance)."""
+    params, smoothing, y0, ts, solver = primals
+    out = _native_beat(*primals)
+
+    def jax_beat(params, smoothing, y0, ts, solver):
+        return _smooth_beat(params, smoothing, y0, ts, solver.jax_solver(), None)[:2]
+
+    _, (dy1, dys) = jax.jvp(jax_beat, primals, tangents)
+    no_tangent = [np.zeros(jnp.shape(x), jax.dtypes.float0) for x in out[2:]]
+    return out, (dy1, dys, *no_tangent)
+
+
 def _smooth_beat(params, smoothing, y0, ts, solver: Solver, adjoint):
     period = params.period
+    if isinstance(solver, NativeRodas4):
+        y1, ys, steps, ok = _native_beat(params, smoothing, y0, ts, solver)
+        return y1, ys, steps, ok, jnp.asarray(1)
     if isinstance(solver, Rodas4):
-        y1, ys, steps, ok = rosenbrock.solve(
+        sol = rosenbrock.solve(
             lambda t, y: vector_field(t, y, params, "smooth", smoothing), 0.0, period, y0, ts,
-            rtol=solver.rtol, atol=solver.atol, max_steps=solver.max_steps, 
+            rtol=solver.rtol, atol=solver.atol, max_steps=solver.max_steps,
             sparsity=_sparsity(layout_of(params)),
         )  # fmt: skip
-        return y1, ys, steps, ok, jnp.asarray(1)
+        return sol.y, sol.ys, sol.steps, sol.ok, jnp.asarray(1)
     term = diffrax.ODETerm(lambda t, y, _: vector_field(t, y, params, "smooth", smoothing))
     sol = diffrax.diffeqsolve(
         term, solver.diffrax_solver(), 0.0, period, 1e-4 * period, y0,
@@ -89,7 +118,13 @@ def _smooth_beat(params, smoothing, y0, ts, solver: Solver, adjoint):
     return sol.ys[-1], sol.ys, sol.stats["num_steps"], ok, jnp.asarray(1)
 
 
-def _exact_beat(params, y0, ts, solver: Kvaerno5, adjoint):
+SEGMENT_H0 = 1e-6
+"""First step of a beat's first exact-law segment, as a fraction of T (Kvaerno5: of every
+segment; Rodas4 goes on from the last accepted step)."""
+
+
+def _kvaerno5_segment(params, ts, solver: Kvaerno5, adjoint):
+    """One exact-law segment by diffrax: Kvaerno5 from tau to the first valve event or T."""
     period = params.period
     term = diffrax.ODETerm(lambda t, y, modes: vector_field(t, y, params, "exact", None, modes))
     event = diffrax.Event(
@@ -100,35 +135,71 @@ def _exact_beat(params, y0, ts, solver: Kvaerno5, adjoint):
     )
     integrator, controller = solver.diffrax_solver(), solver.controller()
 
-    def body(carry):
-        tau, y, modes, trace, steps, segments, ok = carry
+    def segment(tau, y, modes, h):
         sol = diffrax.diffeqsolve(
-            term, integrator, tau, period, 1e-6 * period, y, args=modes,
+            term, integrator, tau, period, SEGMENT_H0 * period, y, args=modes,
             saveat=diffrax.SaveAt(
                 subs=[diffrax.SubSaveAt(ts=jnp.clip(ts, tau, period)), diffrax.SubSaveAt(t1=True)]
             ),
             stepsize_controller=controller, event=event, max_steps=solver.max_steps,
             throw=False, adjoint=adjoint,
         )  # fmt: skip
-        t_end, y_end = sol.ts[1][0], sol.ys[1][0]
-        inside = (ts >= tau) & (ts <= t_end)
-        trace = jnp.where(inside[:, None], sol.ys[0], trace)
         hit = sol.result == diffrax.RESULTS.event_occurred
-        ok = ok & (hit | (sol.result == diffrax.RESULTS.successful))
+        ok = hit | (sol.result == diffrax.RESULTS.successful)
+        return sol.ts[1][0], sol.ys[1][0], sol.ys[0], sol.stats["num_steps"], ok, hit, h
+
+    return segment
+
+
+def _rodas4_segment(params, ts, solver: Rodas4):
+    """One exact-law segment by `cvsjax.rosenbrock`: Rodas4 from tau to the first valve
+    event (located on the event step's continuous extension) or T."""
+    period = params.period
+    sparsity = _sparsity(layout_of(params))
+
+    def segment(tau, y, modes, h):
+        sol = rosenbrock.solve(
+            lambda t, y: vector_field(t, y, params, "exact", None, modes), tau, period, y, ts,
+            rtol=solver.rtol, atol=solver.atol, max_steps=solver.max_steps, h0=h,
+            sparsity=sparsity, event=lambda t, y: jnp.min(event_conditions(t, y, params, modes)),
+        )  # fmt: skip
+        h_next = jnp.where(sol.h > 0, sol.h, h)
+        return sol.t, sol.y, sol.ys, sol.steps, sol.ok, sol.event, h_next
+
+    return segment
+
+
+def _exact_beat(params, y0, ts, solver: Solver, adjoint):
+    """The exact law: segments between valve events. At an event every valve whose
+    condition is < 0, and the one whose condition is least, switches (modes flip, resets
+    apply), and the next segment starts there."""
+    period = params.period
+    if isinstance(solver, Rodas4):
+        segment = _rodas4_segment(params, ts, solver)
+    else:
+        segment = _kvaerno5_segment(params, ts, solver, adjoint)
+
+    def body(carry):
+        tau, y, modes, trace, steps, segments, ok, h = carry
+        t_end, y_end, ys, n_steps, seg_ok, hit, h = segment(tau, y, modes, h)
+        inside = (ts >= tau) & (ts <= t_end)
+        trace = jnp.where(inside[:, None], ys, trace)
         c = event_conditions(t_end, y_end, params, modes)
         switch = hit & ((c < 0) | (jnp.arange(c.shape[0]) == jnp.argmin(c)))
         y_new, modes_new = apply_switches(y_end, modes, switch, params)
         tau_new = jnp.where(hit, t_end, period)
-        return tau_new, y_new, modes_new, trace, steps + sol.stats["num_steps"], segments + 1, ok
+        return tau_new, y_new, modes_new, trace, steps + n_steps, segments + 1, ok & seg_ok, h
 
     def cond(carry):
-        tau, *_, segments, ok = carry
+        tau, *_, segments, ok, _ = carry
         return (tau < period) & (segments < MAX_SEGMENTS) & ok
 
     modes0 = modes_from_state(0.0, y0, params)
     trace0 = jnp.zeros((ts.shape[0], y0.shape[-1]), y0.dtype)
-    carry = (jnp.zeros_like(period), y0, modes0, trace0, jnp.asarray(0), jnp.asarray(0), True)
-    tau, y1, _, trace, steps, segments, ok = lax.while_loop(cond, body, carry)
+    zero = jnp.zeros_like(period)
+    h0 = SEGMENT_H0 * period
+    carry = (zero, y0, modes0, trace0, jnp.asarray(0), jnp.asarray(0), True, zero + h0)
+    tau, y1, _, trace, steps, segments, ok, _ = lax.while_loop(cond, body, carry)
     ok = ok & (tau >= period)
     return y1, trace, steps, ok, segments
 
@@ -148,7 +219,7 @@ def beat(
 
     **Arguments:** `valve_law`: "smooth" or "exact"; `smoothing`: the smooth law's widths;
     `solver`: `Rodas4` or `Kvaerno5` (default: the law's, `cvsjax.solver.default_solver`);
-    `ts`: save times in [0, T] [s] (any order; smooth law with Rodas4), else `n_points`
+    `ts`: save times in [0, T] [s] (any order; Rodas4 and NativeRodas4), else `n_points`
     evenly spaced over [0, T] inclusive.
 
     **Returns:** a `Beat`. Traceable: use inside jit/vmap/jacfwd (forward mode; `adjoint`
@@ -158,8 +229,8 @@ def beat(
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     if ts is None:
         ts = jnp.linspace(0.0, params.period, n_points)
-    elif valve_law != "smooth" or not isinstance(solver, Rodas4):
-        raise ValueError("beat(ts=...) needs the smooth law with the Rodas4 integrator")
+    elif not isinstance(solver, Rodas4 | NativeRodas4):
+        raise ValueError("beat(ts=...) needs the Rodas4 or NativeRodas4 integrator")
     if valve_law == "smooth":
         smoothing = Smoothing() if smoothing is None else smoothing
         y1, trace, steps, ok, seg = _smooth_beat(params, smoothing, y0, ts, solver, adjoint)

@@ -12,8 +12,8 @@ shapes and dtypes of its arrays, the JAX configuration, the versions of JAX and 
 libraries that trace, and a hash of the source of cvsjax and of the calling package: an
 edit to the code is a new key. Every call goes through the exported function, the first
 one of a configuration included, so a run computes the same numbers whether it traced or
-loaded. A configuration that cannot be exported (the exact law: diffrax's checks are host
-callbacks) leaves a `.jit` marker saying why, and is traced in every process, once. With
+loaded. A configuration that cannot be exported (the exact law on Kvaerno5: diffrax's checks
+are host callbacks) leaves a `.jit` marker saying why, and is traced in every process, once. With
 the compilation cache off (`CVSJAX_CACHE_DIR=off`), under an outer trace, or for a call
 it cannot key (a static value without a stable repr) it is the plain jitted function.
 """
@@ -229,7 +229,7 @@ class CachedJit:
             if again["out_tree"] != box["tree"]:
                 raise ValueError("the output's structure does not survive pickling")
         except Exception as err:
-            # not exportable (the exact law's diffrax has host callbacks): the flat function
+            # not exportable (diffrax's events have host callbacks): the flat function
             # jitted, whose trace the attempt cached, in this process and every later one
             self.unexportable += 1
             _write(path + ".jit", f"{type(err).__name__}: {err}\n".encode())

@@ -8,10 +8,13 @@ per step one Jacobian (forward mode, all 12 columns at once), one 12x12 LU facto
 and six linear solves, with no Newton iterations. Written as one `lax.while_loop`, it is
 traceable: jit, vmap and forward-mode differentiation (`jax.jvp`, `jax.jacfwd`) go
 through it. Reverse mode does not (use the implicit-function-theorem rules of
-`cvsjax.steady`).
+`cvsjax.steady`). It can stop at an event (`solve(event=...)`, the exact valve law's
+switches), located by bisection on the event step's continuous extension.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -135,27 +138,50 @@ def dense_value(y0, y1, dense, s):
     return y0 * s1 + s * (y1 + s1 * (dense[0] + s * dense[1]))
 
 
-def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None, sparsity=None):
+EVENT_BISECTIONS = 40
+"""Bisections of the event's step on its continuous extension: the event time to
+2^-40 (~1e-12) of that step."""
+
+
+class Solution(NamedTuple):
+    """What `solve` returns. `t`: where it stopped (t1, or the event time); `y`: the state
+    there; `ys`: the states at the save times reached, (m, n) (zeros beyond `t`); `steps`:
+    attempted steps (accepted and rejected); `ok`: `t1` or an event reached within
+    `max_steps` (a collapsed step size, e.g. on a non-finite state, also fails); `event`:
+    whether it stopped at an event; `h`: the last accepted step size (0 if none)."""
+
+    t: jax.Array
+    y: jax.Array
+    ys: jax.Array
+    steps: jax.Array
+    ok: jax.Array
+    event: jax.Array
+    h: jax.Array
+
+
+def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None, sparsity=None, event=None):
     """Integrate dy/dt = fn(t, y) from `t0` to `t1` (t1 > t0) with adaptive Rodas4.
 
     Error control: RMS over the states of the embedded error scaled by
     atol + rtol max(|y_n|, |y_n+1|); step sizes by Gustafsson's predictive controller
     (as in rodas.f). `ts` (m,): save times in [t0, t1], filled from the continuous
-    extension. **Returns:** `(y1, ys, steps, ok)`: the state at `t1`, the states at `ts`
-    (m, n), attempted steps (accepted and rejected) and whether `t1` was reached within
-    `max_steps` (a step size that collapses, e.g. on a non-finite state, also fails).
+    extension. `event(t, y)`: a scalar condition; the solve stops at the first time it
+    goes from > 0 to <= 0 (checked at each accepted step's end, as diffrax does), located
+    by bisection on that step's continuous extension (`EVENT_BISECTIONS`).
+    **Returns:** a `Solution`.
     """
     span = t1 - t0
     h0 = 1e-4 * span if h0 is None else h0
     h_min = 1e-14 * span
     ys0 = jnp.where((ts <= t0)[:, None], y0, jnp.zeros((ts.shape[0], y0.shape[-1])))
+    g0 = event(t0, y0) if event is not None else jnp.zeros((), y0.dtype)
 
     def cond(carry):
-        t, _, h, *_, steps = carry
-        return (t < t1) & (steps < max_steps) & (h > h_min)
+        t, _, h, *_, steps, hit, _ = carry
+        return (t < t1) & (steps < max_steps) & (h > h_min) & ~hit
 
     def body(carry):
-        t, y, h, ys, h_old, err_old, rejected, steps = carry
+        t, y, h, ys, h_old, err_old, rejected, g_old, steps, _, last = carry
         # derivatives are those of the scheme on the chosen step sequence (the controller
         # is not differentiated)
         h = lax.stop_gradient(jnp.minimum(h, t1 - t))
@@ -171,21 +197,60 @@ def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None, sparsity=None):
         )
         h_next = jnp.where(accept & rejected, jnp.minimum(h / fac, h), h / fac)
         t_end = jnp.where(t1 - (t + h) < 1e-12 * span, t1, t + h)
-        inside = accept & (ts > t) & (ts <= t_end)
+        if event is not None:
+            g_new = event(t_end, y_new)
+            hit = accept & (g_old > 0) & (g_new <= 0)
+        else:
+            g_new, hit = g_old, jnp.zeros((), bool)
+        advance = accept & ~hit  # an event's step is kept in `last` and located after
+        inside = advance & (ts > t) & (ts <= t_end)
         s = jnp.clip((ts - t) / h, 0.0, 1.0)
         interp = jax.vmap(lambda si: dense_value(y, y_new, dense, si))(s)
         return (
-            jnp.where(accept, t_end, t),
-            jnp.where(accept, y_new, y),
+            jnp.where(advance, t_end, t),
+            jnp.where(advance, y_new, y),
             h_next,
             jnp.where(inside[:, None], interp, ys),
             jnp.where(accept, h, h_old),
             jnp.where(accept, jnp.maximum(err, 1e-2), err_old),
             ~accept,
+            jnp.where(advance, g_new, g_old),
             steps + 1,
+            hit,
+            (y_new, dense, h),
         )
 
     zero = jnp.zeros((), y0.dtype)
-    carry = (zero + t0, y0, zero + h0, ys0, zero, zero + 1.0, False, 0)
-    t, y, _, ys, *_, steps = lax.while_loop(cond, body, carry)
-    return y, ys, steps, t >= t1
+    last0 = (y0, (jnp.zeros_like(y0),) * 2, zero)
+    carry = (zero + t0, y0, zero + h0, ys0, zero, zero + 1.0, False, g0, 0, False, last0)
+    t, y, _, ys, h_acc, *_, steps, hit, last = lax.while_loop(cond, body, carry)
+    if event is None:
+        return Solution(t, y, ys, steps, t >= t1, hit, h_acc)
+    y_next, dense, h = last
+
+    def located(s):
+        return event(t + s * h, dense_value(y, y_next, dense, s))
+
+    def bisect(_, bracket):
+        lo, hi = bracket
+        mid = 0.5 * (lo + hi)
+        below = located(mid) <= 0
+        return jnp.where(below, lo, mid), jnp.where(below, mid, hi)
+
+    _, s_hit = lax.fori_loop(0, EVENT_BISECTIONS, bisect, (zero, zero + 1.0))
+    s_hit = jnp.where(hit, s_hit, 0.0)
+    t_hit = t + s_hit * h
+    y_hit = dense_value(y, y_next, dense, s_hit)
+    inside = hit & (ts > t) & (ts <= t_hit)
+    s = jnp.clip((ts - t) / jnp.where(hit, h, 1.0), 0.0, s_hit)
+    interp = jax.vmap(lambda si: dense_value(y, y_next, dense, si))(s)
+    ys = jnp.where(inside[:, None], interp, ys)
+    return Solution(
+        jnp.where(hit, t_hit, t),
+        jnp.where(hit, y_hit, y),
+        ys,
+        steps,
+        (t >= t1) | hit,
+        hit,
+        h_acc,
+    )

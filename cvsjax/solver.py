@@ -1,7 +1,7 @@
 """How a beat is integrated: one object per integrator, tolerances as array leaves.
 
-`Rodas4` (the smooth law's default, `cvsjax.rosenbrock`) and `Kvaerno5` (diffrax; the
-exact law's event-driven integrator, also usable for the smooth law) are equinox modules:
+`Rodas4` (`cvsjax.rosenbrock`; the default of both laws, the exact law's events located on
+its continuous extension) and `Kvaerno5` (diffrax's, events by diffrax) are equinox modules:
 pass one as `solver=` to `cvsjax.simulate`, `cvsjax.steady.steady_state`,
 `identification.fit.fit`, `identification.cohort.simulate_cohort`, ... . Their `rtol` and
 `atol` are array leaves, so a new tolerance reuses the compiled function; `max_steps` is
@@ -24,10 +24,12 @@ def _tolerance(x):
 
 
 class Rodas4(eqx.Module):
-    """Adaptive Rodas4 (`cvsjax.rosenbrock`), smooth valve law only.
+    """Adaptive Rodas4 (`cvsjax.rosenbrock`), both valve laws (the exact law segment by
+    segment between valve events, each located on the event step's continuous extension).
 
     **Fields:** `rtol`, `atol`: step-size controller tolerances (states in ml, ml/s, cm^2,
-    cm^2/s); `max_steps`: steps (accepted and rejected) allowed per beat.
+    cm^2/s); `max_steps`: steps (accepted and rejected) allowed per beat (per event segment
+    for the exact law).
     """
 
     rtol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
@@ -35,9 +37,30 @@ class Rodas4(eqx.Module):
     max_steps: int = eqx.field(static=True, default=20_000)
 
 
+class NativeRodas4(eqx.Module):
+    """The same Rodas4, compiled to native code (`cvsjax.native`, numba; the `native`
+    extra), smooth valve law only: a beat is one `jax.pure_callback`, ~4-7x faster than the
+    XLA step (docs/numerics.md section 2.7). jit and vmap go through it (a vmapped batch's
+    lanes are split over the process's cores). Derivatives (`jax.jvp`, `jacfwd`, `grad`
+    through `steady_state`) are those of `Rodas4` at the same tolerances: the JAX model
+    is differentiated, at its cost.
+
+    **Fields:** as `Rodas4`'s.
+    """
+
+    rtol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
+    atol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
+    max_steps: int = eqx.field(static=True, default=20_000)
+
+    def jax_solver(self) -> Rodas4:
+        """The XLA `Rodas4` with these settings (the one differentiated)."""
+        return Rodas4(self.rtol, self.atol, self.max_steps)
+
+
 class Kvaerno5(eqx.Module):
     """diffrax's Kvaerno5 (ESDIRK, full Newton) with a PID step-size controller; the exact
-    law runs it segment by segment between valve events (`cvsjax.integrate`).
+    law runs it segment by segment between valve events located by diffrax
+    (`cvsjax.integrate`). Slower than `Rodas4` on this model (docs/numerics.md section 2).
 
     **Fields:** `rtol`, `atol`: controller (and Newton) tolerances; `max_steps`: steps
     allowed per solve (per event segment for the exact law).
@@ -55,14 +78,14 @@ class Kvaerno5(eqx.Module):
         return diffrax.PIDController(rtol=self.rtol, atol=self.atol)
 
 
-Solver = Rodas4 | Kvaerno5
+Solver = Rodas4 | NativeRodas4 | Kvaerno5
 """The integrators a beat accepts."""
 
 
 def default_solver(valve_law: str) -> Solver:
-    """`Rodas4()` for the smooth law, `Kvaerno5()` for the exact law."""
+    """`Rodas4()`, for either law (`valve_law` is checked)."""
     check_valve_law(valve_law)
-    return Rodas4() if valve_law == "smooth" else Kvaerno5()
+    return Rodas4()
 
 
 def check_valve_law(valve_law: str) -> None:
@@ -71,18 +94,19 @@ def check_valve_law(valve_law: str) -> None:
 
 
 def resolve(solver: Solver | None, valve_law: str) -> Solver:
-    """`solver`, or the law's default; `ValueError` for a law the integrator cannot run."""
+    """`solver`, or the law's default; `ValueError` for anything but an integrator."""
     if solver is None:
         return default_solver(valve_law)
     check_valve_law(valve_law)
-    if not isinstance(solver, Rodas4 | Kvaerno5):
+    if not isinstance(solver, Solver):
         raise ValueError(
-            f"solver = {solver!r}: expected cvsjax.Rodas4(...) or cvsjax.Kvaerno5(...)"
+            f"solver = {solver!r}: expected cvsjax.Rodas4(...), cvsjax.NativeRodas4(...) or "
+            "cvsjax.Kvaerno5(...)"
         )
-    if valve_law == "exact" and isinstance(solver, Rodas4):
+    if valve_law == "exact" and isinstance(solver, NativeRodas4):
         raise ValueError(
-            "solver = Rodas4 cannot run the exact valve law (its events need diffrax): "
-            "use cvsjax.Kvaerno5(...)"
+            "solver = NativeRodas4 runs the smooth valve law only (it has no events): use "
+            "cvsjax.Rodas4(...) for the exact law"
         )
     return solver
 
@@ -93,5 +117,5 @@ def with_tolerance(solver: Solver, rtol, atol=None) -> Solver:
     return eqx.tree_at(lambda s: (s.rtol, s.atol), solver, (_tolerance(rtol), _tolerance(atol)))
 
 
-__all__ = ["Rodas4", "Kvaerno5", "Solver", "default_solver", "resolve", "with_tolerance",
-           "VALVE_LAWS"]  # fmt: skip
+__all__ = ["Rodas4", "NativeRodas4", "Kvaerno5", "Solver", "default_solver", "resolve",
+           "with_tolerance", "VALVE_LAWS"]  # fmt: skip

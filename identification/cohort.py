@@ -62,7 +62,7 @@ from cvsjax.parameters import (
 )
 from cvsjax.results import STEADY_RESULT_NAMES, names_of, with_physical_check
 from cvsjax.smoothing import Smoothing
-from cvsjax.solver import Rodas4, Solver, resolve, with_tolerance
+from cvsjax.solver import NativeRodas4, Rodas4, Solver, resolve, with_tolerance
 from cvsjax.steady import anderson_loop, steady_state
 
 from .distributions import ConfigError, Distribution
@@ -132,6 +132,7 @@ class SweepConfig:
     max_beats: int = 60
     members_csv: str | None = None
     text_sha256: str = ""
+    integrator: str = "rodas4"
 
     def base(self):
         return with_values(cvsjax.preset(self.preset), **self.set_values)
@@ -146,15 +147,18 @@ class SweepConfig:
 
 
 _TOP_KEYS = ("preset", "n", "seed", "design", "chunk_size", "tol", "rtol", "max_beats",
-             "members", "parameters", "set")  # fmt: skip
+             "integrator", "members", "parameters", "set")  # fmt: skip
+INTEGRATORS = ("rodas4", "native")
+"""A sweep's `integrator`: the XLA Rodas4, or the same compiled natively (`NativeRodas4`)."""
 
 
 def load_sweep_config(path) -> SweepConfig:
     """Read and check a sweep config; `ConfigError` names the file, key and value.
 
     Keys: `preset` (name), `n` (members), `seed`, `design` ("random", "sobol", "lhs"),
-    optional `chunk_size`, `tol`, `rtol`, `max_beats`, `members` (a CSV of parameter sets instead
-    of sampling; columns are parameter names), a `[parameters]` table of distributions
+    optional `chunk_size`, `tol`, `rtol`, `max_beats`, `integrator` (`INTEGRATORS`: "native"
+    runs `cvsjax.NativeRodas4`, needs numba), `members` (a CSV of parameter sets instead of
+    sampling; columns are parameter names), a `[parameters]` table of distributions
     (`Distribution`) and a `[set]` table of fixed values replacing the preset's (numbers, or
     an option's string: `atria = "active"`).
     """
@@ -197,6 +201,10 @@ def load_sweep_config(path) -> SweepConfig:
     design = raw.get("design", "random")
     if design not in DESIGNS:
         raise ConfigError(f"{path}: design = {design!r}: expected one of {', '.join(DESIGNS)}")
+    integrator = raw.get("integrator", "rodas4")
+    if integrator not in INTEGRATORS:
+        raise ConfigError(f"{path}: integrator = {integrator!r}: expected one of "
+                          f"{', '.join(INTEGRATORS)}")  # fmt: skip
 
     def fraction(key, default):
         value = raw.get(key, default)
@@ -239,7 +247,7 @@ def load_sweep_config(path) -> SweepConfig:
         design=design,
         chunk_size=integer("chunk_size", None, 1), tol=tol, rtol=rtol,
         max_beats=integer("max_beats", 60, 5), members_csv=members_csv,
-        text_sha256=hashlib.sha256(raw_bytes).hexdigest(),
+        text_sha256=hashlib.sha256(raw_bytes).hexdigest(), integrator=integrator,
     )  # fmt: skip
 
 
@@ -269,9 +277,12 @@ def read_members_csv(path) -> pd.DataFrame:
 # --- the compiled chunk --------------------------------------------------------------------
 
 
-def cohort_solver(rtol: float = COHORT_RTOL, max_steps: int = 20_000) -> Rodas4:
-    """The cohorts' integrator: Rodas4 at rtol = atol = `rtol`."""
-    return Rodas4(rtol=rtol, atol=rtol, max_steps=max_steps)
+def cohort_solver(rtol: float = COHORT_RTOL, max_steps: int = 20_000,
+                  integrator: str = "rodas4") -> Rodas4 | NativeRodas4:  # fmt: skip
+    """The cohorts' integrator: Rodas4 (or, `integrator="native"`, NativeRodas4) at
+    rtol = atol = `rtol`."""
+    kind = NativeRodas4 if integrator == "native" else Rodas4
+    return kind(rtol=rtol, atol=rtol, max_steps=max_steps)
 
 
 def warm_start(y_ref, base, params):
@@ -619,7 +630,8 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
     try:
         ours = simulate_cohort(
             base, members, chunk_size=chunk_size, tol=config.tol, max_beats=config.max_beats,
-            solver=cohort_solver(config.rtol), progress=progress, on_chunk=save,
+            solver=cohort_solver(config.rtol, integrator=config.integrator), progress=progress,
+            on_chunk=save,
             skip_chunks=tuple(done),
         )  # fmt: skip
     except KeyboardInterrupt:

@@ -1,17 +1,20 @@
-"""The native baseline (tests/reference_native.py, numba) computes cvsjax's smooth law: the
-same right-hand side to 1e-11 and Jacobian to 1e-6 (relative to the size of each rate's
-terms) on every configuration, and the same brute-force steady state to 1e-7 (ml, ml/s,
-cm^2) on the paper's presets. Its speed is measured in benchmarks/bench_native.py only."""
+"""The native integrator (cvsjax/native.py, numba; `cvsjax.NativeRodas4`) computes cvsjax's
+smooth law: the same right-hand side to 1e-11 and Jacobian to 1e-6 (relative to the size of
+each rate's terms) on every configuration, the same beat as the XLA Rodas4 (same steps, the
+end state to 1e-8) on every configuration, and the same steady states; inside jit, vmap and
+derivatives. Its speed is measured in benchmarks/bench_native.py only."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-pytest.importorskip("numba", reason="the native baseline needs numba: pip install -e '.[bench]'")
+pytest.importorskip("numba", reason="the native integrator needs numba: pip install -e '.[native]'")
 
-import reference_native as native  # noqa: E402
+from configurations import slow_beyond  # noqa: E402
 
 import cvsjax  # noqa: E402
+from cvsjax import native  # noqa: E402
 from cvsjax.integrate import beat  # noqa: E402
 from cvsjax.layout import layout_of  # noqa: E402
 from cvsjax.model import vector_field  # noqa: E402
@@ -77,3 +80,79 @@ def test_brute_force_steady_state_equals_cvsjax(name):
     assert beats == sol.beats
     np.testing.assert_allclose(y, np.asarray(sol.y_start), rtol=0, atol=1e-7)
     assert abs(np.sum(y[model.volume_idx]) - params.V_total) < 1e-9 * float(params.V_total)
+
+
+NATIVE_DEFAULT = ("healthy_heaviside", "imi_poiseuille", "imi_atria", "healthy_dynamic_valves_amax")
+"""The configurations of the default suite's native-beat test: both mitral laws, both R/L
+forms, atria, the aperture law on every valve with its stop (the rest under -m slow)."""
+
+
+@pytest.mark.parametrize("name", slow_beyond(NATIVE_DEFAULT, list(CONFIGURATIONS)))
+def test_native_beat_is_the_xla_beat(name):
+    """NativeRodas4 against Rodas4 from the start state (far from periodic), at rtol 1e-9:
+    y(T) and the saved trace within 1e-8, attempted steps within 0.2 %. (The LU's round-off
+    against the Gauss-Jordan inverse's moves a controller decision now and then: at rtol 1e-6
+    the two differ by up to 1.3e-5, measured, as any two step sequences do.)"""
+    params = _params(name)
+    y0 = cvsjax.initial_state(params)
+    tight = dict(rtol=1e-9, atol=1e-9)
+    a = beat(params, y0, solver=cvsjax.NativeRodas4(**tight), n_points=201)
+    b = beat(params, y0, solver=cvsjax.Rodas4(**tight), n_points=201)
+    assert bool(a.ok) and bool(b.ok)
+    assert abs(int(a.steps) - int(b.steps)) <= 2e-3 * int(b.steps), (int(a.steps), int(b.steps))
+    scale = np.asarray(layout_of(params).scale)
+    end = np.abs(np.asarray(a.y_end - b.y_end)) / (np.abs(np.asarray(b.y_end)) + scale)
+    trace = np.abs(np.asarray(a.trace - b.trace)) / (np.ptp(np.asarray(b.trace), axis=0) + scale)
+    assert end.max() < 1e-8 and trace.max() < 1e-8, (end.max(), trace.max())
+
+
+@pytest.fixture(scope="module")
+def imi_steady_states():
+    p = cvsjax.preset("imi")
+    return p, [cvsjax.simulate(p, solver=s) for s in (cvsjax.NativeRodas4(), cvsjax.Rodas4())]
+
+
+def test_native_steady_state_is_the_xla_one(imi_steady_states):
+    p, sols = imi_steady_states
+    a, b = sols
+    assert a.result == b.result == "converged"
+    scale = np.asarray(layout_of(p).scale)
+    assert np.max(np.abs(a.y_start - b.y_start) / (np.abs(b.y_start) + scale)) < 1e-6
+    ma, mb = cvsjax.metrics(a), cvsjax.metrics(b)
+    for name in ("EDV", "ESV", "regurgitant_fraction", "P_ao_sys", "Q_mt_peak"):
+        assert ma[name] == pytest.approx(mb[name], rel=1e-6), name
+
+
+def test_vmapped_native_lanes_are_each_their_own_beat():
+    """Eight parameter sets in one vmapped call (split over the cores) equal one by one."""
+    p = cvsjax.preset("imi")
+    y0 = cvsjax.initial_state(p)
+
+    def end(e, dc):
+        q = cvsjax.with_values(p, Ees_lvf=e, dc=dc)
+        return beat(q, y0, solver=cvsjax.NativeRodas4(), n_points=5).y_end
+
+    es, dcs = jnp.linspace(2.0, 3.5, 8), jnp.linspace(0.05, 0.3, 8)
+    lanes = jax.jit(jax.vmap(end))(es, dcs)
+    nested = jax.jit(jax.vmap(jax.vmap(end, in_axes=(0, None)), in_axes=(None, 0)))(es[:2], dcs[:3])
+    for k in (0, 3, 7):
+        np.testing.assert_array_equal(lanes[k], end(es[k], dcs[k]))
+    np.testing.assert_array_equal(nested[2, 1], end(es[1], dcs[2]))
+
+
+def test_derivatives_are_the_xla_rodas4s(imi_steady_states):
+    """jacfwd and grad through the steady state: the JAX model differentiated at the native
+    fixed point, equal to Rodas4's derivatives to the fixed points' difference."""
+    p, sols = imi_steady_states
+
+    def esv(e, solver):
+        return cvsjax.steady_state(cvsjax.with_values(p, Ees_lvf=e), solver=solver).y_start[2]
+
+    d_native = jax.grad(esv)(2.8, cvsjax.NativeRodas4())
+    d_xla = jax.grad(esv)(2.8, cvsjax.Rodas4())
+    assert np.isfinite(d_native) and abs(d_native - d_xla) < 1e-4 * abs(d_xla), (d_native, d_xla)
+
+
+def test_the_exact_law_refuses_native_rodas4():
+    with pytest.raises(ValueError, match="NativeRodas4 runs the smooth valve law only"):
+        cvsjax.simulate(cvsjax.preset("imi"), valve_law="exact", solver=cvsjax.NativeRodas4())

@@ -1,7 +1,9 @@
 """The paper's four presets are unchanged by the model family (issue 15): their steady
 states, traces and metrics equal those stored from the code before it, to round-off
 (tests/data/presets_before_issue15.json, written by tests/data/store_presets_before_issue15.py
-with `cvsjax.simulate(p, valve_law=law, n_points=201)`)."""
+with `cvsjax.simulate(p, valve_law=law, n_points=201)`). The exact law's were stored on
+Kvaerno5, its integrator then (Rodas4 since session 13, tests/test_reference.py), and are
+compared on it."""
 
 import json
 import math
@@ -42,7 +44,10 @@ def test_the_stored_file_holds_every_paper_preset_and_law(stored):
 @pytest.mark.parametrize("law", ("smooth", "exact"))
 def test_paper_presets_are_unchanged(steady, stored, preset, law):
     before = stored[f"{preset}/{law}"]
-    sol = steady(preset, law)
+    if law == "smooth":
+        sol = steady(preset, law)
+    else:
+        sol = cvsjax.simulate(cvsjax.preset(preset), valve_law=law, solver=cvsjax.Kvaerno5())
     assert sol.result == before["result"] and sol.beats == before["beats"]
     y_before = np.array(before["y_start"])
     assert sol.y_start.shape == y_before.shape  # the same 12 states

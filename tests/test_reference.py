@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from configurations import ONE_PER_CONFIGURATION, slow_beyond
+from configurations import ONE_PER_CONFIGURATION
 from reference_scipy import (
     initial_state,
     reference_beat,
@@ -23,15 +23,30 @@ from cvsjax.metrics import event_metrics
 from cvsjax.model import modes_from_state, vector_field
 from cvsjax.options import VALVES
 
-TIGHT = cvsjax.Kvaerno5(rtol=1e-10, atol=1e-10)
+TIGHT = {"rodas4": cvsjax.Rodas4(rtol=1e-10, atol=1e-10),
+         "kvaerno5": cvsjax.Kvaerno5(rtol=1e-10, atol=1e-10)}  # fmt: skip
+"""Both integrators of the exact law at tight tolerances (Rodas4 the default; Kvaerno5, by
+diffrax's events, on one configuration in the default suite)."""
+
+
+def _default_suite(preset, integrator):
+    return preset in ONE_PER_CONFIGURATION and (integrator == "rodas4" or preset == "imi")
+
+
+INTEGRATOR_BY_PRESET = [
+    pytest.param(p, i, marks=() if _default_suite(p, i) else pytest.mark.slow)
+    for i in TIGHT
+    for p in cvsjax.PRESETS
+]
 SCALE = np.array([1.0] * 10 + [0.01, 0.01])
 
 
-def _tight_beat(sol):
+def _tight_beat(sol, integrator="rodas4"):
     """The exact law's beat from `sol.y_start` at TIGHT tolerances: `simulate` with tol 1
-    stops after that one beat, in the Anderson loop `sol` compiled (tolerances are leaves:
-    no new compilation)."""
-    out = cvsjax.simulate(sol.params, valve_law="exact", solver=TIGHT, y0=sol.y_start, tol=1.0)
+    stops after that one beat (for Rodas4 in the Anderson loop `sol` compiled: tolerances
+    are leaves, no new compilation)."""
+    solver = TIGHT[integrator]
+    out = cvsjax.simulate(sol.params, valve_law="exact", solver=solver, y0=sol.y_start, tol=1.0)
     assert out.beats == 1 and out.result == "converged"
     np.testing.assert_array_equal(out.y_start, sol.y_start)
     trace = np.stack([out[n] for n in layout_of(sol.params).names], axis=-1)
@@ -45,13 +60,13 @@ def _valve_times(events, valve):
     return opens, closes
 
 
-@pytest.mark.parametrize("preset", slow_beyond(ONE_PER_CONFIGURATION))
-def test_exact_law_matches_scipy_on_one_beat(steady, preset):
+@pytest.mark.parametrize(("preset", "integrator"), INTEGRATOR_BY_PRESET)
+def test_exact_law_matches_scipy_on_one_beat(steady, preset, integrator):
     sol = steady(preset, "exact")
     p, y0 = sol.params, sol.y_start
     names = state_names(p.to_dict())
     assert names == layout_of(p).names  # the layout's states are MODEL.md's, in order
-    tight, trace = _tight_beat(sol)
+    tight, trace = _tight_beat(sol, integrator)
     assert tight.segments_per_beat >= 7
     y1_ref, trace_ref, info = reference_beat_info(p.to_dict(), np.asarray(y0), tight.t)
     scale = state_scale(names)
@@ -73,7 +88,7 @@ def test_poiseuille_form_matches_scipy(steady):
     """The paper's eq. 21-22 R/L form (IMI parameters), from the IMI steady state."""
     p = cvsjax.with_values(cvsjax.preset("imi"), rl_form="poiseuille")
     y0 = steady("imi", "exact").y_start
-    b = beat(p, y0, valve_law="exact", solver=TIGHT)
+    b = beat(p, y0, valve_law="exact", solver=TIGHT["rodas4"])
     ts, trace, ok = b.ts, b.trace, b.ok
     assert bool(ok)
     y1_ref, trace_ref, _ = reference_beat(p.to_dict(), np.asarray(y0), np.asarray(ts))

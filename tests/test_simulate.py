@@ -185,6 +185,6 @@ def test_a_new_tolerance_does_not_recompile():
     assert brute.steps_per_beat < tight.steps_per_beat
 
 
-def test_the_exact_law_refuses_rodas4():
-    with pytest.raises(ValueError, match="Kvaerno5"):
-        cvsjax.simulate(cvsjax.preset("imi"), valve_law="exact", solver=cvsjax.Rodas4())
+def test_a_solver_that_is_not_an_integrator_is_refused():
+    with pytest.raises(ValueError, match=r"solver = 'rodas4'.*cvsjax.Rodas4"):
+        cvsjax.simulate(cvsjax.preset("imi"), valve_law="exact", solver="rodas4")

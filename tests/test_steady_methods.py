@@ -10,8 +10,7 @@ from cvsjax.parameters import NAMES
 
 def _compare(p, law, tol):
     rtol = 1e-6 if law == "exact" else 1e-8  # the smooth law's beat map is noisier
-    integrator = cvsjax.Kvaerno5 if law == "exact" else cvsjax.Rodas4
-    kw = dict(valve_law=law, tol=tol, max_beats=600, solver=integrator(rtol=rtol, atol=rtol))
+    kw = dict(valve_law=law, tol=tol, max_beats=600, solver=cvsjax.Rodas4(rtol=rtol, atol=rtol))
     fast = cvsjax.simulate(p, **kw)
     brute = cvsjax.simulate(p, method="brute", **kw)
     # steady both ("nonphysical" is steady too: some random sets give a negative V_vc)

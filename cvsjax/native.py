@@ -1,31 +1,46 @@
-"""Native (numba) baseline of cvsjax's smooth valve law: the same vector field, its analytic
-Jacobian and a Rodas4 integrator, compiled to machine code, no Python call per step.
+"""Native (numba) Rodas4 of the smooth valve law: the integrator behind `cvsjax.NativeRodas4`,
+and the native baseline of benchmarks/bench_native.py.
 
-Speed baseline for benchmarks/bench_native.py; tests/test_native.py checks it against
-cvsjax. It is written from cvsjax's equations (cvsjax/model.py, heart.py, valves.py,
-smoothing.py, layout.py; the smooth surrogates are cvsjax's, not MODEL.md's) and imports
-neither cvsjax nor JAX: parameters are the flat dict of `cvsjax.preset(name).to_dict()`,
-the smoothing widths a dict of `cvsjax.Smoothing`'s fields. Every configuration of
+Why: an XLA step of the 12-state model costs 20-30 us, of which the six vector-field
+evaluations alone take ~7 us and the adaptive loop ~5 us (benchmarks/RESULTS.md "profile");
+the whole native step, with an analytic Jacobian and an LU, takes 4-7 us. No XLA rewrite of
+the step can close that (docs/numerics.md section 2.7), so the forward solve of a beat runs
+here, behind `jax.pure_callback`, and the JAX model stays the source of truth:
+tests/test_native.py checks this right-hand side against cvsjax's on every configuration
+(1e-11), and the native beat and steady state against the JAX ones.
+
+It is written from cvsjax's equations (cvsjax/model.py, heart.py, valves.py, smoothing.py,
+layout.py; the smooth surrogates are cvsjax's, not MODEL.md's) and does not call them:
+parameters are the flat dict of `Parameters.to_dict()` (`Model`) or, traced, packed by
+`pack`; the smoothing widths are `cvsjax.Smoothing`'s fields. Every configuration of
 cvsjax is covered: the valve model of each valve (heaviside or aperture), atria none or
 active, the mitral's rl_form scaled or poiseuille, aperture_stop none or amax; the state
 order is `cvsjax.layout_of(params).names`.
 
-The integrator is cvsjax/rosenbrock.py's Rodas4 (Hairer's rodas.f coefficients, the same
-error norm, step-size controller, first step and step count of accepted and rejected
-steps), with an analytic Jacobian and an LU factorisation with partial pivoting instead of
-forward mode and a Gauss-Jordan inverse. The steady state is brute force beat by beat, or
-the same type-II Anderson acceleration as `cvsjax.steady.anderson_loop` (a Python loop
-over native beats: one Python call per beat, none per step).
+The integrator is cvsjax/rosenbrock.py's Rodas4 (its tableau, error norm, step-size
+controller, first step, continuous extension and count of accepted and rejected steps),
+with an analytic Jacobian and an LU factorisation with partial pivoting instead of forward
+mode and a Gauss-Jordan inverse. The steady state for the benchmark is brute force beat by
+beat, or the same type-II Anderson acceleration as `cvsjax.steady.anderson_loop` (a Python
+loop over native beats: one Python call per beat, none per step).
 
-Requires numba (the `bench` extra of pyproject.toml). Units: mmHg, ml, ml/s, s, cm^2.
+Requires numba (the `native` extra of pyproject.toml). Units: mmHg, ml, ml/s, s, cm^2.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
+import functools
 import math
+import os
 
+import jax
+import jax.numpy as jnp
 import numba
 import numpy as np
+
+from . import rosenbrock
+from .layout import layout_of
 
 VALVES = ("mt", "av", "tc", "pv")
 BASE_STATES = ("V_pu", "Q_mt", "V_lv", "Q_av", "V_ao", "V_vc",
@@ -88,6 +103,40 @@ def _aperture_name(name: str, valve: str) -> str:
     return name if valve == "mt" else f"{name}_{valve}"
 
 
+def _scalar(key, params, smoothing):
+    """A packed scalar: a parameter, or a smoothing width (w_pressure -> pressure, ...)."""
+    if key in ("w_pressure", "w_flow", "w_area", "offset", "relax"):
+        return smoothing[key.removeprefix("w_")]
+    return params[key]
+
+
+def _packed(params, smoothing, stack):
+    """(scalars, walls (3, 5), valves (4, 7)) from name -> value lookups, by `stack`."""
+    scalars = stack([_scalar(k, params, smoothing) for k in SCALARS])
+    walls = stack([stack([params[f"{f}_{w}"] for f in WALL_FIELDS]) for w in WALLS])
+    valves = stack(
+        [stack([params[f"R_{v}"], params[f"L_{v}"]]
+               + [params[_aperture_name(f, v)] for f in VALVE_FIELDS[2:]]) for v in VALVES]
+    )  # fmt: skip
+    return scalars, walls, valves
+
+
+def configuration(options: dict, names: tuple[str, ...]) -> np.ndarray:
+    """The int64 codes `cfg` of a configuration: its options and state names."""
+    cfg = np.zeros(16, np.int64)
+    cfg[ATRIA] = options.get("atria") == "active"
+    cfg[POISEUILLE] = options.get("rl_form", "scaled") == "poiseuille"
+    cfg[STOP] = options.get("aperture_stop", "none") == "amax"
+    cfg[NSTATE] = len(names)
+    for k, option in enumerate(("mitral", "aortic", "tricuspid", "pulmonary")):
+        cfg[MODEL0 + k] = _model(options, option)
+        v = VALVES[k]
+        if f"A_{v}" in names:
+            cfg[IA0 + k] = names.index(f"A_{v}")
+            cfg[IDA0 + k] = names.index(f"dA_{v}")
+    return cfg
+
+
 class Model:
     """Packed parameters of one configuration for the compiled functions.
 
@@ -96,30 +145,12 @@ class Model:
     """
 
     def __init__(self, params: dict, smoothing: dict | None = None):
-        sm = {**SMOOTHING, **(smoothing or {})}
-        values = {**{k: float(v) for k, v in params.items() if not isinstance(v, str)},
-                  **{f"w_{k}": float(sm[k]) for k in ("pressure", "flow", "area")},
-                  "offset": float(sm["offset"]), "relax": float(sm["relax"])}  # fmt: skip
-        self.scalars = np.array([values[k] for k in SCALARS])
-        self.walls = np.array([[values[f"{f}_{w}"] for f in WALL_FIELDS] for w in WALLS])
-        self.valves = np.array(
-            [[values[f"R_{v}"], values[f"L_{v}"]]
-             + [values[_aperture_name(f, v)] for f in VALVE_FIELDS[2:]] for v in VALVES]
-        )  # fmt: skip
+        sm = {k: float(v) for k, v in {**SMOOTHING, **(smoothing or {})}.items()}
+        values = {k: float(v) for k, v in params.items() if not isinstance(v, str)}
+        self.scalars, self.walls, self.valves = _packed(values, sm, np.array)
         self.names = state_names(params)
         self.n = len(self.names)
-        cfg = np.zeros(16, np.int64)
-        cfg[ATRIA] = params.get("atria") == "active"
-        cfg[POISEUILLE] = params.get("rl_form", "scaled") == "poiseuille"
-        cfg[STOP] = params.get("aperture_stop", "none") == "amax"
-        cfg[NSTATE] = self.n
-        for k, option in enumerate(("mitral", "aortic", "tricuspid", "pulmonary")):
-            cfg[MODEL0 + k] = _model(params, option)
-            v = VALVES[k]
-            if f"A_{v}" in self.names:
-                cfg[IA0 + k] = self.names.index(f"A_{v}")
-                cfg[IDA0 + k] = self.names.index(f"dA_{v}")
-        self.cfg = cfg
+        self.cfg = configuration(params, self.names)
         self.period = 60.0 / values["HR"]
         self.v_total = values["V_total"]
         self.volume_idx = np.array([i for i, n in enumerate(self.names) if n.startswith("V_")])
@@ -145,7 +176,7 @@ def initial_state(params: dict) -> np.ndarray:
 
 # ---- the vector field -----------------------------------------------------------------
 
-_jit = numba.njit(cache=True, fastmath=False, error_model="numpy")
+_jit = numba.njit(cache=True, fastmath=False, error_model="numpy", nogil=True)
 
 
 @_jit
@@ -438,23 +469,22 @@ def jacobian(model: Model, tau: float, y) -> np.ndarray:
 
 # ---- Rodas4 -------------------------------------------------------------------------
 
-GAMMA = 0.25
-C_ = np.array([0.0, 0.386, 0.21, 0.63, 1.0, 1.0])
-D_ = np.array([0.25, -0.1043, 0.1035, -0.3620000000000023e-01, 0.0, 0.0])
-A_ = np.zeros((6, 5))
-A_[1, :1] = (1.544,)
-A_[2, :2] = (0.9466785280815826, 0.2557011698983284)
-A_[3, :3] = (3.314825187068521, 2.896124015972201, 0.9986419139977817)
-A_[4, :4] = (1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950)
-A_[5, :5] = (1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950, 1.0)
-CC_ = np.zeros((6, 5))
-CC_[1, :1] = (-5.6688,)
-CC_[2, :2] = (-2.430093356833875, -0.2063599157091915)
-CC_[3, :3] = (-0.1073529058151375, -9.594562251023355, -20.47028614809616)
-CC_[4, :4] = (7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160)
-CC_[5, :5] = (8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136,
-              -6.058818238834054)  # fmt: skip
-SAFETY, GROW, SHRINK = 0.9, 5.0, 1.0 / 6.0
+
+def _lower(rows, width=5):
+    """A tableau's lower-triangular rows (tuples) as a (len(rows), width) array."""
+    out = np.zeros((len(rows), width))
+    for i, row in enumerate(rows):
+        out[i, : len(row)] = row
+    return out
+
+
+GAMMA = rosenbrock.GAMMA
+C_ = np.array(rosenbrock.C)
+D_ = np.array(rosenbrock.D)
+A_ = _lower(rosenbrock.A)
+CC_ = _lower(rosenbrock.CC)
+DENSE_ = np.array(rosenbrock.DENSE)
+SAFETY, GROW, SHRINK = rosenbrock.SAFETY, rosenbrock.GROW, rosenbrock.SHRINK
 
 
 @_jit
@@ -504,9 +534,16 @@ def _lu_solve(a, piv, b):
 
 
 @_jit
-def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg):
-    """cvsjax.rosenbrock.solve without dense output: (y(t1), attempted steps, reached t1)."""
+def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg, ts, order, ys):
+    """cvsjax.rosenbrock.solve: (y(t1), attempted steps, reached t1); the states at the
+    save times `ts` (m,) into `ys` (m, n) from the continuous extension (`order`: the
+    argsort of ts; a time never reached keeps its row)."""
     n = y0.shape[0]
+    m = ts.shape[0]
+    nxt = 0
+    while nxt < m and ts[order[nxt]] <= t0:
+        ys[order[nxt]] = y0
+        nxt += 1
     f0 = np.zeros(n)
     fi = np.zeros(n)
     J = np.zeros((n, n + 1))
@@ -569,6 +606,9 @@ def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg):
         h_next = min(h / fac, h) if (accept and rejected) else h / fac
         if accept:
             t_end = t1 if t1 - (t + h) < 1e-12 * span else t + h
+            while nxt < m and ts[order[nxt]] <= t_end:
+                _dense_into(ys[order[nxt]], y, y_new, ks, (ts[order[nxt]] - t) / h)
+                nxt += 1
             t = t_end
             y[:] = y_new
             h_old = h
@@ -579,10 +619,31 @@ def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg):
     return y, steps, t >= t1
 
 
+@_jit
+def _dense_into(out, y0, y1, ks, s):
+    """The continuous extension at s in [0, 1] (`rosenbrock.dense_value`) into `out`."""
+    s = min(max(s, 0.0), 1.0)
+    s1 = 1.0 - s
+    for i in range(y0.shape[0]):
+        d0 = 0.0
+        d1 = 0.0
+        for j in range(5):
+            d0 += DENSE_[0, j] * ks[j, i]
+            d1 += DENSE_[1, j] * ks[j, i]
+        out[i] = y0[i] * s1 + s * (y1[i] + s1 * (d0 + s * d1))
+
+
+_NO_TIMES = (np.zeros(0), np.zeros(0, np.int64))
+
+
+def _no_saves(n):
+    return (*_NO_TIMES, np.zeros((0, n)))
+
+
 def beat(model: Model, y0, rtol=1e-6, atol=1e-6, max_steps=20000):
     """One beat from `y0` (tau 0 to T): (y(T), attempted steps, ok)."""
     y, steps, ok = _rodas4(np.asarray(y0, np.float64), 0.0, model.period, rtol, atol,
-                           max_steps, *model.args)  # fmt: skip
+                           max_steps, *model.args, *_no_saves(model.n))  # fmt: skip
     return y, int(steps), bool(ok)
 
 
@@ -596,8 +657,10 @@ def _brute(y0, tol, max_beats, min_beats, period, scale, rtol, atol, max_steps, 
            valves, cfg):  # fmt: skip
     y = y0.copy()
     steps = 0
+    ts, order, ys = np.zeros(0), np.zeros(0, np.int64), np.zeros((0, y0.shape[0]))
     for k in range(1, max_beats + 1):
-        y1, s, ok = _rodas4(y, 0.0, period, rtol, atol, max_steps, sc, walls, valves, cfg)
+        y1, s, ok = _rodas4(y, 0.0, period, rtol, atol, max_steps, sc, walls, valves, cfg,
+                            ts, order, ys)  # fmt: skip
         steps += s
         if not ok:
             return y, k, steps, -1
@@ -668,3 +731,113 @@ def steady_state_anderson(model: Model, y0, tol=1e-6, rtol=1e-6, atol=1e-6, max_
         else:
             y, count = best_y.copy(), 0
     return y, max_beats, steps, False
+
+
+# ---- cvsjax.NativeRodas4: native beats inside JAX -----------------------------------
+
+
+@_jit
+def _beats(y0, ts, rtol, atol, max_steps, sc, walls, valves, cfg, y1, ys, steps, ok):
+    """Lanes of beats, each from tau 0 to its own T = 60 / HR, into y1 (B, n), ys
+    (B, m, n), steps (B,), ok (B,)."""
+    for k in range(y0.shape[0]):
+        order = np.argsort(ts[k])
+        y, s, reached = _rodas4(y0[k], 0.0, 60.0 / sc[k, HR], rtol[k], atol[k], max_steps,
+                                sc[k], walls[k], valves[k], cfg, ts[k], order, ys[k])  # fmt: skip
+        y1[k] = y
+        steps[k] = s
+        ok[k] = reached
+
+
+CORE_NDIM = (1, 1, 0, 0, 1, 2, 2)
+"""Dimensions of one lane of each argument of `_host_beats`: y0, ts, rtol, atol, scalars,
+walls, valves (the rest are batch dimensions)."""
+
+
+def _threads(lanes: int) -> int:
+    """Threads for `lanes` beats: one per core this process may run on (`sched_getaffinity`,
+    so a process pinned to one core stays on it), at most one per lane."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, min(lanes, cores or 1))
+
+
+MEMO_LANES = 4096
+"""Beats `_host_beats` remembers (the last ones computed, by their exact inputs)."""
+_memo: dict[bytes, tuple] = {}
+
+
+def _host_beats(cfg, max_steps, *arrays):
+    """`jax.pure_callback`'s host side (vmap_method="expand_dims"): the arguments' batch
+    dimensions broadcast, the lanes split over threads (the compiled loop releases the GIL).
+
+    A lane whose inputs are bit for bit those of a beat computed before is answered from
+    memory: in a vmapped loop (the Anderson steady state of a cohort chunk) a converged lane
+    keeps its state while the others go on, and would otherwise be integrated again every
+    iteration."""
+    lead = np.broadcast_shapes(*(a.shape[: a.ndim - c] for a, c in zip(arrays, CORE_NDIM)))
+    flat = [np.ascontiguousarray(np.broadcast_to(a, lead + a.shape[a.ndim - c :]))
+            .reshape((-1, *a.shape[a.ndim - c :])) for a, c in zip(arrays, CORE_NDIM)]  # fmt: skip
+    lanes, n, m = flat[0].shape[0], flat[0].shape[1], flat[1].shape[1]
+    out = (np.zeros((lanes, n)), np.zeros((lanes, m, n)), np.zeros(lanes, np.int64),
+           np.zeros(lanes, np.bool_))  # fmt: skip
+    keys = [b"".join([cfg.tobytes(), np.int64(max_steps).tobytes()]
+                     + [x[k].tobytes() for x in flat]) for k in range(lanes)]  # fmt: skip
+    todo = [k for k, key in enumerate(keys) if key not in _memo]
+    for k, key in enumerate(keys):
+        if key in _memo:
+            for o, v in zip(out, _memo[key]):
+                o[k] = v
+    if todo:
+        index = np.asarray(todo)
+        inputs = [x[index] for x in flat]
+        new = tuple(o[index] for o in out)
+        _run_lanes(cfg, max_steps, inputs, new)
+        if len(_memo) + len(todo) > MEMO_LANES:
+            _memo.clear()
+        for j, k in enumerate(todo):
+            _memo[keys[k]] = tuple(o[j].copy() for o in new)
+            for o, v in zip(out, new):
+                o[k] = v[j]
+    return tuple(o.reshape(lead + o.shape[1:]) for o in out)
+
+
+def _run_lanes(cfg, max_steps, inputs, out):
+    """`_beats` over the lanes of `inputs` into `out`, split over `_threads` threads."""
+    lanes = inputs[0].shape[0]
+    threads = _threads(lanes)
+    bounds = np.linspace(0, lanes, threads + 1).astype(int)
+
+    def run(a, b):
+        _beats(*(x[a:b] for x in inputs[:4]), max_steps, *(x[a:b] for x in inputs[4:]), cfg,
+               *(o[a:b] for o in out))  # fmt: skip
+
+    if threads == 1:
+        run(0, lanes)
+    else:
+        with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+            list(pool.map(run, bounds[:-1], bounds[1:]))
+
+
+class _Fields:
+    """`obj[name]` as `getattr(obj, name)` (for `_packed` on traced modules)."""
+
+    def __init__(self, obj):
+        self.obj = obj
+
+    def __getitem__(self, name):
+        return getattr(self.obj, name)
+
+
+def solve_beat(params, smoothing, y0, ts, rtol, atol, max_steps):
+    """One smooth-law beat from `y0` natively, traceable (jit, vmap; no derivatives: see
+    `cvsjax.integrate`): `(y(T), states at ts (m, n), attempted steps, reached T)`."""
+    names = layout_of(params).names
+    cfg = configuration(params.options, names)
+    sc, walls, valves = _packed(_Fields(params), _Fields(smoothing), jnp.stack)
+    dtype = jnp.float64
+    args = [jnp.asarray(x, dtype) for x in (y0, ts, rtol, atol, sc, walls, valves)]
+    n, m = len(names), ts.shape[-1]
+    shapes = (jax.ShapeDtypeStruct((n,), dtype), jax.ShapeDtypeStruct((m, n), dtype),
+              jax.ShapeDtypeStruct((), jnp.int64), jax.ShapeDtypeStruct((), jnp.bool_))  # fmt: skip
+    host = functools.partial(_host_beats, cfg, int(max_steps))
+    return jax.pure_callback(host, shapes, *args, vmap_method="expand_dims")
