@@ -108,6 +108,9 @@ CONFIGS = [
      ["s.toml", "tol", "2"]),
     ("sweep-set-option-number", "[set] of an option to a number", TOML_OK + "[set]\natria = 1\n",
      ConfigError, ["s.toml", "[set] atria = 1", "none, active"]),
+    ("sweep-unknown-integrator", "integrator that does not exist",
+     'integrator = "lsoda"\n' + TOML_OK, ConfigError, ["s.toml", "integrator", "lsoda",
+                                                       "rodas4, native"]),
 ]  # fmt: skip
 
 PRIOR_OK = '[priors]\nKs = { dist = "lognormal", median = 0.05, sigma = 0.5 }\n'

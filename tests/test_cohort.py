@@ -59,6 +59,24 @@ def test_cohort_equals_a_loop_of_simulate(imi_cohort):
         assert row["Ks"] == MEMBERS.iloc[i]["Ks"]
 
 
+def test_a_native_cohort_is_the_xla_one(imi_cohort):
+    """The same members on `NativeRodas4` (lanes of one callback per beat, converged ones
+    answered from memory): the same statuses (the invalid member, the retried nonphysical
+    one included) and the same metrics to the integrators' tolerance."""
+    pytest.importorskip("numba")
+    native = cohort.simulate_cohort(cvsjax.preset("imi"), MEMBERS, chunk_size=4, progress=False,
+                                    solver=cohort.cohort_solver(integrator="native"))  # fmt: skip
+    assert list(native["status"]) == list(imi_cohort["status"])
+    # the Anderson loop stops at the first beat that changes by < tol: round-off moves it
+    # by a beat or so (measured 10 against 11, 30 against 33 for the retried member)
+    beats, beats_xla = native["beats"].to_numpy(), imi_cohort["beats"].to_numpy()
+    assert np.all(np.abs(beats - beats_xla) <= np.maximum(1, 0.15 * beats_xla)), (beats, beats_xla)
+    for name in cohort.COHORT_METRICS:
+        a, b = native[name].to_numpy(), imi_cohort[name].to_numpy()
+        tol = 1e-4 if name.startswith("t_") else 1e-5 * np.abs(b)
+        assert np.all((np.abs(a - b) <= tol) | (np.isnan(a) & np.isnan(b))), name
+
+
 def test_a_member_not_steady_at_the_cohort_tolerance_runs_again(imi_cohort):
     slow = imi_cohort.iloc[3]
     assert f"run again at rtol {cohort.RETRY_RTOL:g}" in slow["detail"]
