@@ -761,43 +761,43 @@ def _threads(lanes: int) -> int:
     return max(1, min(lanes, cores or 1))
 
 
-MEMO_LANES = 4096
-"""Beats `_host_beats` remembers (the last ones computed, by their exact inputs)."""
-_memo: dict[bytes, tuple] = {}
+_last: dict[bytes, tuple] = {}
+"""The lanes of the last batched call, by their exact inputs -> their outputs."""
 
 
 def _host_beats(cfg, max_steps, *arrays):
     """`jax.pure_callback`'s host side (vmap_method="expand_dims"): the arguments' batch
     dimensions broadcast, the lanes split over threads (the compiled loop releases the GIL).
 
-    A lane whose inputs are bit for bit those of a beat computed before is answered from
-    memory: in a vmapped loop (the Anderson steady state of a cohort chunk) a converged lane
-    keeps its state while the others go on, and would otherwise be integrated again every
-    iteration."""
+    In a batch, a lane whose inputs are bit for bit those of a lane of the last batched call
+    is answered from it: in a vmapped loop (the Anderson steady state of a cohort chunk) a
+    converged lane keeps its state while the others go on, and would otherwise be integrated
+    again every iteration. A single beat is always integrated (so timings are honest)."""
+    global _last
     lead = np.broadcast_shapes(*(a.shape[: a.ndim - c] for a, c in zip(arrays, CORE_NDIM)))
     flat = [np.ascontiguousarray(np.broadcast_to(a, lead + a.shape[a.ndim - c :]))
             .reshape((-1, *a.shape[a.ndim - c :])) for a, c in zip(arrays, CORE_NDIM)]  # fmt: skip
     lanes, n, m = flat[0].shape[0], flat[0].shape[1], flat[1].shape[1]
     out = (np.zeros((lanes, n)), np.zeros((lanes, m, n)), np.zeros(lanes, np.int64),
            np.zeros(lanes, np.bool_))  # fmt: skip
+    if lanes == 1:
+        _run_lanes(cfg, max_steps, flat, out)
+        return tuple(o.reshape(lead + o.shape[1:]) for o in out)
     keys = [b"".join([cfg.tobytes(), np.int64(max_steps).tobytes()]
                      + [x[k].tobytes() for x in flat]) for k in range(lanes)]  # fmt: skip
-    todo = [k for k, key in enumerate(keys) if key not in _memo]
+    last = _last
+    todo = [k for k, key in enumerate(keys) if key not in last]
     for k, key in enumerate(keys):
-        if key in _memo:
-            for o, v in zip(out, _memo[key]):
+        if key in last:
+            for o, v in zip(out, last[key]):
                 o[k] = v
     if todo:
         index = np.asarray(todo)
-        inputs = [x[index] for x in flat]
         new = tuple(o[index] for o in out)
-        _run_lanes(cfg, max_steps, inputs, new)
-        if len(_memo) + len(todo) > MEMO_LANES:
-            _memo.clear()
-        for j, k in enumerate(todo):
-            _memo[keys[k]] = tuple(o[j].copy() for o in new)
-            for o, v in zip(out, new):
-                o[k] = v[j]
+        _run_lanes(cfg, max_steps, [x[index] for x in flat], new)
+        for o, v in zip(out, new):
+            o[index] = v
+    _last = {key: tuple(o[k].copy() for o in out) for k, key in enumerate(keys)}
     return tuple(o.reshape(lead + o.shape[1:]) for o in out)
 
 

@@ -156,3 +156,29 @@ def test_derivatives_are_the_xla_rodas4s(imi_steady_states):
 def test_the_exact_law_refuses_native_rodas4():
     with pytest.raises(ValueError, match="NativeRodas4 runs the smooth valve law only"):
         cvsjax.simulate(cvsjax.preset("imi"), valve_law="exact", solver=cvsjax.NativeRodas4())
+
+
+def test_a_batch_integrates_only_the_lanes_that_changed(monkeypatch):
+    """In a vmapped call, lanes bit for bit those of the last batched call come from it (a
+    converged lane of a vmapped steady-state loop), the others are integrated; a single
+    beat is always integrated. The answers equal fresh integrations."""
+    p = cvsjax.preset("imi")
+    y0 = cvsjax.initial_state(p)
+    integrated = []
+    run = native._run_lanes
+    monkeypatch.setattr(native, "_run_lanes",
+                        lambda cfg, ms, inputs, out: (integrated.append(inputs[0].shape[0]),
+                                                      run(cfg, ms, inputs, out)))  # fmt: skip
+
+    def end(e):
+        return beat(cvsjax.with_values(p, Ees_lvf=e), y0, solver=cvsjax.NativeRodas4(),
+                    n_points=3).y_end  # fmt: skip
+
+    lanes = jax.jit(jax.vmap(end))
+    first = lanes(jnp.array([2.0, 2.5, 3.0]))
+    second = lanes(jnp.array([2.0, 2.6, 3.0]))
+    single = [jax.jit(end)(e) for e in (2.6, 2.6)]
+    assert integrated == [3, 1, 1, 1]
+    np.testing.assert_array_equal(second[0], first[0])
+    np.testing.assert_array_equal(second[1], single[0])
+    np.testing.assert_array_equal(single[0], single[1])
