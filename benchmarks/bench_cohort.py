@@ -1,12 +1,13 @@
 """Speed benchmark of cohorts: a 1024-member sweep (the issue's example config), after compile.
 
-    python benchmarks/bench_cohort.py [--n 1024] [--scipy-members 3]
+    python benchmarks/bench_cohort.py [--n 1024] [--scipy-members 3] [--integrators ...]
 
 Runs `identification.cohort.run_sweep` on the TOML config below (IMI; Ks uniform, Ees_lvf
 normal, dc log-uniform) into a temporary folder, after one warm-up chunk that compiles the
-chunk function; and, as the baseline measured in the same run, SciPy steady states of the
-first few members (tests/reference_scipy.py, LSODA, exact law, rtol 1e-6, brute force),
-extrapolated to the cohort. Writes the "cohort" section of benchmarks/RESULTS.md.
+chunk function, once per integrator (`--integrators rodas4 native`); and, as the baseline
+measured in the same run, SciPy steady states of the first few members
+(tests/reference_scipy.py, LSODA, exact law, rtol 1e-6, brute force), extrapolated to the
+cohort. Writes the "cohort" section of benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -39,33 +40,44 @@ dc = {{ dist = "loguniform", low = 0.05, high = 0.4 }}
 """
 
 
+def _timed_sweep(n, integrator):
+    """(sweep seconds, chunk seconds, compile seconds, table, members, chunk) on `integrator`."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "sweep.toml")
+        with open(path, "w") as f:
+            f.write(f'integrator = "{integrator}"\n' + CONFIG.format(n=n))
+        config = cohort.load_sweep_config(path)
+        members = config.members()
+        chunk = cohort.default_chunk_size(len(members))
+        solver = cohort.cohort_solver(config.rtol, integrator=integrator)
+
+        def one_chunk():
+            t0 = time.perf_counter()
+            cohort.simulate_cohort(config.base(), members.iloc[:chunk], chunk_size=chunk,
+                                   progress=False, solver=solver)  # fmt: skip
+            return time.perf_counter() - t0
+
+        warm = one_chunk()
+        t0 = time.perf_counter()
+        table = cohort.run_sweep(path, os.path.join(tmp, "out"), progress=True)
+        seconds = time.perf_counter() - t0
+        # the first chunk's members again (NativeRodas4 integrates a single call's lanes:
+        # the memory of converged lanes lasts one batched call)
+        chunk_seconds = one_chunk()
+    return seconds, chunk_seconds, warm - chunk_seconds, table, members, chunk, config
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1024)
     ap.add_argument("--scipy-members", type=int, default=3)
+    ap.add_argument("--integrators", nargs="+", default=list(cohort.INTEGRATORS),
+                    choices=cohort.INTEGRATORS)  # fmt: skip
     args = ap.parse_args()
     load0 = os.getloadavg()[0]
-    with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "sweep.toml")
-        with open(path, "w") as f:
-            f.write(CONFIG.format(n=args.n))
-        config = cohort.load_sweep_config(path)
-        members = config.members()
-        chunk = cohort.default_chunk_size(len(members))
-        t0 = time.perf_counter()
-        cohort.simulate_cohort(config.base(), members.iloc[:chunk], chunk_size=chunk,
-                               progress=False)  # fmt: skip
-        warm = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        table = cohort.run_sweep(path, os.path.join(tmp, "out"), progress=True)
-        seconds = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        cohort.simulate_cohort(config.base(), members.iloc[:chunk], chunk_size=chunk,
-                               progress=False)  # fmt: skip
-        chunk_seconds = time.perf_counter() - t0
-    statuses = {s: int((table["status"] == s).sum()) for s in cohort.STATUSES}
-    retried = int(table["detail"].str.contains("run again").sum())
+    runs = {name: _timed_sweep(args.n, name) for name in args.integrators}
     load1 = os.getloadavg()[0]
+    *_, table, members, chunk, config = runs[args.integrators[0]]
     scipy_times, scipy_beats = [], []
     base = config.base()
     for i in range(args.scipy_members):
@@ -79,35 +91,44 @@ def main():
         scipy_beats.append(beats)
     per_scipy = statistics.mean(scipy_times)
     scipy_total = per_scipy * len(members)
-    compile_s = warm - chunk_seconds
-    rows = [
-        ("cvsjax sweep, after compile (incl. checkpoints, CSV, figure)", f"{seconds:.1f}",
-         f"{len(members) / seconds:.1f}"),
-        (f"one chunk of {chunk} again", f"{chunk_seconds:.2f}", f"{chunk / chunk_seconds:.1f}"),
-        ("compile of the chunk function", f"{compile_s:.1f}", ""),
-        (f"SciPy LSODA brute force, {args.scipy_members} members, extrapolated",
-         f"{scipy_total:.0f}", f"{1 / per_scipy:.2f}"),
-    ]  # fmt: skip
-    verdict = "met" if seconds < 60 else f"missed by {seconds / 60:.2f}x"
+    label = {"rodas4": "Rodas4 (XLA)", "native": "NativeRodas4 (numba)"}
+    rows, verdicts, notes = [], [], []
+    for name, (seconds, chunk_seconds, compile_s, tab, *_rest) in runs.items():
+        statuses = {s: int((tab["status"] == s).sum()) for s in cohort.STATUSES}
+        retried = int(tab["detail"].str.contains("run again").sum())
+        rows += [
+            (f"{label[name]}: sweep, after compile (incl. checkpoints, CSV, figure)",
+             f"{seconds:.1f}", f"{len(members) / seconds:.1f}"),
+            (f"{label[name]}: one chunk of {chunk} again", f"{chunk_seconds:.2f}",
+             f"{chunk / chunk_seconds:.1f}"),
+            (f"{label[name]}: compile of the chunk function", f"{compile_s:.1f}", ""),
+        ]  # fmt: skip
+        verdict = "met" if seconds < 20 else f"missed by {seconds / 20:.2f}x"
+        verdicts.append(f"{label[name]} {seconds:.1f} s ({verdict})")
+        notes.append(f"{label[name]}: beats per member mean {tab['beats'].mean():.1f}, max "
+                     f"{tab['beats'].max()}; run again at {cohort.RETRY_RTOL:g}: {retried}; "
+                     f"statuses {statuses}; SciPy / it {scipy_total / seconds:.0f}x.")  # fmt: skip
+    rows.append((f"SciPy LSODA brute force, {args.scipy_members} members, extrapolated",
+                 f"{scipy_total:.0f}", f"{1 / per_scipy:.2f}"))  # fmt: skip
     lines = "\n".join(f"| {a} | {b} | {c} |" for a, b, c in rows)
     text = f"""## Cohorts: a {len(members)}-member sweep (`identification.cohort.run_sweep`)
 
 Run {datetime.date.today().isoformat()} by `python benchmarks/bench_cohort.py` on this
 machine ({os.cpu_count()} cores, CPU, one JAX device). Config: IMI, Ks uniform
 [0.035, 0.065], Ees_lvf normal (1.44, 0.15), dc log-uniform [0.05, 0.4]; smooth law, Anderson
-steady state to 1e-6 from the base's steady state (`cohort.warm_start`), Rodas4 at the cohort
+steady state to 1e-6 from the base's steady state (`cohort.warm_start`), the cohort
 tolerance rtol = atol = {cohort.COHORT_RTOL:g} (members not steady within
-{cohort.FIRST_PASS_BEATS} beats run again at {cohort.RETRY_RTOL:g}: {retried} here), metrics from
-1001 samples; {chunk} members per chunk. Beats per member: mean {table["beats"].mean():.1f},
-max {table["beats"].max()}. Load average (1 min) at start / end: {load0:.1f} / {load1:.1f}.
+{cohort.FIRST_PASS_BEATS} beats run again at {cohort.RETRY_RTOL:g}), metrics from 1001 samples;
+{chunk} members per chunk; each integrator (the sweep's `integrator` key) in turn. Load
+average (1 min) at start / end: {load0:.1f} / {load1:.1f}.
 
 | what | seconds | members per second |
 |---|---|---|
 {lines}
 
-Ratio SciPy / cvsjax for the cohort: {scipy_total / seconds:.0f}x (SciPy beats per member
-{", ".join(map(str, scipy_beats))}). Statuses: {statuses}.
-Target of issue 5: under 60 s after compile ({verdict}).
+{chr(10).join(notes)}
+SciPy beats per member {", ".join(map(str, scipy_beats))}.
+Target of issue 16: under 20 s after compile: {"; ".join(verdicts)}.
 """
     print(text)
     update_section("cohort", text)
