@@ -99,9 +99,10 @@ def _simulate(params, args, label):
 
     sys.stderr.write(f"{label}: simulating to steady state ({args.valve_law} law)\n")
     n_points = int(round(float(params.period) / 1e-3)) + 1  # 1 ms samples
+    solver = cvsjax.NativeRodas4() if args.integrator == "native" else None
     sol = cvsjax.simulate(
         params, valve_law=args.valve_law, tol=args.tol, max_beats=args.max_beats,
-        n_points=n_points, progress=True,
+        n_points=n_points, progress=True, solver=solver,
     )  # fmt: skip
     sys.stderr.write(
         f"{label}: {sol.result} after {sol.beats} beats, {sol.steps_per_beat} steps per beat, "
@@ -200,6 +201,13 @@ def _add_solver_args(p, default_law):
         default=default_law,
         help=f"valve law (default {default_law})",
     )
+    p.add_argument(
+        "--integrator",
+        choices=("rodas4", "native"),
+        default="rodas4",
+        help="rodas4 (XLA, default) or native (the same Rodas4 compiled by numba: the smooth "
+        "law only, ~3x less to compile and ~4x faster; needs pip install -e '.[native]')",
+    )
     p.add_argument("--tol", type=float, default=1e-6, help="steady-state tolerance (1e-6)")
     p.add_argument("--max-beats", type=int, default=300, help="beat limit (300)")
     p.add_argument("--out", required=True, help="output folder")
@@ -288,7 +296,7 @@ def main(argv=None, *, pin: bool = False) -> int:
         pin_to_one_core()  # before JAX starts: one solve is faster on one core
     try:
         return args.func(args)
-    except (ValueError, OSError, RuntimeError) as err:
+    except (ValueError, OSError, RuntimeError, ImportError) as err:
         print(f"cvsjax {args.command}: error: {err}", file=sys.stderr)
         return 2
 

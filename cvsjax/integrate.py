@@ -75,7 +75,13 @@ class Beat(eqx.Module):
 @jax.custom_jvp
 def _native_beat(params, smoothing, y0, ts, solver: NativeRodas4):
     """`NativeRodas4`'s beat (`cvsjax.native`, imported here: numba only when asked for)."""
-    from . import native
+    try:
+        from . import native
+    except ModuleNotFoundError as err:
+        raise ModuleNotFoundError(
+            f"solver = NativeRodas4 needs numba ({err}): pip install -c constraints.txt -e "
+            "'.[native]'"
+        ) from None
 
     return native.solve_beat(params, smoothing, y0, ts, solver.rtol, solver.atol,
                              solver.max_steps)  # fmt: skip

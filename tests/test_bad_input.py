@@ -258,6 +258,8 @@ CLI = [
      ["posterior", "data/imi_a_noisy.csv", "--preset", "imi", "--fit", "Ks", "--noise-unknown", "P_ra"], ["--noise-unknown P_ra", "not a signal of the data", "P_lv"]),
     ("cli-posterior-along-unfitted", "posterior --along a parameter that is not fitted",
      ["posterior", "data/imi_a_noisy.csv", "--preset", "imi", "--fit", "Ks,dc", "--along", "Amax"], ["--along Amax", "not fitted", "Ks, dc, shift"]),
+    ("cli-native-exact-law", "the native integrator asked for the exact law",
+     ["simulate", "--preset", "imi", "--valve-law", "exact", "--integrator", "native"], ["NativeRodas4", "smooth valve law only", "cvsjax.Rodas4"]),
 ]  # fmt: skip
 
 

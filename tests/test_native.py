@@ -4,6 +4,8 @@ each rate's terms) on every configuration, the same beat as the XLA Rodas4 (same
 end state to 1e-8) on every configuration, and the same steady states; inside jit, vmap and
 derivatives. Its speed is measured in benchmarks/bench_native.py only."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -182,3 +184,16 @@ def test_a_batch_integrates_only_the_lanes_that_changed(monkeypatch):
     np.testing.assert_array_equal(second[0], first[0])
     np.testing.assert_array_equal(second[1], single[0])
     np.testing.assert_array_equal(single[0], single[1])
+
+
+def test_the_command_line_simulates_on_the_native_integrator(imi_steady_states, tmp_path):
+    """`cvsjax simulate --integrator native`: the metrics of simulate on NativeRodas4."""
+    from cvsjax.cli import main
+
+    _, (sol, _) = imi_steady_states
+    assert main(["simulate", "--preset", "imi", "--integrator", "native", "--out",
+                 str(tmp_path)]) == 0  # fmt: skip
+    written = json.loads((tmp_path / "metrics.json").read_text())
+    expected = cvsjax.metrics(sol)
+    for name in ("EDV", "ESV", "regurgitant_fraction", "P_ao_sys"):
+        assert written[name] == pytest.approx(expected[name], rel=1e-9), name
