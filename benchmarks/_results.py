@@ -12,6 +12,7 @@ from cvsjax.files import atomic_write_text  # noqa: E402
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "RESULTS.md")
 ORDER = (
     "targets",
+    "run",
     "house",
     "steady_state",
     "native",
