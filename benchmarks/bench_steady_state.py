@@ -88,6 +88,7 @@ def compile_in_process(name, law):
 def time_compile(name, law):
     """Trace + XLA compile time of the beat function in a fresh Python process (cold caches)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    env[cvsjax.CACHE_ENV] = "off"  # cvsjax's persistent cache would answer the compilation
     out = subprocess.run(
         [sys.executable, os.path.abspath(__file__), "--compile-only", name, law],
         capture_output=True,

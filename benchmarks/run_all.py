@@ -8,7 +8,9 @@ SciPy), bench_native (the native baseline and NativeRodas4), bench_family, profi
 bench_fit and bench_cohort, in that order; with `--with-posterior` also bench_posterior
 (~1 h). Each writes its own section; this script adds the "run" section (date, commit,
 machine, load, each script's wall time and exit status), so every section it lists comes
-from the same run. A script that fails is recorded as failed and the rest go on.
+from the same run. A script that fails is recorded as failed and the rest go on. The run
+starts from an empty compilation cache (a temporary `CVSJAX_CACHE_DIR`), so first calls and
+compile times are those of a fresh install.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import datetime
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -37,11 +40,13 @@ def main():
     scripts = SCRIPTS + (("bench_posterior.py",) if args.with_posterior else ())
     version, started = code_version(), datetime.datetime.now()
     rows = []
+    cache = tempfile.mkdtemp(prefix="cvsjax-bench-cache-")
+    env = {**os.environ, "CVSJAX_CACHE_DIR": cache}
     for k, script in enumerate(scripts, 1):
         load = os.getloadavg()[0]
         print(f"[{k}/{len(scripts)}] {script} (load {load:.1f})", flush=True)
         t0 = time.perf_counter()
-        rc = subprocess.call([sys.executable, os.path.join(HERE, script)])
+        rc = subprocess.call([sys.executable, os.path.join(HERE, script)], env=env)
         seconds = time.perf_counter() - t0
         rows.append(f"| {script} | {seconds / 60:.1f} | {load:.1f} | "
                     f"{'ok' if rc == 0 else f'failed (exit {rc})'} |")  # fmt: skip
@@ -51,8 +56,8 @@ def main():
         "",
         f"Started {started:%Y-%m-%d %H:%M}, cvsjax at {version}. Machine: {machine()}.",
         "The sections written by the scripts below come from this run, one script after",
-        "another on an otherwise idle machine; the others (hand-written summaries, posterior",
-        "and coverage unless listed) keep their own dates.",
+        "another on an otherwise idle machine, from an empty compilation cache; the others",
+        "(hand-written summaries, posterior and coverage unless listed) keep their own dates.",
         "",
         "| script | minutes | load at start | status |",
         "|---|---|---|---|",
