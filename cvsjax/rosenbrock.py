@@ -143,7 +143,7 @@ EVENT_BISECTIONS = 40
 2^-40 (~1e-12) of that step."""
 
 
-class Solution(NamedTuple):
+class Integrated(NamedTuple):
     """What `solve` returns. `t`: where it stopped (t1, or the event time); `y`: the state
     there; `ys`: the states at the save times reached, (m, n) (zeros beyond `t`); `steps`:
     attempted steps (accepted and rejected); `ok`: `t1` or an event reached within
@@ -168,7 +168,7 @@ def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None, sparsity=None, 
     extension. `event(t, y)`: a scalar condition; the solve stops at the first time it
     goes from > 0 to <= 0 (checked at each accepted step's end, as diffrax does), located
     by bisection on that step's continuous extension (`EVENT_BISECTIONS`).
-    **Returns:** a `Solution`.
+    **Returns:** an `Integrated` (not `cvsjax.Solution`, the steady state's).
     """
     span = t1 - t0
     h0 = 1e-4 * span if h0 is None else h0
@@ -225,7 +225,7 @@ def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None, sparsity=None, 
     carry = (zero + t0, y0, zero + h0, ys0, zero, zero + 1.0, False, g0, 0, False, last0)
     t, y, _, ys, h_acc, *_, steps, hit, last = lax.while_loop(cond, body, carry)
     if event is None:
-        return Solution(t, y, ys, steps, t >= t1, hit, h_acc)
+        return Integrated(t, y, ys, steps, t >= t1, hit, h_acc)
     y_next, dense, h = last
 
     def located(s):
@@ -245,7 +245,7 @@ def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None, sparsity=None, 
     s = jnp.clip((ts - t) / jnp.where(hit, h, 1.0), 0.0, s_hit)
     interp = jax.vmap(lambda si: dense_value(y, y_next, dense, si))(s)
     ys = jnp.where(inside[:, None], interp, ys)
-    return Solution(
+    return Integrated(
         jnp.where(hit, t_hit, t),
         jnp.where(hit, y_hit, y),
         ys,
