@@ -52,9 +52,12 @@ PAPER_POINTS = 201
 @pytest.fixture(scope="module")
 def paper_metrics():
     """The metrics of healthy and imi (exact law) on the stored samples: the operating
-    point's reference and the check that the paper's metrics did not change (one compile)."""
+    point's reference and the check that the paper's metrics did not change (one compile).
+    On Kvaerno5, the exact law's integrator when they were stored (Rodas4 since session 13:
+    within its tolerance, tests/test_reference.py)."""
     return {name: cvsjax.metrics(cvsjax.simulate(cvsjax.preset(name), valve_law="exact",
-                                                 n_points=PAPER_POINTS, throw=True))
+                                                 n_points=PAPER_POINTS, throw=True,
+                                                 solver=cvsjax.Kvaerno5()))
             for name in ("healthy", "imi")}  # fmt: skip
 
 
