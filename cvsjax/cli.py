@@ -99,7 +99,9 @@ def _simulate(params, args, label):
 
     sys.stderr.write(f"{label}: simulating to steady state ({args.valve_law} law)\n")
     n_points = int(round(float(params.period) / 1e-3)) + 1  # 1 ms samples
-    solver = cvsjax.NativeRodas4() if args.integrator == "native" else None
+    from cvsjax.solver import named
+
+    solver = named(args.integrator)
     sol = cvsjax.simulate(
         params, valve_law=args.valve_law, tol=args.tol, max_beats=args.max_beats,
         n_points=n_points, progress=True, solver=solver,
@@ -203,7 +205,7 @@ def _add_solver_args(p, default_law):
     )
     p.add_argument(
         "--integrator",
-        choices=("rodas4", "native"),
+        choices=("rodas4", "native"),  # cvsjax.solver.INTEGRATORS (not imported for --help)
         default="rodas4",
         help="rodas4 (XLA, default) or native (the same Rodas4 compiled by numba: the smooth "
         "law only, ~3x less to compile and ~4x faster; needs pip install -e '.[native]')",

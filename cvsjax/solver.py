@@ -81,6 +81,16 @@ class Kvaerno5(eqx.Module):
 Solver = Rodas4 | NativeRodas4 | Kvaerno5
 """The integrators a beat accepts."""
 
+INTEGRATORS = {"rodas4": Rodas4, "native": NativeRodas4}
+"""The integrators a command line or a sweep config names (`--integrator`, `integrator =`)."""
+
+
+def named(integrator: str, **fields) -> Rodas4 | NativeRodas4:
+    """The integrator called `integrator` (a key of `INTEGRATORS`) with `fields`."""
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator = {integrator!r}: expected one of {', '.join(INTEGRATORS)}")
+    return INTEGRATORS[integrator](**fields)
+
 
 def default_solver(valve_law: str) -> Solver:
     """`Rodas4()`, for either law (`valve_law` is checked)."""
@@ -118,4 +128,4 @@ def with_tolerance(solver: Solver, rtol, atol=None) -> Solver:
 
 
 __all__ = ["Rodas4", "NativeRodas4", "Kvaerno5", "Solver", "default_solver", "resolve",
-           "with_tolerance", "VALVE_LAWS"]  # fmt: skip
+           "with_tolerance", "VALVE_LAWS", "INTEGRATORS", "named"]  # fmt: skip

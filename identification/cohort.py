@@ -62,7 +62,7 @@ from cvsjax.parameters import (
 )
 from cvsjax.results import STEADY_RESULT_NAMES, names_of, with_physical_check
 from cvsjax.smoothing import Smoothing
-from cvsjax.solver import NativeRodas4, Rodas4, Solver, resolve, with_tolerance
+from cvsjax.solver import INTEGRATORS, NativeRodas4, Rodas4, Solver, named, resolve, with_tolerance
 from cvsjax.steady import anderson_loop, steady_state
 
 from .distributions import ConfigError, Distribution
@@ -148,8 +148,6 @@ class SweepConfig:
 
 _TOP_KEYS = ("preset", "n", "seed", "design", "chunk_size", "tol", "rtol", "max_beats",
              "integrator", "members", "parameters", "set")  # fmt: skip
-INTEGRATORS = ("rodas4", "native")
-"""A sweep's `integrator`: the XLA Rodas4, or the same compiled natively (`NativeRodas4`)."""
 
 
 def load_sweep_config(path) -> SweepConfig:
@@ -281,8 +279,7 @@ def cohort_solver(rtol: float = COHORT_RTOL, max_steps: int = 20_000,
                   integrator: str = "rodas4") -> Rodas4 | NativeRodas4:  # fmt: skip
     """The cohorts' integrator: Rodas4 (or, `integrator="native"`, NativeRodas4) at
     rtol = atol = `rtol`."""
-    kind = NativeRodas4 if integrator == "native" else Rodas4
-    return kind(rtol=rtol, atol=rtol, max_steps=max_steps)
+    return named(integrator, rtol=rtol, atol=rtol, max_steps=max_steps)
 
 
 def warm_start(y_ref, base, params):
