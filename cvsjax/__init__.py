@@ -132,7 +132,7 @@ _EXPORTS = {
     "results": ("RESULTS",),
     "simulate": ("Solution", "simulate"),
     "smoothing": ("Smoothing",),
-    "solver": ("Kvaerno5", "NativeRodas4", "Rodas4"),
+    "solver": ("Kvaerno5", "NativeRodas4", "Rodas4", "Ros34PW2"),
     "steady": ("SteadyState", "steady_beat", "steady_state"),
 }
 # fmt: on
@@ -198,6 +198,7 @@ if TYPE_CHECKING:
     from .solver import Kvaerno5 as Kvaerno5
     from .solver import NativeRodas4 as NativeRodas4
     from .solver import Rodas4 as Rodas4
+    from .solver import Ros34PW2 as Ros34PW2
     from .steady import SteadyState as SteadyState
     from .steady import steady_beat as steady_beat
     from .steady import steady_state as steady_state

@@ -29,7 +29,7 @@ from . import rosenbrock
 from .layout import Layout, layout_of
 from .model import apply_switches, event_conditions, modes_from_state, vector_field
 from .smoothing import Smoothing
-from .solver import VALVE_LAWS, Kvaerno5, NativeRodas4, Rodas4, Solver, resolve
+from .solver import VALVE_LAWS, Kvaerno5, NativeRodas4, Rodas4, Ros34PW2, Solver, resolve
 
 MAX_SEGMENTS = 48
 """Most valve-event segments in one beat (a beat has about 8-12)."""
@@ -102,16 +102,20 @@ def _native_beat_jvp(primals, tangents):
     return out, (dy1, dys, *no_tangent)
 
 
+def _method(solver: Rodas4 | Ros34PW2) -> rosenbrock.Tableau:
+    return rosenbrock.ROS34PW2 if isinstance(solver, Ros34PW2) else rosenbrock.RODAS4
+
+
 def _smooth_beat(params, smoothing, y0, ts, solver: Solver, adjoint):
     period = params.period
     if isinstance(solver, NativeRodas4):
         y1, ys, steps, ok = _native_beat(params, smoothing, y0, ts, solver)
         return y1, ys, steps, ok, jnp.asarray(1)
-    if isinstance(solver, Rodas4):
+    if isinstance(solver, Rodas4 | Ros34PW2):
         sol = rosenbrock.solve(
             lambda t, y: vector_field(t, y, params, "smooth", smoothing), 0.0, period, y0, ts,
             rtol=solver.rtol, atol=solver.atol, max_steps=solver.max_steps,
-            sparsity=_sparsity(layout_of(params)),
+            sparsity=_sparsity(layout_of(params)), method=_method(solver),
         )  # fmt: skip
         return sol.y, sol.ys, sol.steps, sol.ok, jnp.asarray(1)
     term = diffrax.ODETerm(lambda t, y, _: vector_field(t, y, params, "smooth", smoothing))
@@ -157,9 +161,9 @@ def _kvaerno5_segment(params, ts, solver: Kvaerno5, adjoint):
     return segment
 
 
-def _rodas4_segment(params, ts, solver: Rodas4):
-    """One exact-law segment by `cvsjax.rosenbrock`: Rodas4 from tau to the first valve
-    event (located on the event step's continuous extension) or T."""
+def _rosenbrock_segment(params, ts, solver: Rodas4 | Ros34PW2):
+    """One exact-law segment by `cvsjax.rosenbrock` (Rodas4 or ROS34PW2): from tau to the
+    first valve event (located on the event step's continuous extension) or T."""
     period = params.period
     sparsity = _sparsity(layout_of(params))
 
@@ -168,6 +172,7 @@ def _rodas4_segment(params, ts, solver: Rodas4):
             lambda t, y: vector_field(t, y, params, "exact", None, modes), tau, period, y, ts,
             rtol=solver.rtol, atol=solver.atol, max_steps=solver.max_steps, h0=h,
             sparsity=sparsity, event=lambda t, y: jnp.min(event_conditions(t, y, params, modes)),
+            method=_method(solver),
         )  # fmt: skip
         h_next = jnp.where(sol.h > 0, sol.h, h)
         return sol.t, sol.y, sol.ys, sol.steps, sol.ok, sol.event, h_next
@@ -180,8 +185,8 @@ def _exact_beat(params, y0, ts, solver: Solver, adjoint):
     condition is < 0, and the one whose condition is least, switches (modes flip, resets
     apply), and the next segment starts there."""
     period = params.period
-    if isinstance(solver, Rodas4):
-        segment = _rodas4_segment(params, ts, solver)
+    if isinstance(solver, Rodas4 | Ros34PW2):
+        segment = _rosenbrock_segment(params, ts, solver)
     else:
         segment = _kvaerno5_segment(params, ts, solver, adjoint)
 
@@ -224,8 +229,9 @@ def beat(
     """Integrate one beat from the start-of-beat state `y0`.
 
     **Arguments:** `valve_law`: "smooth" or "exact"; `smoothing`: the smooth law's widths;
-    `solver`: `Rodas4` or `Kvaerno5` (default: the law's, `cvsjax.solver.default_solver`);
-    `ts`: save times in [0, T] [s] (any order; Rodas4 and NativeRodas4), else `n_points`
+    `solver`: `Rodas4`, `Ros34PW2`, `NativeRodas4` (smooth law) or `Kvaerno5` (default:
+    `cvsjax.solver.default_solver`); `ts`: save times in [0, T] [s] (any order; not
+    Kvaerno5), else `n_points`
     evenly spaced over [0, T] inclusive.
 
     **Returns:** a `Beat`. Traceable: use inside jit/vmap/jacfwd (forward mode; `adjoint`
@@ -235,8 +241,10 @@ def beat(
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     if ts is None:
         ts = jnp.linspace(0.0, params.period, n_points)
-    elif not isinstance(solver, Rodas4 | NativeRodas4):
-        raise ValueError("beat(ts=...) needs the Rodas4 or NativeRodas4 integrator")
+    elif isinstance(solver, Kvaerno5):
+        raise ValueError(
+            "beat(ts=...) needs a Rosenbrock integrator: Rodas4, Ros34PW2 or NativeRodas4"
+        )
     if valve_law == "smooth":
         smoothing = Smoothing() if smoothing is None else smoothing
         y1, trace, steps, ok, seg = _smooth_beat(params, smoothing, y0, ts, solver, adjoint)

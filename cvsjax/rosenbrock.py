@@ -10,6 +10,9 @@ traceable: jit, vmap and forward-mode differentiation (`jax.jvp`, `jax.jacfwd`) 
 through it. Reverse mode does not (use the implicit-function-theorem rules of
 `cvsjax.steady`). It can stop at an event (`solve(event=...)`, the exact valve law's
 switches), located by bisection on the event step's continuous extension.
+
+`solve(method=ROS34PW2)` runs the Rosenbrock-W method ROS34PW2 (order 3) instead, whose
+tangents hold each step's W fixed: forward sensitivities from first derivatives only.
 """
 
 from __future__ import annotations
@@ -52,26 +55,97 @@ DENSE = (
 SAFETY, GROW, SHRINK = 0.9, 5.0, 1.0 / 6.0
 
 
-def _step(fn, t, y, h, sparsity=None):
-    """One Rodas4 step of size `h`: returns (y_new, error estimate, dense coefficients)."""
-    # the Jacobian is differentiated too (forward mode): freezing it in the tangents (a
-    # W-method view) was measured at 0.3-1.6 % gradient error
+class Tableau(NamedTuple):
+    """A Rosenbrock method in the transformed form of Hairer's rodas.f: stage i solves
+    (I / (gamma h) - J) u_i = f(t + c_i h, y + sum_j a_ij u_j) + h d_i f_t
+    + sum_j cc_ij u_j / h; y_new = y + sum_i m_i u_i, error estimate sum_i e_i u_i.
+
+    `dense`: rows of the continuous extension over the stages (None: the cubic Hermite
+    interpolant of y and f at the step's ends); `error_order`: the embedded estimate's order
+    (the controller's exponent is 1 / (error_order + 1)); `frozen`: a W-method, whose tangents
+    (jax.jvp, jacfwd) are taken with the step's own W and f_t held fixed: the forward
+    sensitivity equations integrated by the same method, first derivatives of f only."""
+
+    gamma: float
+    c: tuple
+    d: tuple
+    a: tuple
+    cc: tuple
+    m: tuple
+    e: tuple
+    dense: tuple | None
+    error_order: int
+    frozen: bool
+
+
+RODAS4 = Tableau(GAMMA, C, D, A, CC, A[5] + (1.0,), (0.0,) * 5 + (1.0,), DENSE, 3, False)
+"""Rodas4: order 4, embedded order 3, its own order-3 continuous extension. Not a W-method:
+its tangents differentiate the Jacobian inside each step (freezing it was measured at
+0.3-1.6 % gradient error)."""
+
+
+def _transformed(gamma, alpha, big_gamma, b, b_hat, error_order, frozen):
+    """The transformed `Tableau` of a method given in the standard form of Hairer & Wanner
+    (IV.7.4): alpha (strictly lower), Gamma (lower, diagonal gamma), weights b, b_hat."""
+    alpha, big_gamma = np.asarray(alpha), np.asarray(big_gamma)
+    inv = np.linalg.inv(big_gamma)
+    a, cc = alpha @ inv, -np.tril(inv, -1)
+    s = len(b)
+    clean = lambda x: tuple(0.0 if abs(v) < 1e-14 else float(v) for v in x)  # noqa: E731
+    rows = tuple(clean(a[i, :i]) for i in range(s)), tuple(clean(cc[i, :i]) for i in range(s))
+    m = np.asarray(b) @ inv
+    return Tableau(
+        gamma, clean(alpha.sum(1)), clean(big_gamma.sum(1)), *rows, clean(m),
+        clean(m - np.asarray(b_hat) @ inv), None, error_order, frozen,
+    )  # fmt: skip
+
+
+_G = 0.43586652150845900
+ROS34PW2 = _transformed(
+    _G,
+    [[0, 0, 0, 0],
+     [0.87173304301691801, 0, 0, 0],
+     [0.84457060015369423, -0.11299064236484185, 0, 0],
+     [0, 0, 1.0, 0]],
+    [[_G, 0, 0, 0],
+     [-0.87173304301691801, _G, 0, 0],
+     [-0.90338057013044082, 0.054180672388095326, _G, 0],
+     [0.24212380706095346, -1.2232505839045147, 0.54526025533510214, _G]],
+    [0.24212380706095346, -1.2232505839045147, 1.5452602553351020, _G],
+    [0.37810903145819369, -0.096042292212423178, 0.5, 0.21793326075422950],
+    error_order=2,
+    frozen=True,
+)  # fmt: skip
+"""ROS34PW2 (Rang & Angermann 2005, BIT 45:761): a Rosenbrock-W method, order 3 for any
+matrix in W (embedded order 2), L-stable, stiffly accurate. Its order conditions are
+checked in tests/test_rosenbrock.py."""
+
+
+def _step(fn, t, y, h, sparsity=None, method=RODAS4):
+    """One step of size `h`: returns (y_new, error estimate, dense coefficients)."""
     f0, (f_t, jac) = _value_and_jacobian(fn, t, y, sparsity)
     n = y.shape[-1]
-    inverse = inverse_without_pivoting(jnp.eye(n) / (GAMMA * h) - jac)
+    inverse = inverse_without_pivoting(jnp.eye(n) / (method.gamma * h) - jac)
+    if method.frozen:  # the tangents' stage matrix is the step's own (a W-method)
+        f_t, inverse = lax.stop_gradient((f_t, inverse))
     ks = []
-    for i in range(6):
+    for i in range(len(method.m)):
         if i == 0:
             arg_f = f0
         else:
-            y_i = y + sum(a * k for a, k in zip(A[i], ks))
-            arg_f = fn(t + C[i] * h, y_i)
-        rhs = arg_f + h * D[i] * f_t + sum(c * k for c, k in zip(CC[i], ks)) / h
+            y_i = y + sum(a * k for a, k in zip(method.a[i], ks))
+            arg_f = fn(t + method.c[i] * h, y_i)
+        rhs = arg_f + h * method.d[i] * f_t + sum(c * k for c, k in zip(method.cc[i], ks)) / h
         ks.append(inverse @ rhs)
-    y_stage = y + sum(a * k for a, k in zip(A[5], ks[:5]))
-    y_new = y_stage + ks[5]
-    dense = tuple(sum(d * k for d, k in zip(row, ks[:5])) for row in DENSE)
-    return y_new, ks[5], dense
+    y_new = y + sum(m * k for m, k in zip(method.m[:-1], ks)) + method.m[-1] * ks[-1]
+    y_err = sum(e * k for e, k in zip(method.e, ks) if e != 0.0)
+    if method.dense is not None:
+        dense = tuple(sum(d * k for d, k in zip(row, ks)) for row in method.dense)
+    else:  # cubic Hermite on (y, f) at both ends
+        slope = y_new - y
+        f1 = fn(t + h, y_new)
+        dense = (h * f0 - slope, 2.0 * slope - h * (f0 + f1))
+    return y_new, y_err, dense
 
 
 def _value_and_jacobian(fn, t, y, sparsity=None):
@@ -113,6 +187,7 @@ class Sparsity:
         self.seeds = (colour[:, None] == np.arange(len(rows_of))[None, :]).astype(float)
 
 
+@jax.custom_jvp
 def inverse_without_pivoting(w):
     """Inverse of W = I / (gamma h) - J by Gauss-Jordan elimination without pivoting.
 
@@ -130,6 +205,15 @@ def inverse_without_pivoting(w):
         row = aug[k] / aug[k, k]
         aug = (aug - aug[:, k : k + 1] * row[None, :]).at[k].set(row)
     return aug[:, n:]
+
+
+@inverse_without_pivoting.defjvp
+def _inverse_jvp(primals, tangents):
+    """d(W^-1) = -W^-1 dW W^-1: two products per tangent, where differentiating the
+    elimination costs a tangent of every one of its n rank-one updates."""
+    (w,), (dw,) = primals, tangents
+    inverse = inverse_without_pivoting(w)
+    return inverse, -inverse @ dw @ inverse
 
 
 def dense_value(y0, y1, dense, s):
@@ -159,8 +243,11 @@ class Integrated(NamedTuple):
     h: jax.Array
 
 
-def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None, sparsity=None, event=None):
-    """Integrate dy/dt = fn(t, y) from `t0` to `t1` (t1 > t0) with adaptive Rodas4.
+def solve(
+    fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None, sparsity=None, event=None, method=RODAS4
+):
+    """Integrate dy/dt = fn(t, y) from `t0` to `t1` (t1 > t0) with adaptive Rodas4 (or
+    `method`, a `Tableau`).
 
     Error control: RMS over the states of the embedded error scaled by
     atol + rtol max(|y_n|, |y_n+1|); step sizes by Gustafsson's predictive controller
@@ -171,6 +258,7 @@ def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None, sparsity=None, 
     **Returns:** an `Integrated` (not `cvsjax.Solution`, the steady state's).
     """
     span = t1 - t0
+    exponent = 1.0 / (method.error_order + 1)
     h0 = 1e-4 * span if h0 is None else h0
     h_min = 1e-14 * span
     ys0 = jnp.where((ts <= t0)[:, None], y0, jnp.zeros((ts.shape[0], y0.shape[-1])))
@@ -185,13 +273,13 @@ def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None, sparsity=None, 
         # derivatives are those of the scheme on the chosen step sequence (the controller
         # is not differentiated)
         h = lax.stop_gradient(jnp.minimum(h, t1 - t))
-        y_new, y_err, dense = _step(fn, t, y, h, sparsity)
+        y_new, y_err, dense = _step(fn, t, y, h, sparsity, method)
         scale = atol + rtol * jnp.maximum(jnp.abs(y), jnp.abs(y_new))
         err = jnp.sqrt(jnp.mean((y_err / scale) ** 2))
         err = jnp.where(jnp.isfinite(err), err, jnp.inf)
         accept = err <= 1.0
-        fac = jnp.clip(err**0.25 / SAFETY, SHRINK, GROW)
-        predicted = (h_old / h) * (err**2 / err_old) ** 0.25 / SAFETY
+        fac = jnp.clip(err**exponent / SAFETY, SHRINK, GROW)
+        predicted = (h_old / h) * (err**2 / err_old) ** exponent / SAFETY
         fac = jnp.where(
             accept & (h_old > 0), jnp.maximum(fac, jnp.clip(predicted, SHRINK, GROW)), fac
         )
@@ -237,8 +325,13 @@ def solve(fn, t0, t1, y0, ts, *, rtol, atol, max_steps, h0=None, sparsity=None, 
         below = located(mid) <= 0
         return jnp.where(below, lo, mid), jnp.where(below, mid, hi)
 
-    _, s_hit = lax.fori_loop(0, EVENT_BISECTIONS, bisect, (zero, zero + 1.0))
-    s_hit = jnp.where(hit, s_hit, 0.0)
+    # only a segment that hit an event bisects (the beat's last segment does not; under
+    # vmap the cond becomes a select and every lane pays it)
+    s_hit = lax.cond(
+        hit,
+        lambda: lax.fori_loop(0, EVENT_BISECTIONS, bisect, (zero, zero + 1.0))[1],
+        lambda: zero,
+    )
     t_hit = t + s_hit * h
     y_hit = dense_value(y, y_next, dense, s_hit)
     inside = hit & (ts > t) & (ts <= t_hit)

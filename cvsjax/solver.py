@@ -37,6 +37,21 @@ class Rodas4(eqx.Module):
     max_steps: int = eqx.field(static=True, default=20_000)
 
 
+class Ros34PW2(eqx.Module):
+    """ROS34PW2 (`cvsjax.rosenbrock.ROS34PW2`), a Rosenbrock-W method of order 3, both
+    valve laws. Its derivatives (`jax.jvp`, `jacfwd`, the steady state's rules) are the
+    forward sensitivity equations integrated with each step's own stage matrix: first
+    derivatives of the vector field only, where `Rodas4`'s tangents also differentiate the
+    Jacobian inside every step.
+
+    **Fields:** as `Rodas4`'s.
+    """
+
+    rtol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
+    atol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
+    max_steps: int = eqx.field(static=True, default=20_000)
+
+
 class NativeRodas4(eqx.Module):
     """The same Rodas4, compiled to native code (`cvsjax.native`, numba; the `native`
     extra), smooth valve law only: a beat is one `jax.pure_callback`, ~4-7x faster than the
@@ -78,7 +93,7 @@ class Kvaerno5(eqx.Module):
         return diffrax.PIDController(rtol=self.rtol, atol=self.atol)
 
 
-Solver = Rodas4 | NativeRodas4 | Kvaerno5
+Solver = Rodas4 | Ros34PW2 | NativeRodas4 | Kvaerno5
 """The integrators a beat accepts."""
 
 INTEGRATORS = {"rodas4": Rodas4, "native": NativeRodas4}
@@ -110,8 +125,8 @@ def resolve(solver: Solver | None, valve_law: str) -> Solver:
     check_valve_law(valve_law)
     if not isinstance(solver, Solver):
         raise ValueError(
-            f"solver = {solver!r}: expected cvsjax.Rodas4(...), cvsjax.NativeRodas4(...) or "
-            "cvsjax.Kvaerno5(...)"
+            f"solver = {solver!r}: expected cvsjax.Rodas4(...), cvsjax.Ros34PW2(...), "
+            "cvsjax.NativeRodas4(...) or cvsjax.Kvaerno5(...)"
         )
     if valve_law == "exact" and isinstance(solver, NativeRodas4):
         raise ValueError(
@@ -127,5 +142,5 @@ def with_tolerance(solver: Solver, rtol, atol=None) -> Solver:
     return eqx.tree_at(lambda s: (s.rtol, s.atol), solver, (_tolerance(rtol), _tolerance(atol)))
 
 
-__all__ = ["Rodas4", "NativeRodas4", "Kvaerno5", "Solver", "default_solver", "resolve",
+__all__ = ["Rodas4", "Ros34PW2", "NativeRodas4", "Kvaerno5", "Solver", "default_solver", "resolve",
            "with_tolerance", "VALVE_LAWS", "INTEGRATORS", "named"]  # fmt: skip

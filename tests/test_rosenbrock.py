@@ -138,3 +138,112 @@ def test_events_in_vmapped_lanes_are_each_their_own():
     sol = jax.jit(jax.vmap(_oscillator_to_event, in_axes=(0, None)))(y0, jnp.array([0.1]))
     assert np.all(np.asarray(sol.event))
     np.testing.assert_allclose(sol.t, 0.5 * np.pi - phases, atol=1e-9)
+
+
+# ROS34PW2, the W-method whose tangents hold the step's W fixed, against Rodas4: a
+# nonlinear, non-autonomous system with closed forms, y1' = -p y1^2 (y1 = 1 / (1 + p t)),
+# y2' = -5 y2 + p t, and its sensitivities d y / d p, at fixed steps over [0, 1].
+_LAM = 5.0
+
+
+def _closed_form(p, t):
+    y = [1.0 / (1.0 + p * t), p * (t / _LAM - 1 / _LAM**2 + np.exp(-_LAM * t) / _LAM**2)]
+    dy_dp = [-t / (1.0 + p * t) ** 2, t / _LAM - 1 / _LAM**2 + np.exp(-_LAM * t) / _LAM**2]
+    return np.array(y), np.array(dy_dp)
+
+
+def _field(p):
+    return lambda t, y: jnp.stack([-p * y[0] ** 2, -_LAM * y[1] + p * t])
+
+
+def _fixed_steps(method, n, p=2.0):
+    """y(1) and dy(1)/dp after n equal steps (jax.jvp through the steps)."""
+
+    def run(p):
+        step = lambda i, y: rosenbrock._step(_field(p), i / n, y, 1.0 / n, None, method)[0]  # noqa: E731
+        return jax.lax.fori_loop(0, n, step, jnp.array([1.0, 0.0]))
+
+    y, dy = jax.jvp(run, (p,), (1.0,))
+    exact_y, exact_dy = _closed_form(p, 1.0)
+    return np.max(np.abs(np.asarray(y) - exact_y)), np.max(np.abs(np.asarray(dy) - exact_dy))
+
+
+def _observed_orders(method):
+    errors = np.array([_fixed_steps(method, n) for n in (20, 40, 80, 160)])
+    return np.log2(errors[:-1] / errors[1:]).T  # (value orders, sensitivity orders)
+
+
+def test_ros34pw2_sensitivities_keep_order_3_with_the_steps_own_w():
+    """A W-method's order holds for any matrix in W, so tangents taken with W and f_t held
+    fixed (the forward sensitivity equations by the same method, no second derivatives)
+    converge at order 3, like the values. The same freezing on Rodas4, not a W-method,
+    drops its sensitivities to order 1 (why Rodas4's tangents differentiate its Jacobian)."""
+    values, sensitivities = _observed_orders(rosenbrock.ROS34PW2)
+    assert np.all(values > 2.9) and np.all(sensitivities > 2.6), (values, sensitivities)
+    values, sensitivities = _observed_orders(rosenbrock.RODAS4)
+    assert np.all(values > 3.8) and np.all(sensitivities > 3.8), (values, sensitivities)
+    frozen_rodas4 = rosenbrock.RODAS4._replace(frozen=True)
+    _, sensitivities = _observed_orders(frozen_rodas4)
+    assert np.all(sensitivities < 1.3), sensitivities
+
+
+def test_ros34pw2_standard_coefficients_meet_the_w_order_conditions():
+    """The order-3 conditions of W-methods (Hairer & Wanner IV.7, Table 7.1, any matrix in
+    W), on the standard-form coefficients the transformed tableau was built from: read back
+    from the transformed tableau, Gamma = diag(1 / gamma) - C inverted, alpha = a Gamma."""
+    m = rosenbrock.ROS34PW2
+    s = len(m.m)
+    lower = lambda rows: np.array([list(r) + [0.0] * (s - len(r)) for r in rows])  # noqa: E731
+    big_gamma = np.linalg.inv(np.eye(s) / m.gamma - lower(m.cc))
+    alpha = lower(m.a) @ big_gamma
+    b = np.asarray(m.m) @ big_gamma
+    one, c = np.ones(s), alpha @ np.ones(s)
+    np.testing.assert_allclose(c, m.c, atol=1e-14)
+    np.testing.assert_allclose(big_gamma @ one, m.d, atol=1e-14)
+    conditions = {
+        "b 1 = 1": (b @ one, 1.0),
+        "b alpha 1 = 1/2": (b @ c, 0.5),
+        "b Gamma 1 = 0": (b @ big_gamma @ one, 0.0),
+        "b c^2 = 1/3": (b @ c**2, 1 / 3),
+        "b alpha c = 1/6": (b @ alpha @ c, 1 / 6),
+        "b alpha Gamma 1 = 0": (b @ alpha @ big_gamma @ one, 0.0),
+        "b Gamma alpha 1 = 0": (b @ big_gamma @ c, 0.0),
+        "b Gamma Gamma 1 = 0": (b @ big_gamma @ big_gamma @ one, 0.0),
+    }
+    for name, (value, expected) in conditions.items():
+        assert value == pytest.approx(expected, abs=1e-12), name
+
+
+def test_ros34pw2_adaptive_solve_and_its_continuous_extension():
+    """Adaptive ROS34PW2 (cubic Hermite extension) reaches the closed form at t = 1 and at
+    the save times; an event on it is located like Rodas4's."""
+    ts = jnp.array([0.05, 0.3, 0.77, 1.0])
+    sol = jax.jit(
+        lambda: rosenbrock.solve(_field(2.0), 0.0, 1.0, jnp.array([1.0, 0.0]), ts, rtol=1e-9,
+                                 atol=1e-9, max_steps=10_000, method=rosenbrock.ROS34PW2)
+    )()  # fmt: skip
+    assert bool(sol.ok)
+    exact = np.stack([_closed_form(2.0, float(t))[0] for t in ts])
+    np.testing.assert_allclose(sol.ys, exact, atol=1e-8)
+    oscillator = rosenbrock.solve(
+        lambda t, y: jnp.stack([y[1], -y[0]]), 0.0, 5.0, jnp.array([1.0, 0.0]), ts,
+        rtol=1e-10, atol=1e-10, max_steps=20_000, event=lambda t, y: y[0],
+        method=rosenbrock.ROS34PW2,
+    )  # fmt: skip
+    assert bool(oscillator.event) and abs(float(oscillator.t) - 0.5 * np.pi) < 1e-8
+
+
+def test_a_ros34pw2_beat_of_the_model_is_rodas4s(steady):
+    """On the model (IMI's steady beat, smooth law), ROS34PW2 and Rodas4 at rtol 1e-9 give
+    the same samples to 3e-7 relative to |state| + 1 (measured 1.0e-7: ROS34PW2's error,
+    order 3, is ~100x its rtol here; Rodas4's is below it)."""
+    from cvsjax.integrate import beat
+
+    sol = steady("imi", "smooth")
+    p, y0 = sol.params, jnp.asarray(sol.y_start)
+    run = jax.jit(lambda solver: beat(p, y0, solver=solver, n_points=101))
+    w = run(cvsjax.Ros34PW2(rtol=1e-9, atol=1e-9))
+    r = run(cvsjax.Rodas4(rtol=1e-9, atol=1e-9))
+    assert bool(w.ok) and bool(r.ok) and int(w.steps) > int(r.steps)  # order 3 against 4
+    scale = np.abs(np.asarray(r.trace)) + 1.0
+    assert np.max(np.abs(np.asarray(w.trace - r.trace)) / scale) < 3e-7
