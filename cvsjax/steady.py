@@ -19,6 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Bool, Float, Int
 
 from .integrate import Beat, beat, state_scale
@@ -322,15 +323,56 @@ def _contract(jacobians, leaves, t_leaves, live, like):
                 for k, i in enumerate(live)) for j in jacobians]  # fmt: skip
 
 
+def _per_leaf(jacobian, unravel, k):
+    """A Jacobian (*out, k) over the raveled live leaves as a tuple, per leaf, of shape
+    (*out, *leaf shape)."""
+    out = jacobian.shape[:-1]
+    leaves = jax.vmap(unravel)(jacobian.reshape(-1, k))
+    return tuple(x.reshape(out + x.shape[1:]) for x in leaves)
+
+
+def _fixed_point_pass(params, y_star, smoothing, solver, live, valve_law, n_points):
+    """The derivatives with respect to the parameter leaves numbered `live` of the fixed
+    point `y_star` and of its beat sampled at `n_points`, from one beat carrying all the
+    tangents (the n - 1 of z and one per element of a live leaf): the implicit function
+    theorem in the reduced coordinates, dz* = (I - dPhi/dz)^-1 dPhi/dv, then the beat's
+    outputs moved along it, d out = d out/dz dz* + d out/dv.
+
+    **Returns:** `(dy*, (d y_end, d ts, d trace))`, each a tuple per live leaf of shape
+    (*output shape, *leaf shape)."""
+    if valve_law != "smooth":
+        raise NotImplementedError(
+            "steady_state is differentiable with the smooth law only (the exact law's "
+            "event times carry no sensitivities)"
+        )
+    leaves = jax.tree.leaves(params)
+    v_star, unravel = ravel_pytree(tuple(leaves[i] for i in live))
+    k, lay = v_star.shape[0], layout_of(params)
+
+    def full(z, v):
+        return lay.full(z, _with_leaves(params, live, unravel(v)).V_total)
+
+    def sampled(z, v):
+        p = _with_leaves(params, live, unravel(v))
+        b = _sampled_beat(p, full(z, v), smoothing, solver, valve_law, n_points)
+        return lay.reduce(b.y_end), (b.y_end, b.ts, b.trace)
+
+    z_star = lay.reduce(y_star)
+    (phi_z, phi_v), outputs = jax.jacfwd(sampled, argnums=(0, 1))(z_star, v_star)
+    dz = jnp.linalg.solve(*lay.pin_unmoved(jnp.eye(phi_z.shape[0]) - phi_z, phi_v))
+    full_z, full_v = jax.jacfwd(full, argnums=(0, 1))(z_star, v_star)
+    moved = [jnp.tensordot(out_z, dz, axes=1) + out_v for out_z, out_v in outputs]
+    return _per_leaf(full_z @ dz + full_v, unravel, k), tuple(
+        _per_leaf(m, unravel, k) for m in moved
+    )
+
+
 @functools.partial(jax.jit, static_argnames=("live", "valve_law"))
 def _fixed_point_jacobian(params, y_star, smoothing, solver, live, valve_law):
-    """dy*/d(the parameter leaves numbered `live`) at the fixed point `y_star`: the implicit
-    function theorem's rule in forward mode, one tangent per element of a live leaf."""
-    leaves = jax.tree.leaves(params)
-    fixed_point = lambda values: _at_fixed_point(  # noqa: E731
-        _with_leaves(params, live, values), y_star, smoothing, solver, valve_law
-    )
-    return jax.jacfwd(fixed_point)(tuple(leaves[i] for i in live))
+    """dy*/d(the parameter leaves numbered `live`) at the fixed point `y_star`: a tuple,
+    per live leaf, of shape (n, *leaf shape)."""
+    return _fixed_point_pass(params, y_star, smoothing, solver, live, valve_law,
+                             STEADY_N_POINTS)[0]  # fmt: skip
 
 
 def _steady_state_jvp(valve_law, max_beats, primals, tangents):
@@ -345,43 +387,6 @@ def _steady_state_jvp(valve_law, max_beats, primals, tangents):
 
 
 _steady_state.defjvp(_steady_state_jvp, symbolic_zeros=True)
-
-
-def _ift_tangent(params, t_params, y_star, smoothing, solver, valve_law):
-    """dy*/dtheta . t_params at the fixed point `y_star`, by the implicit function theorem:
-    dz* = (I - dPhi/dz)^-1 dPhi/dtheta . t in the reduced coordinates."""
-    if valve_law != "smooth":
-        raise NotImplementedError(
-            "steady_state is differentiable with the smooth law only (the exact law's "
-            "event times carry no sensitivities)"
-        )
-    lay = layout_of(params)
-    z_star = lay.reduce(y_star)
-
-    def reduced_map(z, p):
-        y1 = beat(
-            p, lay.full(z, p.V_total), valve_law=valve_law, smoothing=smoothing,
-            solver=solver, adjoint=diffrax.ForwardMode(), n_points=STEADY_N_POINTS,
-        ).y_end  # fmt: skip
-        return lay.reduce(y1)
-
-    jac = jax.jacfwd(reduced_map)(z_star, params)
-    _, rhs = jax.jvp(lambda p: reduced_map(z_star, p), (params,), (t_params,))
-    dz = jnp.linalg.solve(*lay.pin_unmoved(jnp.eye(jac.shape[0]) - jac, rhs))
-    return jax.jvp(lay.full, (z_star, params.V_total), (dz, t_params.V_total))[1]
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
-def _at_fixed_point(params, y_star, smoothing, solver, valve_law):
-    """`y_star` (a fixed point of the beat map of `params`), with the derivative of the
-    fixed point with respect to `params` (no iteration is run or differentiated)."""
-    return y_star
-
-
-@_at_fixed_point.defjvp
-def _at_fixed_point_jvp(valve_law, primals, tangents):
-    params, y_star, smoothing, solver = primals
-    return y_star, _ift_tangent(params, tangents[0], y_star, smoothing, solver, valve_law)
 
 
 def steady_beat(
@@ -432,17 +437,11 @@ def _steady_beat(params, y0, smoothing, solver, tol, valve_law, max_beats, n_poi
 
 @functools.partial(jax.jit, static_argnames=("live", "valve_law", "n_points"))
 def _steady_beat_jacobian(params, y_star, smoothing, solver, live, valve_law, n_points):
-    """d(y*, y_end, ts, trace) / d(the parameter leaves numbered `live`), forward mode at the
-    fixed point `y_star` (the IFT rule, then the sampled beat)."""
-    leaves = jax.tree.leaves(params)
-
-    def differentiable(values):
-        p = _with_leaves(params, live, values)
-        y = _at_fixed_point(p, y_star, smoothing, solver, valve_law)
-        b = _sampled_beat(p, y, smoothing, solver, valve_law, n_points)
-        return y, b.y_end, b.ts, b.trace
-
-    return jax.jacfwd(differentiable)(tuple(leaves[i] for i in live))
+    """d(y*, y_end, ts, trace) / d(the parameter leaves numbered `live`) at the fixed point
+    `y_star`, from the one pass of `_fixed_point_pass` (the sampled beat is the beat map's)."""
+    dy_star, outputs = _fixed_point_pass(params, y_star, smoothing, solver, live, valve_law,
+                                         n_points)  # fmt: skip
+    return (dy_star, *outputs)
 
 
 def _steady_beat_jvp(valve_law, max_beats, n_points, primals, tangents):

@@ -1,5 +1,7 @@
 """Gradients of steady-state metrics (implicit function theorem) against finite differences."""
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -153,42 +155,53 @@ REVERSE = {
     "imi_atria": ("AV_delay", "R_pula"),
     "healthy_dynamic_valves": ("Ks_av", "E_act_la"),
 }
-# one compilation of the rule each (~60-90 s): imi by default, the others slow
-REVERSE_PRESETS = [p if p == "imi" else pytest.param(p, marks=pytest.mark.slow) for p in REVERSE]
 REVERSE_SOLVER = cvsjax.Rodas4(rtol=1e-10, atol=1e-10)
 """At rtol 1e-8 the derivative of the scheme on its step sequence and the differences of
 solves that choose their own steps part by 1e-5 on smith2004 (R_sys)."""
 
 
-@pytest.mark.parametrize("preset", REVERSE_PRESETS)
-def test_reverse_mode_through_the_steady_state_matches_central_differences(steady, preset):
-    """jax.grad of a projection of steady_state's y* equals central differences of steady
-    states at tol 1e-10 (rtol 1e-10 solves) to 1e-5 relative. The differences are
-    Richardson-extrapolated from steps of 3e-3 and 1.5e-3 relative: plain ones at 1e-3 were
-    1-3e-5 off on smith2004 and imi_atria, and on healthy_dynamic_valves smaller steps
-    drown in the steady states' noise (its Ks_av: 1.7e-5 off at 3e-4, 1.1e-5 at 1e-3,
-    3.6e-6 at 3e-3)."""
+SENSITIVITY_SOLVER = cvsjax.Ros34PW2(rtol=1e-8, atol=1e-8)
+"""ROS34PW2's first-order sensitivities (order 3: rtol 1e-8 is as accurate here as Rodas4's
+1e-10 for these derivatives, at ~7000 steps a beat)."""
+
+RULES = {"Rodas4": REVERSE_SOLVER, "Ros34PW2": SENSITIVITY_SOLVER}
+"""The two derivative rules: Rodas4's (the derivative of its scheme, second derivatives of
+the vector field inside each step) and ROS34PW2's (the forward sensitivity equations with
+each step's own W, first derivatives only)."""
+
+RULE_CASES = [
+    pytest.param(preset, rule, marks=() if (preset, rule) == ("imi", "Rodas4") else
+                 pytest.mark.slow)
+    for preset in REVERSE for rule in RULES
+]  # fmt: skip
+"""Rodas4 on imi by default (~2 min); every other (preset, rule) in the slow suite."""
+
+
+@functools.cache
+def _reverse_case(preset, y_ref):
+    """The loss of a preset (a fixed random projection of y*, jitted over the integrator)
+    and its central differences by Rodas4 at rtol 1e-10 (shared by both rules)."""
     import jax
     import jax.numpy as jnp
 
     from cvsjax.steady import steady_state
 
     p, names = cvsjax.preset(preset), REVERSE[preset]
-    y_ref = jnp.asarray(steady(preset, "smooth").y_start)
+    y_ref = jnp.asarray(y_ref)
     weights = jnp.asarray(np.random.default_rng(0).uniform(0.5, 1.5, y_ref.shape))
 
     @jax.jit
-    def loss(theta):
+    def loss(theta, solver):
         q = cvsjax.with_values(p, **dict(zip(names, theta)))
-        s = steady_state(q, y_ref, solver=REVERSE_SOLVER, tol=1e-10)
+        s = steady_state(q, y_ref, solver=solver, tol=1e-10)
         return weights @ s.y_start, s.converged
 
     theta = jnp.array([float(getattr(p, n)) for n in names])
-    grad = np.asarray(jax.grad(lambda th: loss(th)[0])(theta))
+    fds = []
     for k, name in enumerate(names):
 
         def central(h):
-            ends = [loss(theta.at[k].add(sign * h)) for sign in (1, -1)]
+            ends = [loss(theta.at[k].add(sign * h), REVERSE_SOLVER) for sign in (1, -1)]
             assert all(bool(ok) for _, ok in ends), name
             return (float(ends[0][0]) - float(ends[1][0])) / (2 * h)
 
@@ -196,4 +209,23 @@ def test_reverse_mode_through_the_steady_state_matches_central_differences(stead
         fd = (4 * central(h / 2) - central(h)) / 3  # Richardson: the h^2 error removed
         # it does depend: the noise of tol-1e-10 steady states is ~2e-4 on fd * theta
         assert abs(fd * float(theta[k])) > 1e-2, (preset, name, fd)
-        assert grad[k] == pytest.approx(fd, rel=1e-5), (preset, name)
+        fds.append(fd)
+    return loss, theta, names, fds
+
+
+@pytest.mark.parametrize("preset,rule", RULE_CASES)
+def test_reverse_mode_through_the_steady_state_matches_central_differences(steady, preset,
+                                                                           rule):  # fmt: skip
+    """jax.grad of a projection of steady_state's y* equals central differences of steady
+    states at tol 1e-10 (rtol 1e-10 solves) to 1e-5 relative, by either derivative rule
+    (`RULES`). The differences are Richardson-extrapolated from steps of 3e-3 and 1.5e-3
+    relative: plain ones at 1e-3 were 1-3e-5 off on smith2004 and imi_atria, and on
+    healthy_dynamic_valves smaller steps drown in the steady states' noise (its Ks_av:
+    1.7e-5 off at 3e-4, 1.1e-5 at 1e-3, 3.6e-6 at 3e-3)."""
+    import jax
+
+    y_ref = tuple(float(v) for v in steady(preset, "smooth").y_start)
+    loss, theta, names, fds = _reverse_case(preset, y_ref)
+    grad = np.asarray(jax.grad(lambda th: loss(th, RULES[rule])[0])(theta))
+    for k, name in enumerate(names):
+        assert grad[k] == pytest.approx(fds[k], rel=1e-5), (preset, name, rule)
