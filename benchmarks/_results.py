@@ -19,6 +19,7 @@ ORDER = (
     "model_family",
     "profile",
     "fit",
+    "gradients",
     "posterior",
     "coverage",
     "cohort",
