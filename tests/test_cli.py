@@ -213,3 +213,20 @@ def test_a_plugin_adds_its_commands_with_the_core_error_handling(tmp_path, monke
 
     choices = build_parser()._subparsers._group_actions[0].choices
     assert list(choices) == ["simulate", "reproduce", "demo", *PLUGIN_COMMANDS]
+
+
+def test_the_integrator_choices_are_cvsjax_solver_integrators():
+    """`--integrator` spells its choices out (so that `--help` does not import JAX): they are
+    the keys of `cvsjax.solver.INTEGRATORS`, for every subcommand that takes it."""
+    from cvsjax.cli import build_parser
+    from cvsjax.solver import INTEGRATORS
+
+    parser = build_parser()
+    commands = next(a for a in parser._actions if a.choices and "simulate" in a.choices)
+    found = 0
+    for sub in commands.choices.values():
+        for action in sub._actions:
+            if "--integrator" in action.option_strings:
+                assert tuple(action.choices) == tuple(INTEGRATORS), sub.prog
+                found += 1
+    assert found >= 2  # simulate and reproduce
