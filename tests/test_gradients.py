@@ -160,9 +160,10 @@ REVERSE_SOLVER = cvsjax.Rodas4(rtol=1e-10, atol=1e-10)
 solves that choose their own steps part by 1e-5 on smith2004 (R_sys)."""
 
 
-SENSITIVITY_SOLVER = cvsjax.Ros34PW2(rtol=1e-8, atol=1e-8)
-"""ROS34PW2's first-order sensitivities (order 3: rtol 1e-8 is as accurate here as Rodas4's
-1e-10 for these derivatives, at ~7000 steps a beat)."""
+SENSITIVITY_SOLVER = cvsjax.Ros34PW2(rtol=1e-9, atol=1e-9, max_steps=50_000)
+"""ROS34PW2's first-order sensitivities. Order 3, so a tighter rtol than Rodas4's would need
+for the same accuracy: at 1e-8 (~7000 steps an IMI beat) healthy_dynamic_valves's Ks_av was
+6e-5 off the differences, the other presets within 1e-5; at 1e-9 all are within."""
 
 RULES = {"Rodas4": REVERSE_SOLVER, "Ros34PW2": SENSITIVITY_SOLVER}
 """The two derivative rules: Rodas4's (the derivative of its scheme, second derivatives of
