@@ -84,9 +84,10 @@ def test_brute_force_steady_state_equals_cvsjax(name):
     assert abs(np.sum(y[model.volume_idx]) - params.V_total) < 1e-9 * float(params.V_total)
 
 
-NATIVE_DEFAULT = ("healthy_heaviside", "imi_poiseuille", "imi_atria", "healthy_dynamic_valves_amax")
-"""The configurations of the default suite's native-beat test: both mitral laws, both R/L
-forms, atria, the aperture law on every valve with its stop (the rest under -m slow)."""
+NATIVE_DEFAULT = ("imi_atria", "healthy_dynamic_valves_amax")
+"""The configurations of the default suite's native-beat test: the aperture mitral with
+atria, the aperture law on every valve with its stop. The rest (the Heaviside mitral, the
+Poiseuille R/L form, ...) run under -m slow: the default suite was at its 25 minutes."""
 
 
 @pytest.mark.parametrize("name", slow_beyond(NATIVE_DEFAULT, list(CONFIGURATIONS)))
