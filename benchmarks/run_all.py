@@ -8,10 +8,9 @@ SciPy), bench_native (the native baseline and NativeRodas4), bench_family, profi
 bench_fit, bench_gradients (the two derivative rules) and bench_cohort, in that order;
 with `--with-posterior` also bench_posterior (~1 h). Each writes its own section; this
 script adds the "run" section (date, commit, machine, load, each script's wall time and
-exit status), so every section it lists comes
-from the same run. A script that fails is recorded as failed and the rest go on. The run
-starts from an empty compilation cache (a temporary `CVSJAX_CACHE_DIR`), so first calls and
-compile times are those of a fresh install.
+exit status), so every section it lists comes from the same run. A script that fails is
+recorded as failed and the rest go on. The run starts from an empty compilation cache (a
+temporary `CVSJAX_CACHE_DIR`), so first calls and compile times are those of a fresh install.
 """
 
 from __future__ import annotations

@@ -23,7 +23,16 @@ def _tolerance(x):
     return jnp.asarray(x, dtype=jnp.float64)
 
 
-class Rodas4(eqx.Module):
+class _Tolerances(eqx.Module):
+    """The fields every integrator has: `rtol`, `atol` (array leaves: a new tolerance
+    reuses the compiled function) and `max_steps` (static)."""
+
+    rtol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
+    atol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
+    max_steps: int = eqx.field(static=True, default=20_000)
+
+
+class Rodas4(_Tolerances):
     """Adaptive Rodas4 (`cvsjax.rosenbrock`), both valve laws (the exact law segment by
     segment between valve events, each located on the event step's continuous extension).
 
@@ -32,12 +41,8 @@ class Rodas4(eqx.Module):
     for the exact law).
     """
 
-    rtol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
-    atol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
-    max_steps: int = eqx.field(static=True, default=20_000)
 
-
-class Ros34PW2(eqx.Module):
+class Ros34PW2(_Tolerances):
     """ROS34PW2 (`cvsjax.rosenbrock.ROS34PW2`), a Rosenbrock-W method of order 3, both
     valve laws. Its derivatives (`jax.jvp`, `jacfwd`, the steady state's rules) are the
     forward sensitivity equations integrated with each step's own stage matrix: first
@@ -47,12 +52,8 @@ class Ros34PW2(eqx.Module):
     **Fields:** as `Rodas4`'s.
     """
 
-    rtol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
-    atol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
-    max_steps: int = eqx.field(static=True, default=20_000)
 
-
-class NativeRodas4(eqx.Module):
+class NativeRodas4(_Tolerances):
     """The same Rodas4, compiled to native code (`cvsjax.native`, numba; the `native`
     extra), smooth valve law only: a beat is one `jax.pure_callback`, ~4-7x faster than the
     XLA step (docs/numerics.md section 2.7). jit and vmap go through it (a vmapped batch's
@@ -63,16 +64,12 @@ class NativeRodas4(eqx.Module):
     **Fields:** as `Rodas4`'s.
     """
 
-    rtol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
-    atol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
-    max_steps: int = eqx.field(static=True, default=20_000)
-
     def jax_solver(self) -> Rodas4:
         """The XLA `Rodas4` with these settings (the one differentiated)."""
         return Rodas4(self.rtol, self.atol, self.max_steps)
 
 
-class Kvaerno5(eqx.Module):
+class Kvaerno5(_Tolerances):
     """diffrax's Kvaerno5 (ESDIRK, full Newton) with a PID step-size controller; the exact
     law runs it segment by segment between valve events located by diffrax
     (`cvsjax.integrate`). Slower than `Rodas4` on this model (docs/numerics.md section 2).
@@ -80,10 +77,6 @@ class Kvaerno5(eqx.Module):
     **Fields:** `rtol`, `atol`: controller (and Newton) tolerances; `max_steps`: steps
     allowed per solve (per event segment for the exact law).
     """
-
-    rtol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
-    atol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
-    max_steps: int = eqx.field(static=True, default=20_000)
 
     def diffrax_solver(self):
         newton = optx.Newton(rtol=self.rtol, atol=self.atol)  # tighter never converges at 1e-9
