@@ -24,7 +24,10 @@ mode and a Gauss-Jordan inverse. The steady state for the benchmark is brute for
 beat, or the same type-II Anderson acceleration as `cvsjax.steady.anderson_loop` (a Python
 loop over native beats: one Python call per beat, none per step).
 
-Requires numba (the `native` extra of pyproject.toml). Units: mmHg, ml, ml/s, s, cm^2.
+`beat_cvode` integrates the same vector field with SUNDIALS CVODE (BDF, scikit-sundae), a
+second native baseline for the benchmarks. Requires numba (the `native` extra of
+pyproject.toml; scikit-sundae for `beat_cvode`: the `bench` extra).
+Units: mmHg, ml, ml/s, s, cm^2.
 """
 
 from __future__ import annotations
@@ -645,6 +648,42 @@ def beat(model: Model, y0, rtol=1e-6, atol=1e-6, max_steps=20000):
     y, steps, ok = _rodas4(np.asarray(y0, np.float64), 0.0, model.period, rtol, atol,
                            max_steps, *model.args, *_no_saves(model.n))  # fmt: skip
     return y, int(steps), bool(ok)
+
+
+# ---- SUNDIALS CVODE: the benchmarks' second native baseline ----------------------------
+
+
+@_jit
+def _field_into(tau, y, yp, sc, walls, valves, cfg):
+    """CVODE's right-hand side: dy/dt written into `yp` (no Jacobian)."""
+    _field(tau, y, sc, walls, valves, cfg, yp, np.zeros((0, 0)), *_workspace(y.shape[0]), False)
+
+
+@_jit
+def _jacobian_into(tau, y, jj, sc, walls, valves, cfg):
+    """CVODE's Jacobian: df/dy written into `jj` (n, n), analytic."""
+    n = y.shape[0]
+    f, J = np.zeros(n), np.zeros((n, n + 1))
+    _field(tau, y, sc, walls, valves, cfg, f, J, *_workspace(n), True)
+    jj[:, :] = J[:, 1:]
+
+
+def beat_cvode(model: Model, y0, rtol=1e-6, atol=1e-6, max_steps=100000):
+    """One beat from `y0` with SUNDIALS CVODE (BDF orders 1-5, dense LU, this module's
+    analytic Jacobian), through scikit-sundae: (y(T), steps, right-hand-side evaluations,
+    ok). Each evaluation is a Python call into the compiled `_field_into` (~0.3 us of call
+    overhead over 1.5 us of vector field). Needs scikit-sundae (the `bench` extra)."""
+    from sksundae.cvode import CVODE
+
+    args = model.args
+    solver = CVODE(
+        lambda t, y, yp: _field_into(t, y, yp, *args),
+        jacfn=lambda t, y, yp, jj: _jacobian_into(t, y, jj, *args),
+        method="BDF", rtol=rtol, atol=atol, max_num_steps=max_steps,
+    )  # fmt: skip
+    out = solver.solve(np.array([0.0, model.period]), np.asarray(y0, np.float64))
+    # a two-point span returns every internal step, so the steps are the rows less the start
+    return np.array(out.y[-1]), len(out.t) - 1, int(out.nfev), bool(out.success)
 
 
 def state_change(model: Model, y_old, y_new) -> float:

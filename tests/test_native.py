@@ -84,6 +84,26 @@ def test_brute_force_steady_state_equals_cvsjax(name):
     assert abs(np.sum(y[model.volume_idx]) - params.V_total) < 1e-9 * float(params.V_total)
 
 
+@pytest.mark.parametrize("name", ["imi_atria", "healthy_dynamic_valves_amax"])
+def test_cvode_beat_is_the_native_rodas4_beat(name):
+    """The benchmarks' CVODE baseline (a BDF method, SUNDIALS' own step control) and the
+    native Rodas4 integrate the same equations: from the start state at rtol 1e-10 their
+    y(T) agree to 2e-6 relative, and blood volume is conserved. (Rodas4 at 1e-11 is within
+    1e-10 of itself at 1e-12; CVODE's distance to it shrinks with its rtol, measured on the
+    aperture valves 1.8e-5, 5.1e-7, 1.7e-7, 2.1e-8 at 1e-9 to 1e-12, largest on an
+    aperture's velocity dA.)"""
+    pytest.importorskip("sksundae", reason="the CVODE baseline needs scikit-sundae: '.[bench]'")
+    params = _params(name)
+    model = native.Model(params.to_dict())
+    y0 = native.initial_state(params.to_dict())
+    ref, _, ok = native.beat(model, y0, 1e-11, 1e-11, max_steps=10**6)
+    y, steps, evaluations, ok_cvode = native.beat_cvode(model, y0, 1e-10, 1e-10)
+    assert ok and ok_cvode and evaluations >= steps > 100
+    err = np.abs(y - ref) / (np.abs(ref) + model.scale)
+    assert err.max() < 2e-6, (err.max(), model.names[int(np.argmax(err))])
+    assert abs(np.sum(y[model.volume_idx]) - params.V_total) < 1e-8 * float(params.V_total)
+
+
 NATIVE_DEFAULT = ("imi_atria", "healthy_dynamic_valves_amax")
 """The configurations of the default suite's native-beat test: the aperture mitral with
 atria, the aperture law on every valve with its stop. The rest (the Heaviside mitral, the
