@@ -48,6 +48,33 @@ def test_steady_state_gradients_match_central_differences(imi_fixed_point):
             assert grads[m][name] == pytest.approx(fd, rel=1e-4), (m, name)
 
 
+@pytest.mark.parametrize(
+    "solver", [cvsjax.Rodas4, pytest.param(cvsjax.NativeRodas4, marks=pytest.mark.slow)]
+)
+def test_the_heart_rate_moves_the_end_of_the_beat(imi_fixed_point, solver):
+    """HR sets the beat's end, T = 60 / HR, which the step sizes (not differentiated) do
+    not carry: d/dHR of a beat's end state and of its samples equals central differences
+    (it was zero before rosenbrock.solve added dy(T)/dT = f(T, y(T)))."""
+    import jax
+    import jax.numpy as jnp
+
+    from cvsjax.integrate import beat
+
+    p, y_star = imi_fixed_point
+    tight = solver(rtol=1e-10, atol=1e-10)
+
+    def end_and_samples(hr):
+        b = beat(cvsjax.with_values(p, HR=hr), y_star, n_points=7, solver=tight)
+        return jnp.concatenate([b.y_end, b.trace[1:-1].reshape(-1)])
+
+    hr = float(p.HR)
+    d = np.asarray(jax.jit(jax.jacfwd(end_and_samples))(hr))
+    h = 1e-3 * hr
+    fd = np.asarray(end_and_samples(hr + h) - end_and_samples(hr - h)) / (2 * h)
+    assert np.abs(fd[:12]).max() > 0.1  # the end state does move with HR
+    np.testing.assert_allclose(d, fd, rtol=1e-5, atol=1e-5 * np.abs(fd).max())
+
+
 @pytest.mark.slow  # ~85 s; the default suite's test_front_door checks jax.grad of this path
 def test_forward_derivative_through_traceable_steady_state(imi_fixed_point):
     """jax.jacfwd of a loss through steady.steady_state (custom IFT rule) equals the
