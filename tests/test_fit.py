@@ -295,3 +295,36 @@ def test_fit_killed_at_a_random_iteration_resumes_to_the_same_result(tmp_path):
     for key in ("estimates", "stderr", "iterations", "converged", "loss_history"):
         assert a[key] == b[key], key
     assert not (out / "fit_checkpoint.npz").exists()
+
+
+@pytest.mark.slow  # ~50 s (two vmapped compilations, nine steady states at 1e-9)
+def test_the_fit_jacobian_is_the_central_differences_of_its_residuals():
+    """`Problem.residuals_and_jacobian` (one derivative pass: `steady_beat` at the samples'
+    times, which the time shift and the period 60 / HR move along the flow) equals central
+    differences of `Problem.residuals` in every column: two parameters, the heart rate
+    and the time shift, on the IMI patient's five signals."""
+    import jax.numpy as jnp
+
+    from identification.problem import STARTS, batched, prepare
+
+    data, _ = _patient("imi_a_noisy")
+    tight = 1e-9
+    setup = prepare(data, cvsjax.preset("imi"), ("Ees_lvf", "dc", "HR"), tol=tight,
+                    solver=cvsjax.Rodas4(rtol=tight, atol=tight))  # fmt: skip
+    problem, obs, smoothing = setup.problem, setup.observations, cvsjax.Smoothing()
+    assert problem.labels[-2:] == ("HR", "shift")
+    # off the start, with a shift that puts no sample on the wrap of tau = t - shift mod T
+    u = jnp.asarray(setup.u0) + jnp.array([0.02, -0.05, 0.01, 0.0013])
+    y_guess = jnp.asarray(problem.steady_state(u, jnp.asarray(setup.y0), smoothing).y_start)
+    calls = batched(STARTS)
+    r, jac, (_, ok) = calls.jacobian(problem, u[None], y_guess[None], obs, smoothing)
+    k, h = u.shape[0], 1e-5
+    us = jnp.concatenate([u + h * jnp.eye(k), u - h * jnp.eye(k)])
+    rs, (_, oks) = calls.residuals(problem, us, jnp.tile(y_guess, (2 * k, 1)), obs, smoothing)
+    assert bool(ok[0]) and np.asarray(oks).all()
+    rs = np.asarray(rs)
+    fd, jac = ((rs[:k] - rs[k:]) / (2 * h)).T, np.asarray(jac[0])
+    for j, label in enumerate(problem.labels):
+        scale = np.abs(fd[:, j]).max()
+        assert scale > 1.0, label
+        assert np.abs(jac[:, j] - fd[:, j]).max() < 1e-4 * scale, label
