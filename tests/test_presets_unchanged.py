@@ -1,9 +1,18 @@
 """The paper's four presets are unchanged by the model family (issue 15): their steady
-states, traces and metrics equal those stored from the code before it, to round-off
-(tests/data/presets_before_issue15.json, written by tests/data/store_presets_before_issue15.py
-with `cvsjax.simulate(p, valve_law=law, n_points=201)`). The exact law's were stored on
-Kvaerno5, its integrator then (Rodas4 since session 13, tests/test_reference.py), and are
-compared on it."""
+states, traces and metrics equal those stored from the code before it, to the
+integrator's tolerance (tests/data/presets_before_issue15.json, written by
+tests/data/store_presets_before_issue15.py with
+`cvsjax.simulate(p, valve_law=law, n_points=201)`). The exact law's were stored on Kvaerno5,
+its integrator then (Rodas4 since session 13, tests/test_reference.py), and are compared on
+it.
+
+Not to round-off: on the machine that stored them they agreed to 1e-12, but another CPU
+rounds differently (session 15's Xeon with AVX-512), which moves a step-size decision now
+and then. There the steady states differed by up to 1.7e-7 relative, P_lv by 6.4e-6 mmHg,
+Q_mt by 2.3e-4 ml/s, A_mt by 3.4e-8 cm^2 and the metrics by 1.7e-6 relative (t_Q_mt_peak),
+with the same beats. The bounds below are ~10x those, and still far below what a change of
+the equations moves: the smooth law's widths alone move the metrics by up to 0.07 ml and
+0.02 mmHg (README)."""
 
 import json
 import math
@@ -15,6 +24,9 @@ import pytest
 
 import cvsjax
 
+Y_RTOL, Y_ATOL = 2e-6, 1e-6  # ml, ml/s, cm^2(/s)
+TRACE_ATOL = {"P_lv": 1e-4, "Q_mt": 3e-3, "A_mt": 1e-6}  # mmHg, ml/s, cm^2
+METRIC_REL, METRIC_ABS = 2e-5, 1e-6
 STORED = os.path.join(os.path.dirname(__file__), "data", "presets_before_issue15.json")
 PAPER_PRESETS = ("smith2004", "healthy_heaviside", "healthy", "imi")
 
@@ -51,14 +63,14 @@ def test_paper_presets_are_unchanged(steady, stored, preset, law):
     assert sol.result == before["result"] and sol.beats == before["beats"]
     y_before = np.array(before["y_start"])
     assert sol.y_start.shape == y_before.shape  # the same 12 states
-    np.testing.assert_allclose(sol.y_start, y_before, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(sol.y_start, y_before, rtol=Y_RTOL, atol=Y_ATOL)
     grid = _on_stored_grid(sol)
-    for name, atol in (("P_lv", 1e-11), ("Q_mt", 1e-10), ("A_mt", 1e-13)):
-        np.testing.assert_allclose(grid[name], before[name], rtol=1e-12, atol=atol, err_msg=name)
+    for name, atol in TRACE_ATOL.items():
+        np.testing.assert_allclose(grid[name], before[name], rtol=0, atol=atol, err_msg=name)
     now = cvsjax.metrics(grid)
     assert set(before["metrics"]) <= set(now)
     for name, value in before["metrics"].items():
         if value is None or (isinstance(value, float) and math.isnan(value)):
             assert math.isnan(now[name]), name
         else:
-            assert now[name] == pytest.approx(value, rel=1e-10, abs=1e-12), name
+            assert now[name] == pytest.approx(value, rel=METRIC_REL, abs=METRIC_ABS), name
