@@ -243,35 +243,6 @@ class Integrated(NamedTuple):
     h: jax.Array
 
 
-SAVE_WINDOW = 16
-"""Save times a step fills from a window; a step that covers more fills them all."""
-
-
-def _fill_saves(ts_sorted, ys, saved, advance, t_end, value):
-    """Fill the save times in (previous end, `t_end`] of an accepted (`advance`) step with
-    `value(t)`: `ts_sorted` ascending, its first `saved` already filled. A window of
-    `SAVE_WINDOW` from the first not filled, and only past it (a long step over a dense
-    grid, under `lax.cond`) all of them: O(the window) per step, with or without
-    tangents, instead of O(m). Returns (ys, saved)."""
-    m = ts_sorted.shape[0]
-    index = jnp.arange(m)
-
-    def every(ys, n):
-        due = advance & (index >= n) & (ts_sorted <= t_end)
-        return jnp.where(due[:, None], jax.vmap(value)(ts_sorted), ys), n + jnp.sum(due)
-
-    if m <= SAVE_WINDOW:
-        return every(ys, saved)
-    k = SAVE_WINDOW
-    start = jnp.minimum(saved, m - k)
-    t_w = lax.dynamic_slice_in_dim(ts_sorted, start, k)
-    due = advance & (start + jnp.arange(k) >= saved) & (t_w <= t_end)
-    window = jnp.where(due[:, None], jax.vmap(value)(t_w), lax.dynamic_slice_in_dim(ys, start, k))
-    ys, n = lax.dynamic_update_slice_in_dim(ys, window, start, 0), saved + jnp.sum(due)
-    beyond = advance & (n < m) & (ts_sorted[jnp.minimum(n, m - 1)] <= t_end)
-    return lax.cond(beyond, every, lambda ys, n: (ys, n), ys, n)
-
-
 def _with_end_time_derivative(fn, t1, y, reached):
     """`y` = y(t1), unchanged, with the derivative with respect to the end time that the
     step sizes (not differentiated) drop: dy(t1)/dt1 = f(t1, y(t1)), where the solve
@@ -289,22 +260,17 @@ def solve(
 
     Error control: RMS over the states of the embedded error scaled by
     atol + rtol max(|y_n|, |y_n+1|); step sizes by Gustafsson's predictive controller
-    (as in rodas.f). `ts` (m,): save times in [t0, t1] (any order), filled from the
-    continuous extension: in time order, `SAVE_WINDOW` at a time from the first not yet
-    filled, so a step costs O(its own saves), not O(m). `event(t, y)`: a scalar
-    condition; the solve stops at the first time it goes from > 0 to <= 0 (checked at
-    each accepted step's end, as diffrax does), located by bisection on that step's
-    continuous extension (`EVENT_BISECTIONS`).
+    (as in rodas.f). `ts` (m,): save times in [t0, t1], filled from the continuous
+    extension. `event(t, y)`: a scalar condition; the solve stops at the first time it
+    goes from > 0 to <= 0 (checked at each accepted step's end, as diffrax does), located
+    by bisection on that step's continuous extension (`EVENT_BISECTIONS`).
     **Returns:** an `Integrated` (not `cvsjax.Solution`, the steady state's).
     """
     span = t1 - t0
     exponent = 1.0 / (method.error_order + 1)
     h0 = 1e-4 * span if h0 is None else h0
     h_min = 1e-14 * span
-    order = jnp.argsort(ts)
-    ts_sorted = ts[order]
-    ys0 = jnp.where((ts_sorted <= t0)[:, None], y0, jnp.zeros((ts.shape[0], y0.shape[-1])))
-    saved0 = jnp.sum(ts_sorted <= t0)
+    ys0 = jnp.where((ts <= t0)[:, None], y0, jnp.zeros((ts.shape[0], y0.shape[-1])))
     g0 = event(t0, y0) if event is not None else jnp.zeros((), y0.dtype)
 
     def cond(carry):
@@ -312,7 +278,7 @@ def solve(
         return (t < t1) & (steps < max_steps) & (h > h_min) & ~hit
 
     def body(carry):
-        t, y, h, (ys, saved), h_old, err_old, rejected, g_old, steps, _, last = carry
+        t, y, h, ys, h_old, err_old, rejected, g_old, steps, _, last = carry
         # derivatives are those of the scheme on the chosen step sequence (the controller
         # is not differentiated)
         h = lax.stop_gradient(jnp.minimum(h, t1 - t))
@@ -334,16 +300,14 @@ def solve(
         else:
             g_new, hit = g_old, jnp.zeros((), bool)
         advance = accept & ~hit  # an event's step is kept in `last` and located after
-
-        def value(ti):
-            return dense_value(y, y_new, dense, jnp.clip((ti - t) / h, 0.0, 1.0))
-
-        ys, saved = _fill_saves(ts_sorted, ys, saved, advance, t_end, value)
+        inside = advance & (ts > t) & (ts <= t_end)
+        s = jnp.clip((ts - t) / h, 0.0, 1.0)
+        interp = jax.vmap(lambda si: dense_value(y, y_new, dense, si))(s)
         return (
             jnp.where(advance, t_end, t),
             jnp.where(advance, y_new, y),
             h_next,
-            (ys, saved),
+            jnp.where(inside[:, None], interp, ys),
             jnp.where(accept, h, h_old),
             jnp.where(accept, jnp.maximum(err, 1e-2), err_old),
             ~accept,
@@ -355,11 +319,9 @@ def solve(
 
     zero = jnp.zeros((), y0.dtype)
     last0 = (y0, (jnp.zeros_like(y0),) * 2, zero)
-    saves0 = (ys0, saved0)
-    carry = (zero + t0, y0, zero + h0, saves0, zero, zero + 1.0, False, g0, 0, False, last0)
-    t, y, _, (ys, _), h_acc, *_, steps, hit, last = lax.while_loop(cond, body, carry)
+    carry = (zero + t0, y0, zero + h0, ys0, zero, zero + 1.0, False, g0, 0, False, last0)
+    t, y, _, ys, h_acc, *_, steps, hit, last = lax.while_loop(cond, body, carry)
     y = _with_end_time_derivative(fn, t1, y, (t >= t1) & ~hit)
-    ys = ys[jnp.argsort(order)]  # back to the order of `ts`
     if event is None:
         return Integrated(t, y, ys, steps, t >= t1, hit, h_acc)
     y_next, dense, h = last

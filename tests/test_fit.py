@@ -299,10 +299,10 @@ def test_fit_killed_at_a_random_iteration_resumes_to_the_same_result(tmp_path):
 
 @pytest.mark.slow  # ~50 s (two vmapped compilations, nine steady states at 1e-9)
 def test_the_fit_jacobian_is_the_central_differences_of_its_residuals():
-    """`Problem.residuals_and_jacobian` (one derivative pass: `steady_beat` at the samples'
-    times, which the time shift and the period 60 / HR move along the flow) equals central
-    differences of `Problem.residuals` in every column: two parameters, the heart rate
-    and the time shift, on the IMI patient's five signals."""
+    """`Problem.residuals_and_jacobian` equals central differences of `Problem.residuals`
+    in every column: two parameters, the heart rate (whose period ends the beat: its column
+    was 4 % off before the beat's end time carried a derivative) and the time shift, on
+    the IMI patient's five signals."""
     import jax.numpy as jnp
 
     from identification.problem import STARTS, batched, prepare
