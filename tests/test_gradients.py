@@ -166,7 +166,10 @@ def test_model_family_gradients_match_central_differences(steady, preset, names,
         q = [cvsjax.with_values(p, **{name: x + sign * h}) for sign in (1, -1)]
         up, down = (cvsjax.metrics(_anderson(qq, base.y_start))[metric] for qq in q)
         fd = (up - down) / (2 * h)
-        assert abs(fd * x / value) > 1e-2  # the metric depends on the parameter
+        # the metric depends on the parameter: Ks_av's elasticity of SV_forward is -4.4e-3
+        # (the aortic aperture's opening rate moves the forward stroke little), its differences
+        # 9e-6 of the value, far above the steady states' noise at tol 1e-10
+        assert abs(fd * x / value) > 1e-3
         assert grads[name] == pytest.approx(fd, rel=1e-4), (name, grads[name], fd)
 
 
