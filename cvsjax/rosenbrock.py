@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -243,6 +244,41 @@ class Integrated(NamedTuple):
     h: jax.Array
 
 
+SAVE_WINDOW = 16
+"""Save times an accepted step fills at a time, from the first not yet filled."""
+
+
+def _fill_saves(ts_sorted, ys, saved, advance, t_end, value):
+    """Fill the save times in (previous end, `t_end`] of an accepted (`advance`) step with
+    `value(t)`: `ts_sorted` ascending, its first `saved` already filled. Windows of
+    `SAVE_WINDOW` from the first not filled, as many as the step covers (none for most
+    steps on a grid coarser than the steps): O(the step's own saves) per step, with or
+    without tangents, instead of O(m). Under `vmap` too: the loop runs while any lane
+    has saves due (`unvmap_any`), each lane masks its own, and only the window's rows are
+    written (a batched while's predicate would select the whole of `ys` every pass).
+    Returns (ys, saved)."""
+    m = ts_sorted.shape[0]
+    if m <= SAVE_WINDOW:  # a masked update of all of them is as cheap
+        due = advance & (jnp.arange(m) >= saved) & (ts_sorted <= t_end)
+        return jnp.where(due[:, None], jax.vmap(value)(ts_sorted), ys), saved + jnp.sum(due)
+    k = SAVE_WINDOW
+
+    def more(carry):
+        _, n = carry
+        return advance & (n < m) & (ts_sorted[jnp.minimum(n, m - 1)] <= t_end)
+
+    def window(carry):
+        ys, n = carry
+        start = jnp.minimum(n, m - k)
+        t_w = lax.dynamic_slice_in_dim(ts_sorted, start, k)
+        due = more(carry) & (start + jnp.arange(k) >= n) & (t_w <= t_end)
+        old = lax.dynamic_slice_in_dim(ys, start, k)
+        new = jnp.where(due[:, None], jax.vmap(value)(t_w), old)
+        return lax.dynamic_update_slice_in_dim(ys, new, start, 0), n + jnp.sum(due)
+
+    return lax.while_loop(lambda c: eqxi.unvmap_any(more(c)), window, (ys, saved))
+
+
 def _with_end_time_derivative(fn, t1, y, reached):
     """`y` = y(t1), unchanged, with the derivative with respect to the end time that the
     step sizes (not differentiated) drop: dy(t1)/dt1 = f(t1, y(t1)), where the solve
@@ -260,17 +296,23 @@ def solve(
 
     Error control: RMS over the states of the embedded error scaled by
     atol + rtol max(|y_n|, |y_n+1|); step sizes by Gustafsson's predictive controller
-    (as in rodas.f). `ts` (m,): save times in [t0, t1], filled from the continuous
-    extension. `event(t, y)`: a scalar condition; the solve stops at the first time it
-    goes from > 0 to <= 0 (checked at each accepted step's end, as diffrax does), located
-    by bisection on that step's continuous extension (`EVENT_BISECTIONS`).
+    (as in rodas.f). `ts` (m,): save times in [t0, t1] (any order), filled from the
+    continuous extension in time order, `SAVE_WINDOW` at a time (`_fill_saves`: a step
+    costs O(its own saves), not O(m), batched or not). `event(t, y)`: a scalar
+    condition; the solve stops at the first time it goes from > 0 to <= 0 (checked at
+    each accepted step's end, as diffrax does), located by bisection on that step's
+    continuous extension (`EVENT_BISECTIONS`). Under `vmap` the loop runs while any lane
+    runs, and a stopped lane keeps its state.
     **Returns:** an `Integrated` (not `cvsjax.Solution`, the steady state's).
     """
     span = t1 - t0
     exponent = 1.0 / (method.error_order + 1)
     h0 = 1e-4 * span if h0 is None else h0
     h_min = 1e-14 * span
-    ys0 = jnp.where((ts <= t0)[:, None], y0, jnp.zeros((ts.shape[0], y0.shape[-1])))
+    order = jnp.argsort(ts)
+    ts_sorted = ts[order]
+    ys0 = jnp.where((ts_sorted <= t0)[:, None], y0, jnp.zeros((ts.shape[0], y0.shape[-1])))
+    saved0 = jnp.sum(ts_sorted <= t0)
     g0 = event(t0, y0) if event is not None else jnp.zeros((), y0.dtype)
 
     def cond(carry):
@@ -278,7 +320,8 @@ def solve(
         return (t < t1) & (steps < max_steps) & (h > h_min) & ~hit
 
     def body(carry):
-        t, y, h, ys, h_old, err_old, rejected, g_old, steps, _, last = carry
+        t, y, h, (ys, saved), h_old, err_old, rejected, g_old, steps, _, last = carry
+        running = cond(carry)  # False for a lane of a batch that has stopped
         # derivatives are those of the scheme on the chosen step sequence (the controller
         # is not differentiated)
         h = lax.stop_gradient(jnp.minimum(h, t1 - t))
@@ -299,15 +342,18 @@ def solve(
             hit = accept & (g_old > 0) & (g_new <= 0)
         else:
             g_new, hit = g_old, jnp.zeros((), bool)
-        advance = accept & ~hit  # an event's step is kept in `last` and located after
-        inside = advance & (ts > t) & (ts <= t_end)
-        s = jnp.clip((ts - t) / h, 0.0, 1.0)
-        interp = jax.vmap(lambda si: dense_value(y, y_new, dense, si))(s)
-        return (
+        # an event's step is kept in `last` and located after
+        advance = running & accept & ~hit
+
+        def value(ti):
+            return dense_value(y, y_new, dense, jnp.clip((ti - t) / h, 0.0, 1.0))
+
+        ys, saved = _fill_saves(ts_sorted, ys, saved, advance, t_end, value)
+        new = (
             jnp.where(advance, t_end, t),
             jnp.where(advance, y_new, y),
             h_next,
-            jnp.where(inside[:, None], interp, ys),
+            None,
             jnp.where(accept, h, h_old),
             jnp.where(accept, jnp.maximum(err, 1e-2), err_old),
             ~accept,
@@ -316,12 +362,21 @@ def solve(
             hit,
             (y_new, dense, h),
         )
+        # the loop runs while any lane runs (`unvmap_any`): a stopped lane keeps its carry,
+        # and the saves (masked by `advance` already) are not selected whole every step
+        others = new[:3] + new[4:], carry[:3] + carry[4:]
+        kept = jax.tree.map(lambda a, b: jnp.where(running, a, b), *others)
+        return kept[:3] + ((ys, saved),) + kept[3:]
 
     zero = jnp.zeros((), y0.dtype)
     last0 = (y0, (jnp.zeros_like(y0),) * 2, zero)
-    carry = (zero + t0, y0, zero + h0, ys0, zero, zero + 1.0, False, g0, 0, False, last0)
-    t, y, _, ys, h_acc, *_, steps, hit, last = lax.while_loop(cond, body, carry)
+    carry = (zero + t0, y0, zero + h0, (ys0, saved0), zero, zero + 1.0, False, g0, 0, False,
+             last0)  # fmt: skip
+    t, y, _, (ys, _), h_acc, *_, steps, hit, last = lax.while_loop(
+        lambda c: eqxi.unvmap_any(cond(c)), body, carry
+    )
     y = _with_end_time_derivative(fn, t1, y, (t >= t1) & ~hit)
+    ys = ys[jnp.argsort(order)]  # back to the order of `ts`
     if event is None:
         return Integrated(t, y, ys, steps, t >= t1, hit, h_acc)
     y_next, dense, h = last

@@ -140,6 +140,40 @@ def test_events_in_vmapped_lanes_are_each_their_own():
     np.testing.assert_allclose(sol.t, 0.5 * np.pi - phases, atol=1e-9)
 
 
+def _decaying_oscillator(rate, ts):
+    """y = exp(-rate t) (cos t, -sin t) on [0, 6] at loose tolerances: long steps."""
+    return rosenbrock.solve(
+        lambda t, y: jnp.stack([y[1], -y[0]]) - rate * y, 0.0, 6.0, jnp.array([1.0, 0.0]), ts,
+        rtol=1e-7, atol=1e-7, max_steps=10_000,
+    )  # fmt: skip
+
+
+def test_saves_in_any_order_and_many_per_step_are_the_continuous_extension():
+    """Save times in any order, at t0 and t1, and many more per step than a window of
+    `SAVE_WINDOW`: the closed form at every one, the same in sorted order bit for bit, and
+    the same in a vmapped batch whose lanes stop after different numbers of steps."""
+    grid = np.linspace(0.0, 6.0, 3001)
+    order = np.random.default_rng(0).permutation(grid.size)
+    ts = jnp.asarray(grid[order])
+    sol = jax.jit(_decaying_oscillator)(0.3, ts)
+    assert bool(sol.ok)
+    assert int(sol.steps) * 2 * rosenbrock.SAVE_WINDOW < grid.size  # steps over many saves
+    exact = np.exp(-0.3 * grid)[:, None] * np.stack([np.cos(grid), -np.sin(grid)], axis=-1)
+    np.testing.assert_allclose(np.asarray(sol.ys), exact[order], atol=2e-6)
+    in_order = jax.jit(_decaying_oscillator)(0.3, jnp.asarray(grid))
+    np.testing.assert_array_equal(np.asarray(sol.ys), np.asarray(in_order.ys)[order])
+    rates = jnp.array([0.3, 3.0, 0.0])
+    batch = jax.jit(jax.vmap(_decaying_oscillator, in_axes=(0, None)))(rates, ts)
+    assert len(set(np.asarray(batch.steps).tolist())) == 3  # lanes stop apart
+    for i, rate in enumerate(rates):
+        alone = jax.jit(_decaying_oscillator)(rate, ts)
+        assert int(batch.steps[i]) == int(alone.steps)
+        np.testing.assert_allclose(
+            np.asarray(batch.ys[i]), np.asarray(alone.ys), rtol=0, atol=1e-13
+        )
+        np.testing.assert_allclose(np.asarray(batch.y[i]), np.asarray(alone.y), rtol=0, atol=1e-13)
+
+
 # ROS34PW2, the W-method whose tangents hold the step's W fixed, against Rodas4: a
 # nonlinear, non-autonomous system with closed forms, y1' = -p y1^2 (y1 = 1 / (1 + p t)),
 # y2' = -5 y2 + p t, and its sensitivities d y / d p, at fixed steps over [0, 1].
