@@ -25,6 +25,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .integrate import Beat, beat, state_scale
 from .layout import layout_of
 from .metrics import beat_metrics
+from .model import vector_field
 from .parameters import Parameters, initial_state, with_values
 from .results import RESULTS, classify
 from .smoothing import Smoothing
@@ -331,9 +332,10 @@ def _per_leaf(jacobian, unravel, k):
     return tuple(x.reshape(out + x.shape[1:]) for x in leaves)
 
 
-def _fixed_point_pass(params, y_star, smoothing, solver, live, valve_law, n_points):
+def _fixed_point_pass(params, y_star, smoothing, solver, live, valve_law, n_points, ts=None):
     """The derivatives with respect to the parameter leaves numbered `live` of the fixed
-    point `y_star` and of its beat sampled at `n_points`, from one beat carrying all the
+    point `y_star` and of its beat sampled at `n_points` (or at the fixed times `ts`), from
+    one beat carrying all the
     tangents (the n - 1 of z and one per element of a live leaf): the implicit function
     theorem in the reduced coordinates, dz* = (I - dPhi/dz)^-1 dPhi/dv, then the beat's
     outputs moved along it, d out = d out/dz dz* + d out/dv.
@@ -354,7 +356,7 @@ def _fixed_point_pass(params, y_star, smoothing, solver, live, valve_law, n_poin
 
     def sampled(z, v):
         p = _with_leaves(params, live, unravel(v))
-        b = _sampled_beat(p, full(z, v), smoothing, solver, valve_law, n_points)
+        b = _sampled_beat(p, full(z, v), smoothing, solver, valve_law, n_points, ts)
         return lay.reduce(b.y_end), (b.y_end, b.ts, b.trace)
 
     z_star = lay.reduce(y_star)
@@ -399,60 +401,81 @@ def steady_beat(
     tol: float = 1e-6,
     max_beats: int = 60,
     n_points: int = 1001,
+    ts: Float[Array, " m"] | None = None,
 ) -> tuple[SteadyState, Beat]:
-    """The steady state and its beat sampled at `n_points` over [0, T]: the traceable path
-    from parameters to signals that `cvsjax.simulate` takes under a trace.
+    """The steady state and its beat sampled at `n_points` over [0, T], or at the save times
+    `ts` in [0, T] [s] (any order): the traceable path from parameters to signals that
+    `cvsjax.simulate` takes under a trace, and a fit's residuals.
 
     Differentiable (smooth law) in forward and reverse mode (`jax.jacfwd`, `jax.grad`):
     its derivative rule is linear in the tangents, with the Jacobian of the steady state
     (implicit function theorem) and of the sampled beat taken in forward mode with respect
     to the perturbed parameters only. Derivatives flow through `SteadyState.y_start` and
     the beat's `y_start`, `y_end`, `ts` and `trace`; `y0`, the smoothing, `solver` and
-    `tol` get none.
+    `tol` get none. Given `ts`, a derivative of `ts` (a fitted time shift, a fitted heart
+    rate's period) moves each sample along the vector field, d trace = f(ts, trace) dts,
+    in the same pass as the parameters' derivatives.
     """
     y0 = initial_state(params) if y0 is None else jnp.asarray(y0)
     smoothing = Smoothing() if smoothing is None else smoothing
     solver = resolve(solver, valve_law)
     tol = jnp.asarray(tol, dtype=jnp.float64)
-    steady, out = _steady_beat(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points)
+    ts = None if ts is None else jnp.asarray(ts, dtype=jnp.float64)
+    steady, out = _steady_beat(params, y0, smoothing, solver, tol, ts, valve_law, max_beats,
+                               n_points)  # fmt: skip
     return SteadyState(*steady), out
 
 
-def _sampled_beat(params, y_star, smoothing, solver, valve_law, n_points):
+def _sampled_beat(params, y_star, smoothing, solver, valve_law, n_points, ts=None):
     return beat(params, y_star, valve_law=valve_law, smoothing=smoothing, solver=solver,
-                n_points=n_points, adjoint=diffrax.ForwardMode())  # fmt: skip
+                ts=ts, n_points=n_points, adjoint=diffrax.ForwardMode())  # fmt: skip
 
 
 @functools.partial(jax.jit, static_argnames=("valve_law", "max_beats", "n_points"))
-def _steady_beat_value(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points):
+def _steady_beat_value(params, y0, smoothing, solver, tol, ts, valve_law, max_beats, n_points):
     steady = _steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats)
-    return steady, _sampled_beat(params, steady[0], smoothing, solver, valve_law, n_points)
+    return steady, _sampled_beat(params, steady[0], smoothing, solver, valve_law, n_points, ts)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(5, 6, 7))
-def _steady_beat(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7, 8))
+def _steady_beat(params, y0, smoothing, solver, tol, ts, valve_law, max_beats, n_points):
     # compiled once per configuration, so that eager jax.grad does not compile it per call
-    return _steady_beat_value(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points)
+    return _steady_beat_value(params, y0, smoothing, solver, tol, ts, valve_law, max_beats,
+                              n_points)  # fmt: skip
 
 
 @functools.partial(jax.jit, static_argnames=("live", "valve_law", "n_points"))
-def _steady_beat_jacobian(params, y_star, smoothing, solver, live, valve_law, n_points):
+def _steady_beat_jacobian(params, y_star, smoothing, solver, ts, live, valve_law, n_points):
     """d(y*, y_end, ts, trace) / d(the parameter leaves numbered `live`) at the fixed point
     `y_star`, from the one pass of `_fixed_point_pass` (the sampled beat is the beat map's)."""
     dy_star, outputs = _fixed_point_pass(params, y_star, smoothing, solver, live, valve_law,
-                                         n_points)  # fmt: skip
+                                         n_points, ts)  # fmt: skip
     return (dy_star, *outputs)
 
 
+def _along_the_flow(params, smoothing, valve_law, b, t_ts):
+    """The samples' tangent from their times' tangent `t_ts`: f(ts, trace) dts."""
+    field = jax.vmap(lambda t, y: vector_field(t, y, params, valve_law, smoothing))
+    return field(b.ts, b.trace) * t_ts[:, None]
+
+
 def _steady_beat_jvp(valve_law, max_beats, n_points, primals, tangents):
-    params, y0, smoothing, solver, tol = primals
-    out = _steady_beat(params, y0, smoothing, solver, tol, valve_law, max_beats, n_points)
+    from jax.custom_derivatives import SymbolicZero
+
+    params, y0, smoothing, solver, tol, ts = primals
+    # the primal is the plain one (not the derivative pass's own beat, which takes other
+    # steps by round-off): residuals and their Jacobian's residuals agree bit for bit
+    out = _steady_beat(params, y0, smoothing, solver, tol, ts, valve_law, max_beats, n_points)
     leaves, t_leaves, live = _live_leaves(params, tangents[0])
     steady, b = out
-    jac = (_steady_beat_jacobian(params, steady[0], smoothing, solver, live, valve_law, n_points)
-           if live else ())  # fmt: skip
+    jac = (_steady_beat_jacobian(params, steady[0], smoothing, solver, ts, live, valve_law,
+                                 n_points) if live else ())  # fmt: skip
     dy, dy_end, d_ts, d_trace = _contract(jac, leaves, t_leaves, live,
                                           [steady[0], b.y_end, b.ts, b.trace])  # fmt: skip
+    t_ts = tangents[5]
+    if ts is not None and not isinstance(t_ts, SymbolicZero):
+        d_ts = d_ts + t_ts
+        d_trace = d_trace + _along_the_flow(params, smoothing, valve_law, b, t_ts)
     zero = _float0_zeros
     t_steady = (dy, jnp.zeros_like(steady[1]), zero(steady[2]), jax.tree.map(zero, steady[3]),
                 jnp.zeros_like(steady[4]), jnp.zeros_like(steady[5]))  # fmt: skip

@@ -36,7 +36,7 @@ from cvsjax.parameters import (
     with_values,
 )
 from cvsjax.solver import Rodas4, Solver, resolve
-from cvsjax.steady import SteadyState, steady_state
+from cvsjax.steady import SteadyState, steady_beat, steady_state
 
 DEFAULT_BOUNDS = {
     "dc": (0.0, 1.0), "dc_av": (0.0, 1.0), "dc_tc": (0.0, 1.0), "dc_pv": (0.0, 1.0),
@@ -270,17 +270,17 @@ class Problem(eqx.Module):
 
         def one(hr, y0, t_rows):
             p = q if fitted_hr else with_values(q, HR=hr)
-            if steady:
-                st = steady_state(p, y0, smoothing=smoothing, solver=self.solver, tol=self.tol,
-                                  max_beats=self.max_beats)  # fmt: skip
-                y_star, ok = st.y_start, st.converged
-            else:
-                y_star, ok = y0, jnp.asarray(True)
             tau = jnp.mod(t_rows - shifts[:, None], p.period)
             grid = jnp.linspace(0.0, p.period, SCALAR_GRID) if self.scalars else tau[0, :0]
             n = tau.size
             times = jnp.concatenate([tau.reshape(-1), grid])
-            trace = beat(p, y_star, smoothing=smoothing, solver=self.solver, ts=times).trace
+            if steady:  # the steady state and its samples: one derivative pass (steady_beat)
+                st, b = steady_beat(p, y0, smoothing=smoothing, solver=self.solver,
+                                    tol=self.tol, max_beats=self.max_beats, ts=times)  # fmt: skip
+                y_star, ok, trace = st.y_start, st.converged, b.trace
+            else:
+                y_star, ok = y0, jnp.asarray(True)
+                trace = beat(p, y_star, smoothing=smoothing, solver=self.solver, ts=times).trace
             sig = signals_on_grid(p, times[:n], trace[:n])
             model = jnp.stack(
                 [sig[s].reshape(tau.shape)[r] for s, r in zip(self.signals, self.row_of_signal)]

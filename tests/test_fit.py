@@ -299,10 +299,11 @@ def test_fit_killed_at_a_random_iteration_resumes_to_the_same_result(tmp_path):
 
 @pytest.mark.slow  # ~50 s (two vmapped compilations, nine steady states at 1e-9)
 def test_the_fit_jacobian_is_the_central_differences_of_its_residuals():
-    """`Problem.residuals_and_jacobian` equals central differences of `Problem.residuals`
-    in every column: two parameters, the heart rate (whose period ends the beat: its column
-    was 4 % off before the beat's end time carried a derivative) and the time shift, on
-    the IMI patient's five signals."""
+    """`Problem.residuals_and_jacobian` (one derivative pass: `steady_beat` at the samples'
+    times, which the time shift and the period 60 / HR move along the flow) equals central
+    differences of `Problem.residuals` in every column: two parameters, the heart rate
+    (whose period ends the beat: its column was 4 % off before the beat's end time carried
+    a derivative) and the time shift, on the IMI patient's five signals."""
     import jax.numpy as jnp
 
     from identification.problem import STARTS, batched, prepare
@@ -318,6 +319,10 @@ def test_the_fit_jacobian_is_the_central_differences_of_its_residuals():
     y_guess = jnp.asarray(problem.steady_state(u, jnp.asarray(setup.y0), smoothing).y_start)
     calls = batched(STARTS)
     r, jac, (_, ok) = calls.jacobian(problem, u[None], y_guess[None], obs, smoothing)
+    # the Jacobian's residuals are the residuals, bit for bit (the derivative rule's primal
+    # is the plain one: inside the derivative pass a beat takes other steps by round-off)
+    r0, _ = calls.residuals(problem, u[None], y_guess[None], obs, smoothing)
+    np.testing.assert_array_equal(np.asarray(r), np.asarray(r0))
     k, h = u.shape[0], 1e-5
     us = jnp.concatenate([u + h * jnp.eye(k), u - h * jnp.eye(k)])
     rs, (_, oks) = calls.residuals(problem, us, jnp.tile(y_guess, (2 * k, 1)), obs, smoothing)
