@@ -8,7 +8,10 @@ ROS34PW2's forward sensitivity equations integrated with each step's own stage m
 For the IMI patient of the README (data/imi_a_noisy.csv, six parameters), in one process
 pinned to one core: the forward steady state and, per use,
 - a fit's Jacobian per iteration (`Problem.residuals_and_jacobian`, forward mode), which is
-  also a posterior's gradient (`identification.nuts` contracts it with the residuals),
+  also a posterior's gradient (`identification.nuts` contracts it with the residuals): from
+  the model's initial state (a first iteration) and from the steady state at the same
+  parameters (every later iteration: Levenberg-Marquardt asks for the Jacobian where its
+  residuals call has just found the steady state, and passes that as the warm start),
 - reverse mode: `jax.grad` of ESV through `cvsjax.simulate` (the steady beat's rule),
 - a sensitivity table (`identification.sensitivity.local`, metrics and waveforms),
 each timed (median of N after the first call) and its error against the same quantity by
@@ -77,7 +80,7 @@ def measure(solver, repeats, tol=1e-6):
     y0, smoothing = jnp.asarray(setup.y0), cvsjax.Smoothing()
     steady = jax.jit(lambda u: problem.steady_state(u, y0, smoothing).y_start)
     residuals = jax.jit(lambda u: problem.residuals(u, y0, obs, smoothing)[0])
-    jacobian = jax.jit(lambda u: problem.residuals_and_jacobian(u, y0, obs, smoothing)[1])
+    jacobian = jax.jit(lambda u, y: problem.residuals_and_jacobian(u, y, obs, smoothing)[1])
     params = cvsjax.preset("imi")
     theta = jnp.array([float(getattr(params, n)) for n in SIX])
 
@@ -90,14 +93,19 @@ def measure(solver, repeats, tol=1e-6):
         "steady state": (_median(lambda: steady(u), repeats), None),
         "residuals (steady state + sampled beat)": (_median(lambda: residuals(u), repeats), None),
         "fit Jacobian (forward mode; a posterior's gradient)": (
-            _median(lambda: jacobian(u), repeats),
-            jacobian(u),
+            _median(lambda: jacobian(u, y0), repeats),
+            jacobian(u, y0),
         ),
         "jax.grad of ESV through simulate (reverse mode)": (
             _median(lambda: gradient(theta), repeats),
             gradient(theta),
         ),
     }
+    y_star = steady(u)  # as Levenberg-Marquardt passes it: the residuals' steady state
+    out["fit Jacobian at the iteration's steady state (every iteration after the first)"] = (
+        _median(lambda: jacobian(u, y_star), repeats),
+        jacobian(u, y_star),
+    )
     table = lambda: local(params, SIX, solver=solver, tol=tol)[0].to_numpy()  # noqa: E731
     out["sensitivity table"] = (_median(table, repeats), table())
     return out
