@@ -353,7 +353,6 @@ def solve(
             jnp.where(advance, t_end, t),
             jnp.where(advance, y_new, y),
             h_next,
-            None,
             jnp.where(accept, h, h_old),
             jnp.where(accept, jnp.maximum(err, 1e-2), err_old),
             ~accept,
@@ -364,8 +363,7 @@ def solve(
         )
         # the loop runs while any lane runs (`unvmap_any`): a stopped lane keeps its carry,
         # and the saves (masked by `advance` already) are not selected whole every step
-        others = new[:3] + new[4:], carry[:3] + carry[4:]
-        kept = jax.tree.map(lambda a, b: jnp.where(running, a, b), *others)
+        kept = jax.tree.map(lambda a, b: jnp.where(running, a, b), new, carry[:3] + carry[4:])
         return kept[:3] + ((ys, saved),) + kept[3:]
 
     zero = jnp.zeros((), y0.dtype)
