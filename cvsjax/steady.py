@@ -335,10 +335,10 @@ def _per_leaf(jacobian, unravel, k):
 def _fixed_point_pass(params, y_star, smoothing, solver, live, valve_law, n_points, ts=None):
     """The derivatives with respect to the parameter leaves numbered `live` of the fixed
     point `y_star` and of its beat sampled at `n_points` (or at the fixed times `ts`), from
-    one beat carrying all the
-    tangents (the n - 1 of z and one per element of a live leaf): the implicit function
-    theorem in the reduced coordinates, dz* = (I - dPhi/dz)^-1 dPhi/dv, then the beat's
-    outputs moved along it, d out = d out/dz dz* + d out/dv.
+    one beat carrying all the tangents (the n - 1 of z and one per element of a live leaf):
+    the implicit function theorem in the reduced coordinates,
+    dz* = (I - dPhi/dz)^-1 dPhi/dv, then the beat's outputs moved along it,
+    d out = d out/dz dz* + d out/dv.
 
     **Returns:** `(dy*, (d y_end, d ts, d trace))`, each a tuple per live leaf of shape
     (*output shape, *leaf shape)."""
