@@ -258,7 +258,9 @@ def _fill_saves(ts_sorted, ys, saved, advance, t_end, value):
     written (a batched while's predicate would select the whole of `ys` every pass).
     Returns (ys, saved)."""
     m = ts_sorted.shape[0]
-    if m <= SAVE_WINDOW:  # a masked update of all of them is as cheap
+    # a few (the steady-state loop's 2): one masked update, no loop; the window's loop made
+    # an IMI steady state ~7 % slower (0.31 s against 0.29 s, one core, session 16)
+    if m <= SAVE_WINDOW:
         due = advance & (jnp.arange(m) >= saved) & (ts_sorted <= t_end)
         return jnp.where(due[:, None], jax.vmap(value)(ts_sorted), ys), saved + jnp.sum(due)
     k = SAVE_WINDOW
