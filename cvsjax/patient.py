@@ -35,14 +35,17 @@ from .files import atomic_write_text
 from .records import load_wfdb, load_wfdb_annotations
 
 MANIFEST_KEYS = ("patient", "source")
-PATIENT_KEYS = ("beats", "reference", "scalars", "scalar_sigma")
+PATIENT_KEYS = ("beats", "reference", "scalars", "scalar_sigma", "fit_beats", "exclude")
 SOURCE_KEYS = (
     "name", "file", "columns", "noise", "weights", "baseline", "clock_offset", "fit_offset",
     "annotations", "beat_signal", "flow_area",
 )  # fmt: skip
-BEAT_MODES = ("auto", "record", "ensemble", "each")
-"""How beats are used: chosen by the fit ("auto"), the whole record, one ensemble-averaged
-beat, or each beat on its own."""
+BEAT_MODES = ("auto", "chain", "record", "ensemble", "each")
+"""How beats are used: chosen by the fit ("auto"), the beats chained as the heart beat them,
+the whole record at one heart rate, one ensemble-averaged beat, or each beat as the steady
+state of its own RR interval (`identification.recording`)."""
+FIT_BEATS = ("accepted", "all")
+"""Which chained beats' samples enter the residuals: those the RR rule accepts, or all."""
 BASELINES = ("offset", "drift")
 """An additive baseline fitted to a signal: a constant, or a constant plus a slope in time."""
 BASELINE_UNITS = ("mmHg", "ml", "ml/s", "cm/s")
@@ -79,7 +82,10 @@ class Patient:
 
     `scalars` name -> value in model units (ml, mmHg, s; HR beats/min; EF, LA_EF fractions);
     `scalar_sigma` name -> std [same unit]; `beats` one of BEAT_MODES; `reference` the name
-    of the source whose beats time the others (None: the fit chooses).
+    of the source whose beats time the others (None: the fit chooses); `fit_beats` one of
+    FIT_BEATS (mode "chain": which beats' samples are fitted; every beat is integrated);
+    `exclude` reference beats (their indices, as a fit reports them) whose samples are not
+    fitted.
     """
 
     path: str
@@ -88,6 +94,8 @@ class Patient:
     scalar_sigma: dict[str, float] = field(default_factory=dict)
     beats: str = "auto"
     reference: str | None = None
+    fit_beats: str = "accepted"
+    exclude: tuple[int, ...] = ()
 
     @property
     def signal_names(self) -> tuple[str, ...]:
@@ -198,6 +206,15 @@ def _load_manifest(path: str) -> Patient:
         raise data_error(
             path, f"[patient] beats = {beats!r}: expected one of {', '.join(BEAT_MODES)}"
         )
+    fit_beats = head.get("fit_beats", "accepted")
+    if fit_beats not in FIT_BEATS:
+        raise data_error(path, f"[patient] fit_beats = {fit_beats!r}: expected one of "
+                               f"{', '.join(FIT_BEATS)}")  # fmt: skip
+    exclude = head.get("exclude", [])
+    if not isinstance(exclude, list) or not all(isinstance(k, int) and not isinstance(k, bool)
+                                                and k >= 0 for k in exclude):  # fmt: skip
+        raise data_error(path, f"[patient] exclude = {exclude!r}: expected a list of beat "
+                               "indices (integers >= 0, as a fit reports them)")  # fmt: skip
     given = _table(path, "[patient.scalars]", head.get("scalars", {}), "name = value")
     scalars = {n: check_scalar(path, f"[patient.scalars] {n}", n, v, PATIENT_SCALARS)
                for n, v in given.items()}  # fmt: skip
@@ -233,7 +250,8 @@ def _load_manifest(path: str) -> Patient:
                                "or the sources' sidecars")  # fmt: skip
     scalars = {**_sidecar_scalars(path, sources), **scalars}  # the manifest overrides
     sigma = {n: float(v) for n, v in sigma.items()}
-    return Patient(path, tuple(sources), scalars, sigma, beats, reference)
+    return Patient(path, tuple(sources), scalars, sigma, beats, reference, fit_beats,
+                   tuple(exclude))  # fmt: skip
 
 
 def _source_spec(path: str, i: int, s: dict) -> dict:

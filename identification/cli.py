@@ -14,6 +14,9 @@ import os
 import sys
 
 FIT_CHECKPOINT = "fit_checkpoint.npz"
+BEAT_MODES = ("auto", "chain", "record", "ensemble", "each")
+"""--beats' choices: `cvsjax.patient.BEAT_MODES`, spelled out so that the command line
+imports nothing heavy (a test ties the two)."""
 
 
 def cmd_synth(args, h) -> int:
@@ -33,6 +36,7 @@ def cmd_synth(args, h) -> int:
 
 
 def _synth_patient(args, h, params, how) -> int:
+    from cvsjax.solver import Rodas4
     from identification.synth import parse_source, write_synthetic_patient
 
     sources = [parse_source(text) for text in args.source]
@@ -40,6 +44,8 @@ def _synth_patient(args, h, params, how) -> int:
         args.out, params, sources, duration=args.duration, variability=args.hrv,
         ectopic=args.ectopic or (), noise=args.noise, drift=h.parse_set(args.drift),
         offset=h.parse_set(args.offset), beats=args.fit_beats, seed=args.seed, how=how,
+        chained=not args.steady_beats, valve_law=args.valve_law,
+        solver=None if args.rtol is None else Rodas4(rtol=args.rtol, atol=args.rtol),
     )  # fmt: skip
     print(f"wrote {paths['manifest']}, {', '.join(paths['data'])}, {paths['truth']}")
     return 0
@@ -78,6 +84,14 @@ def _load_patient(args, h):
     return dataclasses.replace(patient, sources=sources)
 
 
+def _rate_from(args) -> str:
+    """How the command line gave the parameters' HR: --set, --params or the preset."""
+    if any(item.partition("=")[0].strip() == "HR" for item in args.set or []):
+        return "--set HR"
+    return f"--params {args.params} or the preset {args.preset}" if args.params \
+        else f"the preset {args.preset}"  # fmt: skip
+
+
 def cmd_fit(args, h) -> int:
     from identification.fit import fit, plot_fit
 
@@ -94,7 +108,7 @@ def cmd_fit(args, h) -> int:
     result = fit(
         data, params, names, start=h.parse_set(args.start), optimizer=args.optimizer,
         starts=args.starts, max_iter=args.max_iter, seed=args.seed, checkpoint=checkpoint,
-        resume=args.resume, beats=args.beats,
+        resume=args.resume, beats=args.beats, rate_from=_rate_from(args),
     )  # fmt: skip
     os.makedirs(args.out, exist_ok=True)
     result.save_json(os.path.join(args.out, "fit.json"))
@@ -247,8 +261,15 @@ def register(sub, helpers) -> None:
                    help="transducer drift [unit/s] of a signal (--source)")  # fmt: skip
     s.add_argument("--offset", action="append", metavar="SIGNAL=VALUE",
                    help="transducer zero offset [unit] of a signal (--source)")  # fmt: skip
-    s.add_argument("--fit-beats", choices=("auto", "record", "ensemble", "each"), default="each",
-                   help="the manifest's beats mode (each; --source)")  # fmt: skip
+    s.add_argument("--fit-beats", choices=BEAT_MODES, default="auto",
+                   help="the manifest's beats mode (auto; --source)")  # fmt: skip
+    s.add_argument("--steady-beats", action="store_true",
+                   help="each beat the periodic steady state of its own RR interval, instead of "
+                   "the beats chained as a heart beats them (--source)")  # fmt: skip
+    s.add_argument("--valve-law", choices=("smooth", "exact"), default="smooth",
+                   help="the valve law the curves are made with (smooth; --source)")  # fmt: skip
+    s.add_argument("--rtol", type=float,
+                   help="the integrator's rtol = atol (default the law's; --source)")  # fmt: skip
     s.add_argument("--out", required=True, help="output CSV file (a folder with --source)")
     s.set_defaults(func=command(cmd_synth))
     f = sub.add_parser(
@@ -274,11 +295,13 @@ def register(sub, helpers) -> None:
         help="average the data's beats (HR from the sidecar or estimated) into one before "
         "fitting (default: fit all beats together)",
     )
-    f.add_argument("--beats", choices=("auto", "record", "ensemble", "each"),
-                   help="record: the data's time axis at one heart rate; ensemble: the accepted "
-                   "beats pooled at their mean heart rate; each: every accepted beat at its own "
-                   "RR interval; auto (default, or the manifest's): record for one CSV with a "
-                   "stated HR, else ensemble")  # fmt: skip
+    f.add_argument("--beats", choices=BEAT_MODES,
+                   help="chain: the beats one after another as the heart beat them, each from "
+                   "where the last ended; record: the data's time axis at one heart rate; "
+                   "ensemble (an approximation): the accepted beats pooled at their mean heart "
+                   "rate; each (an approximation): every accepted beat as the steady state of "
+                   "its own RR interval; auto (default, or the manifest's): record for one CSV "
+                   "with a stated HR, else chain")  # fmt: skip
     f.add_argument("--baseline", action="append", metavar="SIGNAL=offset|drift",
                    help="fit an additive baseline of a signal: a constant offset, or offset "
                    "and linear drift (transducer zero)")  # fmt: skip
@@ -314,7 +337,7 @@ def register(sub, helpers) -> None:
     p.add_argument("--draws", type=int, default=300, help="draws kept per chain (300)")
     p.add_argument("--warmup", type=int, default=100, help="adaptation draws per chain (100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the starts and chains (0)")
-    p.add_argument("--beats", choices=("auto", "record", "ensemble", "each"),
+    p.add_argument("--beats", choices=BEAT_MODES,
                    help="as for cvsjax fit")  # fmt: skip
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--along", metavar="NAMES",

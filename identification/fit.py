@@ -47,9 +47,9 @@ from .recording import (
     clock_offsets,
     prepare_recording,
 )
-from .results import classify, misfit
+from .results import STRUCTURE_LIMIT, classify, misfit
 from .runners import OPTIMIZERS, run_optimizer
-from .uncertainty import gauss_newton, signal_ranges
+from .uncertainty import gauss_newton, residual_structure, signal_ranges
 
 
 @dataclasses.dataclass
@@ -85,6 +85,10 @@ class FitResult:
     u: np.ndarray | None = dataclasses.field(repr=False, default=None)
     """The unknowns at the estimates (parameters in u space, then the shifts)."""
     arrangement: object = dataclasses.field(repr=False, default=None)
+    structure: dict | None = None
+    """Is what the fit left noise? (`identification.uncertainty.residual_structure`): per
+    signal the lag-1 autocorrelation of its weighted residuals within beats, per beat their
+    RMS."""
 
     @property
     def converged(self) -> bool:
@@ -100,6 +104,10 @@ class FitResult:
         out["units"] = {n: cvsjax.UNITS.get(n, "s") for n in self.estimates}
         if self.recording is not None:
             out["recording"] = self.recording
+        if self.structure is not None:
+            beat_rms = {str(k): v for k, v in self.structure["beat_rms"].items()}
+            out["residual_structure"] = {"signals": self.structure["signals"],
+                                         "beat_rms": beat_rms}  # fmt: skip
         return finite_or_none(out)
 
     def save_json(self, path) -> None:
@@ -115,6 +123,12 @@ class FitResult:
         rms = ", ".join(f"{k} {v:.3g}" for k, v in self.rms.items())
         lines.append(f"converged: {self.converged} after {self.iterations} iterations, "
                      f"{self.seconds:.1f} s; residual RMS: {rms}")  # fmt: skip
+        if self.structure is not None and self.structure["signals"]:
+            lag = ", ".join(f"{k} {v['lag1']:.2f}" for k, v in self.structure["signals"].items())
+            per_beat = " ".join(f"{v:.2g}" for v in self.structure["beat_rms"].values())
+            lines.append(f"residual lag-1 autocorrelation within beats: {lag} (noise: ~0, "
+                         f"misfit above {STRUCTURE_LIMIT:g})")  # fmt: skip
+            lines.append(f"weighted residual RMS per beat (noise: ~1): {per_beat}")
         if self.detail:
             lines.append(f"{self.result}: {self.detail}")
         if self.recording is not None:
@@ -160,6 +174,7 @@ def fit(
     checkpoint: str | os.PathLike | None = None,
     resume: bool = False,
     beats: str | None = None,
+    rate_from: str = "",
 ) -> FitResult:
     """Fit `names` (flat parameter names) to the curves of `data` (a `Dataset`: one record
     on one time axis at its sidecar's heart rate; or a `cvsjax.patient.Patient`: one or
@@ -188,7 +203,9 @@ def fit(
       did not reach 1e-9 within the 40 beats allowed). `solver`: the integrator (default
       `cvsjax.Rodas4()`, rtol = atol = 1e-6).
     - `beats`: how a `Patient`'s beats are fitted: "auto" (default, or the manifest's),
-      "record", "ensemble" or "each" (`identification.recording.MODES`).
+      "chain", "record", "ensemble" or "each" (`identification.recording.MODES`);
+      `rate_from`: how `params.HR` was given, reported when a record of fewer than two
+      beats takes its heart rate from it.
     - `checkpoint`: a file (.npz) where the LM loop's state is saved (atomically) after
       every iteration (optimizer "lm"); removed when the fit ends. `resume=True` goes on from
       it (it must come from a fit of the same data, settings and starts) with the same
@@ -203,7 +220,8 @@ def fit(
     options = dict(start=start, bounds=bounds, fit_shift=fit_shift, scalar_sigma=scalar_sigma,
                    tol=tol, solver=solver)  # fmt: skip
     if isinstance(data, Patient):
-        setup = prepare_recording(data, params, names, beats=beats, **options)
+        setup = prepare_recording(data, params, names, beats=beats, rate_from=rate_from,
+                                  **options)  # fmt: skip
     else:
         if beats not in (None, "auto", "record"):
             raise ValueError(f"fit: beats = {beats!r} needs a Patient (cvsjax.patient."
@@ -255,8 +273,9 @@ def fit(
         outcome = classify(converged=done, done=done, finite=bool(np.isfinite(losses[best])),
                            max_iter=max_iter)  # fmt: skip
     estimates, y_star, r = _estimates_at(problem, us[best], ys[best], observations, smoothing)
+    structure = residual_structure(problem, r, observations)
     outcome = misfit(outcome, estimates.rms, setup.stated_noise,
-                     signal_ranges(problem, observations))  # fmt: skip
+                     signal_ranges(problem, observations), structure)  # fmt: skip
     recording = None
     if setup.recording is not None:
         recording = _recording(setup.recording, problem, us[best], y_star, r, estimates,
@@ -269,16 +288,16 @@ def fit(
         iterations=iterations, seconds=seconds, loss_history=history, optimizer=optimizer,
         start=setup.start, starts=starts, best_start=best, params=problem.params_at(us[best]),
         data=data, y_start=np.asarray(y_star), recording=recording, problem=problem,
-        u=np.asarray(us[best]), arrangement=setup.recording,
+        u=np.asarray(us[best]), arrangement=setup.recording, structure=structure,
     )  # fmt: skip
 
 
 def _estimates_at(problem, u, y, observations, smoothing):
     """Gauss-Newton `Estimates` at `u` (warm start `y`), the steady state there and the
     residuals."""
-    r, jac, (y_star, ok) = batched(STARTS).jacobian(  # the compiled function of the fit loop
-        problem, jnp.asarray(u)[None], jnp.asarray(y)[None], observations, smoothing
-    )
+    calls, args = batched(STARTS), (jnp.asarray(u)[None], jnp.asarray(y)[None])
+    _, jac, (y_star, ok) = calls.jacobian(problem, *args, observations, smoothing)
+    r, _ = calls.residuals(problem, *args, observations, smoothing)  # the loop's residuals
     r, jac = np.asarray(r[0]), np.asarray(jac[0])
     return gauss_newton(problem, u, r, jac, observations), y_star[0], r
 
@@ -305,7 +324,9 @@ def recording_summary(recording: dict) -> list[str]:
     hr = beats["heart_rates"]
     hr_text = f"{hr[0]:.1f}" if len(hr) == 1 else f"{min(hr):.1f}-{max(hr):.1f}"
     if beats["mode"] == "record" and len(beats["sources"]) == 1:
-        return [f"beats: the record's own time axis at HR {hr_text} beats/min (mode record)"]
+        how = next(iter(beats["sources"].values()))["how"].partition(", ")[2]
+        return [f"beats: the record's own time axis at HR {hr_text} beats/min (mode record"
+                + (f"; {how})" if how else ")")]  # fmt: skip
     lines = [f"beats: mode {beats['mode']}, reference {beats['reference']}, "
              f"{len(beats['used'])} used, HR {hr_text} beats/min"]  # fmt: skip
     for name, src in beats["sources"].items():
@@ -386,6 +407,7 @@ def _panels(result: FitResult):
         return [(s, "", None, None, data.t, data.signals[s], ts, model[s]) for s in data.names]
     arr, patient = result.arrangement, result.data
     obs = arr.observations
+    sigmas = np.asarray(obs.sigmas)
     model = np.asarray(curves(result.problem, jnp.asarray(result.u), jnp.asarray(result.y_start),
                               Smoothing(), obs))  # fmt: skip
     offsets = {c: v["clock_offset"] for c, v in result.recording["clock_offsets"].items()}
@@ -398,20 +420,21 @@ def _panels(result: FitResult):
         base = result.recording["baselines"].get(s)
         for g in range(len(arr.index)):
             ix = arr.index[g][r]
-            ok = np.isfinite(src.data.signals[s][ix])
-            t_own = src.data.t[ix][ok]
-            ts.append(t_own + off)
-            xs.append(src.data.signals[s][ix][ok])
-            line = model[g, i, : ix.size][ok]
+            fitted = np.isfinite(sigmas[g, i, : ix.size])
+            line = model[g, i, : ix.size]
+            drawn = np.isfinite(line)  # chained beats: the model also over unfitted beats
+            t_own = src.data.t[ix]
+            ts.append(t_own[drawn] + off)
+            xs.append(np.where(fitted, src.data.signals[s][ix], np.nan)[drawn])
             if base is not None:  # the model as measured: with the fitted baseline
                 line = line + base["offset"] + base.get("slope", 0.0) * (t_own - base["centre_s"])
-            ms.append(line)
+            ms.append(line[drawn])
         t, x, m = (np.concatenate(v) for v in (ts, xs, ms))
         order = np.argsort(t)
         t, x, m = t[order], x[order], m[order]
         gap = np.flatnonzero(np.diff(t) > 3 * np.median(np.diff(t))) + 1 if t.size > 2 else []
         tm, xm = np.insert(t, gap, np.nan), np.insert(m, gap, np.nan)
-        panels.append((s, src.name, t_all, x_all, t, x, tm, xm))
+        panels.append((s, src.name, t_all, x_all, t[np.isfinite(x)], x[np.isfinite(x)], tm, xm))
     return panels
 
 

@@ -3,7 +3,10 @@ its state saved to a checkpoint after every iteration so that a stopped fit resu
 for bit.
 
 The rows' residuals and Jacobians are one vmapped call each (`identification.problem.
-batched`); the damped normal equations are solved on the host, per row.
+batched`); the damped normal equations are solved on the host, per row. The residuals the
+loop keeps are always those of the plain residual call: the derivative pass computes its
+own, which for chained beats differ by round-off (its program takes other steps), and the
+loss that accepts a step and the gradient must be of one residual vector.
 """
 
 from __future__ import annotations
@@ -23,6 +26,10 @@ from cvsjax.files import atomic_write
 from .problem import STARTS, BatchAxes, batched
 from .results import DAMPING_CAP, Outcome, classify
 
+NOISE_FLOOR = 1e-6
+"""Relative change of the loss below which two evaluations cannot be told apart: a
+steady state at tol 1e-6 moves a recording's loss by ~2e-8 to 4e-7 of itself between
+evaluations at one point (the flat phase of a chained fit: docs/numerics.md 8.1)."""
 COUNTS = ("iterations", "trial_failures", "gradient_failures", "accepted")
 """Per-row counters of the loop (saved as `count_NAME` in a checkpoint)."""
 
@@ -119,11 +126,12 @@ def _first_point(calls, axes, problem, us, ys, observations, sm):
     ok = np.asarray(ok0) & np.isfinite(r0).all(axis=1)
     ys = jnp.where(jnp.asarray(ok)[:, None], y0, ys)
     if ok.any():
-        r, jac, (y_star, ok_jac) = call_rows(
+        r_jac, jac, (y_star, ok_jac) = call_rows(
             calls.jacobian, axes, problem, us, ys, observations, sm, ok
         )
-        r, jac = np.asarray(r), np.asarray(jac)
-        ok &= np.asarray(ok_jac) & np.isfinite(r).all(axis=1) & np.isfinite(jac).all(axis=(1, 2))
+        r, jac = r0, np.asarray(jac)  # the residuals of the plain pass (module docstring)
+        finite = np.isfinite(r_jac).all(axis=1) & np.isfinite(jac).all(axis=(1, 2))
+        ok &= np.asarray(ok_jac) & finite
         ys = jnp.where(jnp.asarray(ok)[:, None], y_star, ys)
     else:
         r, jac = r0, np.full((n, r0.shape[1], us.shape[1]), np.nan)
@@ -153,8 +161,10 @@ def run_levenberg_marquardt(
     an accepted trial whose Jacobian is not finite; a row
     whose first steady state fails is abandoned, and a finished row is not computed again
     (its lane copies an active row's). Converged when the step is below `rtol` (u is
-    log-scaled: relative), the loss stops falling (relative change < 1e-12) or the step's
-    predicted reduction is below 1e-10 of the loss.
+    log-scaled: relative), the loss stops falling (relative change < 1e-12), the step's
+    predicted reduction is below 1e-10 of the loss, or the loop sits at the loss's noise
+    floor: a rejected trial raised the loss by less than `NOISE_FLOOR` of it and by more
+    than the step's predicted reduction.
 
     `record(history, progress, it, losses, done)` is called after each iteration, then
     `save(state)` (a dict of arrays: the whole loop state); `resume=state` goes on from a
@@ -208,10 +218,10 @@ def run_levenberg_marquardt(
         if accept.any():
             y_new = jnp.where(jnp.asarray(accept)[:, None], y_try, ys)
             u_new = np.where(accept[:, None], trial, us)
-            r_new, jac_new, _ = call_rows(
+            r_jac, jac_new, _ = call_rows(
                 calls.jacobian, axes, problem, u_new, y_new, observations, smoothing, accept
             )
-            r_new, jac_new = np.asarray(r_new), np.asarray(jac_new)
+            r_new, jac_new = np.where(np.isfinite(r_jac), r_try, np.nan), np.asarray(jac_new)
             finite = np.isfinite(r_new).all(axis=1) & np.isfinite(jac_new).all(axis=(1, 2))
             bad_gradient = accept & ~finite
             accept &= finite  # a non-finite Jacobian rejects the step: nothing of it is kept
@@ -230,6 +240,12 @@ def run_levenberg_marquardt(
         # a tiny step (or predicted reduction) is convergence only if its trial could be
         # evaluated: one that fails only because damping shrank it is not
         stalled = ok_try & ~bad_gradient & (small | (predicted <= 1e-10 * losses))
+        # at the noise floor: a rejected trial that lost less than the floor, more than the
+        # model predicted it would gain (steady states at their tolerance move the loss by
+        # that much from one evaluation to the next: trials only walk the noise from here)
+        worse = loss_try - losses
+        noise = ok_try & ~accept & (worse <= NOISE_FLOOR * losses) & (predicted < worse)
+        stalled |= noise
         done = done | stalled | flat | (lam >= DAMPING_CAP)
         it += 1
         if save is not None:  # before the progress line: a line seen is an iteration saved
@@ -286,5 +302,5 @@ def load_checkpoint(path, key: str) -> dict | None:
 
 __all__ = [
     "COUNTS", "RowInfo", "Run", "best_loss", "record_best", "call_rows",
-    "run_levenberg_marquardt", "fingerprint", "save_checkpoint", "load_checkpoint",
+    "NOISE_FLOOR", "run_levenberg_marquardt", "fingerprint", "save_checkpoint", "load_checkpoint",
 ]  # fmt: skip

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cvsjax.chain import beat_params, chain
 from cvsjax.data import Dataset
 from cvsjax.integrate import beat
 from cvsjax.jitcache import cached_jit
@@ -212,6 +213,25 @@ def scalar_observations(observed: Mapping, scalars: Sequence[str], scalar_sigma=
     )
 
 
+class ChainPlan(eqx.Module):
+    """How a recording's samples meet its chained beats (`cvsjax.chain`): beat k starts at
+    `starts[k]` on the reference clock [s] and lasts `rr[k]` [s]. `index[k, row]`: the
+    samples of that row (indices into the samples axis of `Observations`) that beat k may
+    hold, those within `margin` [s] of it, so that a fitted time shift of less than
+    `margin` moves a sample into its neighbour beat; `valid[k, row]` False for padding. A
+    sample is compared with the beat that holds it after its row's shift."""
+
+    starts: jax.Array
+    """(beats,) [s]."""
+    rr: jax.Array
+    """(beats,) [s]."""
+    index: jax.Array
+    """(beats, rows, slots) int."""
+    valid: jax.Array
+    """(beats, rows, slots) bool."""
+    margin: float = eqx.field(static=True)
+
+
 class Problem(eqx.Module):
     """The model side of a fit: base parameters, what is fitted and which signals and
     scalars are compared, and how the steady state is found: `solver` (the integrator),
@@ -235,6 +255,9 @@ class Problem(eqx.Module):
     rows: tuple[int, ...] = eqx.field(static=True, default=())
     shift_names: tuple[str, ...] = eqx.field(static=True, default=(SHIFT,))
     fixed_rows: tuple[int, ...] = eqx.field(static=True, default=())
+    chain: ChainPlan | None = None
+    """A recording's beats chained (`ChainPlan`): one group, its heart rate the run-in's;
+    None: each group a periodic steady state."""
 
     @property
     def n_rows(self) -> int:
@@ -264,6 +287,8 @@ class Problem(eqx.Module):
         """Per group: the model's signals at the observed times (groups, signals, samples),
         its scalar metrics (groups, scalars), the steady states (groups x states,) and ok.
         `steady=False`: `y_guess` is the steady state already (no iteration)."""
+        if self.chain is not None:
+            return self._chained(u, y_guess, observations, smoothing, steady)
         q, shifts = self._at(u)
         n_groups = observations.heart_rates.shape[0]
         fitted_hr = "HR" in self.names
@@ -300,6 +325,52 @@ class Problem(eqx.Module):
             model, scal, y_star, ok = jax.vmap(one)(observations.heart_rates, ys, observations.t)
         return model, scal, y_star.reshape(-1), jnp.all(ok)
 
+    def _chained(self, u, y_guess, observations: Observations, smoothing, steady: bool):
+        """`_groups` of a chained recording (one group): the run-in's steady state at the
+        group's heart rate, then the beats of `chain` one after another from it; the
+        model's signals at every sample a beat holds (NaN at a sample none holds), the
+        scalars from the run-in's beat."""
+        q, shifts = self._at(u)
+        plan = self.chain
+        p_in = with_values(q, HR=observations.heart_rates[0])
+        grid = jnp.linspace(0.0, p_in.period, SCALAR_GRID)
+        options = dict(smoothing=smoothing, solver=self.solver)
+        if steady and self.scalars:
+            st, b = steady_beat(p_in, y_guess, tol=self.tol, max_beats=self.max_beats, ts=grid,
+                                **options)  # fmt: skip
+            y_star, ok, grid_trace = st.y_start, st.converged, b.trace
+        elif steady:
+            st = steady_state(p_in, y_guess, tol=self.tol, max_beats=self.max_beats, **options)
+            y_star, ok, grid_trace = st.y_start, st.converged, None
+        else:
+            y_star, ok = y_guess, jnp.asarray(True)
+            grid_trace = beat(p_in, y_star, ts=grid, **options).trace if self.scalars else None
+        n_beats, n_rows, slots = plan.index.shape
+        times = observations.t[0] - shifts[:, None]  # (rows, samples) on the model's clock
+        tau = times[jnp.arange(n_rows)[None, :, None], plan.index] - plan.starts[:, None, None]
+        rr = plan.rr[:, None, None]
+        holds = plan.valid & (tau >= 0.0) & (tau < rr)
+        ts = jnp.clip(tau, 0.0, rr).reshape(n_beats, -1)
+        beats = chain(q, y_star, plan.rr, ts, **options)
+        sig = jax.vmap(lambda r, t, y: signals_on_grid(beat_params(q, r), t, y))(
+            plan.rr, ts, beats.trace
+        )
+        n = observations.samples
+        rows_out = []
+        for s, row in zip(self.signals, self.row_of_signal):
+            v = sig[s].reshape(n_beats, n_rows, slots)[:, row]
+            w = holds[:, row]
+            total = jnp.zeros(n, v.dtype).at[plan.index[:, row]].add(jnp.where(w, v, 0.0))
+            count = jnp.zeros(n, v.dtype).at[plan.index[:, row]].add(w.astype(v.dtype))
+            rows_out.append(jnp.where(count > 0, total, jnp.nan))
+        model = jnp.stack(rows_out) if self.signals else jnp.zeros((0, n))
+        if self.scalars:
+            m = beat_metrics(p_in, grid, grid_trace)
+            scal = jnp.stack([m[s] for s in self.scalars])
+        else:
+            scal = jnp.zeros(0)
+        return model[None], scal[None], y_star, ok & jnp.all(beats.ok)
+
     def steady_state(self, u, y_guess, smoothing) -> SteadyState:
         """The steady state at `u` (warm start `y_guess`) of a single-group fit, as every
         fit call finds it; its `result` is classified as `cvsjax.simulate` classifies
@@ -317,7 +388,9 @@ class Problem(eqx.Module):
         model, scal, y_star, ok = self._groups(u, y_guess, obs, smoothing)
         parts = []
         if self.signals:
-            r = (model - obs.values) / obs.sigmas
+            # a sample of infinite sigma (missing, padding) is 0, even where no chained
+            # beat holds it (NaN model); a fitted sample no beat holds is NaN: not ok
+            r = jnp.where(jnp.isinf(obs.sigmas), 0.0, (model - obs.values) / obs.sigmas)
             if obs.baseline.shape[-1]:
                 r = project_off(r, obs.baseline)
             parts.append(r.reshape(-1))
@@ -569,7 +642,7 @@ def prepare(
 __all__ = [
     "DEFAULT_BOUNDS", "SHIFT", "SCALAR_GRID", "SCALAR_FITTABLE", "SCALAR_REL_SIGMA", "Transform",
     "Observations", "sigmas_of", "observations_of", "scalar_observations", "Problem",
-    "project_off", "curves", "BatchAxes", "STARTS", "PATIENTS", "Batched", "batched",
+    "ChainPlan", "project_off", "curves", "BatchAxes", "STARTS", "PATIENTS", "Batched", "batched",
     "check_fitted_names", "MIN_RATE", "check_sampling", "Setup", "check_start",
     "fitted_scalars", "fittable_scalars", "prepare",
 ]  # fmt: skip

@@ -20,8 +20,19 @@ to the model's activation at tau = 0). The modes (`MODES`):
   than the mean contributes its first mean period only): one steady state;
 - "each": every accepted beat simulated at its own RR interval (one steady state per beat,
   vmapped), the parameters shared;
+- "chain": the beats as the heart beat them (`cvsjax.chain`): every beat of the reference,
+  accepted or not, integrated one after another, each lasting its own RR interval and
+  starting from the state the previous one ended in; the first from the periodic steady
+  state of the run-in (the median RR of the first `cvsjax.chain.RUN_IN_BEATS` beats). The
+  samples are on the reference's clock; those of the beats the RR rule rejects (or the
+  manifest's `exclude`) are not fitted unless `fit_beats = "all"`, and neither are those
+  within `CHAIN_MARGIN` of the record's first and last beat edges;
 - "auto": "record" for a single source whose heart rate is stated (a sidecar HR: the
-  synthetic patients), else "ensemble".
+  synthetic patients), else "chain".
+
+"ensemble" and "each" are approximations of "chain": a beat of a variable rhythm is not
+the steady state of its own RR interval (the model relaxes by ~0.9 per beat), and an
+ensemble pools beats of different lengths into one.
 
 A fitted additive baseline per signal (the manifest's `baseline`: "offset", a constant
 transducer zero; "drift", a constant and a slope over the record) is removed by variable
@@ -39,7 +50,8 @@ from collections.abc import Mapping, Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from cvsjax.beats import Beats, match_clocks, r_peaks, select_beats, upstrokes
+from cvsjax.beats import BeatError, Beats, match_clocks, r_peaks, select_beats, upstrokes
+from cvsjax.chain import run_in_rr
 from cvsjax.data import DataError
 from cvsjax.parameters import Parameters, initial_state, with_values
 from cvsjax.patient import Patient, Source
@@ -47,6 +59,7 @@ from cvsjax.solver import Solver, resolve
 
 from .problem import (
     SHIFT,
+    ChainPlan,
     Observations,
     Problem,
     Setup,
@@ -58,7 +71,7 @@ from .problem import (
     sigmas_of,
 )
 
-MODES = ("auto", "record", "ensemble", "each")
+MODES = ("auto", "chain", "record", "ensemble", "each")
 """How a recording's beats are fitted (module docstring)."""
 UPSTROKE_SIGNALS = ("P_lv", "P_ao", "P_rv", "P_pa")
 """Pressures whose upstroke times the beats of a source with no ECG or annotations."""
@@ -70,6 +83,18 @@ driver reaches a tenth of its peak at 0.1 s); the steepest pressure upstroke ~0.
 presets' max dP_lv/dt, at 60-75 beats/min). A beat's samples run from its fiducial point
 less the lead to the next one's: the fitted shift is then only what the lead misses, and
 the samples near a beat's edges are compared with that beat's own steady state."""
+CHAIN_BUCKETS = {"beats": 8, "slots": 128, "samples": 1024}
+"""A chained recording's beats, save slots per beat and samples per source are padded up to
+multiples of these, so that records of other lengths and rhythms reuse one compiled fit (a
+padded beat lasts `PAD_RR` and holds no sample; padded samples have no data)."""
+PAD_RR = 1e-3
+"""The length [s] of a padded beat after a record's last: a few integrator steps."""
+CHAIN_MARGIN = 0.5
+"""A chained beat holds the samples within this fraction of the median RR of its edges, so
+that a fitted time shift of up to that much moves a sample into its neighbour beat."""
+SHORT_RECORD = 2.5
+"""A single record shorter than this [s] (two beats at 48 beats/min) in which fewer than
+two beats are found is fitted as one periodic beat at the stated or the parameters' HR."""
 BASELINES = {"offset": 1, "drift": 2}
 """A fitted baseline's number of columns: a constant, or a constant and a slope."""
 
@@ -96,7 +121,8 @@ class Arrangement:
     reference: str
     timings: tuple[Timing, ...]
     used: tuple[int, ...]
-    """Reference beats in the fit (indices of `timings[reference].beats`); () for a record."""
+    """Reference beats whose samples are fitted (indices of `timings[reference].beats`); ()
+    for a record."""
     heart_rates: np.ndarray
     """(groups,) [beats/min]."""
     signals: tuple[str, ...]
@@ -115,6 +141,8 @@ class Arrangement:
     t_mid: dict[str, tuple[float, float]]
     """Signal -> (centre, half span) [s] of its drift column (t - centre) / half span."""
     observations: Observations
+    plan: ChainPlan | None = None
+    """Mode "chain": how the samples meet the chained beats; None otherwise."""
 
     def source_timing(self, name: str) -> Timing:
         return next(t for t in self.timings if t.source == name)
@@ -189,14 +217,46 @@ def _nearest_shift(ref: Beats, own: Beats | None, offset: float) -> int:
 
 
 def resolve_mode(patient: Patient, mode: str | None) -> str:
-    """`mode` (or the manifest's), "auto" resolved (module docstring)."""
+    """`mode` (or the manifest's), "auto" resolved (module docstring; a single source
+    without a stated HR in which fewer than two beats are found is a "record" too)."""
     mode = patient.beats if mode in (None, "auto") else mode
     if mode not in MODES:
         raise ValueError(f"fit: beats = {mode!r}: expected one of {', '.join(MODES)}")
     if mode == "auto":
-        stated = "HR" in _observed_scalars(patient)
-        mode = "record" if len(patient.sources) == 1 and stated else "ensemble"
+        one = len(patient.sources) == 1
+        if one and ("HR" in _observed_scalars(patient) or _too_short(patient.sources[0])):
+            return "record"
+        return "chain"
     return mode
+
+
+def _too_short(source: Source) -> bool:
+    """`source` is shorter than `SHORT_RECORD` and fewer than two beats are found in it: it
+    can only be fitted as one periodic beat. (A longer record whose beats cannot be found,
+    a flat ECG, is an error.)"""
+    t = source.data.t
+    if t.size < 2 or t[-1] - t[0] >= SHORT_RECORD:
+        return False
+    try:
+        return _own_beats(source) is None
+    except BeatError:
+        return True
+
+
+def record_rate(patient: Patient, params: Parameters, rate_from: str = "") -> tuple[float, str]:
+    """The heart rate [beats/min] of a single record fitted on its own time axis, and where
+    it came from: the stated HR (sidecar or manifest), else the mean rate of its beats,
+    else, for a record of fewer than two beats, `params.HR` (`rate_from` says how it was
+    given: "--set HR", "the preset", ...)."""
+    stated = _observed_scalars(patient).get("HR")
+    if stated is not None:
+        return float(stated), "the stated HR"
+    source = patient.sources[0]
+    if not _too_short(source):
+        beats = _own_beats(source)
+        return float(beats.heart_rate), f"the mean rate of its {beats.onsets.size} beats"
+    return float(params.HR), (f"{rate_from or 'the parameters'} (fewer than two beats in the "
+                              "record)")  # fmt: skip
 
 
 def _observed_scalars(patient: Patient) -> dict[str, float]:
@@ -228,12 +288,14 @@ def _windows(timing: Timing, ref: Timing, k: int):
 
 
 def arrange(patient: Patient, mode: str | None = None, heart_rate: float | None = None,
-            scalar_sigma: dict | None = None) -> Arrangement:  # fmt: skip
+            scalar_sigma: dict | None = None, rate_from: str = "") -> Arrangement:  # fmt: skip
     """Find the beats, align the sources and group the samples of `patient` for a fit in
     `mode` (`MODES`; default the manifest's). `heart_rate` [beats/min] of a record
-    (default: the stated HR, else the beats' mean); `scalar_sigma` name -> sigma of scalar
-    observations, over the manifest's."""
+    (default: the stated HR, else the beats' mean), `rate_from` where it came from;
+    `scalar_sigma` name -> sigma of scalar observations, over the manifest's."""
     mode = resolve_mode(patient, mode)
+    if mode != "record":
+        _check_beats(patient, mode)
     sources = patient.sources
     signals = tuple(s for src in sources for s in src.data.names)
     rows = tuple(i for i, src in enumerate(sources) for _ in src.data.names)
@@ -250,12 +312,22 @@ def arrange(patient: Patient, mode: str | None = None, heart_rate: float | None 
         index = [[np.arange(src.data.n) for src in sources]]
         onset = [[-off for off in offsets]]  # time on the reference clock = t + offset
         used, hrs = (), np.array([float(heart_rate)])
-        timings = timings or (Timing(sources[0].name, None, 0.0, 0, "single record"),)
+        how = f"single record, HR from {rate_from}" if rate_from else "single record"
+        timings = timings or (Timing(sources[0].name, None, 0.0, 0, how),)
+    elif mode == "chain":
+        ref_i, timings = _timings(patient)
+        beats = timings[ref_i].beats
+        rr = np.diff(beats.onsets)
+        used = _fitted_beats(patient, beats)
+        index = [[np.arange(src.data.n) for src in sources]]
+        onset = [[-t.clock_offset for t in timings]]  # time on the reference clock
+        hrs = np.array([60.0 / run_in_rr(rr)])
+        plan, keep = _chain_plan(sources, timings, beats, used)
     else:
         ref_i, timings = _timings(patient)
         ref = timings[ref_i]
         beats = ref.beats
-        used = tuple(int(k) for k in np.flatnonzero(beats.accepted))
+        used = _fitted_beats(patient, beats, every=False)
         mean_rr = float(np.mean(beats.rr[list(used)]))
         groups = [used] if mode == "ensemble" else [(k,) for k in used]
         index, onset = [], []
@@ -278,16 +350,88 @@ def arrange(patient: Patient, mode: str | None = None, heart_rate: float | None 
             onset.append(on_rows)
         hrs = (np.array([60.0 / mean_rr]) if mode == "ensemble"
                else 60.0 / beats.rr[list(used)])  # fmt: skip
+    if mode != "chain":
+        plan, keep = None, None
     observations, basis, baselines, t_mid = _observations(patient, signals, rows, index, onset,
-                                                          hrs, scalar_sigma)  # fmt: skip
+                                                          hrs, scalar_sigma, keep)  # fmt: skip
+    if mode == "chain":  # padded: one compiled fit for records of other lengths
+        n = _bucket(observations.samples, CHAIN_BUCKETS["samples"])
+        observations = observations.padded(n)
+        basis = np.pad(basis, ((0, 0), (0, 0), (0, n - basis.shape[2]), (0, 0)))
     return Arrangement(
         mode=mode, reference=sources[ref_i].name, timings=timings, used=used, heart_rates=hrs,
         signals=signals, rows=rows, sources=tuple(s.name for s in sources), index=index,
         onset=onset, basis=basis, baselines=baselines, t_mid=t_mid, observations=observations,
+        plan=plan,
     )  # fmt: skip
 
 
-def _observations(patient, signals, rows, index, onset, heart_rates, scalar_sigma=None):
+def _check_beats(patient: Patient, mode: str) -> None:
+    """BeatError naming the fix when a single record has fewer than two beats for `mode`."""
+    if len(patient.sources) == 1 and _too_short(patient.sources[0]):
+        try:
+            _own_beats(patient.sources[0])
+        except BeatError as err:
+            raise BeatError(
+                f"{err}; beats = {mode!r} needs at least two beats: a shorter record is fitted "
+                "as one periodic beat with --beats record (or auto), its heart rate from the "
+                "sidecar's HR or --set HR=..."
+            ) from None
+
+
+def _fitted_beats(patient: Patient, beats: Beats, every: bool | None = None) -> tuple[int, ...]:
+    """The reference beats whose samples are fitted: those the RR rule accepts (all of
+    them with `every`, default the manifest's fit_beats = "all"), less `exclude`."""
+    n = beats.onsets.size - 1
+    for k in patient.exclude:
+        if k >= n:
+            raise DataError(f"{patient.path}: [patient] exclude = {list(patient.exclude)}: "
+                            f"beat {k} does not exist; expected indices 0-{n - 1} of the "
+                            f"reference's {n} beats")  # fmt: skip
+    every = patient.fit_beats == "all" if every is None else every
+    ok = np.ones(n, bool) if every else beats.accepted[:n]
+    return tuple(int(k) for k in np.flatnonzero(ok) if k not in patient.exclude)
+
+
+def _chain_plan(sources, timings, beats: Beats, used):
+    """The `ChainPlan` of a chained recording, and per source which of its samples are
+    fitted: those of the `used` beats, `CHAIN_MARGIN` inside the chain's first and last
+    edges (so that every fitted sample has a beat after any shift within the margin)."""
+    lead = lead_of(beats)
+    starts = beats.onsets[:-1] - lead
+    rr = np.diff(beats.onsets)
+    margin = CHAIN_MARGIN * float(np.median(rr))
+    t_ref = [src.data.t + t.clock_offset for src, t in zip(sources, timings)]
+    picked = [[np.flatnonzero((tr >= a - margin) & (tr < a + d + margin)) for tr in t_ref]
+              for a, d in zip(starts, rr)]  # fmt: skip
+    slots = _bucket(max(ix.size for row in picked for ix in row), CHAIN_BUCKETS["slots"])
+    n_beats = _bucket(rr.size, CHAIN_BUCKETS["beats"])
+    index = np.zeros((n_beats, len(sources), slots), int)
+    valid = np.zeros(index.shape, bool)
+    for k, row in enumerate(picked):
+        for r, ix in enumerate(row):
+            index[k, r, : ix.size] = ix
+            valid[k, r, : ix.size] = True
+    keep = []
+    for tr in t_ref:
+        k = np.searchsorted(starts, tr, side="right") - 1
+        inside = (tr >= starts[0] + margin) & (tr < starts[-1] + rr[-1] - margin)
+        keep.append(inside & np.isin(k, used))
+    pad = n_beats - rr.size
+    starts = np.concatenate([starts, starts[-1] + rr[-1] + PAD_RR * np.arange(pad)])
+    rr = np.concatenate([rr, np.full(pad, PAD_RR)])
+    plan = ChainPlan(starts=jnp.asarray(starts), rr=jnp.asarray(rr), index=jnp.asarray(index),
+                     valid=jnp.asarray(valid), margin=margin)  # fmt: skip
+    return plan, [keep]
+
+
+def _bucket(n: int, step: int) -> int:
+    """`n` rounded up to a multiple of `step` (at least `step`)."""
+    return max(step, -(-n // step) * step)
+
+
+def _observations(patient, signals, rows, index, onset, heart_rates, scalar_sigma=None,
+                  keep=None):  # fmt: skip
     """Observations of the grouped samples, and the baseline basis (sigma-weighted)."""
     sources = patient.sources
     n_groups, n_rows = len(index), len(sources)
@@ -319,7 +463,7 @@ def _observations(patient, signals, rows, index, onset, heart_rates, scalar_sigm
         for g in range(n_groups):
             ix = index[g][r]
             v = x[ix]
-            ok = np.isfinite(v)
+            ok = np.isfinite(v) & (True if keep is None else keep[g][r][ix])
             values[g, i, : ix.size] = np.where(ok, v, 0.0)
             sigmas[g, i, : ix.size] = np.where(ok, sig_of[s], np.inf)
         if s in baselines:
@@ -360,20 +504,26 @@ def prepare_recording(
     scalar_sigma: dict | None = None,
     tol: float = 1e-6,
     solver: Solver | None = None,
+    rate_from: str = "",
 ) -> Setup:
     """`identification.problem.prepare` for a `Patient`: the `Setup` of a fit of `names`
-    with its beats arranged by `arrange` (mode `beats`)."""
+    with its beats arranged by `arrange` (mode `beats`). A single record fitted on its own
+    time axis takes its heart rate from `record_rate` (`rate_from`: how `params.HR` was
+    given, for the report)."""
     names, start, transform = check_start(names, params, start, bounds, "fit")
     stated = _observed_scalars(patient).get("HR")
     for src in patient.sources:  # before the beats: coarse data says so first
         check_model_signals(src.data.path, src.data.names, params)
         for s in src.data.names:
             check_sampling(src.data.path, s, src.data.t, src.data.signals[s], stated)
-    arrangement = arrange(patient, beats, scalar_sigma=scalar_sigma)
+    heart_rate, how = None, ""
+    if len(patient.sources) == 1 and resolve_mode(patient, beats) == "record":
+        heart_rate, how = record_rate(patient, params, rate_from)
+    arrangement = arrange(patient, beats, heart_rate, scalar_sigma, how)
     hrs = arrangement.heart_rates
-    if "HR" in names and hrs.size > 1:
-        raise ValueError("fit: HR cannot be fitted with beats = 'each' (each beat has its "
-                         "own RR interval)")  # fmt: skip
+    if "HR" in names and (hrs.size > 1 or arrangement.plan is not None):
+        raise ValueError(f"fit: HR cannot be fitted with beats = '{arrangement.mode}' (each "
+                         "beat has its own RR interval); beats = 'ensemble' fits one")  # fmt: skip
     if "HR" not in names:
         params = with_values(params, HR=float(np.mean(hrs)))
     scalars = fitted_scalars(_observed_scalars(patient), patient.path, "fit", params)
@@ -389,6 +539,7 @@ def prepare_recording(
         solver=resolve(solver, "smooth"),
         rows=arrangement.rows if len(patient.sources) > 1 else (),  # one source: as a Dataset
         shift_names=shift_names if fit_shift else (SHIFT,), fixed_rows=fixed,
+        chain=arrangement.plan,
     )  # fmt: skip
     n_shifts = len(shift_names) if fit_shift else 0
     u0 = np.concatenate([transform.to_u([start[n] for n in names]), np.zeros(n_shifts)])
@@ -415,7 +566,8 @@ def baseline_estimates(arrangement: Arrangement, model: np.ndarray, s2: float) -
         cols = BASELINES[arrangement.baselines[s]]
         b = arrangement.basis[i, :, :, :cols].reshape(-1, cols)
         w = np.where(np.isfinite(sigmas[:, i]), 1.0 / sigmas[:, i], 0.0).reshape(-1)
-        rw = (values[:, i].reshape(-1) - model[:, i].reshape(-1)) * w  # data - model, weighted
+        diff = values[:, i].reshape(-1) - model[:, i].reshape(-1)  # data - model
+        rw = np.where(w > 0, diff, 0.0) * w  # weighted; 0 where not fitted (NaN: no beat)
         coef, *_ = np.linalg.lstsq(b, rw, rcond=None)
         sd = np.sqrt(np.maximum(np.diag(np.linalg.pinv(b.T @ b)) * s2, 0.0))
         unit = SIGNAL_UNITS[s]
@@ -470,6 +622,7 @@ def beats_report(arrangement: Arrangement) -> dict:
 
 
 __all__ = [
-    "MODES", "UPSTROKE_SIGNALS", "BASELINES", "Timing", "Arrangement", "resolve_mode", "arrange",
+    "MODES", "UPSTROKE_SIGNALS", "CHAIN_MARGIN", "BASELINES", "Timing", "Arrangement",
+    "resolve_mode", "record_rate", "arrange",
     "prepare_recording", "baseline_estimates", "clock_offsets", "beats_report",
 ]  # fmt: skip

@@ -66,13 +66,30 @@ MISFIT_FRACTION = 0.1
 """With no noise stated, a residual RMS above this fraction of a signal's range is a misfit."""
 
 
-def misfit(outcome: Outcome, rms: dict, stated_noise: dict, ranges: dict) -> Outcome:
+STRUCTURE_LIMIT = 0.3
+"""A converged fit whose weighted residuals of a signal have a lag-1 autocorrelation within
+beats above this is a misfit: what is left is a curve the model cannot make, not noise
+(docs/numerics.md 8.3 says how it was calibrated)."""
+
+
+def misfit(outcome: Outcome, rms: dict, stated_noise: dict, ranges: dict,
+           structure: dict | None = None) -> Outcome:  # fmt: skip
     """`outcome`, or "misfit" when it converged with a signal's residual RMS (`rms`: name ->
     [unit]) above `MISFIT_RATIO` x its stated noise std (`stated_noise`), or, with none
-    stated, above `MISFIT_FRACTION` x its range (`ranges`: max - min of its data)."""
+    stated, above `MISFIT_FRACTION` x its range (`ranges`: max - min of its data), or with
+    a signal of stated noise whose residuals are structured (`structure`:
+    `identification.uncertainty.residual_structure`; lag-1 autocorrelation above
+    `STRUCTURE_LIMIT`)."""
     if outcome.result != "converged":
         return outcome
     bad = []
+    for s, stat in (structure or {}).get("signals", {}).items():
+        # only where the noise is stated: without it the residuals' size is unknown, and
+        # a fit of noise-free curves leaves the integrators' smooth error, correlated
+        if s in stated_noise and stat["lag1"] > STRUCTURE_LIMIT:
+            bad.append(f"{s}: residuals correlated from sample to sample (lag-1 "
+                       f"autocorrelation {stat['lag1']:.2f} > {STRUCTURE_LIMIT:g}): a "
+                       "curve the model does not make")  # fmt: skip
     for s, value in rms.items():
         if s in stated_noise and value > MISFIT_RATIO * stated_noise[s]:
             bad.append(f"{s}: residual RMS {value:.3g} is {value / stated_noise[s]:.1f}x the "
@@ -82,10 +99,10 @@ def misfit(outcome: Outcome, rms: dict, stated_noise: dict, ranges: dict) -> Out
                        f"signal's range {ranges[s]:.3g} (no noise stated)")  # fmt: skip
     if not bad:
         return outcome
-    return Outcome("misfit", "; ".join(bad) + f" (a misfit above {MISFIT_RATIO:g}x the noise)")
+    return Outcome("misfit", "; ".join(bad))
 
 
 __all__ = [
     "FIT_RESULTS", "FIT_RESULT_NAMES", "FIT_OUTCOMES", "DAMPING_CAP", "Outcome", "classify",
-    "MISFIT_RATIO", "MISFIT_FRACTION", "misfit",
+    "MISFIT_RATIO", "MISFIT_FRACTION", "STRUCTURE_LIMIT", "misfit",
 ]  # fmt: skip

@@ -96,6 +96,50 @@ def signal_rms(problem: Problem, r, observations: Observations) -> dict[str, flo
     return out
 
 
+def sample_beats(problem: Problem, observations: Observations) -> np.ndarray:
+    """(groups, rows, samples) the beat each sample lies in: a chained recording's beat
+    (`Problem.chain`, at zero shift), a group's own (one beat per group), or for a record on
+    one time axis t // T at its heart rate."""
+    t = np.asarray(observations.t)
+    if problem.chain is not None:
+        return np.searchsorted(np.asarray(problem.chain.starts), t, side="right") - 1
+    if t.shape[0] > 1:
+        return np.broadcast_to(np.arange(t.shape[0])[:, None, None], t.shape)
+    period = 60.0 / float(np.asarray(observations.heart_rates)[0])
+    return np.floor((t - t.min()) / period).astype(int)
+
+
+def residual_structure(problem: Problem, r, observations: Observations) -> dict:
+    """Is what is left noise? Per signal, the lag-1 autocorrelation of its weighted
+    residuals over pairs of successive samples within one beat (no more than 2.5 sample
+    intervals apart): `lag1` (-1 to 1), `pairs` and `z` = lag1 sqrt(pairs), ~N(0, 1) for
+    white noise; per beat (`sample_beats`), the RMS of the weighted residuals of all its
+    samples (1 for noise of the stated size), keyed by the beat's index."""
+    sigmas = np.asarray(observations.sigmas)
+    per = np.asarray(r[: sigmas.size]).reshape(sigmas.shape)
+    t, beats = np.asarray(observations.t), sample_beats(problem, observations)
+    signals, by_beat = {}, {}
+    for i, (s, row) in enumerate(zip(problem.signals, problem.row_of_signal)):
+        num = den_a = den_b = 0.0
+        pairs = 0
+        for g in range(sigmas.shape[0]):
+            m = np.isfinite(sigmas[g, i])
+            x, tt, b = per[g, i][m], t[g, row][m], beats[g, row][m]
+            for k, v in zip(b, x):
+                by_beat.setdefault(int(k), []).append(v)
+            if x.size < 2:
+                continue
+            dt = np.diff(tt)
+            ok = (b[1:] == b[:-1]) & (dt <= 2.5 * np.median(dt))
+            a, c = x[:-1][ok], x[1:][ok]
+            num, den_a, den_b = num + a @ c, den_a + a @ a, den_b + c @ c
+            pairs += int(ok.sum())
+        lag1 = num / math.sqrt(den_a * den_b) if den_a > 0 and den_b > 0 else math.nan
+        signals[s] = {"lag1": float(lag1), "pairs": pairs, "z": float(lag1 * math.sqrt(pairs))}
+    rms = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in sorted(by_beat.items())}
+    return {"signals": signals, "beat_rms": rms}
+
+
 def signal_ranges(problem: Problem, observations: Observations) -> dict[str, float]:
     """Per signal: max - min of its data [its model unit]."""
     values, used = np.asarray(observations.values), np.isfinite(np.asarray(observations.sigmas))
@@ -103,4 +147,7 @@ def signal_ranges(problem: Problem, observations: Observations) -> dict[str, flo
             for i, s in enumerate(problem.signals)}  # fmt: skip
 
 
-__all__ = ["Z95", "Estimates", "gauss_newton", "signal_rms", "signal_ranges"]
+__all__ = [
+    "Z95", "Estimates", "gauss_newton", "signal_rms", "sample_beats", "residual_structure",
+    "signal_ranges",
+]  # fmt: skip
