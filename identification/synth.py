@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cvsjax.chain import beat_params, chain
 from cvsjax.data import write_csv
 from cvsjax.files import atomic_write_text
 from cvsjax.integrate import beat
@@ -133,12 +134,16 @@ class SourceSpec:
     window: tuple[float, float] | None = None
     dropout: float = 0.0
     """Fraction of the fitted signals' samples left empty at random."""
+    stated_clock: float | None = None
+    """The clock offset the manifest states for a device without an ECG [s] (None: the true
+    one): a clock known only roughly, which the fit refines."""
 
 
 def parse_source(text: str) -> SourceSpec:
-    """`NAME:SIG@RATE,SIG[@RATE],...[:clock=OFFSET][:window=START-END][:dropout=F]`, e.g.
-    `echo:v_mt@150,ECG,A_mt@30:clock=-104.5:window=1.3-11.2` (a signal without a rate
-    takes the first one's)."""
+    """`NAME:SIG@RATE,SIG[@RATE],...[:clock=OFFSET][:stated=OFFSET][:window=START-END]
+    [:dropout=F]`, e.g. `echo:v_mt@150,ECG,A_mt@30:clock=-104.5:window=1.3-11.2` (a signal
+    without a rate takes the first one's; `stated`: the clock offset the manifest gives a
+    device without an ECG, default the true one)."""
     parts = text.split(":")
     if len(parts) < 2 or not parts[0] or not parts[1]:
         raise ValueError(f"synth: --source {text!r}: expected NAME:SIG@RATE,SIG,...[:clock=S]")
@@ -160,15 +165,16 @@ def parse_source(text: str) -> SourceSpec:
     options = {}
     for opt in parts[2:]:
         key, _, value = opt.partition("=")
-        if key not in ("clock", "window", "dropout"):
+        if key not in ("clock", "stated", "window", "dropout"):
             raise ValueError(f"synth: --source {text!r}: unknown option {key!r}; expected "
-                             "clock=, window= or dropout=")  # fmt: skip
+                             "clock=, stated=, window= or dropout=")  # fmt: skip
         try:
             if key == "window":
                 lo, hi = (float(x) for x in value.split("-", 1) if x)
                 options["window"] = (lo, hi)
             else:
-                options["clock_offset" if key == "clock" else key] = float(value)
+                names = {"clock": "clock_offset", "stated": "stated_clock"}
+                options[names.get(key, key)] = float(value)
         except ValueError:
             raise ValueError(f"synth: --source {text!r}: {key}={value!r} is not a number"
                              + (" pair START-END" if key == "window" else ""))  # fmt: skip
@@ -227,6 +233,27 @@ def _beats_curves(params, hrs, taus, smoothing, solver, tol):
     return jax.vmap(one)(hrs, taus)
 
 
+CHAIN_LEAD = 10.0
+"""A chained synthetic record's beats start this long [s] before the recording, from the
+periodic steady state at the first RR interval: the recording begins in the middle of a
+rhythm, as a heart's does."""
+
+
+@cached_jit(name="synth_chained_curves", packages=("identification",))
+def _chained_curves(params, rr, taus, smoothing, solver, tol, valve_law):
+    """The beats of RR intervals `rr` chained (`cvsjax.chain`) from the periodic steady state
+    at rr[0]: each beat's signals at times `taus` (beats, n) from its onset."""
+    first = beat_params(params, rr[0])
+    steady = steady_state(first, valve_law=valve_law, smoothing=smoothing, solver=solver,
+                          tol=tol, max_beats=80)  # fmt: skip
+    beats = chain(params, steady.y_start, rr, taus, valve_law=valve_law, smoothing=smoothing,
+                  solver=solver)  # fmt: skip
+    sig = jax.vmap(lambda r, t, y: signals_on_grid(beat_params(params, r), t, y))(
+        rr, taus, beats.trace
+    )
+    return sig, steady.converged & jnp.all(beats.ok)
+
+
 def write_synthetic_patient(
     out_dir,
     params: Parameters,
@@ -238,19 +265,25 @@ def write_synthetic_patient(
     noise: float = 0.02,
     drift: dict | None = None,
     offset: dict | None = None,
-    beats: str = "each",
+    beats: str = "auto",
     seed: int = 0,
     how: str = "",
     smoothing: Smoothing | None = None,
     solver: Solver | None = None,
     tol: float = SYNTH_TOL,
+    chained: bool = True,
+    valve_law: str = "smooth",
 ) -> dict:
     """Write a synthetic measured patient to `out_dir`: one CSV per device of `sources`,
     a manifest `patient.toml` and `truth.json`.
 
     Each beat k starts (tau = 0) at a model beat time (`beat_times`: HR `params.HR` with
-    relative RR std `variability`, premature beats at `ectopic`), and is the smooth-law
-    steady-state beat at its own RR interval. Each device samples it on its own clock
+    relative RR std `variability`, premature beats at `ectopic`). With `chained` (default)
+    the beats are integrated one after another as a heart beats them (`cvsjax.chain`),
+    from the periodic steady state at the first RR interval `CHAIN_LEAD` before the
+    recording; else each beat is the periodic steady state of its own RR interval (what
+    beats = "each" fits). `valve_law` "smooth" (default) or "exact", by `solver` (default
+    the law's) at steady-state tolerance `tol`. Each device samples it on its own clock
     (`SourceSpec`), with Gaussian noise of std `noise` x each signal's range (stated in
     the manifest), an ECG (`synthetic_ecg`, R peaks `ECG_LAG` after each beat's start),
     and for the pressures of `drift` / `offset` (signal -> [unit/s] / [unit]) a transducer
@@ -265,7 +298,8 @@ def write_synthetic_patient(
     drift, offset = dict(drift or {}), dict(offset or {})
     smoothing = Smoothing() if smoothing is None else smoothing
     rng = np.random.default_rng(seed)
-    onsets, is_ectopic = beat_times(duration, float(params.HR), variability, ectopic, rng)
+    lead = CHAIN_LEAD if chained else 1.5
+    onsets, is_ectopic = beat_times(duration, float(params.HR), variability, ectopic, rng, lead)
     rr = np.diff(onsets)
     # every sample of every device, on the true time axis
     times = {}
@@ -284,10 +318,19 @@ def write_synthetic_patient(
         idx = np.flatnonzero(k_of == k)
         taus[k, : idx.size] = every[idx] - onsets[k]
         slot[idx] = np.arange(idx.size)
-    curves, ok = _beats_curves(params, jnp.asarray(60.0 / rr), jnp.asarray(taus), smoothing,
-                               resolve(solver, "smooth"), tol)  # fmt: skip
+    solver = resolve(solver, valve_law)
+    if chained:
+        curves, ok = _chained_curves(params, jnp.asarray(rr), jnp.asarray(taus), smoothing,
+                                     solver, tol, valve_law)  # fmt: skip
+    elif valve_law == "smooth":
+        curves, ok = _beats_curves(params, jnp.asarray(60.0 / rr), jnp.asarray(taus),
+                                   smoothing, solver, tol)  # fmt: skip
+    else:
+        raise ValueError("synth: steady-state-per-RR records (chained=False) use the smooth "
+                         "law; the exact law makes chained records")  # fmt: skip
     if not bool(np.all(ok)):
-        raise RuntimeError("synth: the model did not reach a periodic steady state at every RR")
+        raise RuntimeError("synth: the model did not reach its periodic steady state (run-in "
+                           "or every RR) or a beat failed")  # fmt: skip
     start = 0
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
@@ -318,8 +361,9 @@ def write_synthetic_patient(
         write_csv(os.path.join(out_dir, file), t_true - spec.clock_offset, values, ecg=ecg)
         entry = {"name": spec.name, "file": file,
                  "noise": {s: v for s, v in std.items() if v > 0}}  # fmt: skip
-        if spec.clock_offset and "ECG" not in spec.signals:
-            entry["clock_offset"] = spec.clock_offset
+        if (spec.clock_offset or spec.stated_clock is not None) and "ECG" not in spec.signals:
+            entry["clock_offset"] = (spec.clock_offset if spec.stated_clock is None
+                                     else spec.stated_clock)  # fmt: skip
         base = {s: "drift" if s in drift else "offset" for s in values if s in drift or s in offset}
         if base:
             entry["baseline"] = base
@@ -342,8 +386,13 @@ def write_synthetic_patient(
                 "device's clock reads true time - clock_offset; a beat timed by its R peak "
                 "starts ecg_lag before it, as identification.recording.LEADS assumes, so a "
                 "fit's shift is 0; baselines add offset_at_t0 + slope x t (t on the device's "
-                "clock) to the signal; every beat is the steady-state beat at its own RR "
-                "interval (what beats = 'each' fits)",
+                "clock) to the signal; " + (
+                    "the beats are chained, each from the state the previous one ended in "
+                    f"(the first from the steady state at rr[0], {CHAIN_LEAD:g} s before the "
+                    f"recording), {valve_law} valve law" if chained else
+                    "every beat is the steady-state beat at its own RR interval (what beats "
+                    "= 'each' fits)"),
+        "chained": chained, "valve_law": valve_law,
     }  # fmt: skip
     write_manifest(os.path.join(out_dir, "patient.toml"), manifest)
     atomic_write_text(os.path.join(out_dir, "truth.json"), json.dumps(truth, indent=2) + "\n")
