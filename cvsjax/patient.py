@@ -35,7 +35,8 @@ from .files import atomic_write_text
 from .records import load_wfdb, load_wfdb_annotations
 
 MANIFEST_KEYS = ("patient", "source")
-PATIENT_KEYS = ("beats", "reference", "scalars", "scalar_sigma", "fit_beats", "exclude")
+PATIENT_KEYS = ("beats", "reference", "scalars", "scalar_sigma", "fit_beats", "exclude",
+                "fit_run_in")  # fmt: skip
 SOURCE_KEYS = (
     "name", "file", "columns", "noise", "weights", "baseline", "clock_offset", "fit_offset",
     "annotations", "beat_signal", "flow_area",
@@ -85,7 +86,8 @@ class Patient:
     of the source whose beats time the others (None: the fit chooses); `fit_beats` one of
     FIT_BEATS (mode "chain": which beats' samples are fitted; every beat is integrated);
     `exclude` reference beats (their indices, as a fit reports them) whose samples are not
-    fitted.
+    fitted; `fit_run_in` fits the chain's run-in RR interval (`identification.problem.
+    RUN_IN`).
     """
 
     path: str
@@ -96,6 +98,7 @@ class Patient:
     reference: str | None = None
     fit_beats: str = "accepted"
     exclude: tuple[int, ...] = ()
+    fit_run_in: bool = False
 
     @property
     def signal_names(self) -> tuple[str, ...]:
@@ -215,6 +218,9 @@ def _load_manifest(path: str) -> Patient:
                                                 and k >= 0 for k in exclude):  # fmt: skip
         raise data_error(path, f"[patient] exclude = {exclude!r}: expected a list of beat "
                                "indices (integers >= 0, as a fit reports them)")  # fmt: skip
+    fit_run_in = head.get("fit_run_in", False)
+    if not isinstance(fit_run_in, bool):
+        raise data_error(path, f"[patient] fit_run_in = {fit_run_in!r}: expected true or false")
     given = _table(path, "[patient.scalars]", head.get("scalars", {}), "name = value")
     scalars = {n: check_scalar(path, f"[patient.scalars] {n}", n, v, PATIENT_SCALARS)
                for n, v in given.items()}  # fmt: skip
@@ -251,7 +257,7 @@ def _load_manifest(path: str) -> Patient:
     scalars = {**_sidecar_scalars(path, sources), **scalars}  # the manifest overrides
     sigma = {n: float(v) for n, v in sigma.items()}
     return Patient(path, tuple(sources), scalars, sigma, beats, reference, fit_beats,
-                   tuple(exclude))  # fmt: skip
+                   tuple(exclude), fit_run_in)  # fmt: skip
 
 
 def _source_spec(path: str, i: int, s: dict) -> dict:

@@ -49,6 +49,11 @@ elastance 0 (atrial fibrillation) and the AV delay any sign, so they get bounded
 transforms."""
 SHIFT = "shift"
 """Name of the fitted time shift [s] between the data's time axis and the model's beat."""
+RUN_IN = "run_in"
+"""Name of a chained recording's fitted run-in: its RR interval less the median of the first
+beats' [s] (`cvsjax.chain.run_in_rr`). The rhythm before a record is unknown, and the model
+relaxes slowly, so the first beats carry it; a run-in at another rate moves the start state
+along the slowest direction, the blood's distribution between the compliant chambers."""
 SCALAR_GRID = 1001
 """Samples of the beat from which scalar observations (EDV, ESV, ...) are computed."""
 SCALAR_FITTABLE = (
@@ -230,6 +235,9 @@ class ChainPlan(eqx.Module):
     valid: jax.Array
     """(beats, rows, slots) bool."""
     margin: float = eqx.field(static=True)
+    fit_run_in: bool = eqx.field(static=True, default=False)
+    """The run-in's RR interval is an unknown (`RUN_IN`), else the median of the first beats'
+    (the manifest's `fit_run_in`)."""
 
 
 class Problem(eqx.Module):
@@ -270,8 +278,10 @@ class Problem(eqx.Module):
 
     @property
     def labels(self) -> tuple[str, ...]:
-        """The unknowns: the fitted parameters, then the fitted shifts."""
-        return self.names + (self.shift_names if self.fit_shift else ())
+        """The unknowns: the fitted parameters, the fitted shifts, then (a chained
+        recording) `RUN_IN`."""
+        run_in = (RUN_IN,) if self.chain is not None and self.chain.fit_run_in else ()
+        return self.names + (self.shift_names if self.fit_shift else ()) + run_in
 
     def _at(self, u):
         """The parameters (traced) and the time shift of each row [s] at `u`."""
@@ -332,7 +342,8 @@ class Problem(eqx.Module):
         scalars from the run-in's beat."""
         q, shifts = self._at(u)
         plan = self.chain
-        p_in = with_values(q, HR=observations.heart_rates[0])
+        rr_in = 60.0 / observations.heart_rates[0] + (u[-1] if plan.fit_run_in else 0.0)
+        p_in = beat_params(q, rr_in)
         grid = jnp.linspace(0.0, p_in.period, SCALAR_GRID)
         options = dict(smoothing=smoothing, solver=self.solver)
         if steady and self.scalars:
@@ -640,7 +651,8 @@ def prepare(
 
 
 __all__ = [
-    "DEFAULT_BOUNDS", "SHIFT", "SCALAR_GRID", "SCALAR_FITTABLE", "SCALAR_REL_SIGMA", "Transform",
+    "DEFAULT_BOUNDS", "SHIFT", "RUN_IN", "SCALAR_GRID", "SCALAR_FITTABLE", "SCALAR_REL_SIGMA",
+    "Transform",
     "Observations", "sigmas_of", "observations_of", "scalar_observations", "Problem",
     "ChainPlan", "project_off", "curves", "BatchAxes", "STARTS", "PATIENTS", "Batched", "batched",
     "check_fitted_names", "MIN_RATE", "check_sampling", "Setup", "check_start",

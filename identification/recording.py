@@ -322,7 +322,7 @@ def arrange(patient: Patient, mode: str | None = None, heart_rate: float | None 
         index = [[np.arange(src.data.n) for src in sources]]
         onset = [[-t.clock_offset for t in timings]]  # time on the reference clock
         hrs = np.array([60.0 / run_in_rr(rr)])
-        plan, keep = _chain_plan(sources, timings, beats, used)
+        plan, keep = _chain_plan(sources, timings, beats, used, patient.fit_run_in)
     else:
         ref_i, timings = _timings(patient)
         ref = timings[ref_i]
@@ -393,7 +393,7 @@ def _fitted_beats(patient: Patient, beats: Beats, every: bool | None = None) -> 
     return tuple(int(k) for k in np.flatnonzero(ok) if k not in patient.exclude)
 
 
-def _chain_plan(sources, timings, beats: Beats, used):
+def _chain_plan(sources, timings, beats: Beats, used, fit_run_in: bool = False):
     """The `ChainPlan` of a chained recording, and per source which of its samples are
     fitted: those of the `used` beats, `CHAIN_MARGIN` inside the chain's first and last
     edges (so that every fitted sample has a beat after any shift within the margin)."""
@@ -421,7 +421,7 @@ def _chain_plan(sources, timings, beats: Beats, used):
     starts = np.concatenate([starts, starts[-1] + rr[-1] + PAD_RR * np.arange(pad)])
     rr = np.concatenate([rr, np.full(pad, PAD_RR)])
     plan = ChainPlan(starts=jnp.asarray(starts), rr=jnp.asarray(rr), index=jnp.asarray(index),
-                     valid=jnp.asarray(valid), margin=margin)  # fmt: skip
+                     valid=jnp.asarray(valid), margin=margin, fit_run_in=fit_run_in)  # fmt: skip
     return plan, [keep]
 
 
@@ -541,8 +541,8 @@ def prepare_recording(
         shift_names=shift_names if fit_shift else (SHIFT,), fixed_rows=fixed,
         chain=arrangement.plan,
     )  # fmt: skip
-    n_shifts = len(shift_names) if fit_shift else 0
-    u0 = np.concatenate([transform.to_u([start[n] for n in names]), np.zeros(n_shifts)])
+    n_extra = len(problem.labels) - len(names)  # the shifts, then a chain's run-in
+    u0 = np.concatenate([transform.to_u([start[n] for n in names]), np.zeros(n_extra)])
     y0 = np.tile(np.asarray(initial_state(params)), hrs.size)
     noise = {}
     for src in patient.sources:
