@@ -230,3 +230,23 @@ def test_the_integrator_choices_are_cvsjax_solver_integrators():
                 assert tuple(action.choices) == tuple(INTEGRATORS), sub.prog
                 found += 1
     assert found >= 2  # simulate and reproduce
+
+
+def test_the_beat_mode_choices_are_the_manifest_s():
+    """`--beats` (fit, posterior) and synth's `--fit-beats` spell out the beat modes: they
+    are `cvsjax.patient.BEAT_MODES`, the manifest's, and the fit's `identification.
+    recording.MODES`."""
+    from cvsjax.cli import build_parser
+    from cvsjax.patient import BEAT_MODES
+    from identification.recording import MODES
+
+    assert tuple(MODES) == tuple(BEAT_MODES)
+    parser = build_parser()
+    commands = next(a for a in parser._actions if a.choices and "simulate" in a.choices)
+    found = 0
+    for sub in commands.choices.values():
+        for action in sub._actions:
+            if {"--beats", "--fit-beats"} & set(action.option_strings) and action.choices:
+                assert tuple(action.choices) == tuple(BEAT_MODES), sub.prog
+                found += 1
+    assert found >= 3  # fit, posterior, synth
