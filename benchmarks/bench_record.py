@@ -59,8 +59,8 @@ def run(record: str, mode: str) -> dict:
 
 def scipy_steady_state(record: str) -> float:
     with open(os.path.join(ROOT, "data", record, "truth.json")) as f:
-        params = cvsjax.with_values(cvsjax.preset("imi"), **{
-            n: json.load(f)["parameters"][n] for n in SIX})  # fmt: skip
+        true = json.load(f)["parameters"]
+    params = cvsjax.with_values(cvsjax.preset("imi"), **{n: true[n] for n in SIX})
     t0 = time.perf_counter()
     reference_scipy.reference_steady_state(
         params.to_dict(), np.asarray(cvsjax.initial_state(params)), max_beats=300, tol=1e-6,

@@ -1,0 +1,141 @@
+"""Coverage of the chained fit's Laplace intervals on recordings made as a heart beats them,
+and how often a correct model passes the residual-structure test.
+
+    python benchmarks/bench_record_coverage.py [--records 10] [--out results/record_coverage]
+
+Record k (seed k): the six parameters of the README's fit drawn from the coverage study's
+prior (`bench_coverage.study_priors`), a 12 s recording made by `cvsjax synth` with the
+exact law at rtol 1e-8 (beats chained, 4 % RR variability, one ectopic beat at a seeded
+place, a catheter with an ECG, P_lv drifting, and an echo device without an ECG on a clock
+stated off by a seeded 10-60 ms), then `cvsjax fit`'s default (mode chain, smooth law) from
+the preset's values. If the intervals are right, the truth falls inside a central 50 % (90 %)
+interval in 50 % (90 %) of the parameter-records, up to binomial noise. A correct model's
+residuals should pass the structure test (lag-1 autocorrelation below
+`identification.results.STRUCTURE_LIMIT`) on at least 95 % of the records. Each record's
+outcome is saved in OUT as it finishes: a rerun skips the records done. Writes the
+"record coverage" section of benchmarks/RESULTS.md from every record in OUT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import sys
+import time
+
+import numpy as np
+from scipy import stats
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+from _results import update_section  # noqa: E402
+from bench_coverage import SIX, study_priors  # noqa: E402
+
+import cvsjax  # noqa: E402
+from cvsjax.files import atomic_write_text  # noqa: E402
+from cvsjax.patient import load_patient  # noqa: E402
+from identification.fit import fit  # noqa: E402
+from identification.results import STRUCTURE_LIMIT  # noqa: E402
+from identification.synth import parse_source, write_synthetic_patient  # noqa: E402
+
+PROBS = (0.5, 0.9)
+
+
+def make_record(k: int, folder: str) -> dict:
+    """Record k's truth (parameters, echo clock) and files in `folder`."""
+    rng = np.random.default_rng(1000 + k)
+    base = cvsjax.preset("imi")
+    values = {n: float(d.ppf(rng.uniform())) for n, d in study_priors(base).items()}
+    params = cvsjax.with_values(base, HR=72.0, **values)
+    clock = -0.137
+    stated = clock + float(rng.choice([-1, 1]) * rng.uniform(0.01, 0.06))
+    sources = [parse_source("catheter:P_lv@250,P_ao,ECG"),
+               parse_source(f"echo:v_mt@150,A_mt@30:clock={clock}:stated={stated}"
+                            ":window=0.8-11.6:dropout=0.02")]  # fmt: skip
+    write_synthetic_patient(
+        folder, params, sources, duration=12.0, variability=0.04,
+        ectopic=(int(rng.integers(4, 9)),), noise=0.02, drift={"P_lv": 0.2}, seed=k,
+        valve_law="exact", solver=cvsjax.Rodas4(rtol=1e-8, atol=1e-8),
+    )  # fmt: skip
+    return {"parameters": values, "clock": clock, "stated": stated}
+
+
+def run_record(k: int, out: str) -> dict:
+    folder = os.path.join(out, f"record_{k}")
+    truth = make_record(k, folder)
+    t0 = time.perf_counter()
+    res = fit(load_patient(os.path.join(folder, "patient.toml")), cvsjax.preset("imi"), SIX,
+              progress=False)  # fmt: skip
+    # the truth in standard errors from the estimate, in the fit's space (log; dc logit)
+    to_u = res.problem.transform.to_u
+    u_lo, u_hi = (to_u([res.ci95[n][side] for n in SIX]) for side in (0, 1))
+    u_true = to_u([truth["parameters"][n] for n in SIX])
+    z_all = (u_true - 0.5 * (u_lo + u_hi)) / (0.5 * (u_hi - u_lo)) * stats.norm.ppf(0.975)
+    z = {n: float(v) for n, v in zip(SIX, z_all)}
+    return {
+        "record": k, "result": res.result, "seconds": time.perf_counter() - t0,
+        "iterations": res.iterations, "z": z,
+        "lag1": {s: v["lag1"] for s, v in res.structure["signals"].items()},
+        "clock_error": res.recording["clock_offsets"]["echo"]["clock_offset"] - truth["clock"],
+        "truth": truth,
+    }  # fmt: skip
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--records", type=int, default=10)
+    ap.add_argument("--out", default=os.path.join("results", "record_coverage"))
+    args = ap.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+    for k in range(args.records):
+        path = os.path.join(args.out, f"record_{k}.json")
+        if os.path.exists(path):
+            continue
+        row = run_record(k, args.out)
+        atomic_write_text(path, json.dumps(row, indent=2) + "\n")
+        print(f"record {k}: {row['result']}, {row['seconds']:.0f} s, max |z| "
+              f"{max(abs(v) for v in row['z'].values()):.2f}", flush=True)  # fmt: skip
+    rows = [json.loads(open(os.path.join(args.out, f)).read())
+            for f in sorted(os.listdir(args.out)) if f.endswith(".json")]  # fmt: skip
+    z = np.array([[r["z"][n] for n in SIX] for r in rows])
+    lines = [
+        "# Coverage of a chained recording's fit (`python benchmarks/bench_record_coverage.py`)",
+        "",
+        f"Generated on {datetime.datetime.now():%Y-%m-%d %H:%M} from {len(rows)} records "
+        f"(module docstring: the exact law at rtol 1e-8, chained beats, an ectopic beat, two "
+        "clocks, the echo's stated 10-60 ms off; fitted by the default mode, the smooth law).",
+        "",
+        "| interval | parameter-records inside | share | expected |",
+        "|---|---|---|---|",
+    ]
+    for p in PROBS:
+        inside = np.abs(z) <= stats.norm.ppf(0.5 + p / 2)
+        lines.append(f"| Laplace {p:.0%} | {int(inside.sum())} / {inside.size} | "
+                     f"{inside.mean():.2f} | {p:.2f} |")  # fmt: skip
+    passed = sum(max(r["lag1"].values()) <= STRUCTURE_LIMIT for r in rows)
+    results = sorted({r["result"] for r in rows})
+    lines += [
+        "",
+        "| record | result | iterations | s | max lag-1 | echo clock error ms | |z| per "
+        "parameter |",
+        "|---|---|---|---|---|---|---|",
+        *[
+            f"| {r['record']} | {r['result']} | {r['iterations']} | {r['seconds']:.0f} | "
+            f"{max(r['lag1'].values()):.3f} | {1e3 * r['clock_error']:+.1f} | "
+            + ", ".join(f"{n} {abs(r['z'][n]):.2f}" for n in SIX)
+            + " |"
+            for r in rows
+        ],
+        "",
+        f"Structure test: {passed} of {len(rows)} records below the limit "
+        f"{STRUCTURE_LIMIT:g} (results: {', '.join(results)}). NUTS on these records: not run",
+        "(a chained record's leapfrog step is a forward-mode Jacobian of ~2 s: hours a record).",
+    ]
+    update_section("record coverage", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
