@@ -131,3 +131,28 @@ def test_a_chained_exact_law_record_is_fitted_and_each_is_a_misfit():
     assert abs(slope / true_slope - 1) < 0.2
     each = fit(patient, cvsjax.preset("imi"), SIX, beats="each", progress=False)
     assert each.result == "misfit", (each.result, each.structure["signals"])
+
+
+def test_a_single_beat_without_sidecar_fits_at_the_given_heart_rate(tmp_path):
+    """One beat of noise-free curves made by the exact law (not the fit's smooth law), 1 s
+    at 500 Hz in a CSV with no sidecar: fewer than two beats, so the fit takes its period
+    from --set HR, says so, and recovers the parameters that made it within 3 %."""
+    from cvsjax.cli import main
+    from cvsjax.data import write_csv
+
+    true = {"Ks": 0.046, "dc": 0.18}
+    params = cvsjax.with_values(cvsjax.preset("imi"), HR=60.0, **true)
+    sol = cvsjax.simulate(params, valve_law="exact", n_points=501, tol=1e-8, max_beats=200)
+    keep = slice(0, 500)  # 1 s at 500 Hz (the beat's last sample is the next one's first)
+    write_csv(tmp_path / "beat.csv", sol.t[keep],
+              {s: sol[s][keep] for s in ("P_lv", "P_ao", "P_pu", "Q_mt")})  # fmt: skip
+    out = tmp_path / "fit"
+    status = main(["fit", str(tmp_path / "beat.csv"), "--preset", "imi", "--set", "HR=60",
+                   "--fit", "Ks,dc", "--out", str(out)])  # fmt: skip
+    fitted = json.loads((out / "fit.json").read_text())
+    assert status == 0, fitted["detail"]
+    for n, v in true.items():
+        assert abs(fitted["estimates"][n] / v - 1) < 0.03, (n, fitted["estimates"][n], v)
+    assert fitted["recording"]["beats"]["mode"] == "record"
+    how = fitted["recording"]["beats"]["sources"]
+    assert "--set HR (fewer than two beats" in next(iter(how.values()))["how"]
