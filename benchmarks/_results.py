@@ -23,6 +23,9 @@ ORDER = (
     "posterior",
     "coverage",
     "cohort",
+    "record",
+    "record_coverage",
+    "lm_noise_floor",
 )
 
 

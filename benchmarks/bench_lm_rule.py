@@ -8,7 +8,7 @@ from the preset's values: with `levenberg_marquardt.NOISE_FLOOR` as shipped, and
 rule switched off (the loop as it was: it stops on a small step, a flat loss or a tiny
 predicted reduction only). Reported: iterations, time, and the largest difference of the
 estimates in units of their standard errors (the rule must keep it below 0.1). Writes the
-"lm noise floor" section of benchmarks/RESULTS.md.
+"lm_noise_floor" section of benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -65,11 +65,11 @@ def main():
         f"than {shipped:g} of the loss and more than the step predicted it would gain.",
         "",
         "| record | iterations without | s without | iterations with | s with | "
-        "max |difference| / stderr | result with |",
+        "largest difference / stderr | result with |",
         "|---|---|---|---|---|---|---|",
         *rows,
     ]
-    update_section("lm noise floor", "\n".join(lines) + "\n")
+    update_section("lm_noise_floor", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

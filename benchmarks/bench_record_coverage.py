@@ -13,7 +13,7 @@ interval in 50 % (90 %) of the parameter-records, up to binomial noise. A correc
 residuals should pass the structure test (lag-1 autocorrelation below
 `identification.results.STRUCTURE_LIMIT`) on at least 95 % of the records. Each record's
 outcome is saved in OUT as it finishes: a rerun skips the records done. Writes the
-"record coverage" section of benchmarks/RESULTS.md from every record in OUT.
+"record_coverage" section of benchmarks/RESULTS.md from every record in OUT.
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ def main():
     results = sorted({r["result"] for r in rows})
     lines += [
         "",
-        "| record | result | iterations | s | max lag-1 | echo clock error ms | |z| per "
+        "| record | result | iterations | s | max lag-1 | echo clock error ms | abs(z) per "
         "parameter |",
         "|---|---|---|---|---|---|---|",
         *[
@@ -133,7 +133,7 @@ def main():
         f"{STRUCTURE_LIMIT:g} (results: {', '.join(results)}). NUTS on these records: not run",
         "(a chained record's leapfrog step is a forward-mode Jacobian of ~2 s: hours a record).",
     ]
-    update_section("record coverage", "\n".join(lines) + "\n")
+    update_section("record_coverage", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -5,7 +5,9 @@ in a fresh process, on one quiet machine.
 
 Runs bench_steady_state (steady state, per beat, shooting, traceable gradients against
 SciPy), bench_native (the native baseline and NativeRodas4), bench_family, profile_step,
-bench_fit, bench_gradients (the two derivative rules) and bench_cohort, in that order;
+bench_fit, bench_lm_rule (LM's noise-floor stop on the shipped fits), bench_record (a
+chained recording's modes), bench_gradients (the two derivative rules) and bench_cohort, in
+that order;
 with `--with-posterior` also bench_posterior (~1 h). Each writes its own section; this
 script adds the "run" section (date, commit, machine, load, each script's wall time and
 exit status), so every section it lists comes from the same run. A script that fails is
@@ -29,7 +31,8 @@ from _results import update_section  # noqa: E402
 from bench_steady_state import code_version, machine  # noqa: E402
 
 SCRIPTS = ("bench_steady_state.py", "bench_native.py", "bench_family.py", "profile_step.py",
-           "bench_fit.py", "bench_gradients.py", "bench_cohort.py")  # fmt: skip
+           "bench_fit.py", "bench_lm_rule.py", "bench_record.py", "bench_gradients.py",
+           "bench_cohort.py")  # fmt: skip
 """The solver-speed benchmarks, in the order they run."""
 
 
