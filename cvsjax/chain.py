@@ -17,6 +17,7 @@ run-in's steady state).
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -24,6 +25,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .integrate import beat
 from .layout import Layout, layout_of
+from .model import signals_on_grid
 from .parameters import Parameters, with_values
 from .smoothing import Smoothing
 from .solver import Solver, resolve
@@ -35,12 +37,14 @@ RUN_IN_BEATS = 5
 class Chained(eqx.Module):
     """Beats integrated one after another (states in `layout.names` order).
 
-    **Fields:** `y_starts`: (beats, n) each beat's start state (`y_starts[0]` is `y0`);
-    `y_end`: (n,) the last beat's end state; `ts`: (beats, m) save times from each beat's
-    onset [s]; `trace`: (beats, m, n) the states there; `steps`: (beats,) solver steps;
-    `ok`: (beats,) each beat's integrator reached its end.
+    **Fields:** `rr`: (beats,) their RR intervals [s]; `y_starts`: (beats, n) each beat's
+    start state (`y_starts[0]` is `y0`); `y_end`: (n,) the last beat's end state; `ts`:
+    (beats, m) save times from each beat's onset [s]; `trace`: (beats, m, n) the states
+    there; `steps`: (beats,) solver steps; `ok`: (beats,) each beat's integrator reached its
+    end.
     """
 
+    rr: Float[Array, " beats"]
     y_starts: Float[Array, "beats n"]
     y_end: Float[Array, " n"]
     ts: Float[Array, "beats m"]
@@ -48,6 +52,12 @@ class Chained(eqx.Module):
     steps: Int[Array, " beats"]
     ok: Bool[Array, " beats"]
     layout: Layout = eqx.field(static=True)
+
+    def signals(self, params: Parameters) -> dict[str, Float[Array, "beats m"]]:
+        """Every signal of `params`' configuration at the save times: name -> (beats, m)."""
+        return jax.vmap(lambda r, t, y: signals_on_grid(beat_params(params, r), t, y))(
+            self.rr, self.ts, self.trace
+        )
 
 
 def beat_params(params: Parameters, rr) -> Parameters:
@@ -89,7 +99,7 @@ def chain(
         return b.y_end, (y, b.trace, b.steps, b.ok)
 
     y_end, (starts, trace, steps, ok) = lax.scan(body, jnp.asarray(y0), (rr, ts))
-    return Chained(starts, y_end, ts, trace, steps, ok, layout_of(params))
+    return Chained(rr, starts, y_end, ts, trace, steps, ok, layout_of(params))
 
 
 def run_in_rr(rr, beats: int = RUN_IN_BEATS) -> float:

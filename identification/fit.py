@@ -324,9 +324,9 @@ def recording_summary(recording: dict) -> list[str]:
     hr = beats["heart_rates"]
     hr_text = f"{hr[0]:.1f}" if len(hr) == 1 else f"{min(hr):.1f}-{max(hr):.1f}"
     if beats["mode"] == "record" and len(beats["sources"]) == 1:
-        how = next(iter(beats["sources"].values()))["how"].partition(", ")[2]
+        how = beats.get("heart_rate_from")
         return [f"beats: the record's own time axis at HR {hr_text} beats/min (mode record"
-                + (f"; {how})" if how else ")")]  # fmt: skip
+                + (f"; HR from {how})" if how else ")")]  # fmt: skip
     lines = [f"beats: mode {beats['mode']}, reference {beats['reference']}, "
              f"{len(beats['used'])} used, HR {hr_text} beats/min"]  # fmt: skip
     for name, src in beats["sources"].items():

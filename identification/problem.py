@@ -363,17 +363,15 @@ class Problem(eqx.Module):
         holds = plan.valid & (tau >= 0.0) & (tau < rr)
         ts = jnp.clip(tau, 0.0, rr).reshape(n_beats, -1)
         beats = chain(q, y_star, plan.rr, ts, **options)
-        sig = jax.vmap(lambda r, t, y: signals_on_grid(beat_params(q, r), t, y))(
-            plan.rr, ts, beats.trace
-        )
+        sig = beats.signals(q)
         n = observations.samples
+        held = [jnp.zeros(n).at[plan.index[:, row]].add(holds[:, row]) > 0  # per row
+                for row in range(n_rows)]  # fmt: skip
         rows_out = []
         for s, row in zip(self.signals, self.row_of_signal):
-            v = sig[s].reshape(n_beats, n_rows, slots)[:, row]
-            w = holds[:, row]
-            total = jnp.zeros(n, v.dtype).at[plan.index[:, row]].add(jnp.where(w, v, 0.0))
-            count = jnp.zeros(n, v.dtype).at[plan.index[:, row]].add(w.astype(v.dtype))
-            rows_out.append(jnp.where(count > 0, total, jnp.nan))
+            v = jnp.where(holds[:, row], sig[s].reshape(n_beats, n_rows, slots)[:, row], 0.0)
+            total = jnp.zeros(n, v.dtype).at[plan.index[:, row]].add(v)
+            rows_out.append(jnp.where(held[row], total, jnp.nan))
         model = jnp.stack(rows_out) if self.signals else jnp.zeros((0, n))
         if self.scalars:
             m = beat_metrics(p_in, grid, grid_trace)

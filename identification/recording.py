@@ -143,6 +143,8 @@ class Arrangement:
     observations: Observations
     plan: ChainPlan | None = None
     """Mode "chain": how the samples meet the chained beats; None otherwise."""
+    rate_from: str = ""
+    """Where a record's heart rate came from (`record_rate`), "" if not said."""
 
     def source_timing(self, name: str) -> Timing:
         return next(t for t in self.timings if t.source == name)
@@ -230,12 +232,16 @@ def resolve_mode(patient: Patient, mode: str | None) -> str:
     return mode
 
 
+def _is_short(source: Source) -> bool:
+    t = source.data.t
+    return t[-1] - t[0] < SHORT_RECORD
+
+
 def _too_short(source: Source) -> bool:
     """`source` is shorter than `SHORT_RECORD` and fewer than two beats are found in it: it
     can only be fitted as one periodic beat. (A longer record whose beats cannot be found,
     a flat ECG, is an error.)"""
-    t = source.data.t
-    if t.size < 2 or t[-1] - t[0] >= SHORT_RECORD:
+    if source.data.t.size < 2 or not _is_short(source):
         return False
     try:
         return _own_beats(source) is None
@@ -312,8 +318,7 @@ def arrange(patient: Patient, mode: str | None = None, heart_rate: float | None 
         index = [[np.arange(src.data.n) for src in sources]]
         onset = [[-off for off in offsets]]  # time on the reference clock = t + offset
         used, hrs = (), np.array([float(heart_rate)])
-        how = f"single record, HR from {rate_from}" if rate_from else "single record"
-        timings = timings or (Timing(sources[0].name, None, 0.0, 0, how),)
+        timings = timings or (Timing(sources[0].name, None, 0.0, 0, "single record"),)
     elif mode == "chain":
         ref_i, timings = _timings(patient)
         beats = timings[ref_i].beats
@@ -362,15 +367,17 @@ def arrange(patient: Patient, mode: str | None = None, heart_rate: float | None 
         mode=mode, reference=sources[ref_i].name, timings=timings, used=used, heart_rates=hrs,
         signals=signals, rows=rows, sources=tuple(s.name for s in sources), index=index,
         onset=onset, basis=basis, baselines=baselines, t_mid=t_mid, observations=observations,
-        plan=plan,
+        plan=plan, rate_from=rate_from if mode == "record" else "",
     )  # fmt: skip
 
 
 def _check_beats(patient: Patient, mode: str) -> None:
-    """BeatError naming the fix when a single record has fewer than two beats for `mode`."""
-    if len(patient.sources) == 1 and _too_short(patient.sources[0]):
+    """BeatError naming the fix when a single short record has fewer than two beats for
+    `mode` (`_too_short`)."""
+    source = patient.sources[0]
+    if len(patient.sources) == 1 and source.data.t.size > 1 and _is_short(source):
         try:
-            _own_beats(patient.sources[0])
+            _own_beats(source)
         except BeatError as err:
             raise BeatError(
                 f"{err}; beats = {mode!r} needs at least two beats: a shorter record is fitted "
@@ -516,10 +523,10 @@ def prepare_recording(
         check_model_signals(src.data.path, src.data.names, params)
         for s in src.data.names:
             check_sampling(src.data.path, s, src.data.t, src.data.signals[s], stated)
-    heart_rate, how = None, ""
-    if len(patient.sources) == 1 and resolve_mode(patient, beats) == "record":
+    mode, heart_rate, how = resolve_mode(patient, beats), None, ""
+    if len(patient.sources) == 1 and mode == "record":
         heart_rate, how = record_rate(patient, params, rate_from)
-    arrangement = arrange(patient, beats, heart_rate, scalar_sigma, how)
+    arrangement = arrange(patient, mode, heart_rate, scalar_sigma, how)
     hrs = arrangement.heart_rates
     if "HR" in names and (hrs.size > 1 or arrangement.plan is not None):
         raise ValueError(f"fit: HR cannot be fitted with beats = '{arrangement.mode}' (each "
@@ -611,7 +618,8 @@ def beats_report(arrangement: Arrangement) -> dict:
     """The beats found per source, which were used and which rejected (JSON-able)."""
     out = {"mode": arrangement.mode, "reference": arrangement.reference,
            "heart_rates": [float(h) for h in arrangement.heart_rates],
-           "used": list(arrangement.used), "sources": {}}  # fmt: skip
+           "heart_rate_from": arrangement.rate_from, "used": list(arrangement.used),
+           "sources": {}}  # fmt: skip
     for timing in arrangement.timings:
         entry = {"how": timing.how, "clock_offset": float(timing.clock_offset),
                  "index_shift": timing.index_shift}  # fmt: skip

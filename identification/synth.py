@@ -248,10 +248,7 @@ def _chained_curves(params, rr, taus, smoothing, solver, tol, valve_law):
                           tol=tol, max_beats=80)  # fmt: skip
     beats = chain(params, steady.y_start, rr, taus, valve_law=valve_law, smoothing=smoothing,
                   solver=solver)  # fmt: skip
-    sig = jax.vmap(lambda r, t, y: signals_on_grid(beat_params(params, r), t, y))(
-        rr, taus, beats.trace
-    )
-    return sig, steady.converged & jnp.all(beats.ok)
+    return beats.signals(params), steady.converged & jnp.all(beats.ok)
 
 
 def write_synthetic_patient(

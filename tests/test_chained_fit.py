@@ -154,5 +154,4 @@ def test_a_single_beat_without_sidecar_fits_at_the_given_heart_rate(tmp_path):
     for n, v in true.items():
         assert abs(fitted["estimates"][n] / v - 1) < 0.03, (n, fitted["estimates"][n], v)
     assert fitted["recording"]["beats"]["mode"] == "record"
-    how = fitted["recording"]["beats"]["sources"]
-    assert "--set HR (fewer than two beats" in next(iter(how.values()))["how"]
+    assert "--set HR (fewer than two beats" in fitted["recording"]["beats"]["heart_rate_from"]
