@@ -25,6 +25,7 @@ ORDER = (
     "cohort",
     "record",
     "record_coverage",
+    "structure_null",
     "lm_noise_floor",
 )
 

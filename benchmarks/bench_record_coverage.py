@@ -65,10 +65,16 @@ def make_record(k: int, folder: str) -> dict:
 def run_record(k: int, out: str) -> dict:
     folder = os.path.join(out, f"record_{k}")
     truth = make_record(k, folder)
+    return fitted_row(k, folder, truth)
+
+
+def fitted_row(k: int, folder: str, truth: dict) -> dict:
+    """`cvsjax fit`'s default on the record in `folder`: its outcome, time, the truth in
+    standard errors from the estimates (`z`, in the fit's space: log, dc logit), each
+    signal's lag-1 autocorrelation and the echo clock's error [s]."""
     t0 = time.perf_counter()
     res = fit(load_patient(os.path.join(folder, "patient.toml")), cvsjax.preset("imi"), SIX,
               progress=False)  # fmt: skip
-    # the truth in standard errors from the estimate, in the fit's space (log; dc logit)
     to_u = res.problem.transform.to_u
     u_lo, u_hi = (to_u([res.ci95[n][side] for n in SIX]) for side in (0, 1))
     u_true = to_u([truth["parameters"][n] for n in SIX])
@@ -83,22 +89,29 @@ def run_record(k: int, out: str) -> dict:
     }  # fmt: skip
 
 
+def saved_rows(out: str, run, n: int, what: str = "record") -> list[dict]:
+    """Rows 0..n-1 of `run(k, out)`, each saved in OUT as it finishes (a rerun skips the
+    rows done), then every row saved in OUT."""
+    os.makedirs(out, exist_ok=True)
+    for k in range(n):
+        path = os.path.join(out, f"{what}_{k}.json")
+        if os.path.exists(path):
+            continue
+        row = run(k, out)
+        atomic_write_text(path, json.dumps(row, indent=2) + "\n")
+        print(f"{what} {k}: {row['result']}, {row['seconds']:.0f} s, max |z| "
+              f"{max(abs(v) for v in row['z'].values()):.2f}, max lag-1 "
+              f"{max(row['lag1'].values()):.3f}", flush=True)  # fmt: skip
+    return [json.loads(open(os.path.join(out, f)).read())
+            for f in sorted(os.listdir(out)) if f.endswith(".json")]  # fmt: skip
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--records", type=int, default=10)
     ap.add_argument("--out", default=os.path.join("results", "record_coverage"))
     args = ap.parse_args()
-    os.makedirs(args.out, exist_ok=True)
-    for k in range(args.records):
-        path = os.path.join(args.out, f"record_{k}.json")
-        if os.path.exists(path):
-            continue
-        row = run_record(k, args.out)
-        atomic_write_text(path, json.dumps(row, indent=2) + "\n")
-        print(f"record {k}: {row['result']}, {row['seconds']:.0f} s, max |z| "
-              f"{max(abs(v) for v in row['z'].values()):.2f}", flush=True)  # fmt: skip
-    rows = [json.loads(open(os.path.join(args.out, f)).read())
-            for f in sorted(os.listdir(args.out)) if f.endswith(".json")]  # fmt: skip
+    rows = saved_rows(args.out, run_record, args.records)
     z = np.array([[r["z"][n] for n in SIX] for r in rows])
     lines = [
         "# Coverage of a chained recording's fit (`python benchmarks/bench_record_coverage.py`)",

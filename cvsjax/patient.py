@@ -36,7 +36,7 @@ from .records import load_wfdb, load_wfdb_annotations
 
 MANIFEST_KEYS = ("patient", "source")
 PATIENT_KEYS = ("beats", "reference", "scalars", "scalar_sigma", "fit_beats", "exclude",
-                "fit_run_in")  # fmt: skip
+                "fit_run_in", "fit_start")  # fmt: skip
 SOURCE_KEYS = (
     "name", "file", "columns", "noise", "weights", "baseline", "clock_offset", "fit_offset",
     "annotations", "beat_signal", "flow_area",
@@ -87,7 +87,9 @@ class Patient:
     FIT_BEATS (mode "chain": which beats' samples are fitted; every beat is integrated);
     `exclude` reference beats (their indices, as a fit reports them) whose samples are not
     fitted; `fit_run_in` fits the chain's run-in RR interval (`identification.problem.
-    RUN_IN`).
+    RUN_IN`); `fit_start` (default) the chain's start volumes, as departures from the
+    run-in's steady state (`identification.problem.START`): the rhythm before a record is
+    unknown and the model relaxes over many beats.
     """
 
     path: str
@@ -99,6 +101,7 @@ class Patient:
     fit_beats: str = "accepted"
     exclude: tuple[int, ...] = ()
     fit_run_in: bool = False
+    fit_start: bool = True
 
     @property
     def signal_names(self) -> tuple[str, ...]:
@@ -218,9 +221,11 @@ def _load_manifest(path: str) -> Patient:
                                                 and k >= 0 for k in exclude):  # fmt: skip
         raise data_error(path, f"[patient] exclude = {exclude!r}: expected a list of beat "
                                "indices (integers >= 0, as a fit reports them)")  # fmt: skip
-    fit_run_in = head.get("fit_run_in", False)
-    if not isinstance(fit_run_in, bool):
-        raise data_error(path, f"[patient] fit_run_in = {fit_run_in!r}: expected true or false")
+    switches = {}
+    for key, default in (("fit_run_in", False), ("fit_start", True)):
+        switches[key] = head.get(key, default)
+        if not isinstance(switches[key], bool):
+            raise data_error(path, f"[patient] {key} = {switches[key]!r}: expected true or false")
     given = _table(path, "[patient.scalars]", head.get("scalars", {}), "name = value")
     scalars = {n: check_scalar(path, f"[patient.scalars] {n}", n, v, PATIENT_SCALARS)
                for n, v in given.items()}  # fmt: skip
@@ -257,7 +262,7 @@ def _load_manifest(path: str) -> Patient:
     scalars = {**_sidecar_scalars(path, sources), **scalars}  # the manifest overrides
     sigma = {n: float(v) for n, v in sigma.items()}
     return Patient(path, tuple(sources), scalars, sigma, beats, reference, fit_beats,
-                   tuple(exclude), fit_run_in)  # fmt: skip
+                   tuple(exclude), **switches)  # fmt: skip
 
 
 def _source_spec(path: str, i: int, s: dict) -> dict:

@@ -39,14 +39,16 @@ import pandas as pd
 from cvsjax.data import Dataset
 from cvsjax.files import atomic_write
 from cvsjax.parameters import Parameters
+from cvsjax.patient import Patient
 from cvsjax.smoothing import Smoothing
 from cvsjax.solver import Solver
 
-from .fit import FitResult
+from .fit import FitResult, recording_report
 from .levenberg_marquardt import run_levenberg_marquardt
-from .problem import PATIENTS, check_fitted_names, prepare
+from .problem import PATIENTS, Setup, check_fitted_names, prepare
+from .recording import prepare_recording
 from .results import FIT_OUTCOMES, misfit
-from .uncertainty import Estimates, gauss_newton, signal_ranges
+from .uncertainty import Estimates, gauss_newton, residual_structure, signal_ranges
 
 STATUSES = FIT_OUTCOMES
 """A patient's status: "converged", "max_iter" or "failed" (a `FitResult.result`)."""
@@ -153,8 +155,74 @@ def _record_patients(history, progress, it, losses, done):
         sys.stderr.flush()
 
 
+def _record_key(record) -> frozenset:
+    """What a cohort's records must share: their signals (a recording's as source:signal)."""
+    if isinstance(record, Patient):
+        return frozenset(f"{src.name}:{n}" for src in record.sources for n in src.data.names)
+    return frozenset(record.names)
+
+
+def _scalar_key(record) -> frozenset:
+    return frozenset(k for k in record.scalars if k != "HR")
+
+
+def _prepare_all(records, params_list, starts, names, beats, options) -> list[Setup]:
+    """Each record's `Setup` (`prepare`, or `prepare_recording` for a `Patient`), padded to
+    the cohort's common shapes: samples, baseline columns and, chained, beats and slots."""
+    setups = []
+    for d, p, s in zip(records, params_list, starts):
+        if (p.mitral, p.rl_form) != (params_list[0].mitral, params_list[0].rl_form):
+            raise ValueError(
+                f"fit_cohort: the parameters of {d.path} have mitral = {p.mitral!r}, rl_form "
+                f"= {p.rl_form!r}; those of {records[0].path}: {params_list[0].mitral!r}, "
+                f"{params_list[0].rl_form!r} (one compiled model serves the cohort)"
+            )
+        if isinstance(d, Patient):
+            setup = prepare_recording(d, p, names, beats=beats, start=s, **options)
+            groups = setup.observations.heart_rates.size
+            if setup.problem.chain is None and groups > 1:
+                raise ValueError(
+                    f"fit_cohort: {d.path} is arranged as beats = "
+                    f"'{setup.recording.mode}' ({groups} groups of beats); a cohort of "
+                    "recordings is fitted chained (beats = 'chain') or as one record"
+                )  # fmt: skip
+        else:
+            setup = prepare(d, p, names, start=s, caller="fit_cohort", context=f" ({d.path})",
+                            **options)  # fmt: skip
+        setups.append(setup)
+    first = setups[0].problem
+    for d, x in zip(records, setups):
+        own = x.problem
+        if (own.labels, own.rows, own.chain is None) != (first.labels, first.rows,
+                                                         first.chain is None):  # fmt: skip
+            raise ValueError(
+                f"fit_cohort: {d.path} is fitted as {_describe(x)}; {records[0].path} as "
+                f"{_describe(setups[0])} (one compiled model serves the cohort)"
+            )
+    n = max(x.observations.samples for x in setups)
+    columns = max(np.asarray(x.observations.baseline).shape[-1] for x in setups)
+    plans = [x.problem.chain for x in setups]
+    if plans[0] is not None:
+        beats_n = max(q.rr.size for q in plans)
+        slots = max(q.index.shape[-1] for q in plans)
+        plans = [q.padded(beats_n, slots) for q in plans]
+    return [
+        dataclasses.replace(
+            x,
+            problem=dataclasses.replace(x.problem, chain=q),
+            observations=x.observations.padded(n, columns),
+        )  # fmt: skip
+        for x, q in zip(setups, plans)
+    ]
+
+
+def _describe(setup: Setup) -> str:
+    mode = setup.recording.mode if setup.recording is not None else "one record"
+    return f"{mode} with unknowns {', '.join(setup.problem.labels)}"
+
+
 def fit_cohort(
-    datasets: Sequence[Dataset],
+    records: Sequence[Dataset | Patient],
     params: Parameters | Sequence[Parameters],
     names: Sequence[str],
     *,
@@ -169,62 +237,66 @@ def fit_cohort(
     progress: bool = True,
     tol: float = 1e-6,
     solver: Solver | None = None,
+    beats: str | None = None,
 ) -> CohortFit:
-    """Fit `names` (flat parameter names) to every patient's `datasets` at once, each
-    patient alone in its result (as `identification.fit.fit` with optimizer "lm" and one
-    start would fit it), all in one vmapped computation per iteration.
+    """Fit `names` (flat parameter names) to every patient's record at once, each patient
+    alone in its result (as `identification.fit.fit` with optimizer "lm" and one start
+    would fit it), all in one vmapped computation per iteration.
 
     **Arguments:**
-    - `datasets`: one `Dataset` per patient, all with the same signals (any column order)
-      and the same scalar observations; of any lengths. Each one's sidecar HR (unless HR
-      is fitted) sets that patient's heart rate.
+    - `records`: one per patient, all `Dataset`s (one record on one time axis) or all
+      `cvsjax.patient.Patient`s (recordings, `identification.recording`), with the same
+      signals (a recording's: the same sources and signals) and the same scalar
+      observations; of any lengths and, recordings, any number of beats. A Dataset's sidecar
+      HR (unless HR is fitted) sets that patient's heart rate.
     - `params`: the base parameters, shared or one per patient (same `mitral`, `rl_form`).
     - `start`: start values (name -> value), shared or one mapping per patient; default
       the values in `params`.
+    - `beats`: how the recordings' beats are fitted, as `fit`'s: "auto" (default, or each
+      manifest's), "chain" or "record"; every patient must come out the same.
     - `max_iter`, `rtol`, `bounds`, `fit_shift`, `smoothing`, `continuation`,
       `scalar_sigma`, `tol`, `solver`: as in `fit`. With `continuation`, a patient failed in
       one stage is tried again in the next from where it stopped.
     - `progress`: print a line per iteration to stderr.
 
-    **Returns:** a `CohortFit` (`results`, `statuses`, `details`, `table()`, `save_csv`).
-    Raises ValueError naming the dataset whose signals or scalars differ from the others'.
+    **Returns:** a `CohortFit` (`results`, `statuses`, `details`, `table()`, `save_csv`); a
+    recording's `FitResult` has its `recording` report and residual `structure`, as `fit`'s.
+    Raises ValueError naming the record whose signals, scalars or arrangement differ from
+    the others'.
     """
-    datasets = list(datasets)
-    if not datasets:
+    records = list(records)
+    if not records:
         raise ValueError("fit_cohort: no datasets")
-    for d in datasets:
-        if not isinstance(d, Dataset):
-            raise ValueError(f"fit_cohort: expected Datasets (cvsjax.data.load_csv), got {d!r}")
-    n_patients = len(datasets)
+    recordings = isinstance(records[0], Patient)
+    for d in records:
+        if not isinstance(d, Patient if recordings else Dataset):
+            raise ValueError(
+                f"fit_cohort: expected all Datasets (cvsjax.data.load_csv) or all Patients "
+                f"(cvsjax.patient.load_patient), got {type(records[0]).__name__} and {d!r}"
+            )
+    if beats is not None and not recordings:
+        raise ValueError(f"fit_cohort: beats = {beats!r} needs Patients (a Dataset is one "
+                         "record)")  # fmt: skip
+    n_patients = len(records)
     names = tuple(names)
     check_fitted_names(names)
-    _odd_one(datasets, lambda d: frozenset(d.names), "signals")
-    _odd_one(datasets, lambda d: frozenset(k for k in d.scalars if k != "HR"), "scalars")
-    signals = datasets[0].names
-    datasets = [_ordered(d, signals) for d in datasets]
+    _odd_one(records, _record_key, "signals")
+    _odd_one(records, _scalar_key, "scalars")
+    if not recordings:
+        records = [_ordered(d, records[0].names) for d in records]
     params_list = _per_patient(params, n_patients, "parameter sets", Parameters)
     starts = _per_patient(start, n_patients, "start mappings", Mapping)
-    setups = []
-    for d, p, s in zip(datasets, params_list, starts):
-        if (p.mitral, p.rl_form) != (params_list[0].mitral, params_list[0].rl_form):
-            raise ValueError(
-                f"fit_cohort: the parameters of {d.path} have mitral = {p.mitral!r}, rl_form "
-                f"= {p.rl_form!r}; those of {datasets[0].path}: {params_list[0].mitral!r}, "
-                f"{params_list[0].rl_form!r} (one compiled model serves the cohort)"
-            )
-        setups.append(prepare(
-            d, p, names, start=s, bounds=bounds, fit_shift=fit_shift, scalar_sigma=scalar_sigma,
-            tol=tol, solver=solver, caller="fit_cohort", context=f" ({d.path})",
-        ))  # fmt: skip
+    options = dict(bounds=bounds, fit_shift=fit_shift, scalar_sigma=scalar_sigma, tol=tol,
+                   solver=solver)  # fmt: skip
+    setups = _prepare_all(records, params_list, starts, names, beats, options)
     smoothing = Smoothing() if smoothing is None else smoothing
     problem = _stack([x.problem for x in setups])  # one base (and HR) per patient
     us = np.array([x.u0 for x in setups])
     t0 = time.perf_counter()
-    n_pad = max(d.n for d in datasets)
-    observations = _stack([x.observations.padded(n_pad) for x in setups])
+    observations = _stack([x.observations for x in setups])
     ys = jnp.stack([jnp.asarray(x.y0) for x in setups])
     history: list[np.ndarray] = []
-    per_history = [[] for _ in datasets]
+    per_history = [[] for _ in records]
     iterations = np.zeros(n_patients, int)
     it = 0
     for factor in (*continuation, None):
@@ -242,14 +314,18 @@ def fit_cohort(
     r, jac, y_final = info.r, info.jac, np.asarray(ys)  # at the estimates, `smoothing`
     seconds = time.perf_counter() - t0
     results = []
-    for i, d in enumerate(datasets):
-        own = setups[i].problem
+    for i, d in enumerate(records):
+        own, own_obs = setups[i].problem, setups[i].observations
         r_i, jac_i = r[i], jac[i]  # its padding: rows of 0, outside its degrees of freedom
+        structure = recording = None
         if np.isfinite(r_i).all() and np.isfinite(jac_i).all():
-            own_obs = jax.tree.map(lambda x: x[i], observations)
             est = gauss_newton(own, us[i], r_i, jac_i, own_obs)
+            structure = residual_structure(own, r_i, own_obs)
             found[i] = misfit(found[i], est.rms, setups[i].stated_noise,
-                              signal_ranges(own, own_obs))  # fmt: skip
+                              signal_ranges(own, own_obs), structure)  # fmt: skip
+            if setups[i].recording is not None:
+                recording = recording_report(setups[i].recording, own, us[i], y_final[i], r_i,
+                                             est, smoothing, own_obs)  # fmt: skip
         else:  # the first steady state failed: the start's values; nothing else is known
             est = Estimates.unknown(own, us[i])
         results.append(FitResult(
@@ -257,9 +333,10 @@ def fit_cohort(
             iterations=int(iterations[i]), seconds=seconds, loss_history=per_history[i],
             optimizer="lm", start=setups[i].start, starts=1, best_start=0,
             params=own.params_at(us[i]), data=d, y_start=y_final[i], problem=own, u=us[i],
+            recording=recording, arrangement=setups[i].recording, structure=structure,
         ))  # fmt: skip
     return CohortFit(
-        names=names, patients=tuple(d.path for d in datasets), results=results,
+        names=names, patients=tuple(d.path for d in records), results=results,
         statuses=[o.result for o in found], details=[o.detail for o in found], iterations=it,
         seconds=seconds,
     )  # fmt: skip

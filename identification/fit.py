@@ -20,7 +20,6 @@ from collections.abc import Sequence
 import jax.numpy as jnp
 import numpy as np
 
-import cvsjax
 from cvsjax.data import Dataset
 from cvsjax.files import atomic_write_text
 from cvsjax.parameters import Parameters
@@ -39,6 +38,7 @@ from .problem import (
     curves,
     observations_of,
     prepare,
+    unit_of,
 )
 from .recording import (
     BASELINES,
@@ -101,7 +101,7 @@ class FitResult:
                 "best_start")  # fmt: skip
         out = {k: getattr(self, k) for k in keys}
         out["names"] = list(self.names)
-        out["units"] = {n: cvsjax.UNITS.get(n, "s") for n in self.estimates}
+        out["units"] = {n: unit_of(n) for n in self.estimates}
         if self.recording is not None:
             out["recording"] = self.recording
         if self.structure is not None:
@@ -278,8 +278,8 @@ def fit(
                      signal_ranges(problem, observations), structure)  # fmt: skip
     recording = None
     if setup.recording is not None:
-        recording = _recording(setup.recording, problem, us[best], y_star, r, estimates,
-                               smoothing)  # fmt: skip
+        recording = recording_report(setup.recording, problem, us[best], y_star, r,
+                                     estimates, smoothing)  # fmt: skip
     seconds = time.perf_counter() - t0
     if checkpoint is not None and os.path.exists(checkpoint):
         os.remove(checkpoint)
@@ -302,9 +302,13 @@ def _estimates_at(problem, u, y, observations, smoothing):
     return gauss_newton(problem, u, r, jac, observations), y_star[0], r
 
 
-def _recording(arrangement, problem, u, y_star, r, estimates, smoothing) -> dict:
-    """What the fit found in a recording: beats, clock offsets, baselines (JSON-able)."""
-    obs = arrangement.observations
+def recording_report(arrangement, problem, u, y_star, r, estimates, smoothing,
+                     observations=None) -> dict:  # fmt: skip
+    """What the fit found in a recording: beats, clock offsets, baselines (JSON-able).
+    `observations`: those `r` was computed on (default the arrangement's; a cohort's are
+    padded to the cohort's samples)."""
+    own = arrangement.observations
+    obs = own if observations is None else observations
     model = np.asarray(curves(problem, jnp.asarray(u), jnp.asarray(y_star), smoothing, obs))
     used = int(np.isfinite(np.asarray(obs.sigmas)).sum()) + (len(r) - obs.sigmas.size)
     n_base = sum(BASELINES[k] for k in arrangement.baselines.values())
@@ -314,7 +318,7 @@ def _recording(arrangement, problem, u, y_star, r, estimates, smoothing) -> dict
         "clock_offsets": clock_offsets(
             arrangement, estimates.estimates, estimates.stderr, estimates.correlation
         ),  # fmt: skip
-        "baselines": baseline_estimates(arrangement, model, s2),
+        "baselines": baseline_estimates(arrangement, model[..., : own.samples], s2),
     }
 
 
@@ -439,6 +443,7 @@ def _panels(result: FitResult):
 
 
 __all__ = [
-    "FitResult", "finite_or_none", "fit", "fitted_curves", "plot_fit", "OPTIMIZERS",
+    "FitResult", "finite_or_none", "fit", "fitted_curves", "plot_fit", "recording_report",
+    "OPTIMIZERS",
     "DEFAULT_BOUNDS", "SCALAR_FITTABLE", "SHIFT",
 ]  # fmt: skip

@@ -46,7 +46,7 @@ import dataclasses
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import jax.numpy as jnp
 import numpy as np
@@ -55,6 +55,7 @@ from cvsjax.data import Dataset
 from cvsjax.files import atomic_write_text
 from cvsjax.model import SIGNAL_UNITS
 from cvsjax.parameters import UNITS, Parameters, initial_state, with_values
+from cvsjax.patient import Patient
 from cvsjax.smoothing import Smoothing
 from cvsjax.solver import Solver, resolve
 from identification.fit import finite_or_none, fit
@@ -69,6 +70,7 @@ from identification.problem import (
     fittable_scalars,
     observations_of,
 )
+from identification.recording import prepare_recording
 from identification.synth import synthesize
 
 REL_STDERR_MAX = 1.0
@@ -538,6 +540,64 @@ def analyse(
                                 correlation_max=correlation_max, rank_rtol=rank_rtol)  # fmt: skip
 
 
+def recording_identifiability(
+    patient: Patient,
+    params: Parameters,
+    names: Sequence[str],
+    *,
+    beats: str | None = None,
+    smoothing: Smoothing | None = None,
+    solver: Solver | None = None,
+    tol: float = STEADY_TOL,
+    nuisance: Mapping[str, float] | None = None,
+    rel_stderr_max: float = REL_STDERR_MAX,
+    correlation_max: float = CORRELATION_MAX,
+    rank_rtol: float = RANK_RTOL,
+) -> Identifiability:
+    """Local identifiability of `names` at `params` from a recording's design: its sources'
+    sample times, fitted beats, stated noise and scalars, its beats arranged as `fit` would
+    (`beats`, default the manifest's; a recording with beat times is chained), the model
+    run at `params` (the recorded values only choose the samples, as a fit's sigmas do).
+    F = J^T J of dr / d ln(theta) with the nuisance unknowns (time shifts, a fitted run-in)
+    profiled out (its Schur complement; the start volumes' prior, `problem.START_SD`,
+    included) and the baselines projected off, as a fit's covariance has them; `assess`'s
+    verdicts. `nuisance`: values of those unknowns (label -> value, e.g. a fit's
+    estimates; default 0: the stated clocks, the run-in's volumes). Every value must lie
+    inside the fit's bounds."""
+    names = tuple(names)
+    check_fitted_names(names)
+    if not names:
+        raise ValueError("identifiability: no parameters to analyse")
+    theta = np.array([float(getattr(params, n)) for n in names])
+    setup = prepare_recording(patient, params, names, beats=beats, tol=tol, solver=solver,
+                              start=dict(zip(names, theta)))  # fmt: skip
+    problem, obs = setup.problem, setup.observations
+    smoothing = Smoothing() if smoothing is None else smoothing
+    calls = batched(STARTS)
+    u0 = np.array(setup.u0, float)
+    for label, value in (nuisance or {}).items():
+        if label not in problem.labels[len(names) :]:
+            raise ValueError(f"identifiability: nuisance {label!r} is not an unknown of this "
+                             f"recording ({', '.join(problem.labels[len(names) :])})")  # fmt: skip
+        u0[problem.labels.index(label)] = float(value)
+    u = jnp.asarray(u0)[None]
+    _, (y_star, _) = calls.residuals(problem, u, jnp.asarray(setup.y0)[None], obs, smoothing)
+    r, jac, (_, ok) = calls.jacobian(problem, u, y_star, obs, smoothing)
+    r, jac = np.asarray(r[0]), np.array(jac[0])
+    if not (bool(ok[0]) and np.isfinite(r).all() and np.isfinite(jac).all()):
+        raise RuntimeError(f"identifiability: {patient.path}: no steady state or chain at "
+                           f"these parameters (tolerance {tol})")  # fmt: skip
+    k = len(names)
+    jac[:, :k] *= theta / np.asarray(problem.transform.dtheta_du(u0[:k]))  # d/d ln theta
+    info = jac.T @ jac
+    a, b, d = info[:k, :k], info[:k, k:], info[k:, k:]
+    fisher = a - b @ np.linalg.pinv(d) @ b.T if d.size else a
+    return assess(fisher, names, theta=dict(zip(names, map(float, theta))),
+                  signals=problem.signals, scalars=problem.scalars,
+                  rel_stderr_max=rel_stderr_max, correlation_max=correlation_max,
+                  rank_rtol=rank_rtol)  # fmt: skip
+
+
 KIND_COLOURS = {"identifiable": "#1a9850", "correlated": "#e08214", "not identifiable": "#c51b1b"}
 
 
@@ -619,7 +679,7 @@ def write(result: Identifiability, out_dir) -> dict:
 
 
 def profile_likelihood(
-    data: Dataset,
+    data: Dataset | Patient,
     params: Parameters,
     names: Sequence[str],
     profile: str,
@@ -628,7 +688,8 @@ def profile_likelihood(
     min_loss: float | None = None,
     **fit_kwargs,
 ) -> dict:
-    """Profile likelihood of `profile` on `data`: at each of `values` [its unit], `profile`
+    """Profile likelihood of `profile` on `data` (a `Dataset`, or a `Patient`'s recording,
+    arranged as `fit` arranges it): at each of `values` [its unit], `profile`
     is fixed and `names` (without `profile`) are refitted with `fit.fit` (`fit_kwargs`
     passed on, `progress=False`), walking out from the value nearest the one in `params`
     (which starts that first fit); each later fit starts from its neighbours' estimates,
@@ -723,5 +784,6 @@ def _crossing(values, chi2, best, side):
 __all__ = [
     "REL_STDERR_MAX", "CORRELATION_MAX", "RANK_RTOL", "STEADY_TOL", "MAX_BEATS", "CHI2_95",
     "LOADING_MIN", "Identifiability", "assess", "Sensitivity", "observation_jacobian",
-    "analyse", "KIND_COLOURS", "plot", "write", "profile_likelihood",
+    "analyse", "recording_identifiability", "KIND_COLOURS", "plot", "write",
+    "profile_likelihood",
 ]  # fmt: skip

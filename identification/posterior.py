@@ -31,7 +31,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import cvsjax
 from cvsjax.data import Dataset
 from cvsjax.files import atomic_write, atomic_write_text
 from cvsjax.parameters import Parameters, suggest
@@ -42,7 +41,17 @@ from cvsjax.solver import Rodas4
 from .distributions import ConfigError, Distribution
 from .fit import FitResult, finite_or_none, fit
 from .nuts import Chains, Likelihood, check_lengths, check_threads, sample
-from .problem import DEFAULT_BOUNDS, SHIFT, STARTS, batched, curves, prepare
+from .problem import (
+    DEFAULT_BOUNDS,
+    SHIFT,
+    START,
+    START_SD,
+    STARTS,
+    batched,
+    curves,
+    prepare,
+    unit_of,
+)  # fmt: skip
 from .recording import prepare_recording
 
 PRIOR_SIGMA = 0.5
@@ -50,6 +59,9 @@ PRIOR_SIGMA = 0.5
 log (a factor 1.65 for one sd; 95 % within a factor 2.7)."""
 SHIFT_PRIOR = Distribution("normal", (("mean", 0.0), ("std", 0.05)))
 """Prior of a fitted time shift [s]: the data and the model's beat start within ~0.1 s."""
+START_PRIOR = Distribution("normal", (("mean", 0.0), ("std", START_SD)))
+"""Prior of a chained recording's start volume [ml] (`identification.problem.START`): its
+departure from the run-in's steady state, the fit's (`identification.problem.START_SD`)."""
 NOISE_PRIOR_SIGMA = 1.0
 """Default prior of an unknown noise std: lognormal, median the stated (or the fit's
 default) sigma, this sigma of log."""
@@ -176,7 +188,7 @@ class Model:
             if n.startswith("sigma_"):
                 out[n] = SIGNAL_UNITS.get(n[len("sigma_") :], "")
             else:
-                out[n] = cvsjax.UNITS.get(n, "s")
+                out[n] = unit_of(n)
         return out
 
     def values(self, z: np.ndarray) -> dict[str, np.ndarray]:
@@ -220,9 +232,10 @@ class Model:
             parts = [np.sum(rs**2, axis=(1, 3))]
             grads = [2 * np.einsum("cgsn,cgsnk->csk", rs, js)]
             if problem.scalars:
-                rc = r[:, n_sig:]
+                end = n_sig + len(problem.scalars)  # the start volumes' rows: their prior's
+                rc = r[:, n_sig:end]
                 parts.append(np.sum(rc**2, axis=1, keepdims=True))
-                grads.append(2 * np.einsum("cm,cmk->ck", rc, jac[:, n_sig:])[:, None])
+                grads.append(2 * np.einsum("cm,cmk->ck", rc, jac[:, n_sig:end])[:, None])
             ds = np.zeros((c, len(counts), d))
             ds[:, :, : self.n_u] = np.concatenate(grads, axis=1)
             ok = ok & np.all(np.isfinite(r), axis=1)
@@ -254,8 +267,9 @@ class Model:
             self.setup.observations,
             self.smoothing,
         )
-        jac = np.asarray(jac[0])
-        info = np.zeros((d, d))
+        obs = self.setup.observations
+        jac = np.asarray(jac[0])[: obs.sigmas.size + len(self.problem.scalars)]  # not the
+        info = np.zeros((d, d))  # start volumes' rows: their prior is in log_prior
         info[: self.n_u, : self.n_u] = jac.T @ jac
         for j, (count, i) in enumerate(zip(lik.counts, lik.scale_index)):
             if i >= 0:
@@ -300,7 +314,7 @@ def build(
         setup = prepare(data, params, names, **options)
     problem = setup.problem
     for n in problem.labels[len(names) :]:
-        all_priors.setdefault(n, SHIFT_PRIOR)
+        all_priors.setdefault(n, START_PRIOR if n.startswith(START) else SHIFT_PRIOR)
     noise_map = dict(noise) if isinstance(noise, Mapping) else dict.fromkeys(noise)
     sigmas = np.asarray(setup.observations.sigmas)
     stated = {}

@@ -27,9 +27,11 @@ from cvsjax.chain import beat_params, chain
 from cvsjax.data import Dataset
 from cvsjax.integrate import beat
 from cvsjax.jitcache import cached_jit
+from cvsjax.layout import ELIMINATED, layout_of
 from cvsjax.metrics import WAVEFORM_METRICS, beat_metrics, waveform_metric_names
 from cvsjax.model import signals_on_grid
 from cvsjax.parameters import (
+    UNITS,
     VALVE_OPTIONS,
     Parameters,
     check_names,
@@ -54,6 +56,24 @@ RUN_IN = "run_in"
 beats' [s] (`cvsjax.chain.run_in_rr`). The rhythm before a record is unknown, and the model
 relaxes slowly, so the first beats carry it; a run-in at another rate moves the start state
 along the slowest direction, the blood's distribution between the compliant chambers."""
+START = "start_"
+"""Prefix of a chained recording's fitted start volumes: `START` + a volume's name is its
+departure [ml] from the run-in's steady state at the first beat's start."""
+START_SD = 50.0
+"""The prior std [ml] of each start volume's departure (zero mean), one residual each after
+the scalars: the record's data fix what they can see of the rhythm before it (its slow
+relaxation), the prior the rest (exchanges among the venous and pulmonary volumes that a
+short record hardly sees, which would otherwise drift to thousands of ml)."""
+
+
+def unit_of(label: str) -> str:
+    """The unit of an unknown: a parameter's (`cvsjax.UNITS`), ml for a start volume, s
+    for a time shift or the run-in."""
+    if label in UNITS:
+        return UNITS[label]
+    return "ml" if label.startswith(START) else "s"
+
+
 SCALAR_GRID = 1001
 """Samples of the beat from which scalar observations (EDV, ESV, ...) are computed."""
 SCALAR_FITTABLE = (
@@ -152,21 +172,22 @@ class Observations(eqx.Module):
     def samples(self) -> int:
         return self.values.shape[-1]
 
-    def padded(self, n: int) -> Observations:
+    def padded(self, n: int, columns: int | None = None) -> Observations:
         """The same observations over `n` samples: past its own, t repeats its last time,
-        values are 0, sigmas inf and the baseline basis 0."""
+        values are 0, sigmas inf and the baseline basis 0; with `columns`, the baseline basis
+        has that many columns (the added ones 0: they remove nothing)."""
         t, values, sigmas = (np.asarray(x) for x in (self.t, self.values, self.sigmas))
         pad = n - t.shape[-1]
         last = t[..., -1:] if t.shape[-1] else np.zeros(t.shape[:-1] + (1,))
         widths = ((0, 0), (0, 0), (0, pad))
+        basis = np.asarray(self.baseline)
+        more = 0 if columns is None else columns - basis.shape[-1]
         return Observations(
             t=jnp.asarray(np.concatenate([t, np.repeat(last, pad, axis=-1)], axis=-1)),
             values=jnp.asarray(np.pad(values, widths)),
             sigmas=jnp.asarray(np.pad(sigmas, widths, constant_values=np.inf)),
             heart_rates=self.heart_rates,
-            baseline=jnp.asarray(
-                np.pad(np.asarray(self.baseline), ((0, 0), (0, 0), (0, pad), (0, 0)))
-            ),
+            baseline=jnp.asarray(np.pad(basis, ((0, 0), (0, 0), (0, pad), (0, more)))),
             scalar_values=self.scalar_values,
             scalar_sigmas=self.scalar_sigmas,
         )
@@ -218,6 +239,11 @@ def scalar_observations(observed: Mapping, scalars: Sequence[str], scalar_sigma=
     )
 
 
+PAD_RR = 1e-3
+"""The length [s] of a padded beat after a record's last (`ChainPlan.padded`): a few
+integrator steps."""
+
+
 class ChainPlan(eqx.Module):
     """How a recording's samples meet its chained beats (`cvsjax.chain`): beat k starts at
     `starts[k]` on the reference clock [s] and lasts `rr[k]` [s]. `index[k, row]`: the
@@ -234,10 +260,34 @@ class ChainPlan(eqx.Module):
     """(beats, rows, slots) int."""
     valid: jax.Array
     """(beats, rows, slots) bool."""
-    margin: float = eqx.field(static=True)
+    margin: jax.Array = eqx.field(converter=lambda x: jnp.asarray(x, jnp.float64))
+    """[s] (a leaf: the records of a cohort have their own)."""
     fit_run_in: bool = eqx.field(static=True, default=False)
     """The run-in's RR interval is an unknown (`RUN_IN`), else the median of the first beats'
     (the manifest's `fit_run_in`)."""
+    fit_start: bool = eqx.field(static=True, default=False)
+    """The first beat's volumes are unknowns (`START` + a volume's name [ml]: its departure
+    from the run-in's steady state; the eliminated volume takes up their sum), else the
+    run-in's steady state (the manifest's `fit_start`)."""
+
+    def padded(self, beats: int, slots: int) -> ChainPlan:
+        """The same plan over `beats` beats of `slots` save slots: each added beat lasts
+        `PAD_RR` after the last and holds no sample, added slots hold none."""
+        starts, rr = np.asarray(self.starts), np.asarray(self.rr)
+        index, valid = np.asarray(self.index), np.asarray(self.valid)
+        more, wider = beats - rr.size, slots - index.shape[-1]
+        if more < 0 or wider < 0:
+            raise ValueError(f"ChainPlan.padded: {beats} beats, {slots} slots: the plan has "
+                             f"{rr.size}, {index.shape[-1]}")  # fmt: skip
+        widths = ((0, more), (0, 0), (0, wider))
+        return dataclasses.replace(
+            self,
+            starts=jnp.asarray(np.concatenate([starts, starts[-1] + rr[-1]
+                                               + PAD_RR * np.arange(more)])),
+            rr=jnp.asarray(np.concatenate([rr, np.full(more, PAD_RR)])),
+            index=jnp.asarray(np.pad(index, widths)),
+            valid=jnp.asarray(np.pad(valid, widths)),
+        )  # fmt: skip
 
 
 class Problem(eqx.Module):
@@ -277,11 +327,20 @@ class Problem(eqx.Module):
         return self.rows or (0,) * len(self.signals)
 
     @property
+    def start_volumes(self) -> tuple[str, ...]:
+        """The volumes whose start is fitted (a chained recording's `fit_start`)."""
+        if self.chain is None or not self.chain.fit_start:
+            return ()
+        layout = layout_of(self.base)
+        return tuple(v for v in layout.volumes if v != ELIMINATED)
+
+    @property
     def labels(self) -> tuple[str, ...]:
         """The unknowns: the fitted parameters, the fitted shifts, then (a chained
-        recording) `RUN_IN`."""
+        recording) `RUN_IN` and the start volumes (`START` + name)."""
         run_in = (RUN_IN,) if self.chain is not None and self.chain.fit_run_in else ()
-        return self.names + (self.shift_names if self.fit_shift else ()) + run_in
+        starts = tuple(START + v for v in self.start_volumes)
+        return self.names + (self.shift_names if self.fit_shift else ()) + run_in + starts
 
     def _at(self, u):
         """The parameters (traced) and the time shift of each row [s] at `u`."""
@@ -342,7 +401,9 @@ class Problem(eqx.Module):
         scalars from the run-in's beat."""
         q, shifts = self._at(u)
         plan = self.chain
-        rr_in = 60.0 / observations.heart_rates[0] + (u[-1] if plan.fit_run_in else 0.0)
+        volumes = self.start_volumes
+        at = len(self.labels) - len(volumes)  # the start volumes are the last unknowns
+        rr_in = 60.0 / observations.heart_rates[0] + (u[at - 1] if plan.fit_run_in else 0.0)
         p_in = beat_params(q, rr_in)
         grid = jnp.linspace(0.0, p_in.period, SCALAR_GRID)
         options = dict(smoothing=smoothing, solver=self.solver)
@@ -362,7 +423,13 @@ class Problem(eqx.Module):
         rr = plan.rr[:, None, None]
         holds = plan.valid & (tau >= 0.0) & (tau < rr)
         ts = jnp.clip(tau, 0.0, rr).reshape(n_beats, -1)
-        beats = chain(q, y_star, plan.rr, ts, **options)
+        y_first = y_star
+        if volumes:
+            layout = layout_of(q)
+            moved = jnp.asarray([layout.idx[v] for v in volumes])
+            d = u[at:]
+            y_first = y_first.at[moved].add(d).at[layout.idx[ELIMINATED]].add(-jnp.sum(d))
+        beats = chain(q, y_first, plan.rr, ts, **options)
         sig = beats.signals(q)
         n = observations.samples
         held = [jnp.zeros(n).at[plan.index[:, row]].add(holds[:, row]) > 0  # per row
@@ -389,8 +456,9 @@ class Problem(eqx.Module):
                             max_beats=self.max_beats)  # fmt: skip
 
     def residuals(self, u, y_guess, observations: Observations, smoothing):
-        """Weighted residuals (groups x signals x samples, then scalars) and (steady states,
-        ok): `u` (unknowns,), `y_guess` (groups x states,) the steady states' warm start,
+        """Weighted residuals (groups x signals x samples, then scalars, then the start
+        volumes' prior, `START_SD`) and (steady states, ok): `u` (unknowns,), `y_guess`
+        (groups x states,) the steady states' warm start,
         `smoothing` the valve law's widths. Each signal's residuals are projected off its
         baseline basis. NaN everywhere where a steady state failed."""
         obs = observations
@@ -406,6 +474,8 @@ class Problem(eqx.Module):
         if self.scalars:
             model_scalars = jnp.mean(scal, axis=0)  # several beats: their mean
             parts.append((model_scalars - obs.scalar_values) / obs.scalar_sigmas)
+        if self.start_volumes:
+            parts.append(u[len(u) - len(self.start_volumes) :] / START_SD)
         r = jnp.concatenate(parts)
         r = jnp.where(ok & jnp.all(jnp.isfinite(r)), r, jnp.nan)
         return r, (y_star, ok)

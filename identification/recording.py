@@ -23,7 +23,10 @@ to the model's activation at tau = 0). The modes (`MODES`):
 - "chain": the beats as the heart beat them (`cvsjax.chain`): every beat of the reference,
   accepted or not, integrated one after another, each lasting its own RR interval and
   starting from the state the previous one ended in; the first from the periodic steady
-  state of the run-in (the median RR of the first `cvsjax.chain.RUN_IN_BEATS` beats). The
+  state of the run-in (the median RR of the first `cvsjax.chain.RUN_IN_BEATS` beats) with
+  its volumes moved by fitted departures (`identification.problem.START`; the manifest's
+  `fit_start = false` keeps the run-in's): the rhythm before the record is unknown, and the
+  model relaxes over many beats, so it reaches into every beat of a record. The
   samples are on the reference's clock; those of the beats the RR rule rejects (or the
   manifest's `exclude`) are not fitted unless `fit_beats = "all"`, and neither are those
   within `CHAIN_MARGIN` of the record's first and last beat edges;
@@ -86,9 +89,8 @@ the samples near a beat's edges are compared with that beat's own steady state."
 CHAIN_BUCKETS = {"beats": 8, "slots": 128, "samples": 1024}
 """A chained recording's beats, save slots per beat and samples per source are padded up to
 multiples of these, so that records of other lengths and rhythms reuse one compiled fit (a
-padded beat lasts `PAD_RR` and holds no sample; padded samples have no data)."""
-PAD_RR = 1e-3
-"""The length [s] of a padded beat after a record's last: a few integrator steps."""
+padded beat lasts `identification.problem.PAD_RR` and holds no sample; padded samples have
+no data)."""
 CHAIN_MARGIN = 0.5
 """A chained beat holds the samples within this fraction of the median RR of its edges, so
 that a fitted time shift of up to that much moves a sample into its neighbour beat."""
@@ -327,7 +329,8 @@ def arrange(patient: Patient, mode: str | None = None, heart_rate: float | None 
         index = [[np.arange(src.data.n) for src in sources]]
         onset = [[-t.clock_offset for t in timings]]  # time on the reference clock
         hrs = np.array([60.0 / run_in_rr(rr)])
-        plan, keep = _chain_plan(sources, timings, beats, used, patient.fit_run_in)
+        plan, keep = _chain_plan(sources, timings, beats, used, patient.fit_run_in,
+                                 patient.fit_start)  # fmt: skip
     else:
         ref_i, timings = _timings(patient)
         ref = timings[ref_i]
@@ -400,7 +403,8 @@ def _fitted_beats(patient: Patient, beats: Beats, every: bool | None = None) -> 
     return tuple(int(k) for k in np.flatnonzero(ok) if k not in patient.exclude)
 
 
-def _chain_plan(sources, timings, beats: Beats, used, fit_run_in: bool = False):
+def _chain_plan(sources, timings, beats: Beats, used, fit_run_in: bool = False,
+                fit_start: bool = False):  # fmt: skip
     """The `ChainPlan` of a chained recording, and per source which of its samples are
     fitted: those of the `used` beats, `CHAIN_MARGIN` inside the chain's first and last
     edges (so that every fitted sample has a beat after any shift within the margin)."""
@@ -411,9 +415,8 @@ def _chain_plan(sources, timings, beats: Beats, used, fit_run_in: bool = False):
     t_ref = [src.data.t + t.clock_offset for src, t in zip(sources, timings)]
     picked = [[np.flatnonzero((tr >= a - margin) & (tr < a + d + margin)) for tr in t_ref]
               for a, d in zip(starts, rr)]  # fmt: skip
-    slots = _bucket(max(ix.size for row in picked for ix in row), CHAIN_BUCKETS["slots"])
-    n_beats = _bucket(rr.size, CHAIN_BUCKETS["beats"])
-    index = np.zeros((n_beats, len(sources), slots), int)
+    slots = max(ix.size for row in picked for ix in row)
+    index = np.zeros((rr.size, len(sources), slots), int)
     valid = np.zeros(index.shape, bool)
     for k, row in enumerate(picked):
         for r, ix in enumerate(row):
@@ -424,11 +427,11 @@ def _chain_plan(sources, timings, beats: Beats, used, fit_run_in: bool = False):
         k = np.searchsorted(starts, tr, side="right") - 1
         inside = (tr >= starts[0] + margin) & (tr < starts[-1] + rr[-1] - margin)
         keep.append(inside & np.isin(k, used))
-    pad = n_beats - rr.size
-    starts = np.concatenate([starts, starts[-1] + rr[-1] + PAD_RR * np.arange(pad)])
-    rr = np.concatenate([rr, np.full(pad, PAD_RR)])
     plan = ChainPlan(starts=jnp.asarray(starts), rr=jnp.asarray(rr), index=jnp.asarray(index),
-                     valid=jnp.asarray(valid), margin=margin, fit_run_in=fit_run_in)  # fmt: skip
+                     valid=jnp.asarray(valid), margin=margin, fit_run_in=fit_run_in,
+                     fit_start=fit_start)  # fmt: skip
+    plan = plan.padded(_bucket(rr.size, CHAIN_BUCKETS["beats"]),
+                       _bucket(slots, CHAIN_BUCKETS["slots"]))  # fmt: skip
     return plan, [keep]
 
 

@@ -78,7 +78,8 @@ def gauss_newton(problem: Problem, u, r, jac, observations: Observations) -> Est
     np.fill_diagonal(corr_m, 1.0)
     corr = {a: {b: float(corr_m[i, j]) for j, b in enumerate(labels)} for i, a in enumerate(labels)}
     rms = signal_rms(problem, r, observations)
-    off = r[n_sig:] * np.asarray(observations.scalar_sigmas)  # |model - observed| in units
+    scalar_sigmas = np.asarray(observations.scalar_sigmas)
+    off = r[n_sig : n_sig + scalar_sigmas.size] * scalar_sigmas  # |model - observed| [unit]
     rms.update({s: float(abs(v)) for s, v in zip(problem.scalars, off)})
     return Estimates(estimates=est, stderr=err, ci95=ci, correlation=corr, rms=rms)
 

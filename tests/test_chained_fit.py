@@ -86,18 +86,20 @@ def test_the_model_at_the_truth_reproduces_the_chained_record(setup):
 
 
 def test_the_jacobian_is_the_residuals_central_differences(setup):
-    """Both parameters, both shifts (the echo's moves samples between beats) and the
-    run-in's RR interval (through the run-in's steady state)."""
+    """Both parameters, both shifts (the echo's moves samples between beats), the run-in's
+    RR interval (through the run-in's steady state) and the start volumes."""
     calls = batched(STARTS)
     problem, obs, sm = setup.problem, setup.observations, cvsjax.Smoothing()
-    assert problem.labels == ("Ks", "Ees_lvf", "shift_catheter", "shift_echo", "run_in")
+    starts = ("start_V_lv", "start_V_ao", "start_V_vc", "start_V_rv", "start_V_pa")
+    assert problem.labels == ("Ks", "Ees_lvf", "shift_catheter", "shift_echo", "run_in", *starts)
     u = np.asarray(setup.u0, float)
     u[3] = 0.012  # the echo's shift: its stated clock is 20 ms off
+    u[5:] = [3.0, -2.0, 10.0, -5.0, 4.0]  # ml
     r0, (y_star, _) = calls.residuals(problem, jnp.asarray(u)[None], jnp.asarray(setup.y0)[None],
                                       obs, sm)  # fmt: skip
     _, jac, _ = calls.jacobian(problem, jnp.asarray(u)[None], y_star, obs, sm)
     jac = np.asarray(jac[0])
-    for j, h in enumerate([1e-3, 1e-3, 2e-5, 2e-5, 1e-3]):
+    for j, h in enumerate([1e-3, 1e-3, 2e-5, 2e-5, 1e-3, 0.1, 0.1, 0.1, 0.1, 0.1]):
         up, down = u.copy(), u.copy()
         up[j] += h
         down[j] -= h
