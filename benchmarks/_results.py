@@ -25,6 +25,7 @@ ORDER = (
     "cohort",
     "record",
     "record_coverage",
+    "record_coverage_run_in",
     "structure_null",
     "lm_noise_floor",
 )

@@ -2,6 +2,7 @@
 and how often a correct model passes the residual-structure test.
 
     python benchmarks/bench_record_coverage.py [--records 10] [--out results/record_coverage]
+        [--fit-start false]
 
 Record k (seed k): the six parameters of the README's fit drawn from the coverage study's
 prior (`bench_coverage.study_priors`), a 12 s recording made by `cvsjax synth` with the
@@ -19,6 +20,7 @@ outcome is saved in OUT as it finishes: a rerun skips the records done. Writes t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -62,19 +64,20 @@ def make_record(k: int, folder: str) -> dict:
     return {"parameters": values, "clock": clock, "stated": stated}
 
 
-def run_record(k: int, out: str) -> dict:
+def run_record(k: int, out: str, fit_start: bool = True) -> dict:
     folder = os.path.join(out, f"record_{k}")
     truth = make_record(k, folder)
-    return fitted_row(k, folder, truth)
+    return fitted_row(k, folder, truth, fit_start)
 
 
-def fitted_row(k: int, folder: str, truth: dict) -> dict:
+def fitted_row(k: int, folder: str, truth: dict, fit_start: bool = True) -> dict:
     """`cvsjax fit`'s default on the record in `folder`: its outcome, time, the truth in
     standard errors from the estimates (`z`, in the fit's space: log, dc logit), each
     signal's lag-1 autocorrelation and the echo clock's error [s]."""
     t0 = time.perf_counter()
-    res = fit(load_patient(os.path.join(folder, "patient.toml")), cvsjax.preset("imi"), SIX,
-              progress=False)  # fmt: skip
+    patient = load_patient(os.path.join(folder, "patient.toml"))
+    patient = dataclasses.replace(patient, fit_start=fit_start)
+    res = fit(patient, cvsjax.preset("imi"), SIX, progress=False)
     to_u = res.problem.transform.to_u
     u_lo, u_hi = (to_u([res.ci95[n][side] for n in SIX]) for side in (0, 1))
     u_true = to_u([truth["parameters"][n] for n in SIX])
@@ -110,11 +113,19 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--records", type=int, default=10)
     ap.add_argument("--out", default=os.path.join("results", "record_coverage"))
+    ap.add_argument("--fit-start", choices=("true", "false"), default="true",
+                    help="fit the start volumes (the default); false: the run-in's steady "
+                    "state, written to the section record_coverage_run_in")  # fmt: skip
     args = ap.parse_args()
-    rows = saved_rows(args.out, run_record, args.records)
+    fit_start = args.fit_start == "true"
+    rows = saved_rows(args.out, lambda k, out: run_record(k, out, fit_start), args.records)
+    section = "record_coverage" if fit_start else "record_coverage_run_in"
+    how = ("the start volumes fitted" if fit_start
+           else "fit_start = false: the first beat from the run-in's steady state")  # fmt: skip
     z = np.array([[r["z"][n] for n in SIX] for r in rows])
     lines = [
-        "# Coverage of a chained recording's fit (`python benchmarks/bench_record_coverage.py`)",
+        f"# Coverage of a chained recording's fit, {how} (`python benchmarks/"
+        f"bench_record_coverage.py --fit-start {args.fit_start}`)",
         "",
         f"Generated on {datetime.datetime.now():%Y-%m-%d %H:%M} from {len(rows)} records "
         f"(module docstring: the exact law at rtol 1e-8, chained beats, an ectopic beat, two "
@@ -146,7 +157,7 @@ def main():
         f"{STRUCTURE_LIMIT:g} (results: {', '.join(results)}). NUTS on these records: not run",
         "(a chained record's leapfrog step is a forward-mode Jacobian of ~2 s: hours a record).",
     ]
-    update_section("record_coverage", "\n".join(lines) + "\n")
+    update_section(section, "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -197,5 +197,12 @@ def layout_of(params) -> Layout:
     return _layout(params.atria == "active", tuple(params.valve_model(v) for v in VALVES))
 
 
-__all__ = ["Layout", "Connection", "layout_of", "connections", "BASE_STATES", "ATRIAL_STATES",
-           "ELIMINATED"]
+__all__ = [
+    "Layout",
+    "Connection",
+    "layout_of",
+    "connections",
+    "BASE_STATES",
+    "ATRIAL_STATES",
+    "ELIMINATED",
+]

@@ -258,8 +258,10 @@ def test_synth_writes_the_shipped_example_patient(tmp_path, truth):
 
 @pytest.mark.slow
 def test_the_readme_fit_of_the_example_patient_recovers_its_truth(tmp_path, truth):
-    """The README's command: the six parameters inside their 95 % intervals; the echo
-    clock, both drifts and the shifts inside theirs (truth.json)."""
+    """The README's command: the six parameters within 3 standard errors of the truth (one
+    record: all six inside their 95 % intervals happens in 0.95^6 = 74 % of records; the
+    intervals' coverage is benchmarks/RESULTS.md "record_coverage"); the echo clock, both
+    drifts and the shifts inside theirs (truth.json)."""
     from cvsjax.cli import main
 
     out = tmp_path / "fit"
@@ -269,15 +271,15 @@ def test_the_readme_fit_of_the_example_patient_recovers_its_truth(tmp_path, trut
     fit = json.loads((out / "fit.json").read_text())
     assert fit["result"] == "converged"
     for n in FITTED:
-        lo, hi = fit["ci95"][n]
-        assert lo <= truth["parameters"][n] <= hi, (n, truth["parameters"][n], lo, hi)
+        z = (fit["estimates"][n] - truth["parameters"][n]) / fit["stderr"][n]
+        assert abs(z) < 3, (n, truth["parameters"][n], fit["estimates"][n], fit["stderr"][n])
     rec = fit["recording"]
     clock = rec["clock_offsets"]["echo"]
     assert abs(clock["clock_offset"] - CLOCK) < 2.5 * clock["stderr"] + 1e-3
-    # the record starts in the middle of a rhythm the fit does not know (its run-in is the
-    # steady state at the first beats' median RR): the first beats' memory of it is a slow
-    # transient that a fitted baseline partly absorbs (P_ao: -0.174 +- 0.006 mmHg/s against
-    # -0.2, its offset 0.16 mmHg off; docs/numerics.md 8.1), hence 20 % and 0.2 mmHg
+    # the record starts in the middle of a rhythm the fit does not know: the first beats'
+    # memory of it is a slow transient, fitted by the start volumes, which a drift can
+    # partly stand in for; a baseline's standard error is conditional on the model's
+    # unknowns (docs/numerics.md 8.1), hence 20 % and 0.2 mmHg
     for s, true in truth["sources"]["catheter"]["baselines"].items():
         b = rec["baselines"][s]
         at_centre = true["offset_at_t0"] + true["slope"] * b["centre_s"]
