@@ -55,6 +55,7 @@ def test_a_cohort_of_recordings_recovers_each_patients_truth(patients, cohort):
         assert max(v["lag1"] for v in res.structure["signals"].values()) < 0.3
 
 
+@pytest.mark.slow  # ~40 s: another compiled chain (one patient, not the cohort's batch)
 def test_a_cohort_fit_is_each_recording_fitted_alone(patients, cohort):
     """Padded to the cohort's beats, slots and samples, patient 0's fit is its own fit."""
     from identification.fit import fit
