@@ -135,7 +135,7 @@ def test_the_posteriors_likelihood_of_a_recording_has_its_gradient(patients):
     assert jnp.isfinite(model.log_prior(jnp.asarray(z[0])))
 
 
-@pytest.mark.slow  # ~10 min: 2 chains of 20 draws, each leapfrog step a chained Jacobian
+@pytest.mark.slow  # ~15 min: 2 chains of 30 draws, each leapfrog step a chained Jacobian
 def test_the_posterior_command_samples_a_chained_recording(tmp_path):
     """`cvsjax posterior` on data/example_patient (beats chained by default): the draws
     and summaries of the parameters and of both clocks' shifts, near the fit."""
@@ -149,7 +149,7 @@ def test_the_posterior_command_samples_a_chained_recording(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = tmp_path / "post"
     argv = ["posterior", os.path.join(root, "data", "example_patient", "patient.toml"),
-            "--preset", "imi", "--fit", ",".join(NAMES), "--chains", "2", "--warmup", "10",
+            "--preset", "imi", "--fit", ",".join(NAMES), "--chains", "2", "--warmup", "20",
             "--draws", "10", "--out", str(out)]  # fmt: skip
     assert main(argv) == 0
     summary = json.loads((out / "posterior.json").read_text())
