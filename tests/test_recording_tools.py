@@ -135,7 +135,7 @@ def test_the_posteriors_likelihood_of_a_recording_has_its_gradient(patients):
     assert jnp.isfinite(model.log_prior(jnp.asarray(z[0])))
 
 
-@pytest.mark.slow  # ~15 min: 2 chains of 30 draws, each leapfrog step a chained Jacobian
+@pytest.mark.slow  # 45 min or more: 2 chains of 30 draws, each leapfrog step a chained Jacobian
 def test_the_posterior_command_samples_a_chained_recording(tmp_path):
     """`cvsjax posterior` on data/example_patient (beats chained by default): the draws
     and summaries of the parameters and of both clocks' shifts, near the fit."""
