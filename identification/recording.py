@@ -329,8 +329,7 @@ def arrange(patient: Patient, mode: str | None = None, heart_rate: float | None 
         index = [[np.arange(src.data.n) for src in sources]]
         onset = [[-t.clock_offset for t in timings]]  # time on the reference clock
         hrs = np.array([60.0 / run_in_rr(rr)])
-        plan, keep = _chain_plan(sources, timings, beats, used, patient.fit_run_in,
-                                 patient.fit_start)  # fmt: skip
+        plan, keep = _chain_plan(patient, sources, timings, beats, used)
     else:
         ref_i, timings = _timings(patient)
         ref = timings[ref_i]
@@ -403,8 +402,7 @@ def _fitted_beats(patient: Patient, beats: Beats, every: bool | None = None) -> 
     return tuple(int(k) for k in np.flatnonzero(ok) if k not in patient.exclude)
 
 
-def _chain_plan(sources, timings, beats: Beats, used, fit_run_in: bool = False,
-                fit_start: bool = False):  # fmt: skip
+def _chain_plan(patient: Patient, sources, timings, beats: Beats, used):
     """The `ChainPlan` of a chained recording, and per source which of its samples are
     fitted: those of the `used` beats, `CHAIN_MARGIN` inside the chain's first and last
     edges (so that every fitted sample has a beat after any shift within the margin)."""
@@ -428,8 +426,8 @@ def _chain_plan(sources, timings, beats: Beats, used, fit_run_in: bool = False,
         inside = (tr >= starts[0] + margin) & (tr < starts[-1] + rr[-1] - margin)
         keep.append(inside & np.isin(k, used))
     plan = ChainPlan(starts=jnp.asarray(starts), rr=jnp.asarray(rr), index=jnp.asarray(index),
-                     valid=jnp.asarray(valid), margin=margin, fit_run_in=fit_run_in,
-                     fit_start=fit_start)  # fmt: skip
+                     valid=jnp.asarray(valid), margin=margin, fit_run_in=patient.fit_run_in,
+                     fit_start=patient.fit_start)  # fmt: skip
     plan = plan.padded(_bucket(rr.size, CHAIN_BUCKETS["beats"]),
                        _bucket(slots, CHAIN_BUCKETS["slots"]))  # fmt: skip
     return plan, [keep]
