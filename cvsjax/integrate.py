@@ -10,6 +10,9 @@ One beat is one solve from tau = 0 to T (the driver restarts every beat):
   valve (diffrax reports the first condition in pytree order when several trigger in one
   step, and the earlier event would be lost). Modes switch, resets apply, and the next
   segment starts (from the last accepted step size), inside a `lax.while_loop`.
+
+The integrator's own part (a smooth beat, an exact-law segment) is its `Integrator`
+method (`cvsjax.solver`); this module runs them.
 """
 
 from __future__ import annotations
@@ -20,26 +23,18 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
-import optimistix as optx
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
-from . import rosenbrock
 from .layout import Layout, layout_of
-from .model import apply_switches, event_conditions, modes_from_state, vector_field
+from .model import apply_switches, event_conditions, modes_from_state
 from .smoothing import Smoothing
-from .solver import VALVE_LAWS, Kvaerno5, NativeRodas4, Rodas4, Ros34PW2, Solver, resolve
+from .solver import SEGMENT_H0, VALVE_LAWS, Solver, resolve
 
 MAX_SEGMENTS = 48
 """Most valve-event segments in one beat (a beat has about 8-12)."""
 N_POINTS = 1001
 """Default samples of a saved beat, evenly spaced over [0, T] inclusive."""
-
-
-@functools.cache
-def _sparsity(layout: Layout) -> rosenbrock.Sparsity:
-    return rosenbrock.Sparsity(layout.jacobian_pattern)
 
 
 def state_change(y_old, y_new, layout: Layout):
@@ -72,123 +67,12 @@ class Beat(eqx.Module):
         return state_change(self.y_start, self.y_end, self.layout)
 
 
-@jax.custom_jvp
-def _native_beat(params, smoothing, y0, ts, solver: NativeRodas4):
-    """`NativeRodas4`'s beat (`cvsjax.native`, imported here: numba only when asked for)."""
-    try:
-        from . import native
-    except ModuleNotFoundError as err:
-        raise ModuleNotFoundError(
-            f"solver = NativeRodas4 needs numba ({err}): pip install -c constraints.txt -e "
-            "'.[native]'"
-        ) from None
-
-    return native.solve_beat(params, smoothing, y0, ts, solver.rtol, solver.atol,
-                             solver.max_steps)  # fmt: skip
-
-
-@_native_beat.defjvp
-def _native_beat_jvp(primals, tangents):
-    """The native primal; tangents of the XLA Rodas4 at the same tolerances (the JAX model
-    is the one differentiated: the two beats agree to the integrator's tolerance)."""
-    params, smoothing, y0, ts, solver = primals
-    out = _native_beat(*primals)
-
-    def jax_beat(params, smoothing, y0, ts, solver):
-        return _smooth_beat(params, smoothing, y0, ts, solver.jax_solver(), None)[:2]
-
-    _, (dy1, dys) = jax.jvp(jax_beat, primals, tangents)
-    no_tangent = [np.zeros(jnp.shape(x), jax.dtypes.float0) for x in out[2:]]
-    return out, (dy1, dys, *no_tangent)
-
-
-def _method(solver: Rodas4 | Ros34PW2) -> rosenbrock.Tableau:
-    return rosenbrock.ROS34PW2 if isinstance(solver, Ros34PW2) else rosenbrock.RODAS4
-
-
-def _smooth_beat(params, smoothing, y0, ts, solver: Solver, adjoint):
-    period = params.period
-    if isinstance(solver, NativeRodas4):
-        y1, ys, steps, ok = _native_beat(params, smoothing, y0, ts, solver)
-        return y1, ys, steps, ok, jnp.asarray(1)
-    if isinstance(solver, Rodas4 | Ros34PW2):
-        sol = rosenbrock.solve(
-            lambda t, y: vector_field(t, y, params, "smooth", smoothing), 0.0, period, y0, ts,
-            rtol=solver.rtol, atol=solver.atol, max_steps=solver.max_steps,
-            sparsity=_sparsity(layout_of(params)), method=_method(solver),
-        )  # fmt: skip
-        return sol.y, sol.ys, sol.steps, sol.ok, jnp.asarray(1)
-    term = diffrax.ODETerm(lambda t, y, _: vector_field(t, y, params, "smooth", smoothing))
-    sol = diffrax.diffeqsolve(
-        term, solver.diffrax_solver(), 0.0, period, 1e-4 * period, y0,
-        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=solver.controller(),
-        max_steps=solver.max_steps, throw=False, adjoint=adjoint,
-    )  # fmt: skip
-    ok = sol.result == diffrax.RESULTS.successful
-    return sol.ys[-1], sol.ys, sol.stats["num_steps"], ok, jnp.asarray(1)
-
-
-SEGMENT_H0 = 1e-6
-"""First step of a beat's first exact-law segment, as a fraction of T (Kvaerno5: of every
-segment; Rodas4 goes on from the last accepted step)."""
-
-
-def _kvaerno5_segment(params, ts, solver: Kvaerno5, adjoint):
-    """One exact-law segment by diffrax: Kvaerno5 from tau to the first valve event or T."""
-    period = params.period
-    term = diffrax.ODETerm(lambda t, y, modes: vector_field(t, y, params, "exact", None, modes))
-    event = diffrax.Event(
-        lambda t, y, args, **_: jnp.min(event_conditions(t, y, params, args)),
-        root_finder=optx.Bisection(rtol=1e-12, atol=1e-9, flip=True),  # decreasing;
-        # an explicit flip skips the bracket check that batched dead lanes (vmap) would fail
-        direction=False,
-    )
-    integrator, controller = solver.diffrax_solver(), solver.controller()
-
-    def segment(tau, y, modes, h):
-        sol = diffrax.diffeqsolve(
-            term, integrator, tau, period, SEGMENT_H0 * period, y, args=modes,
-            saveat=diffrax.SaveAt(
-                subs=[diffrax.SubSaveAt(ts=jnp.clip(ts, tau, period)), diffrax.SubSaveAt(t1=True)]
-            ),
-            stepsize_controller=controller, event=event, max_steps=solver.max_steps,
-            throw=False, adjoint=adjoint,
-        )  # fmt: skip
-        hit = sol.result == diffrax.RESULTS.event_occurred
-        ok = hit | (sol.result == diffrax.RESULTS.successful)
-        return sol.ts[1][0], sol.ys[1][0], sol.ys[0], sol.stats["num_steps"], ok, hit, h
-
-    return segment
-
-
-def _rosenbrock_segment(params, ts, solver: Rodas4 | Ros34PW2):
-    """One exact-law segment by `cvsjax.rosenbrock` (Rodas4 or ROS34PW2): from tau to the
-    first valve event (located on the event step's continuous extension) or T."""
-    period = params.period
-    sparsity = _sparsity(layout_of(params))
-
-    def segment(tau, y, modes, h):
-        sol = rosenbrock.solve(
-            lambda t, y: vector_field(t, y, params, "exact", None, modes), tau, period, y, ts,
-            rtol=solver.rtol, atol=solver.atol, max_steps=solver.max_steps, h0=h,
-            sparsity=sparsity, event=lambda t, y: jnp.min(event_conditions(t, y, params, modes)),
-            method=_method(solver),
-        )  # fmt: skip
-        h_next = jnp.where(sol.h > 0, sol.h, h)
-        return sol.t, sol.y, sol.ys, sol.steps, sol.ok, sol.event, h_next
-
-    return segment
-
-
 def _exact_beat(params, y0, ts, solver: Solver, adjoint):
     """The exact law: segments between valve events. At an event every valve whose
     condition is < 0, and the one whose condition is least, switches (modes flip, resets
     apply), and the next segment starts there."""
     period = params.period
-    if isinstance(solver, Rodas4 | Ros34PW2):
-        segment = _rosenbrock_segment(params, ts, solver)
-    else:
-        segment = _kvaerno5_segment(params, ts, solver, adjoint)
+    segment = solver.exact_segment(params, ts, adjoint)
 
     def body(carry):
         tau, y, modes, trace, steps, segments, ok, h = carry
@@ -241,13 +125,15 @@ def beat(
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     if ts is None:
         ts = jnp.linspace(0.0, params.period, n_points)
-    elif isinstance(solver, Kvaerno5):
+    elif not solver.any_save_times:
         raise ValueError(
-            "beat(ts=...) needs a Rosenbrock integrator: Rodas4, Ros34PW2 or NativeRodas4"
+            f"beat(ts=...) with solver = {type(solver).__name__}: it saves on its own grid "
+            "only; use a Rosenbrock integrator: Rodas4, Ros34PW2 or NativeRodas4"
         )
     if valve_law == "smooth":
         smoothing = Smoothing() if smoothing is None else smoothing
-        y1, trace, steps, ok, seg = _smooth_beat(params, smoothing, y0, ts, solver, adjoint)
+        y1, trace, steps, ok = solver.smooth_beat(params, smoothing, y0, ts, adjoint)
+        seg = jnp.asarray(1)
     else:
         y1, trace, steps, ok, seg = _exact_beat(params, y0, ts, solver, adjoint)
     return Beat(y0, y1, ts, trace, steps, ok, seg, layout_of(params))

@@ -1,20 +1,36 @@
-"""How a beat is integrated: one object per integrator, tolerances as array leaves.
+"""How a beat is integrated: one object per integrator, tolerances as array leaves, and
+the integrator's own way of running a beat.
 
 `Rodas4` (`cvsjax.rosenbrock`; the default of both laws, the exact law's events located on
-its continuous extension) and `Kvaerno5` (diffrax's, events by diffrax) are equinox modules:
-pass one as `solver=` to `cvsjax.simulate`, `cvsjax.steady.steady_state`,
-`identification.fit.fit`, `identification.cohort.simulate_cohort`, ... . Their `rtol` and
-`atol` are array leaves, so a new tolerance reuses the compiled function; `max_steps` is
-static (it sizes nothing, but bounds a loop the compiler sees).
+its continuous extension), `Ros34PW2`, `NativeRodas4` (`cvsjax.native`, smooth law) and
+`Kvaerno5` (diffrax's, events by diffrax) are equinox modules: pass one as `solver=` to
+`cvsjax.simulate`, `cvsjax.steady.steady_state`, `identification.fit.fit`,
+`identification.cohort.simulate_cohort`, ... . Their `rtol` and `atol` are array leaves, so
+a new tolerance reuses the compiled function; `max_steps` is static (it sizes nothing, but
+bounds a loop the compiler sees).
+
+Each is an `Integrator`: it carries its smooth-law beat (`smooth_beat`) and its exact-law
+segment (`exact_segment`, the solve from a time to the first valve event or T), and says
+whether it has events and save times of any order. `cvsjax.integrate` runs a beat through
+these methods only; a new integrator is one subclass here.
 """
 
 from __future__ import annotations
+
+import abc
+import functools
+from typing import ClassVar
 
 import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
+
+from . import rosenbrock
+from .layout import Layout, layout_of
+from .model import event_conditions, vector_field
 
 VALVE_LAWS = ("smooth", "exact")
 
@@ -23,16 +39,74 @@ def _tolerance(x):
     return jnp.asarray(x, dtype=jnp.float64)
 
 
-class _Tolerances(eqx.Module):
-    """The fields every integrator has: `rtol`, `atol` (array leaves: a new tolerance
-    reuses the compiled function) and `max_steps` (static)."""
+@functools.cache
+def sparsity_of(layout: Layout) -> rosenbrock.Sparsity:
+    """The coloured Jacobian sparsity of a configuration (`Layout.jacobian_pattern`)."""
+    return rosenbrock.Sparsity(layout.jacobian_pattern)
+
+
+SEGMENT_H0 = 1e-6
+"""First step of a beat's first exact-law segment, as a fraction of T (Kvaerno5: of every
+segment; the Rosenbrock methods go on from the last accepted step)."""
+
+
+class Integrator(eqx.Module):
+    """An integrator of beats: the fields every one has, `rtol`, `atol` (array leaves: a new
+    tolerance reuses the compiled function) and `max_steps` (static), and its beat.
+
+    A subclass implements `smooth_beat` and `exact_segment`; `events` (False: smooth law
+    only) and `any_save_times` (False: save times must be increasing) describe it."""
 
     rtol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
     atol: jax.Array = eqx.field(converter=_tolerance, default=1e-6)
     max_steps: int = eqx.field(static=True, default=20_000)
 
+    events: ClassVar[bool] = True
+    any_save_times: ClassVar[bool] = True
 
-class Rodas4(_Tolerances):
+    @abc.abstractmethod
+    def smooth_beat(self, params, smoothing, y0, ts, adjoint):
+        """The smooth law's beat from `y0` at tau = 0 to T: (y(T), states at `ts` (m, n),
+        steps, reached T)."""
+
+    @abc.abstractmethod
+    def exact_segment(self, params, ts, adjoint):
+        """The exact law's segment function `segment(tau, y, modes, h) -> (t_end, y_end,
+        states at ts (m, n; rows outside [tau, t_end] unspecified), steps, ok, event hit,
+        next step)`: from tau to the first valve event or T."""
+
+
+class _Rosenbrock(Integrator):
+    """A `cvsjax.rosenbrock` method (its `tableau`), both valve laws."""
+
+    tableau: ClassVar[rosenbrock.Tableau]
+
+    def smooth_beat(self, params, smoothing, y0, ts, adjoint):
+        sol = rosenbrock.solve(
+            lambda t, y: vector_field(t, y, params, "smooth", smoothing), 0.0, params.period,
+            y0, ts, rtol=self.rtol, atol=self.atol, max_steps=self.max_steps,
+            sparsity=sparsity_of(layout_of(params)), method=self.tableau,
+        )  # fmt: skip
+        return sol.y, sol.ys, sol.steps, sol.ok
+
+    def exact_segment(self, params, ts, adjoint):
+        period = params.period
+        sparsity = sparsity_of(layout_of(params))
+
+        def segment(tau, y, modes, h):
+            sol = rosenbrock.solve(
+                lambda t, y: vector_field(t, y, params, "exact", None, modes), tau, period, y,
+                ts, rtol=self.rtol, atol=self.atol, max_steps=self.max_steps, h0=h,
+                sparsity=sparsity, method=self.tableau,
+                event=lambda t, y: jnp.min(event_conditions(t, y, params, modes)),
+            )  # fmt: skip
+            h_next = jnp.where(sol.h > 0, sol.h, h)
+            return sol.t, sol.y, sol.ys, sol.steps, sol.ok, sol.event, h_next
+
+        return segment
+
+
+class Rodas4(_Rosenbrock):
     """Adaptive Rodas4 (`cvsjax.rosenbrock`), both valve laws (the exact law segment by
     segment between valve events, each located on the event step's continuous extension).
 
@@ -41,8 +115,10 @@ class Rodas4(_Tolerances):
     for the exact law).
     """
 
+    tableau: ClassVar[rosenbrock.Tableau] = rosenbrock.RODAS4
 
-class Ros34PW2(_Tolerances):
+
+class Ros34PW2(_Rosenbrock):
     """ROS34PW2 (`cvsjax.rosenbrock.ROS34PW2`), a Rosenbrock-W method of order 3, both
     valve laws. Its derivatives (`jax.jvp`, `jacfwd`, the steady state's rules) are the
     forward sensitivity equations integrated with each step's own stage matrix: first
@@ -52,8 +128,39 @@ class Ros34PW2(_Tolerances):
     **Fields:** as `Rodas4`'s.
     """
 
+    tableau: ClassVar[rosenbrock.Tableau] = rosenbrock.ROS34PW2
 
-class NativeRodas4(_Tolerances):
+
+@jax.custom_jvp
+def _native_beat(params, smoothing, y0, ts, solver):
+    """`NativeRodas4`'s beat (`cvsjax.native`, imported here: numba only when asked for)."""
+    try:
+        from . import native
+    except ModuleNotFoundError as err:
+        raise ModuleNotFoundError(
+            f"solver = NativeRodas4 needs numba ({err}): pip install -c constraints.txt -e "
+            "'.[native]'"
+        ) from None
+
+    return native.solve_beat(params, smoothing, y0, ts, solver.rtol, solver.atol,
+                             solver.max_steps)  # fmt: skip
+
+
+@_native_beat.defjvp
+def _native_beat_jvp(primals, tangents):
+    """The native primal; tangents of the XLA Rodas4 at the same tolerances (the JAX model
+    is the one differentiated: the two beats agree to the integrator's tolerance)."""
+    out = _native_beat(*primals)
+
+    def jax_beat(params, smoothing, y0, ts, solver):
+        return solver.jax_solver().smooth_beat(params, smoothing, y0, ts, None)[:2]
+
+    _, (dy1, dys) = jax.jvp(jax_beat, primals, tangents)
+    no_tangent = [np.zeros(jnp.shape(x), jax.dtypes.float0) for x in out[2:]]
+    return out, (dy1, dys, *no_tangent)
+
+
+class NativeRodas4(Integrator):
     """The same Rodas4, compiled to native code (`cvsjax.native`, numba; the `native`
     extra), smooth valve law only: a beat is one `jax.pure_callback`, ~4-7x faster than the
     XLA step (docs/numerics.md section 2.7). jit and vmap go through it (a vmapped batch's
@@ -64,19 +171,30 @@ class NativeRodas4(_Tolerances):
     **Fields:** as `Rodas4`'s.
     """
 
+    events: ClassVar[bool] = False
+
     def jax_solver(self) -> Rodas4:
         """The XLA `Rodas4` with these settings (the one differentiated)."""
         return Rodas4(self.rtol, self.atol, self.max_steps)
 
+    def smooth_beat(self, params, smoothing, y0, ts, adjoint):
+        return _native_beat(params, smoothing, y0, ts, self)
 
-class Kvaerno5(_Tolerances):
+    def exact_segment(self, params, ts, adjoint):
+        raise ValueError(NO_EVENTS.format(type(self).__name__))
+
+
+class Kvaerno5(Integrator):
     """diffrax's Kvaerno5 (ESDIRK, full Newton) with a PID step-size controller; the exact
     law runs it segment by segment between valve events located by diffrax
     (`cvsjax.integrate`). Slower than `Rodas4` on this model (docs/numerics.md section 2).
+    Saves at increasing times only (the beat's default grid).
 
     **Fields:** `rtol`, `atol`: controller (and Newton) tolerances; `max_steps`: steps
     allowed per solve (per event segment for the exact law).
     """
+
+    any_save_times: ClassVar[bool] = False
 
     def diffrax_solver(self):
         newton = optx.Newton(rtol=self.rtol, atol=self.atol)  # tighter never converges at 1e-9
@@ -85,9 +203,52 @@ class Kvaerno5(_Tolerances):
     def controller(self):
         return diffrax.PIDController(rtol=self.rtol, atol=self.atol)
 
+    def smooth_beat(self, params, smoothing, y0, ts, adjoint):
+        period = params.period
+        term = diffrax.ODETerm(lambda t, y, _: vector_field(t, y, params, "smooth", smoothing))
+        sol = diffrax.diffeqsolve(
+            term, self.diffrax_solver(), 0.0, period, 1e-4 * period, y0,
+            saveat=diffrax.SaveAt(ts=ts), stepsize_controller=self.controller(),
+            max_steps=self.max_steps, throw=False, adjoint=adjoint,
+        )  # fmt: skip
+        ok = sol.result == diffrax.RESULTS.successful
+        return sol.ys[-1], sol.ys, sol.stats["num_steps"], ok
 
-Solver = Rodas4 | Ros34PW2 | NativeRodas4 | Kvaerno5
-"""The integrators a beat accepts."""
+    def exact_segment(self, params, ts, adjoint):
+        period = params.period
+        term = diffrax.ODETerm(lambda t, y, modes: vector_field(t, y, params, "exact", None, modes))
+        event = diffrax.Event(
+            lambda t, y, args, **_: jnp.min(event_conditions(t, y, params, args)),
+            root_finder=optx.Bisection(rtol=1e-12, atol=1e-9, flip=True),  # decreasing;
+            # an explicit flip skips the bracket check that batched dead lanes (vmap) would
+            # fail
+            direction=False,
+        )
+        integrator, controller = self.diffrax_solver(), self.controller()
+
+        def segment(tau, y, modes, h):
+            sol = diffrax.diffeqsolve(
+                term, integrator, tau, period, SEGMENT_H0 * period, y, args=modes,
+                saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=jnp.clip(ts, tau, period)),
+                                            diffrax.SubSaveAt(t1=True)]),
+                stepsize_controller=controller, event=event, max_steps=self.max_steps,
+                throw=False, adjoint=adjoint,
+            )  # fmt: skip
+            hit = sol.result == diffrax.RESULTS.event_occurred
+            ok = hit | (sol.result == diffrax.RESULTS.successful)
+            return sol.ts[1][0], sol.ys[1][0], sol.ys[0], sol.stats["num_steps"], ok, hit, h
+
+        return segment
+
+
+NO_EVENTS = (
+    "solver = {} runs the smooth valve law only (it has no events): use cvsjax.Rodas4(...) "
+    "for the exact law"
+)
+
+Solver = Integrator
+"""The integrators a beat accepts: any `Integrator` (`Rodas4`, `Ros34PW2`, `NativeRodas4`,
+`Kvaerno5`)."""
 
 INTEGRATORS = {"rodas4": Rodas4, "native": NativeRodas4}
 """The integrators a command line or a sweep config names (`--integrator`, `integrator =`)."""
@@ -116,16 +277,13 @@ def resolve(solver: Solver | None, valve_law: str) -> Solver:
     if solver is None:
         return default_solver(valve_law)
     check_valve_law(valve_law)
-    if not isinstance(solver, Solver):
+    if not isinstance(solver, Integrator):
         raise ValueError(
-            f"solver = {solver!r}: expected cvsjax.Rodas4(...), cvsjax.Ros34PW2(...), "
-            "cvsjax.NativeRodas4(...) or cvsjax.Kvaerno5(...)"
+            f"solver = {solver!r}: expected a cvsjax.solver.Integrator: cvsjax.Rodas4(...), "
+            "cvsjax.Ros34PW2(...), cvsjax.NativeRodas4(...) or cvsjax.Kvaerno5(...)"
         )
-    if valve_law == "exact" and isinstance(solver, NativeRodas4):
-        raise ValueError(
-            "solver = NativeRodas4 runs the smooth valve law only (it has no events): use "
-            "cvsjax.Rodas4(...) for the exact law"
-        )
+    if valve_law == "exact" and not solver.events:
+        raise ValueError(NO_EVENTS.format(type(solver).__name__))
     return solver
 
 
@@ -135,5 +293,6 @@ def with_tolerance(solver: Solver, rtol, atol=None) -> Solver:
     return eqx.tree_at(lambda s: (s.rtol, s.atol), solver, (_tolerance(rtol), _tolerance(atol)))
 
 
-__all__ = ["Rodas4", "Ros34PW2", "NativeRodas4", "Kvaerno5", "Solver", "default_solver", "resolve",
-           "with_tolerance", "VALVE_LAWS", "INTEGRATORS", "named"]  # fmt: skip
+__all__ = ["Integrator", "Rodas4", "Ros34PW2", "NativeRodas4", "Kvaerno5", "Solver",
+           "default_solver", "resolve", "with_tolerance", "VALVE_LAWS", "INTEGRATORS", "named",
+           "sparsity_of", "SEGMENT_H0"]  # fmt: skip

@@ -12,10 +12,10 @@ from configurations import ONE_PER_CONFIGURATION, slow_beyond
 
 import cvsjax
 from cvsjax import rosenbrock
-from cvsjax.integrate import _sparsity
 from cvsjax.layout import layout_of
 from cvsjax.model import modes_from_state, vector_field
 from cvsjax.smoothing import Smoothing
+from cvsjax.solver import sparsity_of as _sparsity
 
 
 @functools.cache

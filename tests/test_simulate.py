@@ -201,3 +201,27 @@ def test_a_new_tolerance_does_not_recompile():
 def test_a_solver_that_is_not_an_integrator_is_refused():
     with pytest.raises(ValueError, match=r"solver = 'rodas4'.*cvsjax.Rodas4"):
         cvsjax.simulate(cvsjax.preset("imi"), valve_law="exact", solver="rodas4")
+
+
+def test_an_integrator_carries_its_beat():
+    """An `Integrator` without its beat functions cannot be made; one without events is
+    refused for the exact law by its own flag, before anything is traced."""
+    from cvsjax.solver import Integrator
+
+    class Incomplete(Integrator):
+        pass
+
+    with pytest.raises(TypeError, match="abstract"):
+        Incomplete()
+
+    class SmoothOnly(Integrator):
+        events = False
+
+        def smooth_beat(self, params, smoothing, y0, ts, adjoint):
+            raise AssertionError("not run")
+
+        def exact_segment(self, params, ts, adjoint):
+            raise AssertionError("not run")
+
+    with pytest.raises(ValueError, match="SmoothOnly runs the smooth valve law only"):
+        cvsjax.simulate(cvsjax.preset("imi"), valve_law="exact", solver=SmoothOnly())
