@@ -1,4 +1,4 @@
-"""Speed benchmark of cohorts: a 1024-member sweep (the issue's example config), after compile.
+"""Speed benchmark of cohorts: a 1024-member sweep (data/cohort_imi.toml, n = 1024), after compile.
 
     python benchmarks/bench_cohort.py [--n 1024] [--scipy-members 3] [--integrators ...]
 
@@ -128,7 +128,7 @@ average (1 min) at start / end: {load0:.1f} / {load1:.1f}.
 
 {chr(10).join(notes)}
 SciPy beats per member {", ".join(map(str, scipy_beats))}.
-Target of issue 16: under 20 s after compile: {"; ".join(verdicts)}.
+Target: under 20 s after compile: {"; ".join(verdicts)}.
 """
     print(text)
     update_section("cohort", text)

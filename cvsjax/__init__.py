@@ -52,7 +52,7 @@ def compilation_cache_dir() -> str | None:
     """The folder of JAX's persistent compilation cache as cvsjax sets it, or None (off).
 
     A fresh process then loads the model's compiled functions from disk instead of
-    compiling them again (the second `cvsjax simulate` or `fit` of a session). Results do
+    compiling them again (a second `cvsjax simulate` or `fit`, each its own process). Results do
     not depend on it: a cached executable is the one the compiler would build."""
     chosen = _os.environ.get(CACHE_ENV)
     if chosen is not None:

@@ -259,7 +259,7 @@ def _fill_saves(ts_sorted, ys, saved, advance, t_end, value):
     Returns (ys, saved)."""
     m = ts_sorted.shape[0]
     # a few (the steady-state loop's 2): one masked update, no loop; the window's loop made
-    # an IMI steady state ~7 % slower (0.31 s against 0.29 s, one core, session 16)
+    # an IMI steady state ~7 % slower (0.31 s against 0.29 s, one core of a 2-core Xeon)
     if m <= SAVE_WINDOW:
         due = advance & (jnp.arange(m) >= saved) & (ts_sorted <= t_end)
         return jnp.where(due[:, None], jax.vmap(value)(ts_sorted), ys), saved + jnp.sum(due)

@@ -1,6 +1,6 @@
 """With and without a measured A wave: which valve and atrial parameters can be recovered?
 
-The clinical question of the paper's next step (issue 15): at the `imi_atria` point, the
+The clinical question of the paper's next step (active atria): at the `imi_atria` point, the
 local identifiability (`identification.identifiability`, 2 % noise, 500 Hz, one beat) of
 the atrial and mitral parameters and the LV elastance from P_lv, P_la (or P_pu), Q_mt and
 A_mt (or echo alone: Q_mt and A_mt), with Q_mt's A wave measured or left out

@@ -1,4 +1,4 @@
-"""Shared fixtures: float64 first, and steady states computed once per session; the
+"""Shared fixtures: float64 first, and steady states computed once per test run; the
 compiled-executable guard that keeps one long pytest process under Linux's map limit."""
 
 import jax

@@ -1,7 +1,8 @@
 """The model family's figures (atrial filling, the LA loop, valve areas, a pathology against
 its baseline) and the files `cvsjax simulate` writes for each configuration.
 
-The steady states are the session's (`steady`): in the whole suite they cost nothing here.
+The steady states are the test run's shared ones (`steady`, conftest): in the whole suite they
+cost nothing here.
 """
 
 import numpy as np
@@ -66,7 +67,7 @@ def test_the_paper_presets_have_no_family_figures(steady, tmp_path):
 
 @pytest.fixture
 def cached_simulate(steady, monkeypatch):
-    """`cvsjax.simulate` answering with the session's steady state of the preset whose
+    """`cvsjax.simulate` answering with the shared steady state (conftest) of the preset whose
     parameters it is given (the CLI's arguments are simulate's defaults: the same result)."""
     real = cvsjax.simulate
 

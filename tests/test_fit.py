@@ -102,7 +102,7 @@ def test_fit_figure_is_written(clean_fit, tmp_path):
 @pytest.mark.parametrize("patient", ["imi_a_noisy", "imi_b_noisy"])
 def test_noisy_fit_intervals_cover_the_truth(patient):
     """2 % noise: the 95 % interval holds the truth (allowing one miss in ten over the
-    patients is the issue's criterion; per patient we allow one of six), and a parameter
+    patients is the criterion; per patient we allow one of six), and a parameter
     reported to better than +-10 % is within 5 % of the truth."""
     from identification.fit import fit
 

@@ -134,7 +134,7 @@ def test_ift_gradient_equals_the_derivative_of_a_long_brute_force_run(steady):
 
 # The model family (MODEL.md 11), per new configuration: an atrial parameter and a
 # non-mitral one (a venous connection's; the aortic aperture's Ks). Steady states by the
-# compiled Anderson loop of the session's steady states (tol 1e-10: no new compilation,
+# compiled Anderson loop of the shared steady states (conftest; tol 1e-10: no new compilation,
 # ~5-15 s each, where Newton shooting costs minutes); one metric each, one compilation of
 # the IFT. Amax_av would be a poor choice: with the scaled R/L form (Aref = Amax) the
 # aperture equations depend on A / Amax only, so Amax_av moves nothing but eps's share

@@ -53,8 +53,8 @@ PAPER_POINTS = 201
 def paper_metrics():
     """The metrics of healthy and imi (exact law) on the stored samples: the operating
     point's reference and the check that the paper's metrics did not change (one compile).
-    On Kvaerno5, the exact law's integrator when they were stored (Rodas4 since session 13:
-    within its tolerance, tests/test_reference.py)."""
+    On Kvaerno5, the exact law's integrator in the code that stored them (the default is
+    Rodas4: within its tolerance, tests/test_reference.py)."""
     return {name: cvsjax.metrics(cvsjax.simulate(cvsjax.preset(name), valve_law="exact",
                                                  n_points=PAPER_POINTS, throw=True,
                                                  solver=cvsjax.Kvaerno5()))
@@ -111,8 +111,8 @@ def test_the_metric_list_follows_the_configuration():
 
 
 def test_the_paper_presets_metrics_are_as_stored_before_the_family(paper_metrics):
-    """healthy and imi (exact law, 201 samples) give the metrics stored from the code before
-    issue 15 (tests/data/presets_before_issue15.json) to round-off."""
+    """healthy and imi (exact law, 201 samples) give the metrics stored from the code without
+    the model family (tests/data/presets_before_issue15.json) to round-off."""
     stored = json.load(open(os.path.join(HERE, "data", "presets_before_issue15.json")))
     for name, m in paper_metrics.items():
         assert tuple(m) == SECTION_10 and not m.notes

@@ -1,13 +1,13 @@
-"""The paper's four presets are unchanged by the model family (issue 15): their steady
-states, traces and metrics equal those stored from the code before it, to the
-integrator's tolerance (tests/data/presets_before_issue15.json, written by
+"""The paper's four presets are unchanged by the model family: their steady states, traces
+and metrics equal those stored from the code of commit 40a4916, which has no model family, to
+the integrator's tolerance (tests/data/presets_before_issue15.json, written by
 tests/data/store_presets_before_issue15.py with
 `cvsjax.simulate(p, valve_law=law, n_points=201)`). The exact law's were stored on Kvaerno5,
-its integrator then (Rodas4 since session 13, tests/test_reference.py), and are compared on
-it.
+that code's integrator for it (the default is Rodas4, tests/test_reference.py), and are
+compared on it.
 
-Not to round-off: on the machine that stored them they agreed to 1e-12, but another CPU
-rounds differently (session 15's Xeon with AVX-512), which moves a step-size decision now
+Not to round-off: on the machine that stored them they agree to 1e-12, but another CPU
+rounds differently (an Intel Xeon with AVX-512), which moves a step-size decision now
 and then. There the steady states differed by up to 1.7e-7 relative, P_lv by 6.4e-6 mmHg,
 Q_mt by 2.3e-4 ml/s, A_mt by 3.4e-8 cm^2 and the metrics by 1.7e-6 relative (t_Q_mt_peak),
 with the same beats. The bounds below are ~10x those, and still far below what a change of
@@ -38,9 +38,9 @@ def stored():
 
 
 def _on_stored_grid(sol):
-    """The Solution on the stored grid: the session's steady states are sampled at 1001
-    points, every fifth of which is one of the stored 201 (the steady state itself does not
-    depend on the sampling)."""
+    """The Solution on the stored grid: the test run's shared steady states (conftest) are
+    sampled at 1001 points, every fifth of which is one of the stored 201 (the steady state
+    itself does not depend on the sampling)."""
     t = np.linspace(0.0, float(sol.params.period), 201)
     np.testing.assert_allclose(sol.t[::5], t, rtol=0, atol=1e-15)
     traces = {k: v[::5] for k, v in sol.traces.items()}

@@ -1,4 +1,4 @@
-"""A measured patient as it comes (issue 14): several devices on their own clocks, irregular
+"""A measured patient as it comes: several devices on their own clocks, irregular
 beats with an ectopic one, transducer drift, missing samples, Doppler velocity. Checked
 against what the synthetic patient was made with (its truth.json), not against the code's
 own output: the beats against the known beat times, the clock offset against the true
@@ -151,7 +151,7 @@ def test_baselines_are_linear_least_squares_and_projected_off(patient_dir):
 
 
 def test_coarse_sampling_is_refused_naming_the_rate(tmp_path):
-    """The issue's case: 8 samples per beat, no sidecar (so no stated heart rate)."""
+    """The coarse case: 8 samples per beat, no sidecar (so no stated heart rate)."""
     data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
     coarse = tmp_path / "coarse.csv"
     keep = slice(None, None, 62)  # 500 Hz -> ~8 samples per beat

@@ -38,8 +38,8 @@ def _jacobians(layout, coloured, law="smooth"):
 
 @pytest.fixture(scope="module")
 def beats(steady):
-    """Per preset: (params, save times, states) of its smooth-law steady beat (the
-    session's), every fifth of the 1001 samples."""
+    """Per preset: (params, save times, states) of its smooth-law steady beat (the test
+    run's shared one, conftest), every fifth of the 1001 samples."""
 
     def get(name):
         sol = steady(name, "smooth")

@@ -17,9 +17,10 @@ AT_THE_NOISE_FLOOR = {("healthy_dynamic_valves", "smooth")}
 tolerance (docs/numerics.md 3.3): the aperture velocities dA_av and dA_pv of the closing
 semilunar valves at the beat's start (0.07-0.2 cm^2/s) carry the integrator's absolute error
 (~1e-6 cm^2/s), 1e-5 in the measure's 0.01 cm^2/s scale. Anderson then stalls near 1e-5 and
-the brute-force fallback ends it (51 beats in all, measured on this session's Xeon; on an
-earlier machine Anderson alone converged within 40). A per-state atol in the measure's
-units (1e-8 for areas and their velocities) converged in 12 beats (numerics 3.3)."""
+the brute-force fallback ends it (51 beats in all, measured on a 2-core Intel Xeon with
+AVX-512; on another machine's round-off Anderson alone converges within 40). A per-state
+atol in the measure's units (1e-8 for areas and their velocities) converged in 12 beats
+(numerics 3.3)."""
 
 
 @pytest.mark.parametrize("preset", slow_beyond(ONE_PER_CONFIGURATION))
@@ -137,7 +138,7 @@ def test_smooth_law_matches_exact_law(steady, preset):
 
 # healthy_dynamic_valves is left out: at 8x the default widths its smooth tricuspid
 # aperture goes below zero (nonphysical, A_tc = -0.004 cm^2 at t = 0.42 s), so the sequence
-# 8x, 2x, 0.5x cannot be run there (issue 15's note; the fragility of that preset's smooth law)
+# 8x, 2x, 0.5x cannot be run there (the fragility of that preset's smooth law, docs/calibration.md)
 @pytest.mark.parametrize("preset", slow_beyond(("imi",), ("imi", "imi_atria")))
 def test_disagreement_shrinks_with_the_widths(steady, preset):
     """Per configuration with a Paeme mitral (the paper's; with active atria): the smooth

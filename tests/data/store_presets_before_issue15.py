@@ -1,4 +1,8 @@
-"""Store today's presets' steady states (before issue 15) for the bit-for-bit test."""
+"""Write the presets' steady states, traces and metrics (both valve laws) to
+tests/data/presets_before_issue15.json, the reference of tests/test_presets_unchanged.py.
+
+That file holds the presets' steady states stored before the model family was added (this
+script run at commit 40a4916); run on other code, it overwrites that reference."""
 
 import json
 
