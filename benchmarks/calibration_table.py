@@ -22,6 +22,7 @@ from cvsjax import targets  # noqa: E402
 from cvsjax.files import atomic_write_text  # noqa: E402
 from cvsjax.metrics import aperture_kinetics  # noqa: E402
 from cvsjax.options import VALVES  # noqa: E402
+from cvsjax.valves import law_of  # noqa: E402
 
 PRESETS = ("healthy_atria", "imi_atria", "healthy_dynamic_valves")
 DOC = os.path.join(ROOT, "docs", "calibration.md")
@@ -41,7 +42,7 @@ def kinetics_table(sols) -> str:
     for name, sol in sols.items():
         m = cvsjax.metrics(sol)
         for v in VALVES[1:]:
-            if sol.params.valve_model(v) != "aperture":
+            if not law_of(sol.params, v).moving_area:
                 continue
             k = aperture_kinetics(sol.t, sol.traces, sol.params, v)
             lines.append(f"| {name} | {v} | {1e3 * k['opening']:.1f} | {1e3 * k['closing']:.1f} "

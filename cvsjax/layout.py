@@ -27,6 +27,9 @@ BASE_STATES = (
 )  # fmt: skip
 """The 12 states of the paper's model (section 2); the mitral's A_mt, dA_mt are states of
 every configuration (0 and unused for a Heaviside mitral valve)."""
+CARRIED_MITRAL_LAW = "aperture"
+"""The law whose states (A_mt, dA_mt) and Jacobian rows the mitral has in every
+configuration (the paper's layout)."""
 ATRIAL_STATES = ("V_la", "V_ra")
 ELIMINATED = "V_pu"
 """The volume the constraint eliminates: V_pu = V_total - the other volumes."""
@@ -130,7 +133,9 @@ class Layout:
         """Reduced coordinates that no beat moves: A_mt, dA_mt of a Heaviside mitral valve
         (carried, unused). The beat map has eigenvalue 1 along them, so a fixed point is
         not unique there and its derivative is taken as 0 (`pin_unmoved`)."""
-        if self.models[VALVES.index("mt")] == "aperture":
+        from .valves import VALVE_MODEL_TYPES
+
+        if VALVE_MODEL_TYPES[self.models[VALVES.index("mt")]].extra_states("mt"):
             return ()
         return tuple(self.keep.index(self.idx[n]) for n in ("A_mt", "dA_mt"))
 
@@ -162,9 +167,9 @@ class Layout:
     def jacobian_pattern(self) -> np.ndarray:
         """Which entries of [df/dt, df/dy] can be nonzero (n, n + 1), from the equations: a
         volume's rate on its connections' flows (a valve's flow state, a resistance's two
-        pressures); a valve's rows as its model says (the mitral's always the aperture's,
-        as in the paper's layout). Checked against the dense Jacobian per configuration
-        (tests/test_equations.py)."""
+        pressures); a valve's rows as its model says (the mitral's always those of
+        `CARRIED_MITRAL_LAW`, as in the paper's layout). Checked against the dense Jacobian
+        per configuration (tests/test_equations.py)."""
         from .valves import VALVE_MODEL_TYPES
 
         def of(*chambers):
@@ -178,7 +183,7 @@ class Layout:
             ]
         for valve, model in zip(VALVES, self.models):
             c = self.valve_connection[valve]
-            law = VALVE_MODEL_TYPES["aperture" if valve == "mt" else model]
+            law = VALVE_MODEL_TYPES[CARRIED_MITRAL_LAW if valve == "mt" else model]
             rows.update(law.jacobian_rows(valve, of(c.up, c.down)))
         columns = ("t", *self.names)
         pattern = np.zeros((self.n, len(columns)), bool)

@@ -15,7 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .layout import layout_of
+from .model import SIGNAL_UNITS
 from .options import VALVES, valve_parameter
+from .valves import VALVE_MODEL_TYPES, law_of
 
 _PAPER_UNITS = {
     "EDV": "ml", "ESV": "ml", "SV": "ml", "EF": "-", "SV_forward": "ml", "CO": "l/min",
@@ -56,7 +58,7 @@ VALVE_WAVEFORM_METRICS = tuple(n for n in VALVE_METRICS if n.startswith("regurgi
 
 
 def _has_valve_metrics(params) -> bool:
-    return params.atria == "active" or any(params.valve_model(v) == "aperture" for v in VALVES[1:])
+    return params.atria == "active" or any(law_of(params, v).moving_area for v in VALVES[1:])
 
 
 def metric_names(params) -> tuple[str, ...]:
@@ -79,10 +81,11 @@ def _trapezoid(t, f):
 
 
 def _backflow(traces, params, valve):
-    """max(-Q_v, 0) [ml/s] of an aperture valve; 0 for a Smith valve (the chambers see
-    max(Q_v, 0), whatever the sign of the smooth law's Q_v state)."""
+    """max(-Q_v, 0) [ml/s] of a valve whose law lets the chambers see backflow (the
+    aperture's); 0 for the others (a Smith valve's chambers see max(Q_v, 0), whatever the
+    sign of the smooth law's Q_v state)."""
     q = traces[f"Q_{valve}"]
-    return jnp.maximum(-q, 0.0) if params.valve_model(valve) == "aperture" else 0.0 * q
+    return jnp.maximum(-q, 0.0) if law_of(params, valve).backflow else 0.0 * q
 
 
 def waveform_metrics(t, traces, params):
@@ -232,15 +235,11 @@ def _tolerances(params, valve_law, smoothing):
 
 def _valve_state(tr, params, valve, tolerances):
     """(closed mask, distance to closure, dP [mmHg]) of `valve` on the samples: closed
-    while dP <= 0 and Q <= 0 (Smith) or A <= dc (aperture, the freeze), within the
-    tolerances of `_tolerances`."""
+    while dP <= 0 and the law's `closed_distance` <= 0 (Smith: Q <= 0; aperture: A <= dc,
+    the freeze), within the tolerances of `_tolerances`."""
     c = layout_of(params).valve_connection[valve]
     dp = tr[f"P_{c.up}"] - tr[f"P_{c.down}"]
-    q_tol, a_tol = tolerances
-    if params.valve_model(valve) == "aperture":
-        distance = tr[f"A_{valve}"] - (float(getattr(params, valve_parameter("dc", valve))) + a_tol)
-    else:
-        distance = tr[f"Q_{valve}"] - q_tol
+    distance = law_of(params, valve).closed_distance(valve, tr, params, tolerances)
     return (distance <= 0) & (dp <= 0), distance, dp
 
 
@@ -267,7 +266,7 @@ def event_signals(params) -> tuple[str, ...]:
     for v in VALVES if _has_valve_metrics(params) else ("mt", "av"):
         c = lay.valve_connection[v]
         names += [f"P_{c.up}", f"P_{c.down}", f"Q_{v}"]
-        names += [f"A_{v}"] if params.valve_model(v) == "aperture" else []
+        names += list(law_of(params, v).metric_signals(v))
     names += ["P_la"] if lay.atria else []
     return tuple(dict.fromkeys(names))
 
@@ -366,7 +365,7 @@ def event_metrics(t, traces, params, valve_law="exact", smoothing=None):
         "EDP": at("P_lv", mv_close),
         "t_Q_mt_peak": _peak_time(t, tr["Q_mt"]),
         "t_mv_open": mv_open,
-        "t_A_max": _peak_time(t, tr["A_mt"]) if params.mitral == "aperture" else np.nan,
+        "t_A_max": _peak_time(t, tr["A_mt"]) if law_of(params, "mt").moving_area else np.nan,
         "t_mv_close": mv_close,
         "pv_corners": corners,
         "t_av_open": av_open,
@@ -443,17 +442,19 @@ def aperture_kinetics(t, traces, params, valve, valve_law="exact", smoothing=Non
     }
 
 
-PHYSICAL_SIGNALS = ("V_pu", "V_lv", "V_ao", "V_vc", "V_rv", "V_pa", "V_la", "V_ra",
-                    "A_mt", "A_av", "A_tc", "A_pv")  # fmt: skip
+PHYSICAL_SIGNALS = ("V_pu", "V_lv", "V_ao", "V_vc", "V_rv", "V_pa", "V_la", "V_ra") + tuple(
+    dict.fromkeys(n for law in VALVE_MODEL_TYPES.values() for v in VALVES
+                  for n in law.range_signals(v))
+)  # fmt: skip
 """The signals whose range `physical` may check (those of a configuration: its volumes and
-its aperture valves' areas, `physical_signals`)."""
+its valve laws' `range_signals`, `physical_signals`)."""
 
 
 def physical_signals(params) -> tuple[str, ...]:
-    """The signals `physical` checks: every chamber volume of the layout and the area of
-    each aperture valve."""
-    areas = tuple(f"A_{v}" for v in VALVES if params.valve_model(v) == "aperture")
-    return layout_of(params).volumes + areas
+    """The signals `physical` checks: every chamber volume of the layout and each valve
+    law's `range_signals` (an aperture's area)."""
+    ranged = tuple(n for v in VALVES for n in law_of(params, v).range_signals(v))
+    return layout_of(params).volumes + ranged
 
 
 def extremes(t, traces, names=None, xp=np):
@@ -469,41 +470,43 @@ def extremes(t, traces, names=None, xp=np):
 
 
 AMAX_SLACK = 1e-9
-"""Relative round-off allowed above Amax before an aperture counts as nonphysical."""
+"""Relative round-off allowed above a law's high bound (an aperture's Amax) before a state
+counts as nonphysical."""
 
 
-def _areas(params):
-    """(A_v, its Amax) of each aperture valve."""
-    return [(f"A_{v}", getattr(params, valve_parameter("Amax", v)))
-            for v in VALVES if params.valve_model(v) == "aperture"]  # fmt: skip
+def _ranges(params):
+    """The valve laws' `physical_ranges`: (signal, low, high, what high is)."""
+    return [r for v in VALVES for r in law_of(params, v).physical_ranges(v, params)]
 
 
 def physical(ranges, params):
     """Whether a beat is physical, from `extremes` (traceable, with `xp=jax.numpy`): every
-    chamber volume of the layout > 0 ml and each aperture valve's area within [0, its
-    Amax] [cm^2]."""
+    chamber volume of the layout > 0 ml and each valve law's `physical_ranges` kept (an
+    aperture's area within [0, its Amax] [cm^2])."""
     volumes = layout_of(params).volumes
     ok = jnp.all(jnp.stack([jnp.asarray(ranges[name][0]) > 0 for name in volumes]), axis=0)
-    for name, amax in _areas(params):
+    for name, low_bound, high_bound, _ in _ranges(params):
         low, high = jnp.asarray(ranges[name][0]), jnp.asarray(ranges[name][2])
-        ok = ok & (low >= 0) & (high <= amax * (1 + AMAX_SLACK))
+        ok = ok & (low >= low_bound) & (high <= high_bound * (1 + AMAX_SLACK))
     return ok
 
 
 def nonphysical_detail(ranges, params) -> str:
     """Why a beat is not `physical` ('' if it is), from `extremes`: a chamber volume <= 0
-    ml, or an aperture below 0 or above its Amax [cm^2]."""
+    ml, or a valve law's state outside its `physical_ranges` (an aperture below 0 or above
+    its Amax [cm^2])."""
     for name in layout_of(params).volumes:
         low, t_low = (float(v) for v in ranges[name][:2])
         if not low > 0:
             return f"{name} = {low:.4g} ml <= 0 at t = {t_low:.3f} s"
-    for name, amax in _areas(params):
+    for name, low_bound, high_bound, what in _ranges(params):
         low, t_low, high, t_high = (float(v) for v in ranges[name])
-        amax = float(amax)
-        if low < 0:
-            return f"{name} = {low:.4g} cm^2 < 0 at t = {t_low:.3f} s"
-        if high > amax * (1 + AMAX_SLACK):
-            return f"{name} = {high:.4g} cm^2 > Amax = {amax:.4g} at t = {t_high:.3f} s"
+        low_bound, high_bound, unit = float(low_bound), float(high_bound), SIGNAL_UNITS[name]
+        if low < low_bound:
+            return f"{name} = {low:.4g} {unit} < {low_bound:g} at t = {t_low:.3f} s"
+        if high > high_bound * (1 + AMAX_SLACK):
+            return (f"{name} = {high:.4g} {unit} > {what} = {high_bound:.4g} at "
+                    f"t = {t_high:.3f} s")  # fmt: skip
     return ""
 
 

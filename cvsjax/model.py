@@ -45,9 +45,9 @@ SIGNAL_UNITS = {
     # active atria (section 11.2)
     "P_la": "mmHg", "P_ra": "mmHg", "V_la": "ml", "V_ra": "ml", "Q_pula": "ml/s",
     "Q_vcra": "ml/s", "e_a": "-",
-    # aperture law on the other valves (section 11.3)
-    "A_av": "cm^2", "dA_av": "cm^2/s", "A_tc": "cm^2", "dA_tc": "cm^2/s",
-    "A_pv": "cm^2", "dA_pv": "cm^2/s",
+    # the valve laws' own states on the other valves (the aperture's: section 11.3)
+    **{n: u for law in valves.VALVE_MODEL_TYPES.values() for v in VALVES[1:]
+       for n, u in law.signals(v).items()},
 }  # fmt: skip
 """Every signal of any configuration and its unit."""
 SIGNAL_NAMES = tuple(SIGNAL_UNITS)[: tuple(SIGNAL_UNITS).index("P_la")]
@@ -104,7 +104,7 @@ def pressure_drops(s, params):
 
 
 def _valve_models(params):
-    return [valves.VALVE_MODEL_TYPES[params.valve_model(v)] for v in VALVES]
+    return [valves.law_of(params, v) for v in VALVES]
 
 
 def vector_field(

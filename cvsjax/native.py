@@ -9,7 +9,7 @@ here, behind `jax.pure_callback`, and the JAX model stays the source of truth:
 tests/test_native.py checks this right-hand side against cvsjax's on every configuration
 (1e-11), and the native beat and steady state against the JAX ones.
 
-It is written from cvsjax's equations (cvsjax/model.py, heart.py, valves.py, smoothing.py,
+It is written from cvsjax's equations (cvsjax/model.py, heart.py, valves/, smoothing.py,
 layout.py; the smooth surrogates are cvsjax's, not MODEL.md's) and does not call them:
 parameters are the flat dict of `Parameters.to_dict()` (`Model`) or, traced, packed by
 `pack`; the smoothing widths are `cvsjax.Smoothing`'s fields. Every configuration of
@@ -89,7 +89,11 @@ ATRIAL_START = {"V_la": ("V_pu", 40.0), "V_ra": ("V_vc", 40.0)}
 
 
 def _model(params: dict, option: str) -> int:
-    return 1 if params.get(option, "heaviside") == "aperture" else 0
+    """The native code of the law an option names (`ValveLaw.native_code`; default Smith's)."""
+    from .valves import VALVE_MODEL_TYPES, SmithValve
+
+    law = VALVE_MODEL_TYPES.get(params.get(option, SmithValve.name), SmithValve)
+    return law.native_code
 
 
 def state_names(params: dict) -> tuple[str, ...]:

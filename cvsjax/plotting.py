@@ -11,6 +11,7 @@ from matplotlib.figure import Figure
 from .files import atomic_write
 from .metrics import event_metrics
 from .options import VALVE_OPTIONS, VALVES, valve_parameter
+from .valves import law_of
 
 # The paper's convention: reference red dotted, new model blue solid.
 REFERENCE_STYLE = dict(color="tab:red", linestyle=":", linewidth=2.0)
@@ -36,13 +37,10 @@ def aperture_trace(sol) -> np.ndarray:
 
 
 def valve_area(sol, valve) -> np.ndarray:
-    """A_v [cm^2] of valve `valve` (mt, av, tc, pv) over the beat; for a Smith (Heaviside)
-    valve its open/closed state: its Amax (`Amax`, `Amax_av`, ...) while it carries flow
-    (Q_v > 1e-6 ml/s), else 0."""
-    if sol.params.valve_model(valve) == "aperture":
-        return sol[f"A_{valve}"]
-    amax = float(getattr(sol.params, valve_parameter("Amax", valve)))
-    return np.where(sol[f"Q_{valve}"] > 1e-6, amax, 0.0)
+    """A_v [cm^2] of valve `valve` (mt, av, tc, pv) over the beat, as its law draws it
+    (`ValveLaw.area`): an aperture's A_v; a Smith (Heaviside) valve's open/closed state,
+    its Amax (`Amax`, `Amax_av`, ...) while it carries flow (Q_v > 1e-6 ml/s), else 0."""
+    return law_of(sol.params, valve).area(valve, sol, sol.params)
 
 
 def _pair(sol_ref, sol_new, labels, title, ylabel, xlabel, series):
@@ -293,15 +291,16 @@ def valve_areas(sol, title=None):
     idx, x = _cyclic(sol, start)
     fig, axes = new_figure(4, 1, sharex=True, figsize=(7.6, 7.2))
     for ax, valve in zip(axes, VALVES):
-        dynamic = sol.params.valve_model(valve) == "aperture"
+        law = law_of(sol.params, valve)
+        dynamic = law.moving_area
         area = valve_area(sol, valve)[idx]
         ax.plot(x, area, color="tab:blue" if dynamic else "tab:grey", linewidth=1.6)
         if dynamic:
             ax.fill_between(x, 0, area, color="tab:blue", alpha=0.08, linewidth=0)
         else:
             ax.fill_between(x, 0, area, color="tab:grey", alpha=0.15, linewidth=0, step="mid")
-        law = "aperture law (dynamic)" if dynamic else "Smith law: Amax while it carries flow"
-        ax.set_title(f"{VALVE_OPTIONS[valve]} ({valve}): {law}", fontsize=9, loc="left")
+        ax.set_title(f"{VALVE_OPTIONS[valve]} ({valve}): {law.description}", fontsize=9,
+                     loc="left")  # fmt: skip
         dc = float(getattr(sol.params, valve_parameter("dc", valve)))
         if dynamic and dc > 0:
             ax.axhline(dc, color="tab:red", linestyle=":", linewidth=1.0)
@@ -364,7 +363,7 @@ def family_figures(sol, out_dir, title="") -> list[str]:
         marks = filling_marks(sol)
         figures["atria.png"] = atrial_filling(sol, f"{prefix}atrial filling", marks)
         figures["la_pv_loop.png"] = la_pv_loop(sol, f"{prefix}LA pressure-volume loop", marks)
-    if p.atria == "active" or any(p.valve_model(v) == "aperture" for v in VALVES[1:]):
+    if p.atria == "active" or any(law_of(p, v).moving_area for v in VALVES[1:]):
         figures["valve_areas.png"] = valve_areas(sol, f"{prefix}valve areas")
     for name, fig in figures.items():
         save_figure(fig, os.path.join(out_dir, name))

@@ -13,6 +13,7 @@ import math
 from typing import NamedTuple
 
 from .metrics import aperture_kinetics, event_metrics, metrics
+from .valves import law_of
 
 
 class Target(NamedTuple):
@@ -80,7 +81,7 @@ def target_values(solution, m=None) -> dict[str, float]:
         "t_mv_close - t_A_peak": _wrapped(m["t_mv_close"] - events["t_A_peak"], period),
         "t_av_open - t_mv_close": (events["t_av_open"] - m["t_mv_close"]) % period,
     }
-    if params.aortic == "aperture":
+    if law_of(params, "av").moving_area:
         kinetics = aperture_kinetics(solution.t, solution.traces, params, "av",
                                      solution.valve_law, solution.smoothing)  # fmt: skip
         values.update({"aortic opening time": kinetics["opening"],
@@ -112,7 +113,8 @@ def target_table(solution, reference) -> list[dict]:
     m = metrics(solution)
     values = target_values(solution, m)
     rows = []
-    for t in TARGETS + (AORTIC_TARGETS if solution.params.aortic == "aperture" else ()):
+    moving = law_of(solution.params, "av").moving_area
+    for t in TARGETS + (AORTIC_TARGETS if moving else ()):
         value = values[t.quantity]
         rows.append(dict(quantity=t.quantity, target=_range(t.low, t.high, t.unit),
                          value=value, unit=t.unit, met=_met(value, t.low, t.high)))  # fmt: skip

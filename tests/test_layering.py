@@ -5,6 +5,7 @@ the modules it imports (read from the source with `ast`; no JAX, a second or two
 import ast
 import glob
 import os
+import re
 import subprocess
 import sys
 
@@ -125,3 +126,26 @@ def test_identification_uses_only_the_extension_api():
              if name not in api.get(module, ())]  # fmt: skip
     assert not found, "\n".join(found)
     assert "cvsjax.steady" in api and "steady_state" in api["cvsjax.steady"]  # the block read
+
+
+COMPONENT_NAMES = r"""["'](aperture|heaviside|smith)["']"""
+COMPARISON = re.compile(rf"(==|!=)\s*{COMPONENT_NAMES}|{COMPONENT_NAMES}\s*(==|!=)|"
+                        rf"{COMPONENT_NAMES}\s+if\b")  # fmt: skip
+COMPONENT_MODULES = ("cvsjax/valves/",)
+"""Where a valve law's name may be compared: its own module (the tests' independent
+reference implementation and the tests themselves name laws as users do)."""
+
+
+def test_valve_laws_are_asked_not_named():
+    """Outside the valve-law modules, no code compares a law's name: it asks the law
+    (`cvsjax.valves.law_of(params, valve)` and its facts)."""
+    hits = []
+    for folder in ("cvsjax", "identification", "benchmarks"):
+        for path in sorted(glob.glob(os.path.join(ROOT, folder, "**", "*.py"), recursive=True)):
+            here = os.path.relpath(path, ROOT)
+            if here.startswith(COMPONENT_MODULES):
+                continue
+            for k, line in enumerate(open(path), 1):
+                if COMPARISON.search(line.split("#")[0]):
+                    hits.append(f"{here}:{k}: {line.strip()}")
+    assert not hits, "a valve law compared by name:\n" + "\n".join(hits)

@@ -1,43 +1,20 @@
-"""Valve models: Smith's "open on pressure, close on flow" and the Paeme aperture, on any valve.
-
-Both share one code path: a model supplies the gate and the positive part, exactly
-(event-driven modes, hard max) or smoothly (`smoothing` surrogates). A valve model is a
-class with the methods of `SmithValve` registered in `VALVE_MODEL_TYPES`: its states,
-derivatives, exact-law mode, event and reset, and Jacobian rows; `cvsjax.layout` and
-`cvsjax.model` take everything else from there.
-"""
+"""What every valve law shares: the protocol `ValveLaw`, a valve's parameters, the area
+regularisation and the unit factors."""
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
-from .options import APERTURE_PARAMETERS, valve_parameter
-from .smoothing import or_gate, positive_part, step
+from ..options import APERTURE_PARAMETERS, valve_parameter
 
 PA_PER_MMHG = 133.322
 """1 mmHg in Pa."""
 SI_PER_MMHG_S_PER_ML = 1.33322e8
 """1 mmHg s/ml in Pa s/m^3 (also 1 mmHg s^2/ml in Pa s^2/m^3)."""
 CM2_TO_M2 = 1e-4
-
-
-def smith_flow_rate(dp, q, resistance, inertance, gate):
-    """dQ/dt = gate (dP - R Q) / L [ml/s^2] of a valve with inertance."""
-    return gate * (dp - resistance * q) / inertance
-
-
-def smith_gate_smooth(dp, q, smoothing):
-    """Smooth H(dP > 0 or Q > 0)."""
-    return or_gate(step(dp, smoothing.pressure), step(q, smoothing.flow))
-
-
-def smith_flow_seen(q, law, smoothing):
-    """The flow a chamber sees through a gated valve: max(Q, 0) [ml/s]."""
-    if law == "exact":
-        return jnp.maximum(q, 0.0)
-    return positive_part(q, smoothing.flow)
 
 
 def regularised_area(area, params):
@@ -66,56 +43,25 @@ def valve_parameters(params, valve: str) -> ValveParameters:
     return ValveParameters(getattr(params, f"R_{valve}"), getattr(params, f"L_{valve}"), *aperture)
 
 
-def aperture_resistance_inertance(area, vp: ValveParameters, params, valve: str = "mt"):
-    """R(A) [mmHg s/ml] and L(A) [mmHg s^2/ml] of an aperture valve (docs/model.md section
-    7.4): form `scaled`, R = R0 (Amax / (A + eps))^2, L = L0 Amax / (A + eps); the
-    `poiseuille` form of `params.rl_form` applies to the mitral only."""
-    a = regularised_area(area, params)
-    if params.rl_form == "scaled" or valve != "mt":
-        return vp.R * (vp.Amax / a) ** 2, vp.L * vp.Amax / a
-    a_si = a * CM2_TO_M2
-    r = 8.0 * jnp.pi * params.mu * params.l_mt / a_si**2 / SI_PER_MMHG_S_PER_ML
-    ell = params.rho * params.l_mt / a_si / SI_PER_MMHG_S_PER_ML
-    return r, ell
+class ValveLaw:
+    """A valve law: everything the rest of the model asks of the law on one valve. Every
+    method takes the valve (mt, av, tc, pv) first; a law is a class of static methods,
+    registered by name in `cvsjax.valves.VALVE_MODEL_TYPES`.
 
+    Its states and equations: `extra_states` (states beyond the flow Q_v), `signals`
+    (those states' units), `derivatives` (rates, and the flow the chambers see), the exact
+    law's `mode`, `event` and `switch`, `jacobian_rows`. Its facts for the tools:
+    `moving_area` (the area A_v is a state: metrics, figures and targets of the valve's
+    motion), `description` (a figure panel's title), `closed_distance` (a valve's closure
+    test), `area` (its area curve for figures), `physical_ranges` (what a physical steady
+    state keeps), `metric_signals`, `backflow` (the chambers see Q_v < 0), and
+    `native_code` (the law's number in `cvsjax.native`)."""
 
-def mitral_resistance_inertance(area, params):
-    """`aperture_resistance_inertance` of the mitral valve."""
-    return aperture_resistance_inertance(area, valve_parameters(params, "mt"), params)
-
-
-def aperture_gate_smooth(dp, area, vp: ValveParameters, smoothing):
-    """Smooth H(dP > 0 or A > dc), the A step centred `offset` widths above dc."""
-    centre = vp.dc + smoothing.offset * smoothing.area
-    return or_gate(step(dp, smoothing.pressure), step(area - centre, smoothing.area))
-
-
-def aperture_acceleration(dp, area, d_area, vp: ValveParameters):
-    """omega^2 (Amax - A) Ks dP_Pa - 2 D omega dA - omega^2 A [cm^2/s^2]."""
-    w2 = vp.omega**2
-    return (
-        w2 * (vp.Amax - area) * vp.Ks * dp * PA_PER_MMHG
-        - 2.0 * vp.D * vp.omega * d_area
-        - w2 * area
-    )
-
-
-def aperture_stop_smooth(area, d_area, vp: ValveParameters, smoothing):
-    """Smooth stop at Amax [cm^2/s^2]: a deceleration v^2 / w, v = max(dA, 0), w the area
-    step's width, switched on by a step centred `offset` widths below Amax: an opening
-    aperture loses its velocity within a few widths of Amax (exact as w -> 0)."""
-    w = smoothing.area
-    near = step(area - (vp.Amax - smoothing.offset * w), w)
-    return near * positive_part(d_area, 1e-2 * smoothing.flow) ** 2 / w
-
-
-AREA_EVENT_SCALE = 100.0
-"""mmHg per cm^2 when the aperture's area and pressure conditions are compared."""
-
-
-class SmithValve:
-    """Smith's law: dQ/dt = g (dP - R Q) / L, g = H(dP > 0 or Q > 0), the chambers see
-    max(Q, 0); in the exact law a closing valve sets Q to 0 (docs/model.md section 6)."""
+    name: str
+    description: str
+    native_code: int
+    moving_area: bool = False
+    backflow: bool = False
 
     @staticmethod
     def extra_states(valve: str) -> tuple[str, ...]:
@@ -123,103 +69,36 @@ class SmithValve:
         return ()
 
     @staticmethod
-    def derivatives(valve, dp, s, vp, params, law, smoothing, mode):
-        """({state: rate}, the flow the chambers see) at signals `s`, drop `dp` [mmHg]."""
-        q = s[f"Q_{valve}"]
-        gate = mode if law == "exact" else smith_gate_smooth(dp, q, smoothing)
-        return {f"Q_{valve}": smith_flow_rate(dp, q, vp.R, vp.L, gate)}, smith_flow_seen(
-            q, law, smoothing
-        )
+    def signals(valve: str) -> dict[str, str]:
+        """The law's own signals of `valve` -> unit (its extra states)."""
+        return {}
 
     @staticmethod
-    def mode(valve, dp, s, vp):
-        """Exact law: open (True) when dP > 0 or Q > 0."""
-        return (dp > 0) | (s[f"Q_{valve}"] > 0)
+    def closed_distance(valve, traces, params, tolerances):
+        """A curve <= 0 where the valve is closed (with dP <= 0) [ml/s, or cm^2 for an
+        area law]: Q_v minus the flow tolerance (`tolerances` = (flow [ml/s], area
+        [cm^2]))."""
+        return traces[f"Q_{valve}"] - tolerances[0]
 
     @staticmethod
-    def event(valve, dp, s, vp, mode, params):
-        """> 0 while the valve keeps `mode`, <= 0 when it switches."""
-        return jnp.where(mode > 0.5, s[f"Q_{valve}"], -dp)
+    def area(valve, traces, params):
+        """The valve's area over a beat for figures [cm^2]: its Amax (`Amax`, `Amax_av`,
+        ...) while it carries flow (Q_v > 1e-6 ml/s), else 0."""
+        amax = float(getattr(params, valve_parameter("Amax", valve)))
+        return np.where(np.asarray(traces[f"Q_{valve}"]) > 1e-6, amax, 0.0)
 
     @staticmethod
-    def switch(valve, y, idx, vp, mode, switching, params):
-        """(state, mode) after an event of this valve where `switching`: the mode flips, and
-        a closing valve's flow is 0."""
-        i = idx[f"Q_{valve}"]
-        y = y.at[i].set(jnp.where(switching & (mode > 0.5), 0.0, y[i]))
-        return y, jnp.where(switching, 1.0 - mode, mode)
+    def range_signals(valve) -> tuple[str, ...]:
+        """The signals `physical_ranges` bounds."""
+        return ()
 
     @staticmethod
-    def jacobian_rows(valve, drop):
-        """Rows of the sparsity pattern: state -> what its rate depends on."""
-        return {f"Q_{valve}": [f"Q_{valve}", *drop]}
-
-
-class ApertureValve:
-    """Paeme's law on valve v: the aperture A_v a forced, damped oscillator, frozen at dc
-    while dP <= 0 and A <= dc (reset A = dc, dA = 0), R and L of the area, the flow not
-    gated (backflow allowed; docs/model.md sections 7 and 11.3). With `aperture_stop =
-    "amax"` the leaflets stop at Amax: an opening aperture that reaches it loses its
-    velocity (reset dA = 0; the oscillator's restoring force then moves it back), smoothly
-    a relaxation of the outward velocity above Amax (docs/model.md 11.5)."""
+    def physical_ranges(valve, params) -> list[tuple[str, object, object, str]]:
+        """(signal, low, high, what the high bound is) of each of `range_signals`: the range
+        the law's states keep in a physical beat (bounds inclusive; units the signal's)."""
+        return []
 
     @staticmethod
-    def extra_states(valve):
-        return (f"A_{valve}", f"dA_{valve}")
-
-    @staticmethod
-    def derivatives(valve, dp, s, vp, params, law, smoothing, mode):
-        q, area, d_area = s[f"Q_{valve}"], s[f"A_{valve}"], s[f"dA_{valve}"]
-        accel = aperture_acceleration(dp, area, d_area, vp)
-        if law == "exact":
-            gate = mode
-            dd_area = gate * accel
-        else:
-            gate = aperture_gate_smooth(dp, area, vp, smoothing)
-            dd_area = gate * accel - (1.0 - gate) * d_area / smoothing.relax
-            if params.aperture_stop == "amax":
-                dd_area = dd_area - aperture_stop_smooth(area, d_area, vp, smoothing)
-        da = gate * d_area
-        r, ell = aperture_resistance_inertance(area, vp, params, valve)
-        dq = (dp - r * q) / ell + q * da / regularised_area(area, params)
-        return {f"Q_{valve}": dq, f"A_{valve}": da, f"dA_{valve}": dd_area}, q
-
-    @staticmethod
-    def mode(valve, dp, s, vp):
-        """Exact law: moving (True) when dP > 0 or A > dc."""
-        return (dp > 0) | (s[f"A_{valve}"] > vp.dc)
-
-    @staticmethod
-    def event(valve, dp, s, vp, mode, params):
-        area = s[f"A_{valve}"]
-        moving = jnp.maximum(dp, AREA_EVENT_SCALE * (area - vp.dc))
-        if params.aperture_stop == "amax":  # and the stop, reached while opening
-            opening = s[f"dA_{valve}"] > 0
-            moving = jnp.minimum(
-                moving, jnp.where(opening, AREA_EVENT_SCALE * (vp.Amax - area), 1.0)
-            )
-        return jnp.where(mode > 0.5, moving, -dp)
-
-    @staticmethod
-    def switch(valve, y, idx, vp, mode, switching, params):
-        """A freezing aperture: A = dc, dA = 0; one at its stop (`aperture_stop`): A = Amax,
-        dA = 0, still moving; a frozen one starts to move."""
-        ia, ida = idx[f"A_{valve}"], idx[f"dA_{valve}"]
-        moving = mode > 0.5
-        stop = jnp.zeros_like(switching)
-        if params.aperture_stop == "amax":
-            stop = moving & (y[ida] > 0) & (y[ia] > 0.5 * (vp.dc + vp.Amax))
-        freezing = switching & moving & ~stop
-        stopping = switching & stop
-        y = y.at[ia].set(jnp.where(freezing, vp.dc, jnp.where(stopping, vp.Amax, y[ia])))
-        y = y.at[ida].set(jnp.where(freezing | stopping, 0.0, y[ida]))
-        return y, jnp.where(switching & ~stop, 1.0 - mode, mode)
-
-    @staticmethod
-    def jacobian_rows(valve, drop):
-        a, da = f"A_{valve}", f"dA_{valve}"
-        return {f"Q_{valve}": [f"Q_{valve}", *drop, a, da], a: [a, da, *drop], da: [a, da, *drop]}
-
-
-VALVE_MODEL_TYPES = {"heaviside": SmithValve, "aperture": ApertureValve}
-"""Valve model name (the options of `cvsjax.parameters.VALVE_MODELS`) -> its class."""
+    def metric_signals(valve) -> tuple[str, ...]:
+        """Signals the valve's event metrics read beyond Q_v and its pressures."""
+        return ()

@@ -1,0 +1,51 @@
+"""Valve laws: Smith's "open on pressure, close on flow" and the Paeme aperture, on any valve.
+
+Each law is one module (`smith`, `aperture`) holding one `ValveLaw` class: its states,
+derivatives, exact-law mode, event and reset, Jacobian rows, and the facts the tools ask of
+it (signals, closure test, area curve, physical range, metric signals, native code). All
+laws share one code path: a law supplies the gate and the positive part, exactly
+(event-driven modes, hard max) or smoothly (`smoothing` surrogates). A new law is a new
+module registered in `VALVE_MODEL_TYPES`; `cvsjax.layout`, `cvsjax.model`,
+`cvsjax.metrics`, `cvsjax.plotting` and `cvsjax.targets` ask the law through `law_of`.
+"""
+
+from __future__ import annotations
+
+from ._law import (
+    CM2_TO_M2,
+    PA_PER_MMHG,
+    SI_PER_MMHG_S_PER_ML,
+    ValveLaw,
+    ValveParameters,
+    regularised_area,
+    valve_parameters,
+)
+from .aperture import (
+    AREA_EVENT_SCALE,
+    ApertureValve,
+    aperture_acceleration,
+    aperture_gate_smooth,
+    aperture_resistance_inertance,
+    aperture_stop_smooth,
+    mitral_resistance_inertance,
+)
+from .smith import SmithValve, smith_flow_rate, smith_flow_seen, smith_gate_smooth
+
+VALVE_MODEL_TYPES: dict[str, type[ValveLaw]] = {
+    law.name: law for law in (SmithValve, ApertureValve)
+}
+"""Valve model name (the options of `cvsjax.options.VALVE_MODELS`) -> its law."""
+
+
+def law_of(params, valve: str) -> type[ValveLaw]:
+    """The `ValveLaw` of `valve` (mt, av, tc, pv) in `params`' configuration."""
+    return VALVE_MODEL_TYPES[params.valve_model(valve)]
+
+
+__all__ = [
+    "AREA_EVENT_SCALE", "CM2_TO_M2", "PA_PER_MMHG", "SI_PER_MMHG_S_PER_ML", "ApertureValve",
+    "SmithValve", "VALVE_MODEL_TYPES", "ValveLaw", "ValveParameters", "aperture_acceleration",
+    "aperture_gate_smooth", "aperture_resistance_inertance", "aperture_stop_smooth", "law_of",
+    "mitral_resistance_inertance", "regularised_area", "smith_flow_rate", "smith_flow_seen",
+    "smith_gate_smooth", "valve_parameters",
+]  # fmt: skip

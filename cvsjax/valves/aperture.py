@@ -1,0 +1,165 @@
+"""Paeme's aperture law: the valve's area a forced, damped oscillator (docs/model.md
+sections 7 and 11.3)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..options import valve_parameter
+from ..smoothing import or_gate, positive_part, step
+from ._law import (
+    CM2_TO_M2,
+    PA_PER_MMHG,
+    SI_PER_MMHG_S_PER_ML,
+    ValveLaw,
+    ValveParameters,
+    regularised_area,
+    valve_parameters,
+)
+
+
+def aperture_resistance_inertance(area, vp: ValveParameters, params, valve: str = "mt"):
+    """R(A) [mmHg s/ml] and L(A) [mmHg s^2/ml] of an aperture valve (docs/model.md section
+    7.4): form `scaled`, R = R0 (Amax / (A + eps))^2, L = L0 Amax / (A + eps); the
+    `poiseuille` form of `params.rl_form` applies to the mitral only."""
+    a = regularised_area(area, params)
+    if params.rl_form == "scaled" or valve != "mt":
+        return vp.R * (vp.Amax / a) ** 2, vp.L * vp.Amax / a
+    a_si = a * CM2_TO_M2
+    r = 8.0 * jnp.pi * params.mu * params.l_mt / a_si**2 / SI_PER_MMHG_S_PER_ML
+    ell = params.rho * params.l_mt / a_si / SI_PER_MMHG_S_PER_ML
+    return r, ell
+
+
+def mitral_resistance_inertance(area, params):
+    """`aperture_resistance_inertance` of the mitral valve."""
+    return aperture_resistance_inertance(area, valve_parameters(params, "mt"), params)
+
+
+def aperture_gate_smooth(dp, area, vp: ValveParameters, smoothing):
+    """Smooth H(dP > 0 or A > dc), the A step centred `offset` widths above dc."""
+    centre = vp.dc + smoothing.offset * smoothing.area
+    return or_gate(step(dp, smoothing.pressure), step(area - centre, smoothing.area))
+
+
+def aperture_acceleration(dp, area, d_area, vp: ValveParameters):
+    """omega^2 (Amax - A) Ks dP_Pa - 2 D omega dA - omega^2 A [cm^2/s^2]."""
+    w2 = vp.omega**2
+    return (
+        w2 * (vp.Amax - area) * vp.Ks * dp * PA_PER_MMHG
+        - 2.0 * vp.D * vp.omega * d_area
+        - w2 * area
+    )
+
+
+def aperture_stop_smooth(area, d_area, vp: ValveParameters, smoothing):
+    """Smooth stop at Amax [cm^2/s^2]: a deceleration v^2 / w, v = max(dA, 0), w the area
+    step's width, switched on by a step centred `offset` widths below Amax: an opening
+    aperture loses its velocity within a few widths of Amax (exact as w -> 0)."""
+    w = smoothing.area
+    near = step(area - (vp.Amax - smoothing.offset * w), w)
+    return near * positive_part(d_area, 1e-2 * smoothing.flow) ** 2 / w
+
+
+AREA_EVENT_SCALE = 100.0
+"""mmHg per cm^2 when the aperture's area and pressure conditions are compared."""
+
+
+class ApertureValve(ValveLaw):
+    """Paeme's law on valve v: the aperture A_v a forced, damped oscillator, frozen at dc
+    while dP <= 0 and A <= dc (reset A = dc, dA = 0), R and L of the area, the flow not
+    gated (backflow allowed; docs/model.md sections 7 and 11.3). With `aperture_stop =
+    "amax"` the leaflets stop at Amax: an opening aperture that reaches it loses its
+    velocity (reset dA = 0; the oscillator's restoring force then moves it back), smoothly
+    a relaxation of the outward velocity above Amax (docs/model.md 11.5)."""
+
+    name = "aperture"
+    description = "aperture law (dynamic)"
+    native_code = 1
+    moving_area = True
+    backflow = True
+
+    @staticmethod
+    def signals(valve):
+        return {f"A_{valve}": "cm^2", f"dA_{valve}": "cm^2/s"}
+
+    @staticmethod
+    def closed_distance(valve, traces, params, tolerances):
+        """A_v minus (dc + the area tolerance): the aperture frozen at its closure defect."""
+        dc = float(getattr(params, valve_parameter("dc", valve)))
+        return traces[f"A_{valve}"] - (dc + tolerances[1])
+
+    @staticmethod
+    def area(valve, traces, params):
+        return np.asarray(traces[f"A_{valve}"])
+
+    @staticmethod
+    def range_signals(valve):
+        return (f"A_{valve}",)
+
+    @staticmethod
+    def physical_ranges(valve, params):
+        """The area within [0, Amax_v] [cm^2]."""
+        return [(f"A_{valve}", 0.0, getattr(params, valve_parameter("Amax", valve)), "Amax")]
+
+    @staticmethod
+    def metric_signals(valve):
+        return (f"A_{valve}",)
+
+    @staticmethod
+    def extra_states(valve):
+        return (f"A_{valve}", f"dA_{valve}")
+
+    @staticmethod
+    def derivatives(valve, dp, s, vp, params, law, smoothing, mode):
+        q, area, d_area = s[f"Q_{valve}"], s[f"A_{valve}"], s[f"dA_{valve}"]
+        accel = aperture_acceleration(dp, area, d_area, vp)
+        if law == "exact":
+            gate = mode
+            dd_area = gate * accel
+        else:
+            gate = aperture_gate_smooth(dp, area, vp, smoothing)
+            dd_area = gate * accel - (1.0 - gate) * d_area / smoothing.relax
+            if params.aperture_stop == "amax":
+                dd_area = dd_area - aperture_stop_smooth(area, d_area, vp, smoothing)
+        da = gate * d_area
+        r, ell = aperture_resistance_inertance(area, vp, params, valve)
+        dq = (dp - r * q) / ell + q * da / regularised_area(area, params)
+        return {f"Q_{valve}": dq, f"A_{valve}": da, f"dA_{valve}": dd_area}, q
+
+    @staticmethod
+    def mode(valve, dp, s, vp):
+        """Exact law: moving (True) when dP > 0 or A > dc."""
+        return (dp > 0) | (s[f"A_{valve}"] > vp.dc)
+
+    @staticmethod
+    def event(valve, dp, s, vp, mode, params):
+        area = s[f"A_{valve}"]
+        moving = jnp.maximum(dp, AREA_EVENT_SCALE * (area - vp.dc))
+        if params.aperture_stop == "amax":  # and the stop, reached while opening
+            opening = s[f"dA_{valve}"] > 0
+            moving = jnp.minimum(
+                moving, jnp.where(opening, AREA_EVENT_SCALE * (vp.Amax - area), 1.0)
+            )
+        return jnp.where(mode > 0.5, moving, -dp)
+
+    @staticmethod
+    def switch(valve, y, idx, vp, mode, switching, params):
+        """A freezing aperture: A = dc, dA = 0; one at its stop (`aperture_stop`): A = Amax,
+        dA = 0, still moving; a frozen one starts to move."""
+        ia, ida = idx[f"A_{valve}"], idx[f"dA_{valve}"]
+        moving = mode > 0.5
+        stop = jnp.zeros_like(switching)
+        if params.aperture_stop == "amax":
+            stop = moving & (y[ida] > 0) & (y[ia] > 0.5 * (vp.dc + vp.Amax))
+        freezing = switching & moving & ~stop
+        stopping = switching & stop
+        y = y.at[ia].set(jnp.where(freezing, vp.dc, jnp.where(stopping, vp.Amax, y[ia])))
+        y = y.at[ida].set(jnp.where(freezing | stopping, 0.0, y[ida]))
+        return y, jnp.where(switching & ~stop, 1.0 - mode, mode)
+
+    @staticmethod
+    def jacobian_rows(valve, drop):
+        a, da = f"A_{valve}", f"dA_{valve}"
+        return {f"Q_{valve}": [f"Q_{valve}", *drop, a, da], a: [a, da, *drop], da: [a, da, *drop]}
