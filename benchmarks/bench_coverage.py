@@ -75,18 +75,13 @@ def draw_patient(k: int, params, priors, folder: str):
     raise RuntimeError(f"patient {k}: 20 draws from the prior failed")
 
 
-def run_patient(k: int, args, params, priors) -> dict:
-    truth, data, rejected = draw_patient(k, params, priors, args.out)
-    t0 = time.perf_counter()
-    ckpt = os.path.join(args.out, f"patient_{k:02d}.checkpoint.npz")
-    result = posterior(data, params, SIX, priors=priors, chains=args.chains, warmup=args.warmup,
-                       draws=args.draws, seed=k, checkpoint=ckpt, resume=os.path.exists(ckpt),
-                       progress=True)  # fmt: skip
+def posterior_outcome(result, truth: dict, t0: float) -> dict:
+    """A NUTS run's outcome against `truth` (the six parameters' values): time since `t0`,
+    leapfrog steps, divergences, the lowest bulk ESS and highest R-hat of the six, and per
+    parameter its central 50 % and 90 % intervals and whether they hold the truth."""
     table = result.summary()
     out = {
-        "patient": k,
         "truth": truth,
-        "rejected_draws": rejected,
         "seconds": time.perf_counter() - t0,
         "leapfrog_steps_per_draw": float(np.mean(result.chains.n_steps)),
         "divergences": result.divergences,
@@ -103,6 +98,17 @@ def run_patient(k: int, args, params, priors) -> dict:
             lo, hi = np.quantile(x, [(1 - p) / 2, (1 + p) / 2])
             out["intervals"][n][str(p)] = [float(lo), float(hi)]
             out["inside"][n][str(p)] = bool(lo <= truth[n] <= hi)
+    return out
+
+
+def run_patient(k: int, args, params, priors) -> dict:
+    truth, data, rejected = draw_patient(k, params, priors, args.out)
+    t0 = time.perf_counter()
+    ckpt = os.path.join(args.out, f"patient_{k:02d}.checkpoint.npz")
+    result = posterior(data, params, SIX, priors=priors, chains=args.chains, warmup=args.warmup,
+                       draws=args.draws, seed=k, checkpoint=ckpt, resume=os.path.exists(ckpt),
+                       progress=True)  # fmt: skip
+    out = {"patient": k, "rejected_draws": rejected, **posterior_outcome(result, truth, t0)}
     atomic_write_text(os.path.join(args.out, f"outcome_{k:02d}.json"),
                       json.dumps(out, indent=2) + "\n")  # fmt: skip
     for f in (ckpt, ckpt + ".fit.npz"):

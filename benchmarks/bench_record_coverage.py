@@ -2,7 +2,7 @@
 and how often a correct model passes the residual-structure test.
 
     python benchmarks/bench_record_coverage.py [--records 10] [--out results/record_coverage]
-        [--fit-start false]
+        [--fit-start false] [--nuts 3 --chains 2 --warmup 20 --draws 50] [--core 1]
 
 Record k (seed k): the six parameters of the README's fit drawn from the coverage study's
 prior (`bench_coverage.study_priors`), a 12 s recording made by `cvsjax synth` with the
@@ -15,6 +15,11 @@ residuals should pass the structure test (lag-1 autocorrelation below
 `identification.results.STRUCTURE_LIMIT`) on at least 95 % of the records. Each record's
 outcome is saved in OUT as it finishes: a rerun skips the records done. Writes the
 "record_coverage" section of benchmarks/RESULTS.md from every record in OUT.
+
+`--nuts N`: then `cvsjax posterior`'s steps on records 0..N-1 (the fit again, and NUTS under
+the study's prior, the distribution the truths were drawn from, so a calibrated posterior
+holds the truth in its central p interval with probability p), each checkpointed in OUT and
+resumed by a rerun; writes the section "record_coverage_nuts".
 """
 
 from __future__ import annotations
@@ -32,13 +37,15 @@ from scipy import stats
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
+from _cores import pin_after_start  # noqa: E402
 from _results import update_section  # noqa: E402
-from bench_coverage import SIX, study_priors  # noqa: E402
+from bench_coverage import SIX, binomial_range, posterior_outcome, study_priors  # noqa: E402
 
 import cvsjax  # noqa: E402
 from cvsjax.files import atomic_write_text  # noqa: E402
 from cvsjax.patient import load_patient  # noqa: E402
 from identification.fit import fit  # noqa: E402
+from identification.posterior import posterior  # noqa: E402
 from identification.results import STRUCTURE_LIMIT  # noqa: E402
 from identification.synth import parse_source, write_synthetic_patient  # noqa: E402
 
@@ -92,9 +99,20 @@ def fitted_row(k: int, folder: str, truth: dict, fit_start: bool = True) -> dict
     }  # fmt: skip
 
 
-def saved_rows(out: str, run, n: int, what: str = "record") -> list[dict]:
-    """Rows 0..n-1 of `run(k, out)`, each saved in OUT as it finishes (a rerun skips the
-    rows done), then every row saved in OUT."""
+def fit_line(row: dict) -> str:
+    return (f"{row['result']}, {row['seconds']:.0f} s, max |z| "
+            f"{max(abs(v) for v in row['z'].values()):.2f}, max lag-1 "
+            f"{max(row['lag1'].values()):.3f}")  # fmt: skip
+
+
+def nuts_line(row: dict) -> str:
+    return (f"{row['seconds'] / 60:.0f} min, R-hat {row['max_r_hat']:.3f}, inside 90 %: "
+            f"{sum(v['0.9'] for v in row['inside'].values())}/6")  # fmt: skip
+
+
+def saved_rows(out: str, run, n: int, what: str = "record", describe=fit_line) -> list[dict]:
+    """Rows 0..n-1 of `run(k, out)`, each saved in OUT as `{what}_{k}.json` as it finishes
+    and printed by `describe` (a rerun skips the rows done), then every such row in OUT."""
     os.makedirs(out, exist_ok=True)
     for k in range(n):
         path = os.path.join(out, f"{what}_{k}.json")
@@ -102,11 +120,69 @@ def saved_rows(out: str, run, n: int, what: str = "record") -> list[dict]:
             continue
         row = run(k, out)
         atomic_write_text(path, json.dumps(row, indent=2) + "\n")
-        print(f"{what} {k}: {row['result']}, {row['seconds']:.0f} s, max |z| "
-              f"{max(abs(v) for v in row['z'].values()):.2f}, max lag-1 "
-              f"{max(row['lag1'].values()):.3f}", flush=True)  # fmt: skip
-    return [json.loads(open(os.path.join(out, f)).read())
-            for f in sorted(os.listdir(out)) if f.endswith(".json")]  # fmt: skip
+        print(f"{what} {k}: {describe(row)}", flush=True)
+    done = [f for f in os.listdir(out) if f.startswith(f"{what}_") and f.endswith(".json")]
+    done.sort(key=lambda f: int(f[len(what) + 1 : -len(".json")]))
+    return [json.loads(open(os.path.join(out, f)).read()) for f in done]
+
+
+def run_nuts(k: int, out: str, chains: int, warmup: int, draws: int) -> dict:
+    """NUTS on record k (made by `run_record` in OUT) under the study's prior."""
+    with open(os.path.join(out, f"record_{k}.json")) as fh:
+        truth = json.load(fh)["truth"]["parameters"]
+    t0 = time.perf_counter()
+    patient = load_patient(os.path.join(out, f"record_{k}", "patient.toml"))
+    base = cvsjax.preset("imi")
+    ckpt = os.path.join(out, f"nuts_{k}.checkpoint.npz")
+    result = posterior(patient, base, SIX, priors=study_priors(base), chains=chains,
+                       warmup=warmup, draws=draws, seed=k, checkpoint=ckpt,
+                       resume=os.path.exists(ckpt), progress=True)  # fmt: skip
+    row = {"record": k, **posterior_outcome(result, truth, t0)}
+    for f in (ckpt, ckpt + ".fit.npz"):
+        if os.path.exists(f):
+            os.remove(f)
+    return row
+
+
+def nuts_section(rows: list[dict], chains: int, warmup: int, draws: int) -> list[str]:
+    """The "record_coverage_nuts" section from the NUTS rows."""
+    n = len(rows)
+    lines = [
+        "# Posterior coverage on chained recordings (`python benchmarks/"
+        f"bench_record_coverage.py --nuts {n} --chains {chains} --warmup {warmup} "
+        f"--draws {draws}`)",
+        "",
+        f"Generated on {datetime.datetime.now():%Y-%m-%d %H:%M} (2-core machine): records 0.."
+        f"{n - 1} of the section record_coverage (the same files), `cvsjax posterior`'s steps "
+        f"under the study's prior (the distribution the truths were drawn from): the fit, then "
+        f"NUTS, {chains} chains x ({warmup} warmup + {draws} draws), the shifts and start "
+        "volumes sampled beside the six.",
+        "",
+        "| interval | parameter-records inside | share | expected | calibrated 95 % range |",
+        "|---|---|---|---|---|",
+    ]
+    for p in PROBS:
+        c = sum(r["inside"][m][str(p)] for r in rows for m in SIX)
+        lo, hi = binomial_range(6 * n, p)
+        lines.append(f"| NUTS {p:.0%} | {c} / {6 * n} | {c / (6 * n):.2f} | {p:.2f} | "
+                     f"{lo}-{hi} |")  # fmt: skip
+    lines += [
+        "",
+        "| record | min | leapfrog steps per draw | divergences | lowest bulk ESS | highest "
+        "R-hat | inside 90 % |",
+        "|---|---|---|---|---|---|---|",
+        *[
+            f"| {r['record']} | {r['seconds'] / 60:.0f} | {r['leapfrog_steps_per_draw']:.1f} | "
+            f"{r['divergences']} | {r['min_ess_bulk']:.0f} | {r['max_r_hat']:.3f} | "
+            + ", ".join(n for n in SIX if r["inside"][n]["0.9"])
+            + " |"
+            for r in rows
+        ],
+        "",
+        "The pooled range treats the parameters as independent, which they are not within a "
+        "record; chains this short carry Monte Carlo error in each interval.",
+    ]
+    return lines
 
 
 def main():
@@ -116,7 +192,18 @@ def main():
     ap.add_argument("--fit-start", choices=("true", "false"), default="true",
                     help="fit the start volumes (the default); false: the run-in's steady "
                     "state, written to the section record_coverage_run_in")  # fmt: skip
+    ap.add_argument("--nuts", type=int, default=0,
+                    help="then NUTS on records 0..N-1 (section record_coverage_nuts)")  # fmt: skip
+    ap.add_argument("--chains", type=int, default=2)
+    ap.add_argument("--warmup", type=int, default=20)
+    ap.add_argument("--draws", type=int, default=50)
+    ap.add_argument("--core", type=int, help="run on this core alone (pinned after JAX starts)")
     args = ap.parse_args()
+    if args.core is not None:
+        import jax
+
+        jax.devices()  # XLA's pool starts with every core (docs/posterior.md: Threads)
+        pin_after_start(os.getpid(), args.core)
     fit_start = args.fit_start == "true"
     rows = saved_rows(args.out, lambda k, out: run_record(k, out, fit_start), args.records)
     section = "record_coverage" if fit_start else "record_coverage_run_in"
@@ -154,10 +241,20 @@ def main():
         ],
         "",
         f"Structure test: {passed} of {len(rows)} records below the limit "
-        f"{STRUCTURE_LIMIT:g} (results: {', '.join(results)}). NUTS on these records: not run",
-        "(a chained record's leapfrog step is a forward-mode Jacobian of ~2 s: hours a record).",
+        f"{STRUCTURE_LIMIT:g} (results: {', '.join(results)}). NUTS on records of these: the "
+        "section record_coverage_nuts.",
     ]
     update_section(section, "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    if not args.nuts:
+        return
+
+    def run(k, out):
+        return run_nuts(k, out, args.chains, args.warmup, args.draws)
+
+    nuts = saved_rows(args.out, run, args.nuts, what="nuts", describe=nuts_line)
+    lines = nuts_section(nuts, args.chains, args.warmup, args.draws)
+    update_section("record_coverage_nuts", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
