@@ -98,8 +98,8 @@ class Layout:
         """State names in order."""
         from .valves import VALVE_MODEL_TYPES
 
-        extra = [n for v, m in zip(VALVES, self.models) if v != "mt"
-                 for n in VALVE_MODEL_TYPES[m].extra_states(v)]  # fmt: skip
+        extra = [n for v, m in zip(VALVES, self.models)
+                 for n in VALVE_MODEL_TYPES[m].extra_states(v) if n not in BASE_STATES]  # fmt: skip
         return BASE_STATES + (ATRIAL_STATES if self.atria else ()) + tuple(extra)
 
     @property
@@ -135,7 +135,7 @@ class Layout:
         not unique there and its derivative is taken as 0 (`pin_unmoved`)."""
         from .valves import VALVE_MODEL_TYPES
 
-        if VALVE_MODEL_TYPES[self.models[VALVES.index("mt")]].extra_states("mt"):
+        if "A_mt" in VALVE_MODEL_TYPES[self.models[VALVES.index("mt")]].extra_states("mt"):
             return ()
         return tuple(self.keep.index(self.idx[n]) for n in ("A_mt", "dA_mt"))
 
@@ -183,8 +183,13 @@ class Layout:
             ]
         for valve, model in zip(VALVES, self.models):
             c = self.valve_connection[valve]
-            law = VALVE_MODEL_TYPES[CARRIED_MITRAL_LAW if valve == "mt" else model]
-            rows.update(law.jacobian_rows(valve, of(c.up, c.down)))
+            drop = of(c.up, c.down)
+            law = VALVE_MODEL_TYPES[model]
+            if valve == "mt":  # the carried A_mt, dA_mt; the law's rows if it adds states
+                rows.update(VALVE_MODEL_TYPES[CARRIED_MITRAL_LAW].jacobian_rows(valve, drop))
+                if set(law.extra_states(valve)) <= set(BASE_STATES):
+                    continue
+            rows.update(law.jacobian_rows(valve, drop))
         columns = ("t", *self.names)
         pattern = np.zeros((self.n, len(columns)), bool)
         for name, deps in rows.items():

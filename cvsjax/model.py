@@ -45,8 +45,8 @@ SIGNAL_UNITS = {
     # active atria (section 11.2)
     "P_la": "mmHg", "P_ra": "mmHg", "V_la": "ml", "V_ra": "ml", "Q_pula": "ml/s",
     "Q_vcra": "ml/s", "e_a": "-",
-    # the valve laws' own states on the other valves (the aperture's: section 11.3)
-    **{n: u for law in valves.VALVE_MODEL_TYPES.values() for v in VALVES[1:]
+    # the valve laws' own signals (the aperture's on the other valves: section 11.3)
+    **{n: u for law in valves.VALVE_MODEL_TYPES.values() for v in VALVES
        for n, u in law.signals(v).items()},
 }  # fmt: skip
 """Every signal of any configuration and its unit."""
@@ -56,11 +56,11 @@ ATRIAL_SIGNALS = ("P_la", "P_ra", "V_la", "V_ra", "Q_pula", "Q_vcra", "e_a")
 
 
 def signal_names(params) -> tuple[str, ...]:
-    """The signals of `params`' configuration: `SIGNAL_NAMES`, then the atria's, then the
-    other aperture valves' areas."""
-    lay = layout_of(params)
-    extra = ATRIAL_SIGNALS if lay.atria else ()
-    return SIGNAL_NAMES + extra + tuple(n for n in lay.names if n not in BASE_STATES + extra)
+    """The signals of `params`' configuration: `SIGNAL_NAMES`, then the atria's, then each
+    valve law's own (`ValveLaw.signals`: the other aperture valves' areas)."""
+    extra = ATRIAL_SIGNALS if layout_of(params).atria else ()
+    own = (n for v in VALVES for n in valves.law_of(params, v).signals(v))
+    return SIGNAL_NAMES + extra + tuple(dict.fromkeys(n for n in own if n not in SIGNAL_NAMES))
 
 
 def signals(tau, y: Float[Array, "... n"], params) -> dict[str, Float[Array, "..."]]:
@@ -77,8 +77,10 @@ def signals(tau, y: Float[Array, "... n"], params) -> dict[str, Float[Array, "..
         e=e, P_lv=p_lv, P_rv=p_rv, V_spt=v_spt, P_peri=p_peri, P_ao=p_ao, P_vc=p_vc,
         P_pa=p_pa, P_pu=p_pu,
         Q_sys=(p_ao - p_vc) / params.R_sys, Q_pul=(p_pa - p_pu) / params.R_pul,
-        v_mt=s["Q_mt"] / valves.regularised_area(s["A_mt"], params),
     )  # fmt: skip
+    for v in VALVES:
+        s.update(valves.law_of(params, v).derived_signals(v, s, params))
+    s["v_mt"] = s["Q_mt"] / valves.regularised_area(s["A_mt"], params)
     if lay.atria:
         e_a = atrial_activation(tau, params)
         p_la = atrial_pressure(s["V_la"], e_a, params, "la")

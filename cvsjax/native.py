@@ -93,6 +93,11 @@ def _model(params: dict, option: str) -> int:
     from .valves import VALVE_MODEL_TYPES, SmithValve
 
     law = VALVE_MODEL_TYPES.get(params.get(option, SmithValve.name), SmithValve)
+    if law.native_code is None:
+        raise ValueError(
+            f"{option} = {law.name!r}: the native kernel (NativeRodas4, integrator native) "
+            "does not cover this valve law; use cvsjax.Rodas4(...) (integrator rodas4)"
+        )
     return law.native_code
 
 

@@ -5,10 +5,8 @@ The vocabulary only, below everything that uses it (`cvsjax.parameters` holds th
 
 from __future__ import annotations
 
-VALVE_MODELS = ("heaviside", "aperture")
-"""Valve models: Smith's "open on pressure, close on flow" law, or the aperture law."""
-MITRAL_MODELS = VALVE_MODELS
 VALVE_MODEL_ALIASES = {"smith": "heaviside"}
+"""Other names of valve laws (the laws themselves: `cvsjax.valves.VALVE_MODEL_TYPES`)."""
 ATRIA = ("none", "active")
 RL_FORMS = ("scaled", "poiseuille")
 APERTURE_STOPS = ("none", "amax")
@@ -17,13 +15,11 @@ VALVES = ("mt", "av", "tc", "pv")
 """The four valves, in the order of the exact law's modes and events."""
 VALVE_OPTIONS = {"mt": "mitral", "av": "aortic", "tc": "tricuspid", "pv": "pulmonary"}
 """The option that sets each valve's model."""
-OPTIONS: dict[str, tuple[str, ...]] = {
-    "mitral": VALVE_MODELS, "aortic": VALVE_MODELS, "tricuspid": VALVE_MODELS,
-    "pulmonary": VALVE_MODELS, "atria": ATRIA, "rl_form": RL_FORMS,
-    "aperture_stop": APERTURE_STOPS,
+OTHER_OPTIONS: dict[str, tuple[str, ...]] = {
+    "atria": ATRIA, "rl_form": RL_FORMS, "aperture_stop": APERTURE_STOPS,
 }  # fmt: skip
-"""Options (static fields, strings) -> their values; set like parameters (`with_values`,
-`--set atria=active`, JSON files, sweep configs)."""
+"""The options other than a valve's law -> their values (all options: `cvsjax.parameters.
+OPTIONS`)."""
 APERTURE_PARAMETERS = ("Ks", "omega", "D", "Amax", "dc")
 
 

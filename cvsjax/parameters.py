@@ -33,15 +33,24 @@ from .options import (  # noqa: F401  (re-exported: the options belong to the pa
     APERTURE_PARAMETERS,
     APERTURE_STOPS,
     ATRIA,
-    MITRAL_MODELS,
-    OPTIONS,
+    OTHER_OPTIONS,
     RL_FORMS,
     VALVE_MODEL_ALIASES,
-    VALVE_MODELS,
     VALVE_OPTIONS,
     VALVES,
     valve_parameter,
 )
+from .valves import VALVE_MODEL_TYPES
+
+VALVE_MODELS = tuple(VALVE_MODEL_TYPES)
+"""Valve laws (the registered `cvsjax.valves.ValveLaw`s): "heaviside", Smith's "open on
+pressure, close on flow" law; "aperture", Paeme's."""
+MITRAL_MODELS = VALVE_MODELS
+OPTIONS: dict[str, tuple[str, ...]] = {
+    **{VALVE_OPTIONS[v]: VALVE_MODELS for v in VALVES}, **OTHER_OPTIONS,
+}  # fmt: skip
+"""Options (static fields, strings) -> their values; set like parameters (`with_values`,
+`--set atria=active`, JSON files, sweep configs)."""
 
 # name: (unit, lower bound, lower bound inclusive?, description)
 _POS = (0.0, False)
@@ -73,15 +82,10 @@ def _atria():
     return rows
 
 
-def _apertures():
-    rows = {}
-    for v, what in (("av", "aortic"), ("tc", "tricuspid"), ("pv", "pulmonary")):
-        rows[f"Ks_{v}"] = ("1/Pa", *_NONNEG, f"{what} aperture static gain")
-        rows[f"Amax_{v}"] = ("cm^2", *_POS, f"maximal {what} area")
-        rows[f"omega_{v}"] = ("rad/s", *_POS, f"{what} aperture eigenfrequency")
-        rows[f"D_{v}"] = ("-", *_NONNEG, f"{what} aperture damping ratio")
-        rows[f"dc_{v}"] = ("cm^2", *_NONNEG, f"{what} closure defect (must be < Amax_{v})")
-    return rows
+def _law_rows(valves) -> dict:
+    """Every registered valve law's parameter rows of `valves` (`ValveLaw.parameter_rows`)."""
+    return {n: row for v in valves for law in VALVE_MODEL_TYPES.values()
+            for n, row in law.parameter_rows(v).items()}  # fmt: skip
 
 
 FIELDS: dict[str, tuple[str, float, bool, str]] = {
@@ -108,17 +112,13 @@ FIELDS: dict[str, tuple[str, float, bool, str]] = {
     "B": ("s^-2", *_POS, "driver width"),
     "C": ("s", *_NONNEG, "driver delay"),
     "V_total": ("ml", *_POS, "total stressed blood volume"),
-    "Ks": ("1/Pa", *_NONNEG, "mitral static gain"),
-    "Amax": ("cm^2", *_POS, "maximal mitral area"),
-    "omega": ("rad/s", *_POS, "mitral eigenfrequency"),
-    "D": ("-", *_NONNEG, "mitral damping ratio"),
-    "dc": ("cm^2", *_NONNEG, "mitral closure defect (must be < Amax)"),
+    **_law_rows(["mt"]),
     "eps": ("cm^2", *_POS, "regularisation of 1/A"),
     "mu": ("Pa s", *_POS, "blood viscosity (poiseuille form)"),
     "rho": ("kg/m^3", *_POS, "blood density (poiseuille form)"),
     "l_mt": ("m", *_POS, "blood column length (poiseuille form)"),
     **_atria(),
-    **_apertures(),
+    **_law_rows(VALVES[1:]),
 }
 NAMES: tuple[str, ...] = tuple(FIELDS)
 UNITS: dict[str, str] = {k: v[0] for k, v in FIELDS.items()}
@@ -140,92 +140,8 @@ def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-class Parameters(eqx.Module):
-    """All model parameters (docs/model.md section 8), units in `cvsjax.UNITS`.
-
-    Build with `cvsjax.preset(name)`, `cvsjax.with_values` or `Parameters.from_dict`.
-    Leaves may carry a leading batch axis (cohorts). Raises `ValueError` on construction
-    for a non-finite or out-of-range value, naming the parameter, value and range.
-    """
-
-    Ees_lvf: jax.Array = _field()
-    Vd_lvf: jax.Array = _field()
-    V0_lvf: jax.Array = _field()
-    lambda_lvf: jax.Array = _field()
-    P0_lvf: jax.Array = _field()
-    Ees_rvf: jax.Array = _field()
-    Vd_rvf: jax.Array = _field()
-    V0_rvf: jax.Array = _field()
-    lambda_rvf: jax.Array = _field()
-    P0_rvf: jax.Array = _field()
-    Ees_spt: jax.Array = _field()
-    Vd_spt: jax.Array = _field()
-    V0_spt: jax.Array = _field()
-    lambda_spt: jax.Array = _field()
-    P0_spt: jax.Array = _field()
-    V0_pcd: jax.Array = _field()
-    lambda_pcd: jax.Array = _field()
-    P0_pcd: jax.Array = _field()
-    E_ao: jax.Array = _field()
-    E_vc: jax.Array = _field()
-    E_pa: jax.Array = _field()
-    E_pu: jax.Array = _field()
-    R_sys: jax.Array = _field()
-    R_pul: jax.Array = _field()
-    R_mt: jax.Array = _field()
-    R_av: jax.Array = _field()
-    R_tc: jax.Array = _field()
-    R_pv: jax.Array = _field()
-    L_mt: jax.Array = _field()
-    L_av: jax.Array = _field()
-    L_tc: jax.Array = _field()
-    L_pv: jax.Array = _field()
-    HR: jax.Array = _field()
-    P_th: jax.Array = _field()
-    B: jax.Array = _field()
-    C: jax.Array = _field()
-    V_total: jax.Array = _field()
-    Ks: jax.Array = _field()
-    Amax: jax.Array = _field()
-    omega: jax.Array = _field()
-    D: jax.Array = _field()
-    dc: jax.Array = _field()
-    eps: jax.Array = _field()
-    mu: jax.Array = _field()
-    rho: jax.Array = _field()
-    l_mt: jax.Array = _field()
-    E_act_la: jax.Array = _field()
-    E_pass_la: jax.Array = _field()
-    V0_la: jax.Array = _field()
-    E_act_ra: jax.Array = _field()
-    E_pass_ra: jax.Array = _field()
-    V0_ra: jax.Array = _field()
-    B_a: jax.Array = _field()
-    AV_delay: jax.Array = _field()
-    R_pula: jax.Array = _field()
-    R_vcra: jax.Array = _field()
-    Ks_av: jax.Array = _field()
-    Amax_av: jax.Array = _field()
-    omega_av: jax.Array = _field()
-    D_av: jax.Array = _field()
-    dc_av: jax.Array = _field()
-    Ks_tc: jax.Array = _field()
-    Amax_tc: jax.Array = _field()
-    omega_tc: jax.Array = _field()
-    D_tc: jax.Array = _field()
-    dc_tc: jax.Array = _field()
-    Ks_pv: jax.Array = _field()
-    Amax_pv: jax.Array = _field()
-    omega_pv: jax.Array = _field()
-    D_pv: jax.Array = _field()
-    dc_pv: jax.Array = _field()
-    mitral: str = eqx.field(static=True, default="aperture", converter=_valve_model)
-    rl_form: str = eqx.field(static=True, default="scaled")
-    aortic: str = eqx.field(static=True, default="heaviside", converter=_valve_model)
-    tricuspid: str = eqx.field(static=True, default="heaviside", converter=_valve_model)
-    pulmonary: str = eqx.field(static=True, default="heaviside", converter=_valve_model)
-    atria: str = eqx.field(static=True, default="none")
-    aperture_stop: str = eqx.field(static=True, default="none")
+class _ParameterMethods(eqx.Module):
+    """The methods of `Parameters` (its fields are made from `FIELDS` and `OPTIONS`)."""
 
     def __check_init__(self):
         for option, choices in OPTIONS.items():
@@ -248,18 +164,8 @@ class Parameters(eqx.Module):
                     f"value in {rng}"
                 )
         for valve in VALVES:
-            dc_name, amax_name = (valve_parameter(n, valve) for n in ("dc", "Amax"))
-            dc, amax = getattr(self, dc_name), getattr(self, amax_name)
-            if not (_is_concrete(dc) and _is_concrete(amax)):
-                continue
-            dc_a, amax_a = np.broadcast_arrays(np.asarray(dc), np.asarray(amax))
-            bad = dc_a >= amax_a
-            if bad.any():
-                i = int(np.argmax(bad.ravel()))
-                raise ValueError(
-                    f"parameter {dc_name} = {float(dc_a.flat[i])!r} [cm^2] is invalid: "
-                    f"expected 0 <= {dc_name} < {amax_name} = {float(amax_a.flat[i])!r}"
-                )
+            for law in VALVE_MODEL_TYPES.values():
+                law.check(valve, self)
 
     @property
     def period(self) -> jax.Array:
@@ -296,6 +202,38 @@ class Parameters(eqx.Module):
                 raise ValueError(f"missing parameters (and no base preset): {', '.join(missing)}")
             return cls(**values, **options)
         return dataclasses.replace(base, **values, **options)
+
+
+OPTION_DEFAULTS = {"mitral": "aperture", "rl_form": "scaled", "aortic": "heaviside",
+                   "tricuspid": "heaviside", "pulmonary": "heaviside", "atria": "none",
+                   "aperture_stop": "none"}  # fmt: skip
+"""Each option's default (a `Parameters` built without it)."""
+
+
+def _parameters_class():
+    """`Parameters`: one float64 array field per name of `FIELDS`, then the options
+    (static; the valve options read "smith" as "heaviside")."""
+    annotations, namespace = {}, {}
+    for name in NAMES:
+        annotations[name] = jax.Array
+        namespace[name] = _field()
+    for option in OPTIONS:
+        annotations[option] = str
+        converter = _valve_model if option in VALVE_OPTIONS.values() else (lambda x: x)
+        namespace[option] = eqx.field(static=True, default=OPTION_DEFAULTS[option],
+                                      converter=converter)  # fmt: skip
+    namespace.update(__annotations__=annotations, __module__=__name__, __qualname__="Parameters",
+                     __doc__=PARAMETERS_DOC)  # fmt: skip
+    return type("Parameters", (_ParameterMethods,), namespace)
+
+
+PARAMETERS_DOC = """All model parameters (docs/model.md section 8), units in `cvsjax.UNITS`.
+
+    Build with `cvsjax.preset(name)`, `cvsjax.with_values` or `Parameters.from_dict`.
+    Leaves may carry a leading batch axis (cohorts). Raises `ValueError` on construction
+    for a non-finite or out-of-range value, naming the parameter, value and range.
+    """
+Parameters = _parameters_class()
 
 
 def suggest(name: str, valid) -> str:
@@ -369,11 +307,6 @@ _HEALTHY = {
     "B": 80.0,
     "C": 0.27,
     "V_total": 1500.0,
-    "Ks": 0.05,
-    "Amax": 1.1,
-    "omega": 30.0,
-    "D": 10.0,
-    "dc": 0.0,
     "eps": 1e-4,
     "mu": 0.004,
     "rho": 1060.0,
@@ -389,20 +322,14 @@ _HEALTHY = {
     "AV_delay": 0.25,
     "R_pula": 0.024,
     "R_vcra": 0.01,
-    # the aperture law on the other valves (section 11.3; unused while they are Smith's),
-    # calibrated to 11.4 (docs/calibration.md): the semilunar valves a faster, lower-gain
-    # leaflet than the mitral's (aortic: rapid opening 25 ms, closing 37 ms, 1.8 % closing
-    # backflow; the pulmonary twice the gain for its lower gradients); the tricuspid, the
-    # other atrioventricular valve, the mitral's values (Paeme 2011)
+    # every valve law's parameters of every valve (unused where the valve has another law;
+    # the mitral aperture's are the paper's, section 8): `ValveLaw.defaults`
     **{
-        f"{k}_{v}": x
-        for v, ks, omega, amax in (
-            ("av", 0.005, 150.0, 3.0),
-            ("tc", 0.05, 30.0, 5.0),
-            ("pv", 0.01, 150.0, 3.0),
-        )
-        for k, x in (("Ks", ks), ("Amax", amax), ("omega", omega), ("D", 10.0), ("dc", 0.0))
-    },  # fmt: skip
+        n: x
+        for v in VALVES
+        for law in VALVE_MODEL_TYPES.values()
+        for n, x in law.defaults(v).items()
+    },
 }
 
 _PRESETS: dict[str, dict[str, Any]] = {
@@ -445,10 +372,11 @@ _ATRIAL_START = {"V_la": ("V_pu", 40.0), "V_ra": ("V_vc", 40.0)}
 
 
 def initial_state(params: Parameters) -> Float[Array, "... n"]:
-    """Smith's start state scaled to V_total: volumes [ml], flows 0, each aperture's A = dc,
-    dA = 0; active atria start at 40 ml each, taken from V_pu and V_vc (the steady state
-    does not depend on the split). States in `cvsjax.layout.layout_of(params).names` order."""
-    from .layout import layout_of
+    """Smith's start state scaled to V_total: volumes [ml], flows 0, each valve law's own
+    states as its `start` says (an aperture's A = dc, dA = 0); active atria start at 40 ml
+    each, taken from V_pu and V_vc (the steady state does not depend on the split). States
+    in `cvsjax.layout.layout_of(params).names` order."""
+    from .layout import CARRIED_MITRAL_LAW, layout_of
 
     names = layout_of(params).names
     start = dict(_SMITH_VOLUMES)
@@ -459,8 +387,13 @@ def initial_state(params: Parameters) -> Float[Array, "... n"]:
     zero = jnp.zeros_like(params.V_total)
     y = [start[n] * scale if n in start else zero for n in names]
     for valve in VALVES:
-        if f"A_{valve}" in names:
-            y[names.index(f"A_{valve}")] = getattr(params, valve_parameter("dc", valve)) + zero
+        laws = [VALVE_MODEL_TYPES[params.valve_model(valve)]]
+        if valve == "mt":  # the carried A_mt, dA_mt first (the paper's layout)
+            laws.insert(0, VALVE_MODEL_TYPES[CARRIED_MITRAL_LAW])
+        for law in laws:
+            for name, value in law.start(valve, params).items():
+                if name in names:
+                    y[names.index(name)] = value + zero
     return jnp.stack(y, axis=-1)
 
 

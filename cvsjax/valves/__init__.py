@@ -34,7 +34,7 @@ from .smith import SmithValve, smith_flow_rate, smith_flow_seen, smith_gate_smoo
 VALVE_MODEL_TYPES: dict[str, type[ValveLaw]] = {
     law.name: law for law in (SmithValve, ApertureValve)
 }
-"""Valve model name (the options of `cvsjax.options.VALVE_MODELS`) -> its law."""
+"""Valve model name (the values of `cvsjax.parameters.VALVE_MODELS`) -> its law."""
 
 
 def law_of(params, valve: str) -> type[ValveLaw]:

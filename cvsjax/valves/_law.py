@@ -48,9 +48,13 @@ class ValveLaw:
     method takes the valve (mt, av, tc, pv) first; a law is a class of static methods,
     registered by name in `cvsjax.valves.VALVE_MODEL_TYPES`.
 
-    Its states and equations: `extra_states` (states beyond the flow Q_v), `signals`
-    (those states' units), `derivatives` (rates, and the flow the chambers see), the exact
-    law's `mode`, `event` and `switch`, `jacobian_rows`. Its facts for the tools:
+    Its parameters: `parameter_rows` (name -> unit, lower bound, inclusive, description),
+    `defaults` (their values), `check` (constraints between them); every law's parameters
+    are leaves of every `Parameters` tree, used or not. Its states and equations:
+    `extra_states` (states beyond the flow Q_v), `start` (their start values), `signals`
+    (the units of those states and of `derived_signals`), `derivatives` (rates, and the flow
+    the chambers see), the exact law's `mode`, `event` and `switch`, `jacobian_rows`. Its
+    facts for the tools:
     `moving_area` (the area A_v is a state: metrics, figures and targets of the valve's
     motion), `description` (a figure panel's title), `closed_distance` (a valve's closure
     test), `area` (its area curve for figures), `physical_ranges` (what a physical steady
@@ -64,9 +68,35 @@ class ValveLaw:
     backflow: bool = False
 
     @staticmethod
+    def parameter_rows(valve: str) -> dict[str, tuple[str, float, bool, str]]:
+        """The law's own parameters of `valve`: name -> (unit, lower bound, bound inclusive,
+        description)."""
+        return {}
+
+    @staticmethod
+    def defaults(valve: str) -> dict[str, float]:
+        """Default values of `parameter_rows(valve)` (units theirs)."""
+        return {}
+
+    @staticmethod
+    def check(valve: str, params) -> None:
+        """`ValueError` naming the parameters where `params` breaks a constraint between
+        the law's parameters of `valve` (concrete values only)."""
+
+    @staticmethod
     def extra_states(valve: str) -> tuple[str, ...]:
         """States beyond the flow Q_v."""
         return ()
+
+    @staticmethod
+    def start(valve: str, params) -> dict:
+        """Start values of `extra_states(valve)` (a closed valve)."""
+        return {}
+
+    @staticmethod
+    def derived_signals(valve: str, s: dict, params) -> dict:
+        """Signals the law computes from the state signals `s` (e.g. an effective area)."""
+        return {}
 
     @staticmethod
     def signals(valve: str) -> dict[str, str]:

@@ -3,10 +3,11 @@ sections 7 and 11.3)."""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..options import valve_parameter
+from ..options import APERTURE_PARAMETERS, VALVE_OPTIONS, valve_parameter
 from ..smoothing import or_gate, positive_part, step
 from ._law import (
     CM2_TO_M2,
@@ -79,6 +80,56 @@ class ApertureValve(ValveLaw):
     native_code = 1
     moving_area = True
     backflow = True
+
+    @staticmethod
+    def parameter_rows(valve):
+        """Ks, Amax, omega, D, dc of `valve` (the mitral's without suffix: section 8)."""
+        what = VALVE_OPTIONS[valve]
+        name = {n: valve_parameter(n, valve) for n in APERTURE_PARAMETERS}
+        gain, freq, damping = (("mitral static gain", "mitral eigenfrequency",
+                                "mitral damping ratio") if valve == "mt" else
+                               (f"{what} aperture static gain", f"{what} aperture eigenfrequency",
+                                f"{what} aperture damping ratio"))  # fmt: skip
+        return {
+            name["Ks"]: ("1/Pa", 0.0, True, gain),
+            name["Amax"]: ("cm^2", 0.0, False, f"maximal {what} area"),
+            name["omega"]: ("rad/s", 0.0, False, freq),
+            name["D"]: ("-", 0.0, True, damping),
+            name["dc"]: ("cm^2", 0.0, True, f"{what} closure defect (must be < {name['Amax']})"),
+        }
+
+    @staticmethod
+    def defaults(valve):
+        """The mitral's: the paper's healthy values (section 8). The others calibrated to
+        section 11.4 (docs/calibration.md): the semilunar valves a faster, lower-gain
+        leaflet than the mitral's (aortic: rapid opening 25 ms, closing 37 ms, 1.8 %
+        closing backflow; the pulmonary twice the gain for its lower gradients); the
+        tricuspid, the other atrioventricular valve, the mitral's values (Paeme 2011)."""
+        ks, amax, omega = {"mt": (0.05, 1.1, 30.0), "av": (0.005, 3.0, 150.0),
+                           "tc": (0.05, 5.0, 30.0), "pv": (0.01, 3.0, 150.0)}[valve]  # fmt: skip
+        values = {"Ks": ks, "Amax": amax, "omega": omega, "D": 10.0, "dc": 0.0}
+        return {valve_parameter(n, valve): x for n, x in values.items()}
+
+    @staticmethod
+    def check(valve, params):
+        """0 <= dc < Amax."""
+        dc_name, amax_name = (valve_parameter(n, valve) for n in ("dc", "Amax"))
+        dc, amax = getattr(params, dc_name), getattr(params, amax_name)
+        if isinstance(dc, jax.core.Tracer) or isinstance(amax, jax.core.Tracer):
+            return
+        dc_a, amax_a = np.broadcast_arrays(np.asarray(dc), np.asarray(amax))
+        bad = dc_a >= amax_a
+        if bad.any():
+            i = int(np.argmax(bad.ravel()))
+            raise ValueError(
+                f"parameter {dc_name} = {float(dc_a.flat[i])!r} [cm^2] is invalid: "
+                f"expected 0 <= {dc_name} < {amax_name} = {float(amax_a.flat[i])!r}"
+            )
+
+    @staticmethod
+    def start(valve, params):
+        """Frozen at its closure defect: A = dc, dA = 0."""
+        return {f"A_{valve}": getattr(params, valve_parameter("dc", valve)), f"dA_{valve}": 0.0}
 
     @staticmethod
     def signals(valve):
