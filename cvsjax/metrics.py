@@ -16,7 +16,7 @@ import numpy as np
 
 from .layout import layout_of
 from .model import SIGNAL_UNITS
-from .options import VALVES, valve_parameter
+from .options import VALVES
 from .valves import VALVE_MODEL_TYPES, law_of
 
 _PAPER_UNITS = {
@@ -426,7 +426,7 @@ def aperture_kinetics(t, traces, params, valve, valve_law="exact", smoothing=Non
     dt = t[1] - t[0]
     t_window = t[window[0]] + dt * np.arange(len(window))  # unrolled past T
     area = tr[f"A_{valve}"][window]
-    dc = float(getattr(params, valve_parameter("dc", valve)))
+    dc = law_of(params, valve).area_range(valve, params)[0]
     rise, fall = _level_crossings(t_window, area, dc + KINETICS_FRACTION * (area.max() - dc))
     q = tr[f"Q_{valve}"][window]
     down = np.flatnonzero((q[:-1] > 0) & (q[1:] <= 0))

@@ -10,7 +10,7 @@ from matplotlib.figure import Figure
 
 from .files import atomic_write
 from .metrics import event_metrics
-from .options import VALVE_OPTIONS, VALVES, valve_parameter
+from .options import VALVE_OPTIONS, VALVES
 from .valves import law_of
 
 # The paper's convention: reference red dotted, new model blue solid.
@@ -285,7 +285,7 @@ def la_pv_loop(sol, title=None, marks=None):
 
 def valve_areas(sol, title=None):
     """The four valves' areas [cm^2] over one beat (one panel each, shared time axis): an
-    aperture valve's A_v (dynamic) with its dc, a Smith valve's open/closed state drawn as
+    moving valve's A_v (dynamic) with its closed area (an aperture's dc), a Smith valve's open/closed state drawn as
     its Amax while it carries flow (`valve_area`)."""
     start = family_start(sol)
     idx, x = _cyclic(sol, start)
@@ -301,11 +301,11 @@ def valve_areas(sol, title=None):
             ax.fill_between(x, 0, area, color="tab:grey", alpha=0.15, linewidth=0, step="mid")
         ax.set_title(f"{VALVE_OPTIONS[valve]} ({valve}): {law.description}", fontsize=9,
                      loc="left")  # fmt: skip
-        dc = float(getattr(sol.params, valve_parameter("dc", valve)))
-        if dynamic and dc > 0:
-            ax.axhline(dc, color="tab:red", linestyle=":", linewidth=1.0)
-            ax.text(x[-1], dc, "dc ", ha="right", va="bottom", color="tab:red", fontsize=8)
-        amax = float(getattr(sol.params, valve_parameter("Amax", valve)))
+        closed, amax = law.area_range(valve, sol.params)
+        if dynamic and closed > 0:
+            ax.axhline(closed, color="tab:red", linestyle=":", linewidth=1.0)
+            ax.text(x[-1], closed, "closed ", ha="right", va="bottom", color="tab:red",
+                    fontsize=8)  # fmt: skip
         ax.set(ylabel=f"A_{valve} [cm^2]", ylim=(-0.05 * amax, 1.15 * amax))
         ax.grid(alpha=0.3)
     axes[-1].set(xlabel=_time_label(start), xlim=(x[0], x[-1]))

@@ -55,11 +55,12 @@ class ValveLaw:
     (the units of those states and of `derived_signals`), `derivatives` (rates, and the flow
     the chambers see), the exact law's `mode`, `event` and `switch`, `jacobian_rows`. Its
     facts for the tools:
-    `moving_area` (the area A_v is a state: metrics, figures and targets of the valve's
-    motion), `description` (a figure panel's title), `closed_distance` (a valve's closure
-    test), `area` (its area curve for figures), `physical_ranges` (what a physical steady
-    state keeps), `metric_signals`, `backflow` (the chambers see Q_v < 0), and
-    `native_code` (the law's number in `cvsjax.native`)."""
+    `moving_area` (the valve has a moving area signal A_v: metrics, figures and targets of
+    the valve's motion), `description` (a figure panel's title), `closed_distance` (a
+    valve's closure test), `area` and `area_range` (its area curve and limits for figures
+    and kinetics), `range_signals` and `physical_ranges` (what a physical steady state
+    keeps), `metric_signals`, `backflow` (the chambers see Q_v < 0), and `native_code` (the
+    law's number in `cvsjax.native`, None if the native kernel does not cover it)."""
 
     name: str
     description: str
@@ -116,6 +117,11 @@ class ValveLaw:
         ...) while it carries flow (Q_v > 1e-6 ml/s), else 0."""
         amax = float(getattr(params, valve_parameter("Amax", valve)))
         return np.where(np.asarray(traces[f"Q_{valve}"]) > 1e-6, amax, 0.0)
+
+    @staticmethod
+    def area_range(valve, params) -> tuple[float, float]:
+        """(closed, fully open) area of `area` [cm^2]: 0 and Amax for a gated valve."""
+        return 0.0, float(np.asarray(getattr(params, valve_parameter("Amax", valve))))
 
     @staticmethod
     def range_signals(valve) -> tuple[str, ...]:

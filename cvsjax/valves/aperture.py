@@ -146,6 +146,12 @@ class ApertureValve(ValveLaw):
         return np.asarray(traces[f"A_{valve}"])
 
     @staticmethod
+    def area_range(valve, params):
+        """(dc, Amax) [cm^2]."""
+        return tuple(float(np.asarray(getattr(params, valve_parameter(n, valve))))
+                     for n in ("dc", "Amax"))  # fmt: skip
+
+    @staticmethod
     def range_signals(valve):
         return (f"A_{valve}",)
 
