@@ -284,9 +284,9 @@ def la_pv_loop(sol, title=None, marks=None):
 
 
 def valve_areas(sol, title=None):
-    """The four valves' areas [cm^2] over one beat (one panel each, shared time axis): an
-    moving valve's A_v (dynamic) with its closed area (an aperture's dc), a Smith valve's open/closed state drawn as
-    its Amax while it carries flow (`valve_area`)."""
+    """The four valves' areas [cm^2] over one beat (one panel each, shared time axis): a
+    moving valve's A_v (dynamic) with its closed area (an aperture's dc), a Smith valve's
+    open/closed state drawn as its Amax while it carries flow (`valve_area`)."""
     start = family_start(sol)
     idx, x = _cyclic(sol, start)
     fig, axes = new_figure(4, 1, sharex=True, figsize=(7.6, 7.2))
