@@ -501,11 +501,12 @@ def nonphysical_detail(ranges, params) -> str:
             return f"{name} = {low:.4g} ml <= 0 at t = {t_low:.3f} s"
     for name, low_bound, high_bound, what in _ranges(params):
         low, t_low, high, t_high = (float(v) for v in ranges[name])
-        low_bound, high_bound, unit = float(low_bound), float(high_bound), SIGNAL_UNITS[name]
+        low_bound, high_bound = float(low_bound), float(high_bound)
+        unit = "" if SIGNAL_UNITS[name] == "-" else f" {SIGNAL_UNITS[name]}"
         if low < low_bound:
-            return f"{name} = {low:.4g} {unit} < {low_bound:g} at t = {t_low:.3f} s"
+            return f"{name} = {low:.4g}{unit} < {low_bound:g} at t = {t_low:.3f} s"
         if high > high_bound * (1 + AMAX_SLACK):
-            return (f"{name} = {high:.4g} {unit} > {what} = {high_bound:.4g} at "
+            return (f"{name} = {high:.7g}{unit} > {what} = {high_bound:.7g} at "
                     f"t = {t_high:.3f} s")  # fmt: skip
     return ""
 
