@@ -31,7 +31,7 @@ BUNDLED_PLUGINS = {"identification": "identification.cli:register"}
 # The names of cvsjax.PRESETS, for --help without loading the model (a test keeps them equal).
 PRESET_NAMES = (
     "smith2004", "healthy_heaviside", "healthy", "imi", "healthy_atria", "imi_atria",
-    "healthy_dynamic_valves",
+    "healthy_dynamic_valves", "healthy_mynard",
 )  # fmt: skip
 # The options of cvsjax.parameters.OPTIONS (strings; a test keeps them equal).
 OPTION_NAMES = ("mitral", "aortic", "tricuspid", "pulmonary", "atria", "rl_form", "aperture_stop")

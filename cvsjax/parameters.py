@@ -353,6 +353,9 @@ _PRESETS["healthy_dynamic_valves"] = {
     **_PRESETS["healthy_atria"], "aortic": "aperture", "tricuspid": "aperture",
     "pulmonary": "aperture",
 }  # fmt: skip
+_PRESETS["healthy_mynard"] = {
+    **_PRESETS["healthy_atria"], **{VALVE_OPTIONS[v]: "mynard" for v in VALVES},
+}  # fmt: skip
 PRESETS: tuple[str, ...] = tuple(_PRESETS)
 
 

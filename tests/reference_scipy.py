@@ -3,14 +3,15 @@
 Test oracle and speed baseline for cvsjax. It does not import cvsjax and shares no code with it:
 it is written from the specification's sections 1-8, 10 and 11.1-11.2 alone (MODEL.md, whose
 numbering docs/model.md keeps): the paper's model, and its extension by active atria and the
-aperture law on any valve.
+aperture law on any valve; and from docs/model.md section 11.8 for Mynard's valve law.
 
 The configuration comes from the parameter dict's options: `atria` ("none" or "active") and a
 law per valve, `mitral`, `aortic`, `tricuspid`, `pulmonary` ("smith" or its synonym
-"heaviside", or "aperture"). The states are, in order (`state_names`): the 12 of section 2;
-V_la, V_ra with active atria (section 11.1); A_v, dA_v of each aperture valve v other than the
-mitral, in the order av, tc, pv (section 11.2). A Heaviside mitral valve keeps its A_mt, dA_mt
-states, unused (their rates are 0).
+"heaviside", "aperture" or "mynard"). The states are, in order (`state_names`): the 12 of
+section 2; V_la, V_ra with active atria (section 11.1); then per valve in the order mt, av,
+tc, pv: A_v, dA_v of an aperture valve other than the mitral (section 11.2), zeta_v of a
+Mynard valve (11.8). A mitral valve of another law keeps its A_mt, dA_mt states, unused
+(their rates are 0). A Mynard valve has one mode (its rates are continuous in dP): no events.
 
 The exact law has hard switches. Each valve carries a mode (Smith valves: open/closed; aperture
 valves: moving/frozen); between mode changes the right-hand side is smooth and is integrated by
@@ -84,7 +85,9 @@ ATRIAL_START = {"V_la": ("V_pu", 50.0), "V_ra": ("V_vc", 50.0)}
 
 VALVES = ("mt", "av", "tc", "pv")
 LAW_OPTION = {"mt": "mitral", "av": "aortic", "tc": "tricuspid", "pv": "pulmonary"}
-LAW_NAMES = {"smith": "smith", "heaviside": "smith", "aperture": "aperture"}
+LAW_NAMES = {"smith": "smith", "heaviside": "smith", "aperture": "aperture", "mynard": "mynard"}
+DYN_CM2_PER_MMHG = 1333.22
+"""1 mmHg in dyn/cm^2 (Mynard's B and L are in CGS units)."""
 
 
 def _law(params: dict, valve: str) -> str:
@@ -110,9 +113,11 @@ def aperture_name(name: str, valve: str) -> str:
 def state_names(params: dict) -> tuple[str, ...]:
     """The states of the configuration of `params`, in order (see the module's docstring)."""
     names = STATE_NAMES + (("V_la", "V_ra") if _atria(params) else ())
-    for v in VALVES[1:]:
-        if _law(params, v) == "aperture":
+    for v in VALVES:
+        if _law(params, v) == "aperture" and v != "mt":
             names += (f"A_{v}", f"dA_{v}")
+        elif _law(params, v) == "mynard":
+            names += (f"zeta_{v}",)
     return names
 
 
@@ -122,8 +127,8 @@ def volume_names(params: dict) -> tuple[str, ...]:
 
 
 def state_scale(names) -> np.ndarray:
-    """1 for volumes and flows, 0.01 for areas and their rates."""
-    return np.array([0.01 if n.startswith(("A_", "dA_")) else 1.0 for n in names])
+    """1 for volumes and flows, 0.01 for areas, their rates and opening states."""
+    return np.array([0.01 if n.startswith(("A_", "dA_", "zeta_")) else 1.0 for n in names])
 
 
 def initial_state(params: dict) -> np.ndarray:
@@ -183,6 +188,17 @@ class _Model:
         self.iq = {v: self.i[f"Q_{v}"] for v in VALVES}
         # Aperture valves: R(A) = r / (A+eps)^2, L(A) = l / (A+eps) in both forms.
         self.ap = {}
+        # Mynard valves (11.8): B = rho / (2 A^2), L = rho l_eff / A in CGS, taken to mmHg
+        self.my = {}
+        for v in VALVES:
+            if self.law[v] != "mynard":
+                continue
+            g = {f: p[f"{f}_{v}"] for f in ("K_vo", "K_vc", "dP_open", "dP_close", "M_st",
+                                            "M_rg", "A_ann", "l_eff")}  # fmt: skip
+            rho = 1e-3 * p["rho"]  # g/cm^3
+            g.update(cb=rho / 2.0 / DYN_CM2_PER_MMHG, cl=rho * g["l_eff"] / DYN_CM2_PER_MMHG,
+                     iz=self.i[f"zeta_{v}"])  # fmt: skip
+            self.my[v] = g
         form = p.get("rl_form", "scaled")
         if form not in ("scaled", "poiseuille"):
             raise ValueError(f"rl_form = {form!r}")
@@ -381,6 +397,14 @@ class _Model:
                     flow += Q * dA / Ae
                 dy[iq] = flow
                 q[v] = Q  # not gated: the chambers see the signed flow
+            elif self.law[v] == "mynard":
+                g = self.my[v]
+                z = y[g["iz"]]
+                Ae = (g["M_rg"] + (g["M_st"] - g["M_rg"]) * z) * g["A_ann"] + self.eps
+                dy[iq] = (dP * Ae - g["cb"] * Q * abs(Q) / Ae) / g["cl"]
+                dy[g["iz"]] = ((1.0 - z) * g["K_vo"] * max(dP - g["dP_open"], 0.0)
+                               + z * g["K_vc"] * min(dP - g["dP_close"], 0.0))  # fmt: skip
+                q[v] = Q  # the chambers see the signed flow
             elif modes[v]:
                 dy[iq] = (dP - self.R[v] * Q) / self.L[v]
                 q[v] = Q if Q > 0.0 else 0.0
@@ -430,7 +454,9 @@ class _Model:
             return g
 
         dps = (
-            self.valve_dps(tau, y) if any(law == "aperture" for law in self.law.values()) else None
+            self.valve_dps(tau, y)
+            if any(law in ("aperture", "mynard") for law in self.law.values())
+            else None
         )
         # flow seen by the chambers through each valve: gradient as a sparse dict
         seen = {}
@@ -460,6 +486,28 @@ class _Model:
                     J[ida, ia] = -w2 * ap["Ks"] * MMHG_PA * dP - w2
                     J[ida, ida] = -2.0 * ap["D"] * w
                 seen[v] = {iq: 1.0}
+            elif self.law[v] == "mynard":
+                my = self.my[v]
+                iz, dP, Q = my["iz"], dps[k_v], y[iq]
+                z = y[iz]
+                dA = (my["M_st"] - my["M_rg"]) * my["A_ann"]  # dA_eff / dzeta
+                Ae = (my["M_rg"] * my["A_ann"] + dA * z) + self.eps
+                cb, cl = my["cb"], my["cl"]
+                for k, val in g.items():
+                    J[iq, k] += val * Ae / cl
+                J[iq, iq] = -2.0 * cb * abs(Q) / (Ae * cl)
+                J[iq, iz] = (dP + cb * Q * abs(Q) / (Ae * Ae)) * dA / cl
+                opening = dP > my["dP_open"]
+                closing = dP < my["dP_close"]
+                slope = ((1.0 - z) * my["K_vo"] if opening else 0.0) + (
+                    z * my["K_vc"] if closing else 0.0
+                )
+                for k, val in g.items():
+                    J[iz, k] += slope * val
+                J[iz, iz] = -my["K_vo"] * max(dP - my["dP_open"], 0.0) + my["K_vc"] * min(
+                    dP - my["dP_close"], 0.0
+                )
+                seen[v] = {iq: 1.0}
             elif modes[v]:
                 for k, val in g.items():
                     J[iq, k] += val / self.L[v]
@@ -485,7 +533,9 @@ class _Model:
         dps = dict(zip(VALVES, self.valve_dps(tau, y)))
         modes = {}
         for v in VALVES:
-            if self.law[v] == "aperture":
+            if self.law[v] == "mynard":
+                modes[v] = True  # one mode
+            elif self.law[v] == "aperture":
                 modes[v] = bool(dps[v] > 0.0 or y[self.ap[v]["ia"]] > self.ap[v]["dc"])
             else:
                 modes[v] = bool(dps[v] > 0.0 or y[self.iq[v]] > 0.0)
@@ -498,6 +548,8 @@ class _Model:
         out = []
         for k, v in enumerate(VALVES):
             dp = lambda t, y, k=k: self.valve_dps(t, y)[k]  # noqa: E731
+            if self.law[v] == "mynard":
+                continue  # no events
             if self.law[v] == "aperture":
                 ia, dc = self.ap[v]["ia"], self.ap[v]["dc"]
                 if modes[v]:  # moving -> frozen when max(dP, A - dc) falls to 0

@@ -20,9 +20,16 @@ from cvsjax import native  # noqa: E402
 from cvsjax.integrate import beat  # noqa: E402
 from cvsjax.layout import layout_of  # noqa: E402
 from cvsjax.model import vector_field  # noqa: E402
+from cvsjax.options import VALVES  # noqa: E402
+from cvsjax.valves import law_of  # noqa: E402
 
+NATIVE_PRESETS = tuple(
+    name for name in cvsjax.PRESETS
+    if all(law_of(cvsjax.preset(name), v).native_code is not None for v in VALVES)
+)  # fmt: skip
+"""The presets whose valve laws the native kernel covers (Mynard's it does not)."""
 CONFIGURATIONS = {
-    **{name: {} for name in cvsjax.PRESETS},
+    **{name: {} for name in NATIVE_PRESETS},
     "imi_poiseuille": {"rl_form": "poiseuille"},
     "healthy_dynamic_valves_amax": {"aperture_stop": "amax"},
 }

@@ -22,6 +22,7 @@ from cvsjax.layout import layout_of
 from cvsjax.metrics import event_metrics
 from cvsjax.model import modes_from_state, vector_field
 from cvsjax.options import VALVES
+from cvsjax.valves import law_of
 
 TIGHT = {"rodas4": cvsjax.Rodas4(rtol=1e-10, atol=1e-10),
          "kvaerno5": cvsjax.Kvaerno5(rtol=1e-10, atol=1e-10)}  # fmt: skip
@@ -67,7 +68,8 @@ def test_exact_law_matches_scipy_on_one_beat(steady, preset, integrator):
     names = state_names(p.to_dict())
     assert names == layout_of(p).names  # the layout's states are MODEL.md's, in order
     tight, trace = _tight_beat(sol, integrator)
-    assert tight.segments_per_beat >= 7
+    evented = [v for v in ("mt", "av") if law_of(p, v).name != "mynard"]  # Mynard's: no events
+    assert tight.segments_per_beat >= (7 if evented else 1)
     y1_ref, trace_ref, info = reference_beat_info(p.to_dict(), np.asarray(y0), tight.t)
     scale = state_scale(names)
     err_end = np.max(np.abs(tight.y_final - y1_ref) / (np.abs(y1_ref) + scale))
@@ -78,6 +80,8 @@ def test_exact_law_matches_scipy_on_one_beat(steady, preset, integrator):
     # plateau (extrapolated from the last two samples: a tenth of a sample)
     m = event_metrics(tight.t, tight.traces, p, "exact")
     for valve, key in (("mt", "mv"), ("av", "av")):
+        if valve not in evented:
+            continue
         opens, closes = _valve_times(info["events"], valve)
         assert len(opens) == 1 and len(closes) == 1, info["events"]
         assert abs(m[f"t_{key}_open"] - opens[0]) < 2e-5, (valve, m[f"t_{key}_open"], opens)

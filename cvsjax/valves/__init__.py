@@ -1,6 +1,7 @@
-"""Valve laws: Smith's "open on pressure, close on flow" and the Paeme aperture, on any valve.
+"""Valve laws: Smith's "open on pressure, close on flow", the Paeme aperture and Mynard's
+opening state, on any valve.
 
-Each law is one module (`smith`, `aperture`) holding one `ValveLaw` class: its states,
+Each law is one module (`smith`, `aperture`, `mynard`) holding one `ValveLaw` class: its states,
 derivatives, exact-law mode, event and reset, Jacobian rows, and the facts the tools ask of
 it (signals, closure test, area curve, physical range, metric signals, native code). All
 laws share one code path: a law supplies the gate and the positive part, exactly
@@ -29,10 +30,11 @@ from .aperture import (
     aperture_stop_smooth,
     mitral_resistance_inertance,
 )
+from .mynard import MynardValve
 from .smith import SmithValve, smith_flow_rate, smith_flow_seen, smith_gate_smooth
 
 VALVE_MODEL_TYPES: dict[str, type[ValveLaw]] = {
-    law.name: law for law in (SmithValve, ApertureValve)
+    law.name: law for law in (SmithValve, ApertureValve, MynardValve)
 }
 """Valve model name (the values of `cvsjax.parameters.VALVE_MODELS`) -> its law."""
 
@@ -44,6 +46,7 @@ def law_of(params, valve: str) -> type[ValveLaw]:
 
 __all__ = [
     "AREA_EVENT_SCALE", "CM2_TO_M2", "PA_PER_MMHG", "SI_PER_MMHG_S_PER_ML", "ApertureValve",
+    "MynardValve",
     "SmithValve", "VALVE_MODEL_TYPES", "ValveLaw", "ValveParameters", "aperture_acceleration",
     "aperture_gate_smooth", "aperture_resistance_inertance", "aperture_stop_smooth", "law_of",
     "mitral_resistance_inertance", "regularised_area", "smith_flow_rate", "smith_flow_seen",

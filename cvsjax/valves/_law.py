@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -21,6 +22,24 @@ def regularised_area(area, params):
     """A + eps [cm^2], floored at eps / 100 so that trial states of an implicit solver
     with A < -eps stay finite (the model itself keeps A >= dc >= 0)."""
     return jnp.maximum(area + params.eps, 0.01 * params.eps)
+
+
+def require_order(params, low: str, high: str, strict: bool = True, unit: str = "") -> None:
+    """`ValueError` naming `low` unless parameter `low` < `high` (<= if not `strict`)
+    wherever both are concrete (a batched tree: its first bad member)."""
+    lo, hi = getattr(params, low), getattr(params, high)
+    if isinstance(lo, jax.core.Tracer) or isinstance(hi, jax.core.Tracer):
+        return  # checked where the values are concrete
+    lo_a, hi_a = np.broadcast_arrays(np.asarray(lo), np.asarray(hi))
+    bad = (lo_a >= hi_a) if strict else (lo_a > hi_a)
+    if bad.any():
+        i = int(np.argmax(bad.ravel()))
+        unit = f" [{unit}]" if unit else ""
+        raise ValueError(
+            f"parameter {low} = {float(lo_a.flat[i])!r}{unit} is invalid: expected "
+            f"{'0 <= ' if unit else ''}{low} {'<' if strict else '<='} {high} = "
+            f"{float(hi_a.flat[i])!r}"
+        )
 
 
 class ValveParameters(NamedTuple):

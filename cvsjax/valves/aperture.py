@@ -3,7 +3,6 @@ sections 7 and 11.3)."""
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -16,6 +15,7 @@ from ._law import (
     ValveLaw,
     ValveParameters,
     regularised_area,
+    require_order,
     valve_parameters,
 )
 
@@ -113,18 +113,8 @@ class ApertureValve(ValveLaw):
     @staticmethod
     def check(valve, params):
         """0 <= dc < Amax."""
-        dc_name, amax_name = (valve_parameter(n, valve) for n in ("dc", "Amax"))
-        dc, amax = getattr(params, dc_name), getattr(params, amax_name)
-        if isinstance(dc, jax.core.Tracer) or isinstance(amax, jax.core.Tracer):
-            return
-        dc_a, amax_a = np.broadcast_arrays(np.asarray(dc), np.asarray(amax))
-        bad = dc_a >= amax_a
-        if bad.any():
-            i = int(np.argmax(bad.ravel()))
-            raise ValueError(
-                f"parameter {dc_name} = {float(dc_a.flat[i])!r} [cm^2] is invalid: "
-                f"expected 0 <= {dc_name} < {amax_name} = {float(amax_a.flat[i])!r}"
-            )
+        dc, amax = (valve_parameter(n, valve) for n in ("dc", "Amax"))
+        require_order(params, dc, amax, unit="cm^2")
 
     @staticmethod
     def start(valve, params):
