@@ -241,8 +241,8 @@ def main():
         ],
         "",
         f"Structure test: {passed} of {len(rows)} records below the limit "
-        f"{STRUCTURE_LIMIT:g} (results: {', '.join(results)}). NUTS on records of these: the "
-        "section record_coverage_nuts.",
+        f"{STRUCTURE_LIMIT:g} (results: {', '.join(results)}). NUTS on these records: "
+        "`--nuts N` writes the section record_coverage_nuts.",
     ]
     update_section(section, "\n".join(lines) + "\n")
     print("\n".join(lines))
