@@ -114,7 +114,7 @@ PRESSURE_METRICS = ("P_ao_sys", "P_ao_dia", "P_lv_max", "EDP")
 TIME_METRICS = ("t_Q_mt_peak", "t_mv_open", "t_A_max", "t_mv_close")
 
 
-def _disagreement(a, b):
+def _disagreement(a, b, skip=()):
     vol = max(abs(a[k] - b[k]) for k in VOLUME_METRICS)
     vol = max(
         vol, *(abs(a["pv_corners"][e]["V_lv"] - b["pv_corners"][e]["V_lv"]) for e in PV_EVENTS)
@@ -124,7 +124,7 @@ def _disagreement(a, b):
         prs, *(abs(a["pv_corners"][e]["P_lv"] - b["pv_corners"][e]["P_lv"]) for e in PV_EVENTS)
     )
     flow = abs(a["Q_mt_peak"] - b["Q_mt_peak"]) / abs(b["Q_mt_peak"])
-    times = [abs(a[k] - b[k]) for k in TIME_METRICS if np.isfinite(b[k])]
+    times = [abs(a[k] - b[k]) for k in TIME_METRICS if np.isfinite(b[k]) and k not in skip]
     return vol, prs, flow, max(times)
 
 
@@ -132,7 +132,9 @@ def _disagreement(a, b):
 def test_smooth_law_matches_exact_law(steady, preset):
     smooth = cvsjax.metrics(steady(preset, "smooth"))
     exact = cvsjax.metrics(steady(preset, "exact"))
-    vol, prs, flow, dt = _disagreement(smooth, exact)
+    # Mynard's mitral area saturates at A_ann (zeta -> 1): its peak time is a plateau's
+    mynard = steady(preset, "exact").params.mitral == "mynard"
+    vol, prs, flow, dt = _disagreement(smooth, exact, skip=("t_A_max",) if mynard else ())
     assert vol < 0.2 and prs < 0.2 and flow < 0.005 and dt < 0.002, (vol, prs, flow, dt)
 
 

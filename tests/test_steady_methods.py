@@ -9,7 +9,10 @@ from cvsjax.parameters import NAMES
 
 
 def _compare(p, law, tol):
-    rtol = 1e-6 if law == "exact" else 1e-8  # the smooth law's beat map is noisier
+    # the smooth law's beat map is noisier; so is an exact law without events whose rates
+    # have kinks (Mynard's on every valve)
+    kinked = all(p.valve_model(v) == "mynard" for v in ("mt", "av", "tc", "pv"))
+    rtol = 1e-6 if law == "exact" and not kinked else 1e-8
     kw = dict(valve_law=law, tol=tol, max_beats=600, solver=cvsjax.Rodas4(rtol=rtol, atol=rtol))
     fast = cvsjax.simulate(p, **kw)
     brute = cvsjax.simulate(p, method="brute", **kw)

@@ -31,6 +31,8 @@ ZETA_SLACK = 1e-4
 zeta decays towards 0 when closing and towards 1 when opening, and an integrator's step
 may pass either by an error of the order of its tolerance (ten times the loosest the tools
 use, the cohorts' 1e-5)."""
+CLOSED_FRACTION = 1e-3
+"""A Mynard valve counts as closed (valve timings, metrics) once zeta is below this."""
 FIELDS = ("K_vo", "K_vc", "dP_open", "dP_close", "M_st", "M_rg", "A_ann", "l_eff")
 DEFAULTS = {
     # valve: K_vo, K_vc [cm^2/(dyn s), Mynard's units], A_ann [cm^2], l_eff [cm]
@@ -168,9 +170,11 @@ class MynardValve(ValveLaw):
 
     @staticmethod
     def closed_distance(valve, traces, params, tolerances):
-        """A_v minus (its closed area M_rg A_ann + the area tolerance)."""
-        closed = MynardValve.area_range(valve, params)[0]
-        return traces[f"A_{valve}"] - (closed + tolerances[1])
+        """A_v minus (its closed area + `CLOSED_FRACTION` of its travel), both laws alike:
+        a closing valve's zeta decays exponentially and never reaches 0, so a closure set
+        by an integrator's tolerance would move with the tolerance."""
+        closed, full = MynardValve.area_range(valve, params)
+        return traces[f"A_{valve}"] - (closed + CLOSED_FRACTION * (full - closed))
 
     @staticmethod
     def area(valve, traces, params):
