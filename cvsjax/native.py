@@ -44,6 +44,7 @@ import numpy as np
 
 from . import rosenbrock
 from .layout import layout_of
+from .valves import VALVE_MODEL_TYPES, SmithValve
 
 VALVES = ("mt", "av", "tc", "pv")
 BASE_STATES = ("V_pu", "Q_mt", "V_lv", "Q_av", "V_ao", "V_vc",
@@ -90,8 +91,6 @@ ATRIAL_START = {"V_la": ("V_pu", 40.0), "V_ra": ("V_vc", 40.0)}
 
 def _model(params: dict, option: str) -> int:
     """The native code of the law an option names (`ValveLaw.native_code`; default Smith's)."""
-    from .valves import VALVE_MODEL_TYPES, SmithValve
-
     law = VALVE_MODEL_TYPES.get(params.get(option, SmithValve.name), SmithValve)
     if law.native_code is None:
         raise ValueError(

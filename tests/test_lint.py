@@ -31,9 +31,9 @@ HISTORY = tuple(
         r"\bsession's\b",
     )
 )
-"""Narratives of the project's own past ("since session 13", "issue 16's target", "this
-session's Xeon"): the code and the docs say what is true now; history lives in git. The word
-"session" alone is not matched: pytest's `scope="session"` is code."""
+"""Narratives of the project's own past (a work session or a ticket named by its number):
+the code and the docs say what is true now; history lives in git. The word "session" alone
+is not matched: pytest's `scope="session"` is code."""
 
 
 def _scanned():

@@ -46,7 +46,7 @@ def family(steady):
 
 
 PAPER_POINTS = 201
-"""Samples of the beat in tests/data/presets_before_issue15.json."""
+"""Samples of the beat in tests/data/presets_before_the_family.json."""
 
 
 @pytest.fixture(scope="module")
@@ -112,8 +112,8 @@ def test_the_metric_list_follows_the_configuration():
 
 def test_the_paper_presets_metrics_are_as_stored_before_the_family(paper_metrics):
     """healthy and imi (exact law, 201 samples) give the metrics stored from the code without
-    the model family (tests/data/presets_before_issue15.json) to round-off."""
-    stored = json.load(open(os.path.join(HERE, "data", "presets_before_issue15.json")))
+    the model family (tests/data/presets_before_the_family.json) to round-off."""
+    stored = json.load(open(os.path.join(HERE, "data", "presets_before_the_family.json")))
     for name, m in paper_metrics.items():
         assert tuple(m) == SECTION_10 and not m.notes
         before = stored[f"{name}/exact"]["metrics"]

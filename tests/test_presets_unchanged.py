@@ -1,7 +1,7 @@
 """The paper's four presets are unchanged by the model family: their steady states, traces
 and metrics equal those stored from the code of commit 40a4916, which has no model family, to
-the integrator's tolerance (tests/data/presets_before_issue15.json, written by
-tests/data/store_presets_before_issue15.py with
+the integrator's tolerance (tests/data/presets_before_the_family.json, written by
+tests/data/store_presets_before_the_family.py with
 `cvsjax.simulate(p, valve_law=law, n_points=201)`). The exact law's were stored on Kvaerno5,
 that code's integrator for it (the default is Rodas4, tests/test_reference.py), and are
 compared on it.
@@ -27,7 +27,7 @@ import cvsjax
 Y_RTOL, Y_ATOL = 2e-6, 1e-6  # ml, ml/s, cm^2(/s)
 TRACE_ATOL = {"P_lv": 1e-4, "Q_mt": 3e-3, "A_mt": 1e-6}  # mmHg, ml/s, cm^2
 METRIC_REL, METRIC_ABS = 2e-5, 1e-6
-STORED = os.path.join(os.path.dirname(__file__), "data", "presets_before_issue15.json")
+STORED = os.path.join(os.path.dirname(__file__), "data", "presets_before_the_family.json")
 PAPER_PRESETS = ("smith2004", "healthy_heaviside", "healthy", "imi")
 
 

@@ -68,7 +68,7 @@ def test_exact_law_matches_scipy_on_one_beat(steady, preset, integrator):
     names = state_names(p.to_dict())
     assert names == layout_of(p).names  # the layout's states are MODEL.md's, in order
     tight, trace = _tight_beat(sol, integrator)
-    evented = [v for v in ("mt", "av") if law_of(p, v).name != "mynard"]  # Mynard's: no events
+    evented = [v for v in ("mt", "av") if law_of(p, v).switches]  # Mynard's has no events
     assert tight.segments_per_beat >= (7 if evented else 1)
     y1_ref, trace_ref, info = reference_beat_info(p.to_dict(), np.asarray(y0), tight.t)
     scale = state_scale(names)

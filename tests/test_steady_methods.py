@@ -5,13 +5,15 @@ import pytest
 from configurations import slow_beyond
 
 import cvsjax
+from cvsjax.options import VALVES
 from cvsjax.parameters import NAMES
+from cvsjax.valves import law_of
 
 
 def _compare(p, law, tol):
     # the smooth law's beat map is noisier; so is an exact law without events whose rates
     # have kinks (Mynard's on every valve)
-    kinked = all(p.valve_model(v) == "mynard" for v in ("mt", "av", "tc", "pv"))
+    kinked = not any(law_of(p, v).switches for v in VALVES)
     rtol = 1e-6 if law == "exact" and not kinked else 1e-8
     kw = dict(valve_law=law, tol=tol, max_beats=600, solver=cvsjax.Rodas4(rtol=rtol, atol=rtol))
     fast = cvsjax.simulate(p, **kw)

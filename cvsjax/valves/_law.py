@@ -78,7 +78,8 @@ class ValveLaw:
     the valve's motion), `description` (a figure panel's title), `closed_distance` (a
     valve's closure test), `area` and `area_range` (its area curve and limits for figures
     and kinetics), `range_signals` and `physical_ranges` (what a physical steady state
-    keeps), `metric_signals`, `backflow` (the chambers see Q_v < 0), and `native_code` (the
+    keeps), `metric_signals`, `backflow` (the chambers see Q_v < 0), `switches` (the exact law
+    has events), and `native_code` (the
     law's number in `cvsjax.native`, None if the native kernel does not cover it)."""
 
     name: str
@@ -86,6 +87,8 @@ class ValveLaw:
     native_code: int
     moving_area: bool = False
     backflow: bool = False
+    switches: bool = True
+    """The exact law switches this valve's mode at events (False: one mode, no events)."""
 
     @staticmethod
     def parameter_rows(valve: str) -> dict[str, tuple[str, float, bool, str]]:

@@ -89,6 +89,7 @@ class MynardValve(ValveLaw):
     native_code = None
     moving_area = True
     backflow = True
+    switches = False
 
     @staticmethod
     def parameter_rows(valve):

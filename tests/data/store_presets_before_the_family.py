@@ -1,5 +1,5 @@
 """Write the presets' steady states, traces and metrics (both valve laws) to
-tests/data/presets_before_issue15.json, the reference of tests/test_presets_unchanged.py.
+tests/data/presets_before_the_family.json, the reference of tests/test_presets_unchanged.py.
 
 That file holds the presets' steady states stored before the model family was added (this
 script run at commit 40a4916); run on other code, it overwrites that reference."""
@@ -26,4 +26,4 @@ for name in cvsjax.PRESETS:
             "metrics": {k: v for k, v in m.items() if k != "pv_corners"},
         }
         print(name, law, sol.result, int(sol.beats), m["SV"])
-json.dump(out, open("tests/data/presets_before_issue15.json", "w"), indent=1)
+json.dump(out, open("tests/data/presets_before_the_family.json", "w"), indent=1)
