@@ -1,9 +1,10 @@
-"""The README's shell commands: each one parses and names files that exist (default), and
-all of them run in order in a scratch folder (slow; CI runs the main command itself, as
-the README's install line).
+"""The README's shell commands, and those of the docs pages its reference moved to: each one
+parses and names files that exist (default), and all of them run in order in a scratch
+folder (slow; CI runs the main command itself, as the README's install line). The README's
+table of commands names every subcommand.
 
 A fenced `bash` block is executed line by line; `text` blocks (e.g. the multi-host launch,
-which needs a cluster) are shown, not run.
+which needs a cluster, or the hour-long default posterior) are shown, not run.
 """
 
 import os
@@ -18,11 +19,16 @@ from cvsjax.cli import build_parser
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 README = os.path.join(ROOT, "README.md")
+PAGES = ("README.md", "docs/cli.md", "docs/posterior.md", "docs/atria_and_valves.md")
+"""The README and the docs pages that carry its commands, in the order their commands run."""
 
 
 def bash_blocks():
-    text = open(README).read()
-    return [b for b in re.findall(r"```bash\n(.*?)```", text, re.S)]
+    blocks = []
+    for page in PAGES:
+        text = open(os.path.join(ROOT, page)).read()
+        blocks += re.findall(r"```bash\n(.*?)```", text, re.S)
+    return blocks
 
 
 def commands():
@@ -39,10 +45,19 @@ def commands():
 README_COMMANDS = commands()
 
 
+def subcommands():
+    return set(build_parser()._subparsers._group_actions[0].choices)
+
+
 def test_readme_shows_every_subcommand():
     shown = {shlex.split(c)[1] for c in README_COMMANDS if c.startswith("cvsjax ")}
-    choices = build_parser()._subparsers._group_actions[0].choices
-    assert shown == set(choices), set(choices) ^ shown
+    assert shown == subcommands(), subcommands() ^ shown
+
+
+def test_readme_table_names_every_subcommand():
+    text = open(README).read()
+    tabled = set(re.findall(r"^\| \[`([a-z]+)`\]\(docs/cli\.md#\1\) \|", text, re.M))
+    assert tabled == subcommands(), subcommands() ^ tabled
 
 
 @pytest.mark.parametrize("line", README_COMMANDS)
