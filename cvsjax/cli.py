@@ -16,13 +16,12 @@ import argparse
 import csv
 import io
 import json
-import math
 import os
 import sys
 import types
 
 from . import CACHE_ENV, ONE_CORE_ENV, pin_to_one_core
-from .files import atomic_write_text
+from .files import atomic_write_text, finite_or_none
 
 ENTRY_POINT_GROUP = "cvsjax.commands"
 # Plug-ins shipped in this distribution: found by import when the entry-point metadata does
@@ -73,14 +72,6 @@ def params_from_args(args):
     return cvsjax.with_values(params, **parse_set(args.set))
 
 
-def _json_ready(obj):
-    if isinstance(obj, dict):
-        return {k: _json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
-
-
 def trace_csv(sol) -> str:
     """The last beat as CSV: `t [s]` then every signal with its unit in brackets."""
     from .model import SIGNAL_UNITS, signal_names
@@ -126,7 +117,7 @@ def cmd_simulate(args) -> int:
     os.makedirs(args.out, exist_ok=True)
     atomic_write_text(os.path.join(args.out, "trace.csv"), trace_csv(sol))
     atomic_write_text(
-        os.path.join(args.out, "metrics.json"), json.dumps(_json_ready(out), indent=2) + "\n"
+        os.path.join(args.out, "metrics.json"), json.dumps(finite_or_none(out), indent=2) + "\n"
     )
     fig = plotting.single_pv_loop(sol, f"{args.preset} ({args.valve_law} valve law)")
     plotting.save_figure(fig, os.path.join(args.out, "pv_loop.png"))
@@ -171,7 +162,7 @@ def cmd_reproduce(args) -> int:
     os.makedirs(args.out, exist_ok=True)
     out = {c: {**m, "beats": sols[c].beats, "result": sols[c].result} for c, m in mets.items()}
     atomic_write_text(
-        os.path.join(args.out, "metrics.json"), json.dumps(_json_ready(out), indent=2) + "\n"
+        os.path.join(args.out, "metrics.json"), json.dumps(finite_or_none(out), indent=2) + "\n"
     )
     buf = io.StringIO()
     w = csv.DictWriter(buf, ["case", "metric", "paper", "cvsjax", "unit"], lineterminator="\n")

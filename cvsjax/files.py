@@ -1,8 +1,9 @@
-"""Atomic file output: a killed run leaves the old file or the new one, never half (part of
-the extension API, docs/api.md)."""
+"""Atomic file output: a killed run leaves the old file or the new one, never half; and
+`finite_or_none`, what JSON output holds (part of the extension API, docs/api.md)."""
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from collections.abc import Callable
@@ -36,3 +37,17 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
             f.write(text)
 
     atomic_write(path, write)
+
+
+def finite_or_none(obj):
+    """`obj` (dicts, lists, numbers) for JSON: non-finite floats as None, numpy scalars as
+    Python's (without importing numpy: the CLI's help loads none)."""
+    if isinstance(obj, dict):
+        return {k: finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [finite_or_none(v) for v in obj]
+    if type(obj).__module__ == "numpy" and getattr(obj, "ndim", None) == 0:
+        obj = obj.item()
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    return obj

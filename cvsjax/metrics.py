@@ -17,7 +17,7 @@ import numpy as np
 from .layout import layout_of
 from .model import SIGNAL_UNITS
 from .options import VALVES
-from .valves import VALVE_MODEL_TYPES, law_of
+from .valves import law_of
 
 _PAPER_UNITS = {
     "EDV": "ml", "ESV": "ml", "SV": "ml", "EF": "-", "SV_forward": "ml", "CO": "l/min",
@@ -57,7 +57,9 @@ ATRIAL_WAVEFORM_METRICS = ("P_la_mean", "pulmonary_vein_reversal_volume", "V_la_
 VALVE_WAVEFORM_METRICS = tuple(n for n in VALVE_METRICS if n.startswith("regurgitant"))
 
 
-def _has_valve_metrics(params) -> bool:
+def has_valve_metrics(params) -> bool:
+    """Whether the configuration has the valve metrics and the valve-area figure: active
+    atria, or a moving area on a valve other than the mitral."""
     return params.atria == "active" or any(law_of(params, v).moving_area for v in VALVES[1:])
 
 
@@ -66,13 +68,13 @@ def metric_names(params) -> tuple[str, ...]:
     `ATRIAL_METRICS` with active atria, then `VALVE_METRICS` with active atria or an
     aperture law on the aortic, tricuspid or pulmonary valve."""
     atria = ATRIAL_METRICS if params.atria == "active" else ()
-    return METRIC_NAMES + atria + (VALVE_METRICS if _has_valve_metrics(params) else ())
+    return METRIC_NAMES + atria + (VALVE_METRICS if has_valve_metrics(params) else ())
 
 
 def waveform_metric_names(params) -> tuple[str, ...]:
     """The differentiable metrics (`waveform_metrics`) of `params`' configuration."""
     atria = ATRIAL_WAVEFORM_METRICS if params.atria == "active" else ()
-    valves = VALVE_WAVEFORM_METRICS if _has_valve_metrics(params) else ()
+    valves = VALVE_WAVEFORM_METRICS if has_valve_metrics(params) else ()
     return WAVEFORM_METRICS + atria + valves
 
 
@@ -126,7 +128,7 @@ def waveform_metrics(t, traces, params):
             pulmonary_vein_reversal_volume=_trapezoid(t, jnp.maximum(-traces["Q_pula"], 0.0)),
             V_la_max=v_max, V_la_min=v_min, LA_EF=(v_max - v_min) / v_max,
         )  # fmt: skip
-    if _has_valve_metrics(params):
+    if has_valve_metrics(params):
         out.update(regurgitant_volume_mt=regurgitant,
                    regurgitant_fraction_mt=out["regurgitant_fraction"])  # fmt: skip
         for v in VALVES[1:]:
@@ -263,7 +265,7 @@ def event_signals(params) -> tuple[str, ...]:
     """The signals `event_metrics` reads for `params`' configuration."""
     lay = layout_of(params)
     names = ["P_lv", "P_ao", "V_lv", "Q_mt", "Q_av", "A_mt"]
-    for v in VALVES if _has_valve_metrics(params) else ("mt", "av"):
+    for v in VALVES if has_valve_metrics(params) else ("mt", "av"):
         c = lay.valve_connection[v]
         names += [f"P_{c.up}", f"P_{c.down}", f"Q_{v}"]
         names += list(law_of(params, v).metric_signals(v))
@@ -349,7 +351,7 @@ def event_metrics(t, traces, params, valve_law="exact", smoothing=None):
     period = float(params.period)
     tolerances = _tolerances(params, valve_law, smoothing)
     times, closed = {}, {}
-    for v in VALVES if _has_valve_metrics(params) else ("mt", "av"):
+    for v in VALVES if has_valve_metrics(params) else ("mt", "av"):
         closed[v], distance, dp = _valve_state(tr, params, v, tolerances)
         times[v] = _valve_events(t, closed[v], distance, dp, period)
 
@@ -372,7 +374,7 @@ def event_metrics(t, traces, params, valve_law="exact", smoothing=None):
         "t_av_close": av_close,
     }
     notes = {}
-    if _has_valve_metrics(params):
+    if has_valve_metrics(params):
         for v, (close, open_) in times.items():
             out[f"t_{v}_open"], out[f"t_{v}_close"] = open_, close
     if params.atria == "active":
@@ -442,14 +444,6 @@ def aperture_kinetics(t, traces, params, valve, valve_law="exact", smoothing=Non
     }
 
 
-PHYSICAL_SIGNALS = ("V_pu", "V_lv", "V_ao", "V_vc", "V_rv", "V_pa", "V_la", "V_ra") + tuple(
-    dict.fromkeys(n for law in VALVE_MODEL_TYPES.values() for v in VALVES
-                  for n in law.range_signals(v))
-)  # fmt: skip
-"""The signals whose range `physical` may check (those of a configuration: its volumes and
-its valve laws' `range_signals`, `physical_signals`)."""
-
-
 def physical_signals(params) -> tuple[str, ...]:
     """The signals `physical` checks: every chamber volume of the layout and each valve
     law's `range_signals` (an aperture's area)."""
@@ -457,12 +451,11 @@ def physical_signals(params) -> tuple[str, ...]:
     return layout_of(params).volumes + ranged
 
 
-def extremes(t, traces, names=None, xp=np):
-    """name -> (min, t at min, max, t at max) of sampled signals (`xp`: numpy or
-    jax.numpy); `names` default: those of `PHYSICAL_SIGNALS` in `traces`."""
-    names = [n for n in PHYSICAL_SIGNALS if n in traces] if names is None else names
+def extremes(t, traces, params, xp=np):
+    """name -> (min, t at min, max, t at max) of the sampled `traces` named by
+    `physical_signals(params)` (`xp`: numpy or jax.numpy)."""
     out = {}
-    for name in names:
+    for name in physical_signals(params):
         x = traces[name]
         low, high = xp.argmin(x), xp.argmax(x)
         out[name] = (x[low], t[low], x[high], t[high])

@@ -20,18 +20,7 @@ N_STATES = len(STATE_NAMES)
 IDX = {n: i for i, n in enumerate(STATE_NAMES)}
 """Index of each of the paper's states: the same in every configuration."""
 _PAPER = Layout(False, ("aperture", "heaviside", "heaviside", "heaviside"))
-VOLUMES = _PAPER.volumes
 VOLUME_IDX = _PAPER.volume_idx
-
-
-def reduce_state(y, layout: Layout = _PAPER):
-    """The coordinates left free by the volume constraint: the state without V_pu."""
-    return layout.reduce(y)
-
-
-def full_state(z, v_total, layout: Layout = _PAPER):
-    """The state from reduced `z`, with V_pu = V_total - the other volumes [ml]."""
-    return layout.full(z, v_total)
 
 
 SIGNAL_UNITS = {
@@ -93,9 +82,10 @@ def signals(tau, y: Float[Array, "... n"], params) -> dict[str, Float[Array, "..
 
 
 def signals_on_grid(
-    params, ts: Float[Array, " n"], trace: Float[Array, "n 12"]
+    params, ts: Float[Array, " n"], trace: Float[Array, "n m"]
 ) -> dict[str, Float[Array, " n"]]:
-    """`signals` of a saved beat: times `ts` (n,) [s], states `trace` (n, 12) -> name -> (n,)."""
+    """`signals` of a saved beat: times `ts` (n,) [s], states `trace` (n, m) in the layout's
+    order -> name -> (n,)."""
     return jax.vmap(lambda t, y: signals(t, y, params))(ts, trace)
 
 
@@ -139,13 +129,7 @@ def vector_field(
     return jnp.stack([d[n] for n in lay.names], axis=-1)
 
 
-JACOBIAN_PATTERN = _PAPER.jacobian_pattern
-"""The sparsity pattern of the paper's configurations (`Layout.jacobian_pattern`)."""
-
-
 # ---- the exact law: modes and events --------------------------------------------------
-
-AREA_EVENT_SCALE = valves.AREA_EVENT_SCALE
 
 
 def modes_from_state(tau, y, params):

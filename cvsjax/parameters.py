@@ -45,7 +45,6 @@ from .valves import VALVE_MODEL_TYPES
 VALVE_MODELS = tuple(VALVE_MODEL_TYPES)
 """Valve laws (the registered `cvsjax.valves.ValveLaw`s): "heaviside", Smith's "open on
 pressure, close on flow" law; "aperture", Paeme's."""
-MITRAL_MODELS = VALVE_MODELS
 OPTIONS: dict[str, tuple[str, ...]] = {
     **{VALVE_OPTIONS[v]: VALVE_MODELS for v in VALVES}, **OTHER_OPTIONS,
 }  # fmt: skip

@@ -9,7 +9,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from .files import atomic_write
-from .metrics import event_metrics
+from .metrics import event_metrics, has_valve_metrics
 from .options import VALVE_OPTIONS, VALVES
 from .valves import law_of
 
@@ -363,7 +363,7 @@ def family_figures(sol, out_dir, title="") -> list[str]:
         marks = filling_marks(sol)
         figures["atria.png"] = atrial_filling(sol, f"{prefix}atrial filling", marks)
         figures["la_pv_loop.png"] = la_pv_loop(sol, f"{prefix}LA pressure-volume loop", marks)
-    if p.atria == "active" or any(law_of(p, v).moving_area for v in VALVES[1:]):
+    if has_valve_metrics(p):
         figures["valve_areas.png"] = valve_areas(sol, f"{prefix}valve areas")
     for name, fig in figures.items():
         save_figure(fig, os.path.join(out_dir, name))

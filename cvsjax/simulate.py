@@ -198,13 +198,13 @@ def simulate(
     **Arguments:**
     - `params`: a `Parameters` tree (e.g. `cvsjax.preset("imi")`).
     - `valve_law`: "smooth" (differentiable surrogates, widths `smoothing`) or "exact".
-    - `solver`: the integrator and its tolerances, `cvsjax.Rodas4(rtol, atol)` (the smooth
-      law's default) or `cvsjax.Kvaerno5(rtol, atol)` (the exact law's); new tolerances
-      reuse the compilation.
+    - `solver`: the integrator and its tolerances: `cvsjax.Rodas4(rtol, atol)` (the default
+      for both laws), `cvsjax.Ros34PW2`, `cvsjax.Kvaerno5` or, smooth law only,
+      `cvsjax.NativeRodas4`; new tolerances reuse the compilation.
     - `tol`: steady-state tolerance; `max_beats`, `min_beats`: beat limits (all methods).
     - `n_points`: samples of the saved beat.
-    - `y0`: start state in `cvsjax.layout.layout_of(params).names` order (12 states for the
-      paper's configurations); default Smith's (`initial_state`).
+    - `y0`: start state in `cvsjax.layout.layout_of(params).names` order; default Smith's
+      (`initial_state`).
     - `progress`: True prints the beat and change to stderr; or a callable(beat, change).
     - `throw`: raise `RuntimeError` unless the result is "converged" (under a trace: an
       `equinox.error_if` runtime error).
@@ -251,7 +251,7 @@ def simulate(
     t = np.asarray(last.ts)
     detail = ""
     if result == "converged":
-        detail = nonphysical_detail(extremes(t, traces), params)
+        detail = nonphysical_detail(extremes(t, traces, params), params)
         result = "nonphysical" if detail else result
     sol = Solution(
         params=params, valve_law=valve_law, smoothing=smoothing, t=t, traces=traces,
@@ -275,7 +275,8 @@ def _traced_simulate(params, y0, valve_law, smoothing, solver, tol, max_beats, n
         max_beats=max_beats, n_points=n_points,
     )  # fmt: skip
     sig = signals_on_grid(params, last.ts, last.trace)
-    status = with_physical_check(steady.result, physical(extremes(last.ts, sig, xp=jnp), params))
+    ranges = extremes(last.ts, sig, params, xp=jnp)
+    status = with_physical_check(steady.result, physical(ranges, params))
     if throw:
         sig = status.error_if(sig, status != RESULTS.converged)
     return Solution(
@@ -288,7 +289,7 @@ def _traced_simulate(params, y0, valve_law, smoothing, solver, tol, max_beats, n
 
 def nonphysical(sol: Solution) -> str:
     """`nonphysical_detail` of a `Solution`'s last beat."""
-    return nonphysical_detail(extremes(sol.t, sol.traces), sol.params)
+    return nonphysical_detail(extremes(sol.t, sol.traces, sol.params), sol.params)
 
 
 __all__ = ["simulate", "Solution", "nonphysical", "RESULT_NAMES"]

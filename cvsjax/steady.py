@@ -1,8 +1,9 @@
-"""Periodic steady state by Newton shooting, and its derivatives by the implicit function theorem.
+"""Periodic steady state (Anderson-accelerated beats, `steady_beat`; or Newton on the beat map,
+`periodic_state`), and its derivatives by the implicit function theorem.
 
 The beat map Phi (start-of-beat state -> state one beat later) conserves total volume, so
-it has an eigenvalue 1 along it: the fixed point is sought in the 11 reduced coordinates
-z of `cvsjax.layout.Layout.reduce`.
+it has an eigenvalue 1 along it: the fixed point is sought in the reduced coordinates z of
+`cvsjax.layout.Layout.reduce` (one fewer than the states).
 Derivatives (forward and reverse mode) follow the implicit function theorem at the fixed
 point, with the beat map's Jacobians taken in forward mode through the smooth law's solve
 from the primal values only: the rules are linear in the tangents, so `jax.grad` transposes
@@ -111,7 +112,7 @@ def periodic_state(
     tol: float = 1e-11,
     max_iter: int = 12,
 ):
-    """Fixed point of the smooth law's beat map by Newton shooting from `y0`.
+    """Fixed point of the smooth law's beat map by Newton's method on the beat map from `y0`.
 
     Stops when the Newton update is below `tol` relative (or stalls at integrator noise).
     Returns `(y_star, iterations, converged)`. Start from a few brute-force beats.
@@ -214,8 +215,8 @@ def steady_state(
     iterations; `y_start` is the only output with a derivative (the smoothing widths,
     `solver`, `tol` and `y0` get none).
 
-    **Arguments:** `y0`: start state (default `cvsjax.initial_state`); `solver`: `Rodas4` or
-    `Kvaerno5` (default the law's); `tol`: steady-state tolerance (a traced value: a new
+    **Arguments:** `y0`: start state (default `cvsjax.initial_state`); `solver`: an integrator
+    (default `Rodas4`); `tol`: steady-state tolerance (a traced value: a new
     one reuses the compilation); `max_beats`: beat limit (static); `throw`: raise (an
     `equinox.error_if` runtime error naming the result, as diffrax's `throw=True`) unless
     converged.

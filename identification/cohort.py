@@ -315,7 +315,7 @@ def _solve_chunk(base, theta, y_ref, starts, given, solver, tol, beat_limit, smo
         )  # fmt: skip
         last = found.last
         sig = signals_on_grid(p, last.ts, last.trace)
-        ranges = extremes(last.ts, sig, xp=jnp)
+        ranges = extremes(last.ts, sig, p, xp=jnp)
         return dict(
             change=found.change, beats=found.beats, best_y=found.best_y,
             result=with_physical_check(found.result, physical(ranges, p)),

@@ -171,11 +171,14 @@ def _prepare_all(records, params_list, starts, names, beats, options) -> list[Se
     the cohort's common shapes: samples, baseline columns and, chained, beats and slots."""
     setups = []
     for d, p, s in zip(records, params_list, starts):
-        if (p.mitral, p.rl_form) != (params_list[0].mitral, params_list[0].rl_form):
+        differ = {k: (v, params_list[0].options[k]) for k, v in p.options.items()
+                  if v != params_list[0].options[k]}  # fmt: skip
+        if differ:
+            said = ", ".join(f"{k} = {a!r} (theirs {b!r})" for k, (a, b) in differ.items())
             raise ValueError(
-                f"fit_cohort: the parameters of {d.path} have mitral = {p.mitral!r}, rl_form "
-                f"= {p.rl_form!r}; those of {records[0].path}: {params_list[0].mitral!r}, "
-                f"{params_list[0].rl_form!r} (one compiled model serves the cohort)"
+                f"fit_cohort: the parameters of {d.path} have {said} against those of "
+                f"{records[0].path}; one compiled model serves the cohort, so every patient's "
+                "options must match"
             )
         if isinstance(d, Patient):
             setup = prepare_recording(d, p, names, beats=beats, start=s, **options)
@@ -249,7 +252,8 @@ def fit_cohort(
       signals (a recording's: the same sources and signals) and the same scalar
       observations; of any lengths and, recordings, any number of beats. A Dataset's sidecar
       HR (unless HR is fitted) sets that patient's heart rate.
-    - `params`: the base parameters, shared or one per patient (same `mitral`, `rl_form`).
+    - `params`: the base parameters, shared or one per patient (with the same
+      `Parameters.options`).
     - `start`: start values (name -> value), shared or one mapping per patient; default
       the values in `params`.
     - `beats`: how the recordings' beats are fitted, as `fit`'s: "auto" (default, or each

@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import math
 import os
 import sys
 import time
@@ -21,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cvsjax.data import Dataset
-from cvsjax.files import atomic_write_text
+from cvsjax.files import atomic_write_text, finite_or_none
 from cvsjax.parameters import Parameters
 from cvsjax.patient import Patient
 from cvsjax.smoothing import Smoothing
@@ -56,8 +55,8 @@ from .uncertainty import gauss_newton, residual_structure, signal_ranges
 class FitResult:
     """Estimates with Gauss-Newton uncertainty. Units: each parameter's (`cvsjax.UNITS`),
     shift in s, rms per signal in the signal's model unit. `result`: how the fit ended, a
-    name of `identification.results.FIT_RESULTS` ("converged", "max_iter" or "failed");
-    `detail`: why ("" when converged)."""
+    name of `identification.results.FIT_OUTCOMES` ("converged", "max_iter", "failed" or
+    "misfit"); `detail`: why ("" when converged)."""
 
     names: tuple[str, ...]
     estimates: dict[str, float]
@@ -136,20 +135,6 @@ class FitResult:
         return "\n".join(lines)
 
 
-def finite_or_none(obj):
-    """`obj` (dicts, lists, numbers) for JSON: non-finite floats as None, numpy scalars as
-    Python's."""
-    if isinstance(obj, dict):
-        return {k: finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [finite_or_none(v) for v in obj]
-    if isinstance(obj, float | np.floating):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
-
-
 def fit(
     data: Dataset | Patient,
     params: Parameters,
@@ -212,7 +197,8 @@ def fit(
       result as a run never stopped; without `resume` an existing checkpoint is replaced.
 
     **Returns:** a `FitResult` of the best start; its `result` says how that start's fit
-    ended ("converged", "max_iter" or "failed", `identification.results.classify`).
+    ended ("converged", "max_iter" or "failed", `identification.results.classify`; "misfit"
+    when it converged to residuals beyond the noise, `identification.results.misfit`).
     """
     if optimizer not in OPTIMIZERS:
         raise ValueError(f"fit: optimizer = {optimizer!r}: expected one of "
@@ -443,7 +429,7 @@ def _panels(result: FitResult):
 
 
 __all__ = [
-    "FitResult", "finite_or_none", "fit", "fitted_curves", "plot_fit", "recording_report",
+    "FitResult", "fit", "fitted_curves", "plot_fit", "recording_report",
     "OPTIMIZERS",
     "DEFAULT_BOUNDS", "SCALAR_FITTABLE", "SHIFT",
 ]  # fmt: skip

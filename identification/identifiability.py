@@ -52,13 +52,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from cvsjax.data import Dataset
-from cvsjax.files import atomic_write_text
+from cvsjax.files import atomic_write_text, finite_or_none
 from cvsjax.model import SIGNAL_UNITS
 from cvsjax.parameters import UNITS, Parameters, initial_state, with_values
 from cvsjax.patient import Patient
 from cvsjax.smoothing import Smoothing
 from cvsjax.solver import Solver, resolve
-from identification.fit import finite_or_none, fit
+from identification.fit import fit
 from identification.problem import (
     SCALAR_REL_SIGMA,
     STARTS,

@@ -32,14 +32,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from cvsjax.data import Dataset
-from cvsjax.files import atomic_write, atomic_write_text
+from cvsjax.files import atomic_write, atomic_write_text, finite_or_none
 from cvsjax.parameters import Parameters, suggest
 from cvsjax.patient import Patient
 from cvsjax.smoothing import Smoothing
 from cvsjax.solver import Rodas4
 
 from .distributions import ConfigError, Distribution
-from .fit import FitResult, finite_or_none, fit
+from .fit import FitResult, fit
 from .nuts import Chains, Likelihood, check_lengths, check_threads, sample
 from .problem import (
     DEFAULT_BOUNDS,

@@ -153,6 +153,9 @@ def test_mismatched_signals_name_the_file(cohort):
         fit_cohort([a, b, c], base, NAMES, start=[{}, {}], progress=False)
     with pytest.raises(ValueError, match="'omega'.*b.csv.*not fitted"):
         fit_cohort([a, b, c], base, NAMES, start=[{}, {"omega": 30.0}, {}], progress=False)
+    stopped = cvsjax.with_values(base, aperture_stop="amax")
+    with pytest.raises(ValueError, match="b.csv have aperture_stop = 'amax'.*every patient"):
+        fit_cohort([a, b, c], [base, stopped, base], NAMES, progress=False)
 
 
 @pytest.mark.slow

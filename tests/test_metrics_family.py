@@ -280,13 +280,13 @@ def test_the_range_check_covers_every_volume_and_aperture(family):
         bad = dict(good)
         bad[name] = good[name].copy()
         bad[name][100] = value
-        ranges = M.extremes(sol.t, bad)
+        ranges = M.extremes(sol.t, bad, p)
         assert M.nonphysical_detail(ranges, p).startswith(why), name
         assert not bool(M.physical(ranges, p))
-        traced = jax.jit(lambda tr: M.physical(M.extremes(jnp.asarray(sol.t), tr, xp=jnp), p))
+        traced = jax.jit(lambda tr: M.physical(M.extremes(jnp.asarray(sol.t), tr, p, xp=jnp), p))
         assert not bool(traced({k: jnp.asarray(v) for k, v in bad.items()}))
-    assert M.nonphysical_detail(M.extremes(sol.t, good), p) == ""
-    assert bool(M.physical(M.extremes(sol.t, good), p))
+    assert M.nonphysical_detail(M.extremes(sol.t, good, p), p) == ""
+    assert bool(M.physical(M.extremes(sol.t, good, p), p))
 
 
 def test_waveform_metrics_are_differentiable(family):
