@@ -23,6 +23,12 @@ and 3 only. A premature (ectopic) beat at onset k thus rejects beat k-1 (cut sho
 each rule it breaks, joined by "; ", e.g. "RR 0.5 s is 40 % below the median 0.83 s",
 "follows an RR interval outside +-20 % of the median", "annotated ectopic ('V')".
 
+`r_peaks` finds the beats wfdb's XQRS finds, within 3.5 ms of each other and of the truth on
+synthetic ECGs (tests/test_against_xqrs.py). It is kept because the core does not depend on
+wfdb (an optional extra), its times are refined between samples (XQRS returns sample indices),
+and a record without a QRS raises BeatError saying why (XQRS returns no beats for a flat
+record and dozens for white noise).
+
 `match_clocks` aligns two devices (catheter and Doppler) through their RR sequences.
 Every problem raises `BeatError` naming the source (label or file) and what was expected.
 """

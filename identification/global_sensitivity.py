@@ -9,6 +9,13 @@ Sobol': `saltelli_sample` -> evaluate -> `sobol_indices` (first order: Saltelli 
 total: Jansen 1999; percentile bootstrap intervals).
 Morris: `morris_sample` -> evaluate -> `morris_indices` (elementary effects of Morris 1991,
 mu* of Campolongo et al. 2007).
+
+SALib (1.6) computes the same: `saltelli_sample` is its `sample.sobol` design for the same
+seed (rows reordered), and on the same outputs its indices are these to rounding (S1 once its
+centring of y over all rows, not A and B, is allowed for); tests/test_against_salib.py, on the
+Ishigami function and on a model study. These are kept because a study has members that fail:
+SALib has no rule for a NaN output (its indices come out wrong), these drop the rows it
+touches per output and report `n_used`; and they take many outputs in one call.
 """
 
 from __future__ import annotations
