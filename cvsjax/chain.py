@@ -85,7 +85,7 @@ def chain(
     **Returns:** a `Chained`. Traceable (jit, vmap, jacfwd).
     """
     solver = resolve(solver, valve_law)
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     rr = jnp.asarray(rr, jnp.float64)
     ts = jnp.asarray(ts, jnp.float64)
     if rr.ndim != 1 or ts.ndim != 2 or ts.shape[0] != rr.shape[0]:

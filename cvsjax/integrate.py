@@ -131,7 +131,7 @@ def beat(
             "only; use a Rosenbrock integrator: Rodas4, Ros34PW2 or NativeRodas4"
         )
     if valve_law == "smooth":
-        smoothing = Smoothing() if smoothing is None else smoothing
+        smoothing = Smoothing.or_default(smoothing)
         y1, trace, steps, ok = solver.smooth_beat(params, smoothing, y0, ts, adjoint)
         seg = jnp.asarray(1)
     else:

@@ -38,9 +38,10 @@ STEADY_RESULT_NAMES = (
 
 def names_of(item, enumeration=RESULTS, names=STEADY_RESULT_NAMES):
     """The name (str) of a concrete `enumeration` item, or an array of names for a batch."""
-    out = np.full(np.shape(item._value), "", dtype=object)
-    for name in names:
-        out = np.where(np.asarray(item == getattr(enumeration, name)), name, out)
+    hits = [np.asarray(item == getattr(enumeration, name)) for name in names]
+    out = np.full(hits[0].shape, "", dtype=object)
+    for name, hit in zip(names, hits):
+        out = np.where(hit, name, out)
     return str(out) if out.ndim == 0 else out.astype(str)
 
 

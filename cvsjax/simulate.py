@@ -219,8 +219,8 @@ def simulate(
     if method not in METHODS:
         raise ValueError(f"method = {method!r}: expected one of {METHODS}")
     solver = resolve(solver, valve_law)
-    if smoothing is None and valve_law == "smooth":
-        smoothing = Smoothing()
+    if valve_law == "smooth":
+        smoothing = Smoothing.or_default(smoothing)
     y = initial_state(params) if y0 is None else jnp.asarray(y0, dtype=jnp.float64)
     if _is_traced(params, y, smoothing, solver):
         return _traced_simulate(params, y, valve_law, smoothing, solver, tol, max_beats,

@@ -29,6 +29,11 @@ class Smoothing(eqx.Module):
     offset: jax.Array = eqx.field(converter=jnp.asarray, default=10.0)
     relax: jax.Array = eqx.field(converter=jnp.asarray, default=1e-3)
 
+    @classmethod
+    def or_default(cls, smoothing: Smoothing | None) -> Smoothing:
+        """`smoothing`, or the default widths when None (the one place they are built)."""
+        return cls() if smoothing is None else smoothing
+
     def scaled(self, factor: float) -> Smoothing:
         """The same surrogate with every width multiplied by `factor` (relax and offset kept)."""
         return Smoothing(

@@ -117,7 +117,7 @@ def periodic_state(
     Stops when the Newton update is below `tol` relative (or stalls at integrator noise).
     Returns `(y_star, iterations, converged)`. Start from a few brute-force beats.
     """
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     solver = resolve(solver, "smooth")
     lay = layout_of(params)
     z = lay.reduce(jnp.asarray(y0))
@@ -151,7 +151,7 @@ def steady_metric_gradient(
     **Arguments:** `names`: flat parameter names; `metric`: a name of
     `cvsjax.metrics.waveform_metrics`. **Returns:** `(value, {name: derivative})`.
     """
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     solver = resolve(solver, "smooth")
     names = tuple(names)
     theta = jnp.stack([jnp.asarray(getattr(params, n), dtype=jnp.float64) for n in names])
@@ -176,7 +176,7 @@ def _steady_metrics(params, smoothing, z, solver):
 
 def steady_metrics(params, y_star, *, smoothing=None, solver: Solver | None = None):
     """`waveform_metrics` (name -> float) of the smooth-law beat from `y_star`."""
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     solver = resolve(solver, "smooth")
     out = _steady_metrics(params, smoothing, layout_of(params).reduce(jnp.asarray(y_star)), solver)
     return {k: float(v) for k, v in out.items()}
@@ -224,7 +224,7 @@ def steady_state(
     **Returns:** a `SteadyState` (`last` None).
     """
     y0 = initial_state(params) if y0 is None else jnp.asarray(y0)
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     solver = resolve(solver, valve_law)
     tol = jnp.asarray(tol, dtype=jnp.float64)
     out = SteadyState(*_steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats))
@@ -243,7 +243,7 @@ def anderson_loop(
 
     `beat_limit` (traceable, <= `max_beats`) stops earlier without a new compilation.
     """
-    smoothing = Smoothing() if smoothing is None and valve_law == "smooth" else smoothing
+    smoothing = Smoothing.or_default(smoothing) if valve_law == "smooth" else smoothing
     solver = resolve(solver, valve_law)
     run = functools.partial(beat, params, valve_law=valve_law, smoothing=smoothing,
                             solver=solver, n_points=n_points)  # fmt: skip
@@ -418,7 +418,7 @@ def steady_beat(
     in the same pass as the parameters' derivatives.
     """
     y0 = initial_state(params) if y0 is None else jnp.asarray(y0)
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     solver = resolve(solver, valve_law)
     tol = jnp.asarray(tol, dtype=jnp.float64)
     ts = None if ts is None else jnp.asarray(ts, dtype=jnp.float64)

@@ -21,6 +21,7 @@ import dataclasses
 import os
 import time
 from collections.abc import Callable, Mapping
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -28,6 +29,7 @@ import numpy as np
 
 from cvsjax.files import atomic_write_text
 
+from .posterior_plots import plot_along
 from .problem import STARTS, batched
 
 SPAN = 4.0
@@ -74,6 +76,8 @@ class Along:
     laplace_z: np.ndarray
     laplace_cov_z: np.ndarray
     seconds: float
+    negligible_fraction: ClassVar[float] = NEGLIGIBLE
+    """`negligible` is where the density is below this fraction of its peak."""
 
     @property
     def index(self) -> int:
@@ -333,8 +337,6 @@ def _evaluator(model):
 def write(result: Along, out, draws: Mapping | None = None) -> dict[str, str]:
     """`along_NAME.csv` and `along_NAME.png` in `out` (NUTS `draws`, label -> array, drawn
     over the figure when given). Returns their paths."""
-    from .posterior_plots import plot_along
-
     os.makedirs(out, exist_ok=True)
     paths = {k: os.path.join(out, f"along_{result.name}.{k}") for k in ("csv", "png")}
     result.save_csv(paths["csv"])

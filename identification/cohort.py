@@ -524,7 +524,7 @@ def simulate_cohort(
     names = tuple(table.columns)
     check_names(dict.fromkeys(names))
     values = table.to_numpy(dtype=float)
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     chunk_size = _whole_devices(chunk_size or default_chunk_size(len(values)))
     solver = cohort_solver() if solver is None else resolve(solver, "smooth")
     mesh = _mesh()

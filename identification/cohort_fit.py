@@ -293,7 +293,7 @@ def fit_cohort(
     options = dict(bounds=bounds, fit_shift=fit_shift, scalar_sigma=scalar_sigma, tol=tol,
                    solver=solver)  # fmt: skip
     setups = _prepare_all(records, params_list, starts, names, beats, options)
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     problem = _stack([x.problem for x in setups])  # one base (and HR) per patient
     us = np.array([x.u0 for x in setups])
     t0 = time.perf_counter()
@@ -338,6 +338,7 @@ def fit_cohort(
             optimizer="lm", start=setups[i].start, starts=1, best_start=0,
             params=own.params_at(us[i]), data=d, y_start=y_final[i], problem=own, u=us[i],
             recording=recording, arrangement=setups[i].recording, structure=structure,
+            smoothing=smoothing,
         ))  # fmt: skip
     return CohortFit(
         names=names, patients=tuple(d.path for d in records), results=results,

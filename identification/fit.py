@@ -88,6 +88,8 @@ class FitResult:
     """Is what the fit left noise? (`identification.uncertainty.residual_structure`): per
     signal the lag-1 autocorrelation of its weighted residuals within beats, per beat their
     RMS."""
+    smoothing: Smoothing | None = dataclasses.field(repr=False, default=None)
+    """The valve law's widths the fit used (its curves are drawn with them)."""
 
     @property
     def converged(self) -> bool:
@@ -214,7 +216,7 @@ def fit(
                              "load_patient); a Dataset is fitted as one record")  # fmt: skip
         setup = prepare(data, params, names, **options)
     problem, observations, u0 = setup.problem, setup.observations, setup.u0
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     rng = np.random.default_rng(seed)
     us = np.tile(u0, (starts, 1))
     k = len(problem.names)
@@ -275,6 +277,7 @@ def fit(
         start=setup.start, starts=starts, best_start=best, params=problem.params_at(us[best]),
         data=data, y_start=np.asarray(y_star), recording=recording, problem=problem,
         u=np.asarray(us[best]), arrangement=setup.recording, structure=structure,
+        smoothing=smoothing,
     )  # fmt: skip
 
 
@@ -341,7 +344,8 @@ def recording_summary(recording: dict) -> list[str]:
 
 
 def fitted_curves(result: FitResult, ts=None, smoothing: Smoothing | None = None):
-    """The fitted model's signals at times `ts` [s] (default: 2 ms over the data)."""
+    """The fitted model's signals at times `ts` [s] (default: 2 ms over the data), with the
+    fit's widths (`smoothing`, default the fit's own)."""
     data = result.data
     if ts is None:
         ts = np.arange(data.t[0], data.t[-1], 2e-3)
@@ -350,7 +354,7 @@ def fitted_curves(result: FitResult, ts=None, smoothing: Smoothing | None = None
     ts = np.asarray(ts, float)
     grid = Dataset("grid", ts, {s: np.zeros_like(ts) for s in data.names}, {})
     obs = observations_of(grid, (), heart_rate=float(result.params.HR))
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(result.smoothing if smoothing is None else smoothing)
     problem, u = result.problem, result.u
     out = curves(problem, jnp.asarray(u), jnp.asarray(result.y_start), smoothing, obs)[0]
     return ts, {s: np.asarray(out[i]) for i, s in enumerate(problem.signals)}
@@ -399,7 +403,7 @@ def _panels(result: FitResult):
     obs = arr.observations
     sigmas = np.asarray(obs.sigmas)
     model = np.asarray(curves(result.problem, jnp.asarray(result.u), jnp.asarray(result.y_start),
-                              Smoothing(), obs))  # fmt: skip
+                              Smoothing.or_default(result.smoothing), obs))  # fmt: skip
     offsets = {c: v["clock_offset"] for c, v in result.recording["clock_offsets"].items()}
     panels = []
     for i, (s, r) in enumerate(zip(arr.signals, arr.rows)):

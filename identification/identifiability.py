@@ -457,7 +457,7 @@ def observation_jacobian(
                 f"identifiability: {n} = {x} [{UNITS[n]}]: the analysis is in ln(theta); "
                 "expected a positive value"
             )
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     t, values, _ = synthesize(
         params, signals=signals, noise=0.0, rate=rate, beats=beats, smoothing=smoothing,
         solver=solver,
@@ -572,7 +572,7 @@ def recording_identifiability(
     setup = prepare_recording(patient, params, names, beats=beats, tol=tol, solver=solver,
                               start=dict(zip(names, theta)))  # fmt: skip
     problem, obs = setup.problem, setup.observations
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     calls = batched(STARTS)
     u0 = np.array(setup.u0, float)
     for label, value in (nuisance or {}).items():

@@ -128,19 +128,19 @@ def plot_pair(result, path, max_points: int = 2000, table=None) -> None:
     save_figure(fig, path)
 
 
-def plot_predictive(result, path, n: int = 100, noise_draws: int = 20) -> None:
+def plot_predictive(result, path, curves, noise_draws: int = 20) -> None:
     """Per fitted signal, three panels, groups (beats) one after another: the data (dots)
     and the posterior median model (line); the residuals (data minus that median) inside
-    the 90 % band of new data (each of `n` posterior draws plus `noise_draws` draws of the
-    noise); and the model's own 90 % band about its median, on its own scale (at the
-    data's noise it is far narrower than the noise)."""
+    the 90 % band of new data (each posterior draw's curve of `curves` plus `noise_draws`
+    draws of the noise); and the model's own 90 % band about its median, on its own scale
+    (at the data's noise it is far narrower than the noise). `curves`: (model curves of
+    posterior draws, their noise std), as `identification.posterior.predictive_curves`
+    gives them."""
     from matplotlib.ticker import MaxNLocator
 
     from cvsjax.model import SIGNAL_UNITS
 
-    from .posterior import predictive_curves
-
-    model_curves, noise = predictive_curves(result, n)
+    model_curves, noise = curves
     problem, obs = result.model.problem, result.model.setup.observations
     t = np.asarray(obs.t)
     values, sig = np.asarray(obs.values), np.asarray(obs.sigmas)
@@ -206,8 +206,6 @@ def plot_along(along, path, draws=None) -> None:
     and per other label its conditional mode against the Laplace conditional mean with the
     Laplace 95 % contour (mapped to the units); NUTS `draws` (label -> array) in grey when
     given. The title says whether the marginal departs from Laplace's (`DEPARTS`)."""
-    from .along import NEGLIGIBLE
-
     model, name, p = along.model, along.name, along.index
     others = [n for n in model.labels if n != name]
     units = {n: (f" [{u}]" if u else "") for n, u in model.units().items()}
@@ -261,7 +259,8 @@ def plot_along(along, path, draws=None) -> None:
     faint = stuck & along.negligible
     if faint.any():
         notes.append(f"{int(faint.sum())} grid values did not converge where the density is "
-                     f"below {NEGLIGIBLE:g} of its peak (e.g. beyond a prior's bound)")  # fmt: skip
+                     f"below {along.negligible_fraction:g} of its peak (e.g. beyond a prior's "
+                     "bound)")  # fmt: skip
     if (stuck & ~faint).any():
         notes.append(f"{int((stuck & ~faint).sum())} grid values did not converge: the "
                      "density there is a lower bound")  # fmt: skip

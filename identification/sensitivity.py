@@ -84,7 +84,7 @@ def local(params, names, metrics=DIFFERENTIABLE_METRICS, *, smoothing=None, n_po
     """
     names, metrics, signals = tuple(names), tuple(metrics), tuple(signals)
     check_request(names, metrics, "local", params)
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     theta = jnp.asarray([float(getattr(params, n)) for n in names])
     values, (d_metrics, d_signals), ok, ts = _local_jacobian(
         params, theta, smoothing, resolve(solver, "smooth"), tol, names, metrics, signals,

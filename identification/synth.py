@@ -67,7 +67,7 @@ def synthesize(
             f"synth: rate = {rate}, beats = {beats}, noise = {noise}: expected rate > 0, "
             "beats >= 1, noise >= 0"
         )
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     period = float(params.period)
     t = np.arange(int(round(beats * period * rate))) / rate
     curves, ok = _curves(params, smoothing, jnp.asarray(t), resolve(solver, "smooth"), tol)
@@ -293,7 +293,7 @@ def write_synthetic_patient(
     if not sources:
         raise ValueError("synth: a patient needs at least one source")
     drift, offset = dict(drift or {}), dict(offset or {})
-    smoothing = Smoothing() if smoothing is None else smoothing
+    smoothing = Smoothing.or_default(smoothing)
     rng = np.random.default_rng(seed)
     lead = CHAIN_LEAD if chained else 1.5
     onsets, is_ectopic = beat_times(duration, float(params.HR), variability, ectopic, rng, lead)
