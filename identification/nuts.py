@@ -13,7 +13,8 @@ the model's own derivatives (forward mode through the steady state) give it.
 
 Warmup: dual averaging of one step size for all chains (their mean acceptance, target 0.8;
 vmapped chains move in lockstep, so a chain of smaller step would set the pace of all),
-with the inverse mass matrix given (a Gauss-Newton covariance), re-estimated once from the
+with the inverse mass matrix given (a Gauss-Newton covariance, its axes' widths measured
+on the density by `axis_corrected`), re-estimated once from the
 pooled first half of warmup (shrunk towards the given one) when `adapt_mass`. Draws are
 made in blocks of `block` (one compiled `lax.scan`); after each block the state is
 checkpointed, and a resumed run gives the same draws as one never stopped.
@@ -40,6 +41,9 @@ TARGET_ACCEPT = 0.8
 """Mean acceptance probability the step size is tuned to (Stan's default)."""
 MAX_DOUBLINGS = 8
 """At most 2^8 - 1 leapfrog steps per draw."""
+AXIS_RATIO_RANGE = (0.5, 1e4)
+"""`axis_corrected` narrows an axis by at most 100x (1e4 in variance) and widens it by at
+most 1.4x."""
 SHRINK = 5.0
 """The re-estimated inverse mass matrix is (n S + SHRINK M0) / (n + SHRINK): n pooled warmup
 draws of covariance S, shrunk towards the given M0."""
@@ -129,6 +133,29 @@ def log_density_fn(likelihood: Likelihood, log_prior: Callable, d: int):
         return jnp.where(jnp.isnan(lp), -jnp.inf, lp)
 
     return log_density
+
+
+def axis_corrected(likelihood: Likelihood, log_prior: Callable, z, y, cov) -> np.ndarray:
+    """`cov` (d, d) with each principal axis's variance divided by the log density's measured
+    fall at +-1 of the axis's sd (the mean of the two sides) over a Gaussian's 1/2: a
+    covariance whose widths are those of the density, for the mass matrix. A Laplace
+    covariance is too wide along an axis where the likelihood is flat to first order but
+    curved beyond (a chained record's start volumes: their prior's 50 ml where the data
+    allow a few ml), and the step size then shrinks until the trees reach their depth
+    limit. The ratios are clipped to `AXIS_RATIO_RANGE`; a failed evaluation counts as
+    its top. Costs 2 d + 1 evaluations of the likelihood, made at once."""
+    z, y = np.asarray(z, float), np.asarray(y, float)
+    d = len(z)
+    w, vectors = np.linalg.eigh(cov)
+    steps = (vectors * np.sqrt(np.maximum(w, 0.0))).T
+    points = np.concatenate([z[None], z + steps, z - steps])
+    density = log_density_fn(likelihood, log_prior, d)
+    lp = np.asarray(jax.vmap(density)(jnp.asarray(points), jnp.asarray(np.tile(y, (2 * d + 1, 1)))))
+    fall = lp[0] - 0.5 * (lp[1 : d + 1] + lp[d + 1 :])
+    low, high = AXIS_RATIO_RANGE
+    ratio = np.clip(np.where(np.isfinite(fall), fall / 0.5, high), low, high)
+    corrected = (vectors * (w / ratio)) @ vectors.T
+    return 0.5 * (corrected + corrected.T)
 
 
 def _fingerprint(*items) -> str:
@@ -407,6 +434,7 @@ __all__ = [
     "MAX_DOUBLINGS",
     "Likelihood",
     "Chains",
+    "axis_corrected",
     "log_density_fn",
     "check_lengths",
     "check_threads",

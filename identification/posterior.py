@@ -8,8 +8,9 @@ bounded prior's support) with its Jacobian term, is
 the likelihood that of `identification.problem`'s residuals: Gaussian with the stated noise
 (the sidecar's sigma, as the fit), or, for the signals named in `noise`, an unknown noise
 std per signal with its own prior. The time shift between data and model is sampled too
-(prior `SHIFT_PRIOR`). Chains start from Laplace draws around the fit's optimum, with the
-Laplace covariance (Gauss-Newton and the prior's curvature) as the mass matrix; each
+(prior `SHIFT_PRIOR`). Chains start from draws around the fit's optimum of the Laplace
+covariance (Gauss-Newton and the prior's curvature) with its axes' widths measured on the
+density (`identification.nuts.axis_corrected`), which is also the mass matrix; each
 chain's steady state is warm-started from its last draw's.
 
 Default priors (`default_priors`): lognormal around the preset's value (`PRIOR_SIGMA` of
@@ -40,7 +41,8 @@ from cvsjax.solver import Rodas4
 
 from .distributions import ConfigError, Distribution
 from .fit import FitResult, fit
-from .nuts import Chains, Likelihood, check_lengths, check_threads, sample
+from .nuts import Chains, Likelihood, axis_corrected, check_lengths, check_threads, sample
+from .posterior_plots import plot_pair, plot_predictive, plot_trace
 from .problem import (
     DEFAULT_BOUNDS,
     SHIFT,
@@ -337,7 +339,7 @@ def build(
         priors=all_priors,
         noise_signals=noise_signals,
         stated_sigma=stated,
-        smoothing=smoothing or Smoothing(),
+        smoothing=Smoothing.or_default(smoothing),
         bounds=bounds,
     )
 
@@ -424,8 +426,6 @@ class PosteriorResult:
     def save(self, out) -> dict[str, str]:
         """Write posterior.nc, posterior.csv, posterior.json, trace.png, pair.png and
         predictive.png to the folder `out`; returns name -> path."""
-        from .posterior_plots import plot_pair, plot_predictive, plot_trace
-
         os.makedirs(out, exist_ok=True)
         paths = {
             k: os.path.join(out, f)
@@ -445,7 +445,7 @@ class PosteriorResult:
         atomic_write_text(paths["json"], json.dumps(self.to_dict(table), indent=2) + "\n")
         plot_trace(self, paths["trace"])
         plot_pair(self, paths["pair"], table=table)
-        plot_predictive(self, paths["predictive"])
+        plot_predictive(self, paths["predictive"], predictive_curves(self))
         return paths
 
     def to_dict(self, table=None) -> dict:
@@ -543,15 +543,17 @@ def posterior(
         checkpoint=checkpoint, resume=resume, progress=progress, beats=beats, where=where,
         solver=solver,
     )  # fmt: skip
+    likelihood = model.likelihood()
+    metric = axis_corrected(likelihood, model.log_prior, z_opt, y_opt, cov)
     rng = np.random.default_rng(seed)
-    z0 = z_opt + rng.standard_normal((chains, len(z_opt))) @ np.linalg.cholesky(cov).T
+    z0 = z_opt + rng.standard_normal((chains, len(z_opt))) @ np.linalg.cholesky(metric).T
     y0 = np.tile(y_opt, (chains, 1))
     ch = sample(
-        model.likelihood(),
+        likelihood,
         model.log_prior,
         z0,
         y0,
-        cov,
+        metric,
         warmup=warmup,
         draws=draws,
         seed=seed,

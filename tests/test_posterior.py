@@ -15,7 +15,7 @@ from scipy import stats
 import cvsjax
 from cvsjax.data import load_csv
 from identification.distributions import ConfigError, Distribution
-from identification.nuts import Likelihood, log_density_fn, sample
+from identification.nuts import Likelihood, axis_corrected, log_density_fn, sample
 from identification.posterior import build, default_priors, load_priors
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -102,6 +102,31 @@ def test_warm_start_state_follows_each_accepted_draw(linear_chains):
     _, ch = linear_chains
     # advance() adds 1 per draw: after warmup (100) the k-th kept draw has y = 101 + k
     np.testing.assert_array_equal(ch.states[:, :, 0], np.tile(101.0 + np.arange(400), (4, 1)))
+
+
+def test_axis_correction_keeps_a_gaussian_and_measures_a_flat_axis():
+    """A Gaussian's Laplace covariance is kept (its fall at +-1 sd is a Gaussian's); along
+    an axis whose residual is quadratic (zero Gauss-Newton information, the prior's width)
+    the width becomes the density's measured one."""
+    problem = LinearGaussian(seed=4)
+    got = axis_corrected(problem.likelihood(), problem.log_prior, problem.mean, np.zeros(1),
+                         problem.cov)  # fmt: skip
+    np.testing.assert_allclose(got, problem.cov, rtol=1e-8, atol=1e-12)
+
+    c, s0 = 0.05, 10.0  # residuals x and c y^2 (sigma 1); prior N(0, s0^2) on y only
+
+    def sums(z, y):
+        r = np.stack([z[:, 0], c * z[:, 1] ** 2], axis=1)
+        grad = 2 * np.stack([r[:, 0], r[:, 1] * 2 * c * z[:, 1]], axis=1)
+        return (r**2).sum(1, keepdims=True), grad[:, None, :], np.ones(len(z), bool)
+
+    lik = Likelihood(sums=sums, advance=lambda z, y: y, counts=(2,), scale_index=(-1,),
+                     state_size=1)  # fmt: skip
+    laplace = np.diag([1.0, s0**2])  # Gauss-Newton at 0: information 1 in x, 0 in y
+    got = axis_corrected(lik, lambda z: -0.5 * (z[1] / s0) ** 2, np.zeros(2), np.zeros(1), laplace)
+    fall = 0.5 * (c * s0**2) ** 2 + 0.5  # the log density's fall at y = +-s0
+    np.testing.assert_allclose(np.diag(got), [1.0, s0**2 / (fall / 0.5)], rtol=1e-10)
+    assert abs(got[0, 1]) < 1e-12
 
 
 def test_the_host_gradient_is_the_gradient_of_the_log_density():
