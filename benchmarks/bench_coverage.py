@@ -33,8 +33,8 @@ from _cores import pin_after_start  # noqa: E402
 from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
-from cvsjax.data import load_csv  # noqa: E402
 from cvsjax.files import atomic_write_text  # noqa: E402
+from cvsjax.io.data import load_csv  # noqa: E402
 from identification.distributions import Distribution  # noqa: E402
 from identification.posterior import posterior  # noqa: E402
 from identification.synth import write_synthetic  # noqa: E402

@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 from _results import update_section  # noqa: E402
 from bench_steady_state import code_version, machine  # noqa: E402
 
-from cvsjax.data import load_csv  # noqa: E402
+from cvsjax.io.data import load_csv  # noqa: E402
 from identification.problem import prepare  # noqa: E402
 from identification.sensitivity import local  # noqa: E402
 

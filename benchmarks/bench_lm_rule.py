@@ -25,7 +25,7 @@ from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
 import identification.levenberg_marquardt as lm  # noqa: E402
-from cvsjax.data import load_csv  # noqa: E402
+from cvsjax.io.data import load_csv  # noqa: E402
 from identification.fit import fit  # noqa: E402
 
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")

@@ -2,10 +2,10 @@
 
     python benchmarks/bench_native.py [--repeats N] [--presets imi healthy] [--cpu K]
 
-The native baseline is cvsjax/native.py (`cvsjax.NativeRodas4`): the same vector field
+The native baseline is cvsjax/solve/native.py (`cvsjax.NativeRodas4`): the same vector field
 (tested equal to cvsjax's to 1e-11, tests/test_native.py), an analytic Jacobian, and the same
-Rodas4 as cvsjax/rosenbrock.py in one compiled loop (no Python call per step). Timed in the same
-run, after compilation, median of N: one beat from the steady state (ms per beat, steps,
+Rodas4 as cvsjax/solve/_rosenbrock.py in one compiled loop (no Python call per step). Timed in
+the same run, after compilation, median of N: one beat from the steady state (ms per beat, steps,
 us per step, error against a tight reference), the steady state by brute force and by
 Anderson (seconds, beats), and the SciPy reference of bench_steady_state.py (exact law,
 LSODA, brute force) for the ratios. A second native baseline is SUNDIALS CVODE (BDF,
@@ -41,14 +41,14 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import cvsjax  # noqa: E402
-from cvsjax.integrate import beat  # noqa: E402
+from cvsjax.solve.integrate import beat  # noqa: E402
 
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 from _results import RESULTS, update_section  # noqa: E402
 from bench_steady_state import code_version, machine, time_scipy  # noqa: E402
 
-from cvsjax import native  # noqa: E402
+from cvsjax.solve import native  # noqa: E402
 
 TOL = 1e-6  # steady state; the integrators' rtol = atol unless stated
 RTOLS = (1e-5, 1e-6, 1e-7)
@@ -186,11 +186,12 @@ def section(results, args, load):
         f"{load[1]:.1f}; {'pinned to ' + str(args.cpu) + ' core(s)' if args.cpu else 'not pinned'}"
         " (the native code is single-threaded; XLA's CPU runtime uses every core it may).",
         "",
-        "Native: cvsjax/native.py, cvsjax's smooth vector field with an analytic",
+        "Native: cvsjax/solve/native.py, cvsjax's smooth vector field with an analytic",
         "Jacobian and cvsjax's Rodas4 (same coefficients, error norm, controller and step",
         "count), one compiled loop per beat (brute force: per steady state); tested equal to",
         "cvsjax (right-hand side to 1e-11, brute-force steady state to 1e-7, same beats).",
-        "cvsjax: `cvsjax.integrate.beat` jitted, `cvsjax.simulate` (`Solution.seconds`), with",
+        "cvsjax: `cvsjax.solve.integrate.beat` jitted, `cvsjax.simulate` (`Solution.seconds`), "
+        "with",
         "the XLA `Rodas4` (cvsjax) and with `NativeRodas4` (the native loop behind one",
         "`jax.pure_callback` per beat).",
         f"Median of {args.repeats} after compilation. Error: max over the states of",

@@ -33,7 +33,7 @@ from _cores import pin_after_start  # noqa: E402
 from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
-from cvsjax.data import load_csv  # noqa: E402
+from cvsjax.io.data import load_csv  # noqa: E402
 
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 COMMAND = ["posterior", "data/imi_a_noisy.csv", "--preset", "imi", "--fit", ",".join(SIX)]

@@ -31,7 +31,7 @@ import reference_scipy  # noqa: E402
 from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
-from cvsjax.patient import load_patient  # noqa: E402
+from cvsjax.io.patient import load_patient  # noqa: E402
 from identification.fit import fit  # noqa: E402
 
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")

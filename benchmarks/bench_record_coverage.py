@@ -43,7 +43,7 @@ from bench_coverage import SIX, binomial_range, posterior_outcome, study_priors 
 
 import cvsjax  # noqa: E402
 from cvsjax.files import atomic_write_text  # noqa: E402
-from cvsjax.patient import load_patient  # noqa: E402
+from cvsjax.io.patient import load_patient  # noqa: E402
 from identification.fit import fit  # noqa: E402
 from identification.posterior import posterior  # noqa: E402
 from identification.results import STRUCTURE_LIMIT  # noqa: E402

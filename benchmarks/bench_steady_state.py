@@ -25,8 +25,8 @@ import jax
 import numpy as np
 
 import cvsjax
-from cvsjax.integrate import compiled_beat
-from cvsjax.solver import default_solver, with_tolerance
+from cvsjax.solve.integrate import compiled_beat
+from cvsjax.solve.solver import default_solver, with_tolerance
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "tests"))
@@ -222,7 +222,7 @@ exact law and {rng(ratios["smooth"], "{:.1f}")} for the smooth law; cost per sol
 compile time {rng(comp, "{:.1f}")} s per configuration.
 
 - {beats_note}
-- Within a beat, cvsjax's time is its solver steps, both laws on Rodas4 (`cvsjax.rosenbrock`,
+- Within a beat, cvsjax's time is its solver steps, both laws on Rodas4 (`cvsjax.solve._rosenbrock`,
   one Jacobian and one 12x12 inverse per step, no Newton iterations); the exact law in ~9
   event segments, each event located by bisection on the event step's continuous extension.
   Steps per beat: exact {rng(steps["exact"], "{}")}, smooth {rng(steps["smooth"], "{}")} (the
@@ -256,14 +256,14 @@ def _timed(fn, *args):
 
 def per_beat_section(repeats):
     """One beat from the IMI steady state per (law, integrator, rtol): time, steps, error."""
-    from cvsjax.integrate import beat
+    from cvsjax.solve.integrate import beat
 
     p = cvsjax.preset("imi")
     y0 = simulate("imi", "exact").y_start
     lines = [
         "## One beat: integrators at equal tolerance and at equal accuracy (IMI)",
         "",
-        "One beat from the IMI steady state, `cvsjax.integrate.beat` jitted, median of "
+        "One beat from the IMI steady state, `cvsjax.solve.integrate.beat` jitted, median of "
         f"{repeats} after compilation. Error: max over the states of |y(T) - y_ref(T)| / "
         "(|y_ref| + 1) against the same law and integrator at rtol = atol = 1e-10.",
         "",
@@ -301,19 +301,20 @@ def per_beat_section(repeats):
         "where diffrax's Kvaerno5 (`ForwardMode`) is off by ~1 % (one-off check of the 12x12",
         "beat-map Jacobian against central differences at rtol 1e-10, 2026-12-14). The exact",
         "law's events on Rodas4 are located by bisection on the event step's continuous",
-        "extension (`cvsjax.rosenbrock.solve(event=...)`); Kvaerno5's by diffrax.",
+        "extension (`cvsjax.solve._rosenbrock.solve(event=...)`); Kvaerno5's by diffrax.",
     ]
     return "\n".join(lines) + "\n"
 
 
 def shooting_section(repeats):
     """Newton shooting (`steady.periodic_state`) after 4 plain beats, smooth law."""
-    from cvsjax.steady import periodic_state
+    from cvsjax.solve.steady import periodic_state
 
     lines = [
         "## Newton shooting (smooth law)",
         "",
-        "`cvsjax.steady.periodic_state` (Newton on the 11 free states, Jacobian of the beat map",
+        "`cvsjax.solve.steady.periodic_state` (Newton on the 11 free states, Jacobian of the beat "
+        "map",
         "by `jax.jacfwd` through one Rodas4 beat) from 4 plain beats, stopped at a Newton step",
         f"< 1e-7 relative; median of {repeats} after compilation. One Newton iteration costs a",
         "beat with 11 tangents.",
@@ -343,9 +344,9 @@ def traceable_section(repeats):
     """Compile, forward and gradient time of `steady.steady_state`, and vmapped throughput."""
     import jax.numpy as jnp
 
-    from cvsjax.integrate import beat
-    from cvsjax.metrics import beat_metrics
-    from cvsjax.steady import steady_state
+    from cvsjax.model.metrics import beat_metrics
+    from cvsjax.solve.integrate import beat
+    from cvsjax.solve.steady import steady_state
 
     base = cvsjax.preset("imi")
 
@@ -370,7 +371,7 @@ def traceable_section(repeats):
     t_fwd_public = statistics.median(_timed(fwd_public, theta)[0] for _ in range(repeats))
     t_reverse = statistics.median(_timed(reverse, theta)[0] for _ in range(repeats))
     lines = [
-        "## Traceable steady state (`cvsjax.steady.steady_state`, IMI, smooth law)",
+        "## Traceable steady state (`cvsjax.solve.steady.steady_state`, IMI, smooth law)",
         "",
         "ESV at the steady state (Anderson in one `lax.while_loop`, then one saved beat), and",
         "its forward-mode gradient with respect to 6 parameters "

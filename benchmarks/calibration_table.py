@@ -18,11 +18,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 import cvsjax  # noqa: E402
-from cvsjax import targets  # noqa: E402
+from cvsjax.analysis import targets  # noqa: E402
 from cvsjax.files import atomic_write_text  # noqa: E402
-from cvsjax.metrics import aperture_kinetics  # noqa: E402
-from cvsjax.options import VALVES  # noqa: E402
-from cvsjax.valves import law_of  # noqa: E402
+from cvsjax.model.metrics import aperture_kinetics  # noqa: E402
+from cvsjax.model.options import VALVES  # noqa: E402
+from cvsjax.model.valves import law_of  # noqa: E402
 
 PRESETS = ("healthy_atria", "imi_atria", "healthy_dynamic_valves")
 DOC = os.path.join(ROOT, "docs", "calibration.md")

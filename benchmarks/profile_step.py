@@ -21,9 +21,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
-from cvsjax import rosenbrock  # noqa: E402
-from cvsjax.integrate import beat  # noqa: E402
-from cvsjax.model import vector_field  # noqa: E402
+from cvsjax.model.equations import vector_field  # noqa: E402
+from cvsjax.solve import _rosenbrock as rosenbrock  # noqa: E402
+from cvsjax.solve.integrate import beat  # noqa: E402
 
 N = 2000
 

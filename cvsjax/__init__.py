@@ -12,7 +12,6 @@ loads (before any array exists). So does JAX's persistent compilation cache
 
 import os as _os
 import sys as _sys
-import types as _types
 from typing import TYPE_CHECKING
 
 
@@ -122,18 +121,18 @@ def _configure_jax() -> None:
 
 _configure_jax()
 
-# public name -> the submodule that defines it (imported in this order, as before)
+# public name -> the module that defines it (the modules imported in this order on first use)
 # fmt: off
 _EXPORTS = {
-    "metrics": ("METRIC_NAMES", "METRIC_UNITS", "metric_names", "metrics"),
-    "model": ("SIGNAL_NAMES", "SIGNAL_UNITS", "STATE_NAMES"),
-    "parameters": ("NAMES", "PRESETS", "UNITS", "Parameters", "initial_state", "load_json",
-                   "preset", "save_json", "with_values"),
-    "results": ("RESULTS",),
-    "simulate": ("Solution", "simulate"),
-    "smoothing": ("Smoothing",),
-    "solver": ("Kvaerno5", "NativeRodas4", "Rodas4", "Ros34PW2"),
-    "steady": ("SteadyState", "steady_beat", "steady_state"),
+    "model.metrics": ("METRIC_NAMES", "METRIC_UNITS", "metric_names", "metrics"),
+    "model.equations": ("SIGNAL_NAMES", "SIGNAL_UNITS", "STATE_NAMES"),
+    "model.parameters": ("NAMES", "PRESETS", "UNITS", "Parameters", "initial_state",
+                         "load_json", "preset", "save_json", "with_values"),
+    "solve.results": ("RESULTS",),
+    "solve.simulate": ("Solution", "simulate"),
+    "model.smoothing": ("Smoothing",),
+    "solve.solver": ("Kvaerno5", "NativeRodas4", "Rodas4", "Ros34PW2"),
+    "solve.steady": ("SteadyState", "steady_beat", "steady_state"),
 }
 # fmt: on
 _PUBLIC = frozenset(n for names in _EXPORTS.values() for n in names)
@@ -154,51 +153,42 @@ def _load() -> None:
             namespace[name] = getattr(mod, name)
 
 
-class _Package(_types.ModuleType):
-    def __getattr__(self, name):  # only for a name not (yet) in the namespace
-        if name in _PUBLIC:
-            _load()
-            return self.__dict__[name]
-        raise AttributeError(f"module {self.__name__!r} has no attribute {name!r}")
-
-    def __setattr__(self, name, value):
-        # Importing a submodule binds it on its package: `cvsjax.metrics` and
-        # `cvsjax.simulate` stay the functions, as they are named in the submodules.
-        if name in _PUBLIC and isinstance(value, _types.ModuleType):
-            return
-        super().__setattr__(name, value)
-
-    def __dir__(self):
-        return sorted(set(super().__dir__()) | _PUBLIC)
+def __getattr__(name):  # only for a name not (yet) in the namespace
+    if name in _PUBLIC:
+        _load()
+        return globals()[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-_sys.modules[__name__].__class__ = _Package
+def __dir__():
+    return sorted(set(globals()) | _PUBLIC)
+
 
 if TYPE_CHECKING:
-    from .metrics import METRIC_NAMES as METRIC_NAMES
-    from .metrics import METRIC_UNITS as METRIC_UNITS
-    from .metrics import metric_names as metric_names
-    from .metrics import metrics as metrics
-    from .model import SIGNAL_NAMES as SIGNAL_NAMES
-    from .model import SIGNAL_UNITS as SIGNAL_UNITS
-    from .model import STATE_NAMES as STATE_NAMES
-    from .parameters import NAMES as NAMES
-    from .parameters import PRESETS as PRESETS
-    from .parameters import UNITS as UNITS
-    from .parameters import Parameters as Parameters
-    from .parameters import initial_state as initial_state
-    from .parameters import load_json as load_json
-    from .parameters import preset as preset
-    from .parameters import save_json as save_json
-    from .parameters import with_values as with_values
-    from .results import RESULTS as RESULTS
-    from .simulate import Solution as Solution
-    from .simulate import simulate as simulate
-    from .smoothing import Smoothing as Smoothing
-    from .solver import Kvaerno5 as Kvaerno5
-    from .solver import NativeRodas4 as NativeRodas4
-    from .solver import Rodas4 as Rodas4
-    from .solver import Ros34PW2 as Ros34PW2
-    from .steady import SteadyState as SteadyState
-    from .steady import steady_beat as steady_beat
-    from .steady import steady_state as steady_state
+    from .model.equations import SIGNAL_NAMES as SIGNAL_NAMES
+    from .model.equations import SIGNAL_UNITS as SIGNAL_UNITS
+    from .model.equations import STATE_NAMES as STATE_NAMES
+    from .model.metrics import METRIC_NAMES as METRIC_NAMES
+    from .model.metrics import METRIC_UNITS as METRIC_UNITS
+    from .model.metrics import metric_names as metric_names
+    from .model.metrics import metrics as metrics
+    from .model.parameters import NAMES as NAMES
+    from .model.parameters import PRESETS as PRESETS
+    from .model.parameters import UNITS as UNITS
+    from .model.parameters import Parameters as Parameters
+    from .model.parameters import initial_state as initial_state
+    from .model.parameters import load_json as load_json
+    from .model.parameters import preset as preset
+    from .model.parameters import save_json as save_json
+    from .model.parameters import with_values as with_values
+    from .model.smoothing import Smoothing as Smoothing
+    from .solve.results import RESULTS as RESULTS
+    from .solve.simulate import Solution as Solution
+    from .solve.simulate import simulate as simulate
+    from .solve.solver import Kvaerno5 as Kvaerno5
+    from .solve.solver import NativeRodas4 as NativeRodas4
+    from .solve.solver import Rodas4 as Rodas4
+    from .solve.solver import Ros34PW2 as Ros34PW2
+    from .solve.steady import SteadyState as SteadyState
+    from .solve.steady import steady_beat as steady_beat
+    from .solve.steady import steady_state as steady_state

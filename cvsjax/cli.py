@@ -32,7 +32,7 @@ PRESET_NAMES = (
     "smith2004", "healthy_heaviside", "healthy", "imi", "healthy_atria", "imi_atria",
     "healthy_dynamic_valves", "healthy_mynard",
 )  # fmt: skip
-# The options of cvsjax.parameters.OPTIONS (strings; a test keeps them equal).
+# The options of cvsjax.model.parameters.OPTIONS (strings; a test keeps them equal).
 OPTION_NAMES = ("mitral", "aortic", "tricuspid", "pulmonary", "atria", "rl_form", "aperture_stop")
 
 
@@ -74,7 +74,7 @@ def params_from_args(args):
 
 def trace_csv(sol) -> str:
     """The last beat as CSV: `t [s]` then every signal with its unit in brackets."""
-    from .model import SIGNAL_UNITS, signal_names
+    from .model.equations import SIGNAL_UNITS, signal_names
 
     names = signal_names(sol.params)
     buf = io.StringIO()
@@ -90,7 +90,7 @@ def _simulate(params, args, label):
 
     sys.stderr.write(f"{label}: simulating to steady state ({args.valve_law} law)\n")
     n_points = int(round(float(params.period) / 1e-3)) + 1  # 1 ms samples
-    from cvsjax.solver import named
+    from cvsjax.solve.solver import named
 
     solver = named(args.integrator)
     sol = cvsjax.simulate(
@@ -106,7 +106,7 @@ def _simulate(params, args, label):
 
 def cmd_simulate(args) -> int:
     import cvsjax
-    from cvsjax import plotting
+    from cvsjax.analysis import plotting
 
     params = params_from_args(args)
     sol = _simulate(params, args, args.preset)
@@ -135,7 +135,7 @@ def cmd_simulate(args) -> int:
 def _write_targets(sol, args):
     """Print the table of docs/model.md 11.4's targets and write it to targets.csv; the
     operating point's reference, the `healthy` preset, is simulated with the same law."""
-    from cvsjax import targets
+    from cvsjax.analysis import targets
 
     reference = targets.reference_metrics(args.valve_law, tol=args.tol, max_beats=args.max_beats)
     rows = targets.target_table(sol, reference)
@@ -152,7 +152,7 @@ REPRODUCE_CASES = ("healthy_heaviside", "healthy", "imi")
 
 def cmd_reproduce(args) -> int:
     import cvsjax
-    from cvsjax import paper, plotting
+    from cvsjax.analysis import paper, plotting
 
     sols = {}
     for case in REPRODUCE_CASES:
@@ -196,7 +196,7 @@ def _add_solver_args(p, default_law):
     )
     p.add_argument(
         "--integrator",
-        choices=("rodas4", "native"),  # cvsjax.solver.INTEGRATORS (not imported for --help)
+        choices=("rodas4", "native"),  # cvsjax.solve.solver.INTEGRATORS (not imported for --help)
         default="rodas4",
         help="rodas4 (XLA, default) or native (the same Rodas4 compiled by numba: the smooth "
         "law only, ~3x less to compile and ~4x faster; needs pip install -e '.[native]')",

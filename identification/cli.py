@@ -15,7 +15,7 @@ import sys
 
 FIT_CHECKPOINT = "fit_checkpoint.npz"
 BEAT_MODES = ("auto", "chain", "record", "ensemble", "each")
-"""--beats' choices: `cvsjax.patient.BEAT_MODES`, spelled out so that the command line
+"""--beats' choices: `cvsjax.io.patient.BEAT_MODES`, spelled out so that the command line
 imports nothing heavy (a test ties the two)."""
 
 
@@ -36,7 +36,7 @@ def cmd_synth(args, h) -> int:
 
 
 def _synth_patient(args, h, params, how) -> int:
-    from cvsjax.solver import Rodas4
+    from cvsjax.solve.solver import Rodas4
     from identification.synth import parse_source, write_synthetic_patient
 
     sources = [parse_source(text) for text in args.source]
@@ -56,8 +56,8 @@ def _load_patient(args, h):
     --baseline choices applied to the sources holding those signals."""
     import dataclasses
 
-    from cvsjax.data import load_csv, split_beats
-    from cvsjax.patient import load_patient, patient_from_files
+    from cvsjax.io.data import load_csv, split_beats
+    from cvsjax.io.patient import load_patient, patient_from_files
 
     if args.average_beats:
         if len(args.data) != 1:

@@ -2,7 +2,7 @@
 
 `simulate_cohort` runs the members in fixed-size chunks (one compilation for the whole
 cohort), each chunk one `jax.jit(jax.vmap(...))` of the Anderson steady state of
-`cvsjax.steady.anderson_loop` (smooth law), with the batch axis sharded over every JAX
+`cvsjax.solve.steady.anderson_loop` (smooth law), with the batch axis sharded over every JAX
 device. After `jax.distributed.initialize()` each process solves its share of every chunk
 on its own devices and the results are gathered on all. Each member gets a status:
 
@@ -38,8 +38,9 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 import cvsjax
 from cvsjax.files import atomic_write, atomic_write_text
-from cvsjax.layout import layout_of
-from cvsjax.metrics import (
+from cvsjax.model.equations import signals_on_grid
+from cvsjax.model.layout import layout_of
+from cvsjax.model.metrics import (
     METRIC_NAMES,
     beat_metrics,
     event_metrics,
@@ -49,8 +50,7 @@ from cvsjax.metrics import (
     nonphysical_detail,
     physical,
 )
-from cvsjax.model import signals_on_grid
-from cvsjax.parameters import (
+from cvsjax.model.parameters import (
     NAMES,
     OPTIONS,
     VALVES,
@@ -60,10 +60,18 @@ from cvsjax.parameters import (
     valve_parameter,
     with_values,
 )
-from cvsjax.results import STEADY_RESULT_NAMES, names_of, with_physical_check
-from cvsjax.smoothing import Smoothing
-from cvsjax.solver import INTEGRATORS, NativeRodas4, Rodas4, Solver, named, resolve, with_tolerance
-from cvsjax.steady import anderson_loop, steady_state
+from cvsjax.model.smoothing import Smoothing
+from cvsjax.solve.results import STEADY_RESULT_NAMES, names_of, with_physical_check
+from cvsjax.solve.solver import (
+    INTEGRATORS,
+    NativeRodas4,
+    Rodas4,
+    Solver,
+    named,
+    resolve,
+    with_tolerance,
+)
+from cvsjax.solve.steady import anderson_loop, steady_state
 
 from .distributions import ConfigError, Distribution
 
@@ -87,7 +95,7 @@ CHUNK_PER_DEVICE = 64
 
 
 def cohort_metrics(base) -> tuple[str, ...]:
-    """Metric columns of a cohort on `base`'s configuration: `cvsjax.metrics.metric_names`
+    """Metric columns of a cohort on `base`'s configuration: `cvsjax.model.metrics.metric_names`
     except the PV corners (`COHORT_METRICS` for the paper's configurations)."""
     return tuple(m for m in metric_names(base) if m != "pv_corners")
 
@@ -698,7 +706,7 @@ SUMMARY_METRICS = ("EF", "SV_forward", "regurgitant_fraction", "CO", "P_ao_sys",
 
 def plot_cohort(cohort: pd.DataFrame, path) -> None:
     """Histograms of the main metrics over the converged members, with status counts."""
-    from cvsjax.plotting import new_figure, save_figure
+    from cvsjax.analysis.plotting import new_figure, save_figure
 
     ok = cohort[cohort["status"] == "converged"]
     fig, axes = new_figure(2, 3, figsize=(11, 6.2))

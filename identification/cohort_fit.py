@@ -36,12 +36,12 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from cvsjax.data import Dataset
 from cvsjax.files import atomic_write
-from cvsjax.parameters import Parameters
-from cvsjax.patient import Patient
-from cvsjax.smoothing import Smoothing
-from cvsjax.solver import Solver
+from cvsjax.io.data import Dataset
+from cvsjax.io.patient import Patient
+from cvsjax.model.parameters import Parameters
+from cvsjax.model.smoothing import Smoothing
+from cvsjax.solve.solver import Solver
 
 from .fit import FitResult, recording_report
 from .levenberg_marquardt import run_levenberg_marquardt
@@ -248,7 +248,7 @@ def fit_cohort(
 
     **Arguments:**
     - `records`: one per patient, all `Dataset`s (one record on one time axis) or all
-      `cvsjax.patient.Patient`s (recordings, `identification.recording`), with the same
+      `cvsjax.io.patient.Patient`s (recordings, `identification.recording`), with the same
       signals (a recording's: the same sources and signals) and the same scalar
       observations; of any lengths and, recordings, any number of beats. A Dataset's sidecar
       HR (unless HR is fitted) sets that patient's heart rate.
@@ -275,8 +275,8 @@ def fit_cohort(
     for d in records:
         if not isinstance(d, Patient if recordings else Dataset):
             raise ValueError(
-                f"fit_cohort: expected all Datasets (cvsjax.data.load_csv) or all Patients "
-                f"(cvsjax.patient.load_patient), got {type(records[0]).__name__} and {d!r}"
+                f"fit_cohort: expected all Datasets (cvsjax.io.data.load_csv) or all Patients "
+                f"(cvsjax.io.patient.load_patient), got {type(records[0]).__name__} and {d!r}"
             )
     if beats is not None and not recordings:
         raise ValueError(f"fit_cohort: beats = {beats!r} needs Patients (a Dataset is one "

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 import jax.numpy as jnp
 import numpy as np
 
-from cvsjax.parameters import suggest
+from cvsjax.model.parameters import suggest
 
 
 class ConfigError(ValueError):

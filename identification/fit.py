@@ -19,12 +19,12 @@ from collections.abc import Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from cvsjax.data import Dataset
 from cvsjax.files import atomic_write_text, finite_or_none
-from cvsjax.parameters import Parameters
-from cvsjax.patient import Patient
-from cvsjax.smoothing import Smoothing
-from cvsjax.solver import Solver
+from cvsjax.io.data import Dataset
+from cvsjax.io.patient import Patient
+from cvsjax.model.parameters import Parameters
+from cvsjax.model.smoothing import Smoothing
+from cvsjax.solve.solver import Solver
 
 from .levenberg_marquardt import fingerprint, load_checkpoint, save_checkpoint
 from .problem import (
@@ -164,7 +164,7 @@ def fit(
     rate_from: str = "",
 ) -> FitResult:
     """Fit `names` (flat parameter names) to the curves of `data` (a `Dataset`: one record
-    on one time axis at its sidecar's heart rate; or a `cvsjax.patient.Patient`: one or
+    on one time axis at its sidecar's heart rate; or a `cvsjax.io.patient.Patient`: one or
     more sources, its beats found and fitted as `beats` says, `identification.recording`);
     everything else stays at `params`.
 
@@ -212,7 +212,7 @@ def fit(
                                   **options)  # fmt: skip
     else:
         if beats not in (None, "auto", "record"):
-            raise ValueError(f"fit: beats = {beats!r} needs a Patient (cvsjax.patient."
+            raise ValueError(f"fit: beats = {beats!r} needs a Patient (cvsjax.io.patient."
                              "load_patient); a Dataset is fitted as one record")  # fmt: skip
         setup = prepare(data, params, names, **options)
     problem, observations, u0 = setup.problem, setup.observations, setup.u0
@@ -365,8 +365,8 @@ def plot_fit(result: FitResult, path) -> None:
     backend is left alone and the figure is not kept open. A patient's recording: each
     signal over its record on the reference's clock, the model with its fitted baseline,
     the samples of rejected or unused beats in light grey."""
-    from cvsjax.model import SIGNAL_UNITS
-    from cvsjax.plotting import new_figure, save_figure
+    from cvsjax.analysis.plotting import new_figure, save_figure
+    from cvsjax.model.equations import SIGNAL_UNITS
 
     data = result.data
     panels = _panels(result)

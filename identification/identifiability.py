@@ -51,13 +51,13 @@ from collections.abc import Mapping, Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from cvsjax.data import Dataset
 from cvsjax.files import atomic_write_text, finite_or_none
-from cvsjax.model import SIGNAL_UNITS
-from cvsjax.parameters import UNITS, Parameters, initial_state, with_values
-from cvsjax.patient import Patient
-from cvsjax.smoothing import Smoothing
-from cvsjax.solver import Solver, resolve
+from cvsjax.io.data import Dataset
+from cvsjax.io.patient import Patient
+from cvsjax.model.equations import SIGNAL_UNITS
+from cvsjax.model.parameters import UNITS, Parameters, initial_state, with_values
+from cvsjax.model.smoothing import Smoothing
+from cvsjax.solve.solver import Solver, resolve
 from identification.fit import fit
 from identification.problem import (
     SCALAR_REL_SIGMA,
@@ -607,7 +607,7 @@ def plot(result: Identifiability, path) -> None:
     from matplotlib.colors import TwoSlopeNorm
     from matplotlib.transforms import blended_transform_factory
 
-    from cvsjax.plotting import new_figure, save_figure
+    from cvsjax.analysis.plotting import new_figure, save_figure
 
     names = result.names
     k = len(names)

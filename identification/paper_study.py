@@ -18,9 +18,9 @@ import json
 import os
 
 import cvsjax
-from cvsjax.data import scalar_dataset
+from cvsjax.analysis.paper import PAPER_VALUES
 from cvsjax.files import atomic_write_text
-from cvsjax.paper import PAPER_VALUES
+from cvsjax.io.data import scalar_dataset
 from identification.fit import fit
 
 CONSTANTS = ("R_sys", "V_total", "Ks")

@@ -32,12 +32,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cvsjax.data import Dataset
 from cvsjax.files import atomic_write, atomic_write_text, finite_or_none
-from cvsjax.parameters import Parameters, suggest
-from cvsjax.patient import Patient
-from cvsjax.smoothing import Smoothing
-from cvsjax.solver import Rodas4
+from cvsjax.io.data import Dataset
+from cvsjax.io.patient import Patient
+from cvsjax.model.parameters import Parameters, suggest
+from cvsjax.model.smoothing import Smoothing
+from cvsjax.solve.solver import Rodas4
 
 from .distributions import ConfigError, Distribution
 from .fit import FitResult, fit
@@ -183,7 +183,7 @@ class Model:
 
     def units(self) -> dict[str, str]:
         """Label -> its unit (a parameter's, the shift's s, a noise std its signal's)."""
-        from cvsjax.model import SIGNAL_UNITS
+        from cvsjax.model.equations import SIGNAL_UNITS
 
         out = {}
         for n in self.labels:

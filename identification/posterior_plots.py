@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cvsjax.plotting import new_figure, save_figure
+from cvsjax.analysis.plotting import new_figure, save_figure
 
 CHI2_95_2D = 5.991464547107979
 """95 % quantile of chi-square with 2 degrees of freedom (a 2-D 95 % ellipse)."""
@@ -138,7 +138,7 @@ def plot_predictive(result, path, curves, noise_draws: int = 20) -> None:
     gives them."""
     from matplotlib.ticker import MaxNLocator
 
-    from cvsjax.model import SIGNAL_UNITS
+    from cvsjax.model.equations import SIGNAL_UNITS
 
     model_curves, noise = curves
     problem, obs = result.model.problem, result.model.setup.observations

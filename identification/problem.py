@@ -23,14 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cvsjax.chain import beat_params, chain
-from cvsjax.data import Dataset
-from cvsjax.integrate import beat
-from cvsjax.jitcache import cached_jit
-from cvsjax.layout import ELIMINATED, layout_of
-from cvsjax.metrics import WAVEFORM_METRICS, beat_metrics, waveform_metric_names
-from cvsjax.model import signals_on_grid
-from cvsjax.parameters import (
+from cvsjax.io.data import Dataset
+from cvsjax.model.equations import signals_on_grid
+from cvsjax.model.layout import ELIMINATED, layout_of
+from cvsjax.model.metrics import WAVEFORM_METRICS, beat_metrics, waveform_metric_names
+from cvsjax.model.parameters import (
     UNITS,
     VALVE_OPTIONS,
     Parameters,
@@ -38,8 +35,11 @@ from cvsjax.parameters import (
     initial_state,
     with_values,
 )
-from cvsjax.solver import Rodas4, Solver, resolve
-from cvsjax.steady import SteadyState, steady_beat, steady_state
+from cvsjax.solve.chain import beat_params, chain
+from cvsjax.solve.integrate import beat
+from cvsjax.solve.jitcache import cached_jit
+from cvsjax.solve.solver import Rodas4, Solver, resolve
+from cvsjax.solve.steady import SteadyState, steady_beat, steady_state
 
 DEFAULT_BOUNDS = {
     "dc": (0.0, 1.0), "dc_av": (0.0, 1.0), "dc_tc": (0.0, 1.0), "dc_pv": (0.0, 1.0),
@@ -53,7 +53,7 @@ SHIFT = "shift"
 """Name of the fitted time shift [s] between the data's time axis and the model's beat."""
 RUN_IN = "run_in"
 """Name of a chained recording's fitted run-in: its RR interval less the median of the first
-beats' [s] (`cvsjax.chain.run_in_rr`). The rhythm before a record is unknown, and the model
+beats' [s] (`cvsjax.solve.chain.run_in_rr`). The rhythm before a record is unknown, and the model
 relaxes slowly, so the first beats carry it; a run-in at another rate moves the start state
 along the slowest direction, the blood's distribution between the compliant chambers."""
 START = "start_"
@@ -80,7 +80,7 @@ SCALAR_FITTABLE = (
     "EDV", "ESV", "SV", "EF", "SV_forward", "regurgitant_volume", "regurgitant_fraction",
     "P_ao_sys", "P_ao_dia", "P_lv_max", "Q_mt_peak",
 )  # fmt: skip
-"""Scalar observations with derivatives (`cvsjax.metrics.waveform_metrics`); valve timings
+"""Scalar observations with derivatives (`cvsjax.model.metrics.waveform_metrics`); valve timings
 and EDP are located on the sampled beat and have none, so they cannot be fitted."""
 ATRIAL_SCALARS = ("E_over_A", "V_la_max", "V_la_min", "LA_EF")
 """Echo scalars a patient may state that only a model with atria has (MODEL.md 11.3); of
@@ -145,7 +145,7 @@ class Observations(eqx.Module):
     The samples are in groups, each simulated at its own heart rate (one group for a record
     or an ensemble beat, one per beat for a fit of several beats), and each signal's times
     are one of a few rows (one row per source: signals of one device share its clock).
-    Units: each signal's model unit (`cvsjax.model.SIGNAL_UNITS`), each scalar's
+    Units: each signal's model unit (`cvsjax.model.equations.SIGNAL_UNITS`), each scalar's
     (`cvsjax.METRIC_UNITS`). A sample of infinite sigma (missing, or padding) has a residual
     (and Jacobian row) of exactly 0, which pads datasets to a common length (`padded`).
     """
@@ -245,7 +245,7 @@ integrator steps."""
 
 
 class ChainPlan(eqx.Module):
-    """How a recording's samples meet its chained beats (`cvsjax.chain`): beat k starts at
+    """How a recording's samples meet its chained beats (`cvsjax.solve.chain`): beat k starts at
     `starts[k]` on the reference clock [s] and lasts `rr[k]` [s]. `index[k, row]`: the
     samples of that row (indices into the samples axis of `Observations`) that beat k may
     hold, those within `margin` [s] of it, so that a fitted time shift of less than
@@ -582,7 +582,7 @@ the aperture opens over ~130 ms (t_mv_open to t_A_max): 20 Hz for an area (3-D e
 def check_sampling(path: str, name: str, t: np.ndarray, x: np.ndarray, heart_rate=None) -> None:
     """ValueError when signal `name` (times `t` [s], values `x`, NaN missing) is sampled
     more slowly than `MIN_RATE` of its unit: too coarse to resolve the valve events."""
-    from cvsjax.model import SIGNAL_UNITS
+    from cvsjax.model.equations import SIGNAL_UNITS
 
     need = MIN_RATE.get(SIGNAL_UNITS[name])
     tt = np.asarray(t)[np.isfinite(x)]
@@ -602,7 +602,7 @@ def check_sampling(path: str, name: str, t: np.ndarray, x: np.ndarray, heart_rat
 def check_model_signals(path: str, names: Sequence[str], params: Parameters) -> None:
     """ValueError for a data signal that the model's configuration does not have (P_la
     without active atria, A_av without an aperture aortic valve), naming the option."""
-    from cvsjax.model import ATRIAL_SIGNALS, signal_names
+    from cvsjax.model.equations import ATRIAL_SIGNALS, signal_names
 
     have = signal_names(params)
     for name in names:

@@ -1,12 +1,12 @@
 """A measured patient made ready to fit: its beats found, its devices' clocks aligned, its
 samples grouped by beat (`arrange`), and what a fit found in it reported (`report`).
 
-A patient (`cvsjax.patient.Patient`) is one or more sources, each a device with its own
+A patient (`cvsjax.io.patient.Patient`) is one or more sources, each a device with its own
 clock, rate and signals. Each source's beats come from its annotations, else its ECG (R
-peaks), else the upstroke of a pressure (`cvsjax.beats`); the beats are selected by the
-documented RR rule of `cvsjax.beats.select_beats`. One source is the reference (the
+peaks), else the upstroke of a pressure (`cvsjax.io.beats`); the beats are selected by the
+documented RR rule of `cvsjax.io.beats.select_beats`. One source is the reference (the
 manifest's `reference`, else the first with beats of its own, an ECG or annotations first):
-the others are aligned to it by matching their RR intervals (`cvsjax.beats.match_clocks`),
+the others are aligned to it by matching their RR intervals (`cvsjax.io.beats.match_clocks`),
 or by the `clock_offset` the manifest gives. Every sample then has a time from the onset of
 its beat on its own clock, and a fit compares it with the model's beat shifted by the
 source's fitted time shift (the delay from the beat's fiducial point, R peak or upstroke,
@@ -20,10 +20,10 @@ to the model's activation at tau = 0). The modes (`MODES`):
   than the mean contributes its first mean period only): one steady state;
 - "each": every accepted beat simulated at its own RR interval (one steady state per beat,
   vmapped), the parameters shared;
-- "chain": the beats as the heart beat them (`cvsjax.chain`): every beat of the reference,
+- "chain": the beats as the heart beat them (`cvsjax.solve.chain`): every beat of the reference,
   accepted or not, integrated one after another, each lasting its own RR interval and
   starting from the state the previous one ended in; the first from the periodic steady
-  state of the run-in (the median RR of the first `cvsjax.chain.RUN_IN_BEATS` beats) with
+  state of the run-in (the median RR of the first `cvsjax.solve.chain.RUN_IN_BEATS` beats) with
   its volumes moved by fitted departures (`identification.problem.START`; the manifest's
   `fit_start = false` keeps the run-in's): the rhythm before the record is unknown, and the
   model relaxes over many beats, so it reaches into every beat of a record. The
@@ -53,12 +53,12 @@ from collections.abc import Mapping, Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from cvsjax.beats import BeatError, Beats, match_clocks, r_peaks, select_beats, upstrokes
-from cvsjax.chain import run_in_rr
-from cvsjax.data import DataError
-from cvsjax.parameters import Parameters, initial_state, with_values
-from cvsjax.patient import Patient, Source
-from cvsjax.solver import Solver, resolve
+from cvsjax.io.beats import BeatError, Beats, match_clocks, r_peaks, select_beats, upstrokes
+from cvsjax.io.data import DataError
+from cvsjax.io.patient import Patient, Source
+from cvsjax.model.parameters import Parameters, initial_state, with_values
+from cvsjax.solve.chain import run_in_rr
+from cvsjax.solve.solver import Solver, resolve
 
 from .problem import (
     SHIFT,
@@ -563,7 +563,7 @@ def baseline_estimates(arrangement: Arrangement, model: np.ndarray, s2: float) -
     """Per signal with a baseline: its least-squares coefficients at the fitted `model`
     (groups, signals, samples): "offset" [unit] (at the centre of its record) and, for a
     drift, "slope" [unit/s], each with its standard error (residual variance `s2`)."""
-    from cvsjax.model import SIGNAL_UNITS
+    from cvsjax.model.equations import SIGNAL_UNITS
 
     obs = arrangement.observations
     values, sigmas = np.asarray(obs.values), np.asarray(obs.sigmas)

@@ -1,4 +1,4 @@
-"""How a fit stops: `FIT_RESULTS` extends `cvsjax.results.RESULTS` (as `optimistix.RESULTS`
+"""How a fit stops: `FIT_RESULTS` extends `cvsjax.solve.results.RESULTS` (as `optimistix.RESULTS`
 extends `lineax.RESULTS`) with the ways a fit ends besides "converged", and `classify` is
 the one rule that names a fitted row's outcome: `fit` (its best start) and `fit_cohort`
 (every patient) both use it.
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from cvsjax.results import RESULTS, STEADY_RESULT_NAMES
+from cvsjax.solve.results import RESULTS, STEADY_RESULT_NAMES
 
 
 class FIT_RESULTS(RESULTS):
@@ -26,7 +26,7 @@ class FIT_RESULTS(RESULTS):
 
 
 FIT_RESULT_NAMES = (*STEADY_RESULT_NAMES, "max_iter", "failed", "misfit")
-"""Every name of `FIT_RESULTS`, in order (for `cvsjax.results.names_of`)."""
+"""Every name of `FIT_RESULTS`, in order (for `cvsjax.solve.results.names_of`)."""
 FIT_OUTCOMES = ("converged", "max_iter", "failed", "misfit")
 """The names a fit's `result` takes."""
 DAMPING_CAP = 1e12

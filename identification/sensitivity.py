@@ -19,15 +19,15 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from cvsjax.analysis.plotting import new_figure, save_figure
 from cvsjax.files import atomic_write
-from cvsjax.integrate import beat
-from cvsjax.metrics import METRIC_UNITS, WAVEFORM_METRICS, beat_metrics, waveform_metric_names
-from cvsjax.model import SIGNAL_UNITS, signals_on_grid
-from cvsjax.parameters import check_names, suggest, with_values
-from cvsjax.plotting import new_figure, save_figure
-from cvsjax.smoothing import Smoothing
-from cvsjax.solver import resolve
-from cvsjax.steady import steady_state
+from cvsjax.model.equations import SIGNAL_UNITS, signals_on_grid
+from cvsjax.model.metrics import METRIC_UNITS, WAVEFORM_METRICS, beat_metrics, waveform_metric_names
+from cvsjax.model.parameters import check_names, suggest, with_values
+from cvsjax.model.smoothing import Smoothing
+from cvsjax.solve.integrate import beat
+from cvsjax.solve.solver import resolve
+from cvsjax.solve.steady import steady_state
 
 from . import global_sensitivity as gsa
 from .cohort import COHORT_METRICS, cohort_metrics, simulate_cohort

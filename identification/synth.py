@@ -12,16 +12,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cvsjax.chain import beat_params, chain
-from cvsjax.data import write_csv
 from cvsjax.files import atomic_write_text
-from cvsjax.integrate import beat
-from cvsjax.jitcache import cached_jit
-from cvsjax.model import SIGNAL_UNITS, signal_names, signals_on_grid
-from cvsjax.parameters import Parameters, suggest, with_values
-from cvsjax.smoothing import Smoothing
-from cvsjax.solver import Solver, resolve
-from cvsjax.steady import steady_state
+from cvsjax.io.data import write_csv
+from cvsjax.model.equations import SIGNAL_UNITS, signal_names, signals_on_grid
+from cvsjax.model.parameters import Parameters, suggest, with_values
+from cvsjax.model.smoothing import Smoothing
+from cvsjax.solve.chain import beat_params, chain
+from cvsjax.solve.integrate import beat
+from cvsjax.solve.jitcache import cached_jit
+from cvsjax.solve.solver import Solver, resolve
+from cvsjax.solve.steady import steady_state
 
 DEFAULT_SIGNALS = ("P_lv", "P_ao", "P_pu", "Q_mt")
 
@@ -241,7 +241,7 @@ rhythm, as a heart's does."""
 
 @cached_jit(name="synth_chained_curves", packages=("identification",))
 def _chained_curves(params, rr, taus, smoothing, solver, tol, valve_law):
-    """The beats of RR intervals `rr` chained (`cvsjax.chain`) from the periodic steady state
+    """The beats of RR intervals `rr` chained (`cvsjax.solve.chain`) from the periodic steady state
     at rr[0]: each beat's signals at times `taus` (beats, n) from its onset."""
     first = beat_params(params, rr[0])
     steady = steady_state(first, valve_law=valve_law, smoothing=smoothing, solver=solver,
@@ -276,7 +276,7 @@ def write_synthetic_patient(
 
     Each beat k starts (tau = 0) at a model beat time (`beat_times`: HR `params.HR` with
     relative RR std `variability`, premature beats at `ectopic`). With `chained` (default)
-    the beats are integrated one after another as a heart beats them (`cvsjax.chain`),
+    the beats are integrated one after another as a heart beats them (`cvsjax.solve.chain`),
     from the periodic steady state at the first RR interval `CHAIN_LEAD` before the
     recording; else each beat is the periodic steady state of its own RR interval (what
     beats = "each" fits). `valve_law` "smooth" (default) or "exact", by `solver` (default
@@ -288,7 +288,7 @@ def write_synthetic_patient(
     the manifest). `truth.json` holds the parameters, beat starts, RR intervals, ectopic
     beats, each device's clock offset and baselines, and the shifts a fit should find.
     """
-    from cvsjax.patient import write_manifest
+    from cvsjax.io.patient import write_manifest
 
     if not sources:
         raise ValueError("synth: a patient needs at least one source")

@@ -1,10 +1,10 @@
-"""cvsjax.beats.r_peaks against wfdb's XQRS detector (the field's library) and the truth, on
+"""cvsjax.io.beats.r_peaks against wfdb's XQRS detector (the field's library) and the truth, on
 the project's synthetic ECG (identification.synth.synthetic_ecg) with known R times."""
 
 import numpy as np
 import pytest
 
-from cvsjax.beats import BeatError, r_peaks
+from cvsjax.io.beats import BeatError, r_peaks
 from identification.synth import synthetic_ecg
 
 processing = pytest.importorskip("wfdb.processing")

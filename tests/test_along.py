@@ -121,7 +121,7 @@ def no_area(tmp_path_factory):
     """One beat of P_lv, P_pu and Q_mt (5 % noise, 250 Hz) of the imi preset, Amax and dc
     fitted (no shift), and their posterior along Amax on 9 values."""
     import cvsjax
-    from cvsjax.data import load_csv
+    from cvsjax.io.data import load_csv
     from identification.along import along
     from identification.posterior import start
     from identification.synth import write_synthetic

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax.data import DataError, load_csv
-from cvsjax.patient import load_patient
+from cvsjax.io.data import DataError, load_csv
+from cvsjax.io.patient import load_patient
 from identification.cohort import ConfigError, load_sweep_config
 from identification.posterior import build, load_priors
 
@@ -497,7 +497,7 @@ the message must name the offending file, line, column, key or parameter. Regene
 this table with `python tests/test_bad_input.py > docs/bad_input.md` after adding a case.
 Priors files (`cvsjax posterior --priors`) are checked by `identification.posterior`.
 Command-line errors exit with status 2 and write no output files. Patient files (manifests,
-their sources, WFDB records) are checked through `cvsjax.patient.load_patient`, recordings
+their sources, WFDB records) are checked through `cvsjax.io.patient.load_patient`, recordings
 given to a fit (beats, clocks, sampling) through `cvsjax fit`; the tests assert that nothing
 is written.
 

@@ -1,4 +1,4 @@
-"""cvsjax.beats against independent truth: synthetic ECGs and pressures built here from known
+"""cvsjax.io.beats against independent truth: synthetic ECGs and pressures built here from known
 beat times, the documented rejection rule, clock matching, annotation files (no JAX)."""
 
 import json
@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from cvsjax.beats import (
+from cvsjax.io.beats import (
     NORMAL_SYMBOLS,
     RR_TOLERANCE,
     Annotations,

@@ -1,4 +1,4 @@
-"""Beats chained as a heart beats them (`cvsjax.chain`): against the periodic steady state
+"""Beats chained as a heart beats them (`cvsjax.solve.chain`): against the periodic steady state
 (an RR sequence of one interval), an independent SciPy solution of the same equations
 chained beat by beat, and central differences of its forward-mode derivative."""
 
@@ -9,9 +9,9 @@ import pytest
 from reference_scipy import reference_beat, state_names, state_scale
 
 import cvsjax
-from cvsjax.chain import chain, run_in_rr
-from cvsjax.parameters import with_values
-from cvsjax.steady import steady_state
+from cvsjax.model.parameters import with_values
+from cvsjax.solve.chain import chain, run_in_rr
+from cvsjax.solve.steady import steady_state
 
 TIGHT = cvsjax.Rodas4(rtol=1e-10, atol=1e-10)
 RR_FACTORS = np.array([1.0, 0.65, 1.35, 0.97])

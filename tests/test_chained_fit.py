@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax.patient import load_patient
+from cvsjax.io.patient import load_patient
 from identification.fit import fit
 from identification.problem import STARTS, batched
 from identification.recording import CHAIN_MARGIN, arrange, prepare_recording
@@ -140,7 +140,7 @@ def test_a_single_beat_without_sidecar_fits_at_the_given_heart_rate(tmp_path):
     at 500 Hz in a CSV with no sidecar: fewer than two beats, so the fit takes its period
     from --set HR, says so, and recovers the parameters that made it within 3 %."""
     from cvsjax.cli import main
-    from cvsjax.data import write_csv
+    from cvsjax.io.data import write_csv
 
     true = {"Ks": 0.046, "dc": 0.18}
     params = cvsjax.with_values(cvsjax.preset("imi"), HR=60.0, **true)

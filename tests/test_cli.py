@@ -83,7 +83,7 @@ def test_every_subcommand_has_help(command, capsys):
 
 
 def test_synth_writes_data_sidecar_and_truth(tmp_path, capsys, monkeypatch):
-    from cvsjax.data import load_csv
+    from cvsjax.io.data import load_csv
 
     out = tmp_path / "p.csv"
     argv = ["synth", "--preset", "imi", "--set", "dc=0.25", "--signals", "P_lv,Q_mt",
@@ -134,8 +134,8 @@ def test_the_parser_and_help_load_no_jax():
                     main(argv)
                 except SystemExit as exit_:
                     assert exit_.code == 0, argv
-        heavy = ("jax", "numpy", "cvsjax.model", "cvsjax.parameters", "identification.fit",
-                 "identification.synth")
+        heavy = ("jax", "numpy", "cvsjax.model.equations", "cvsjax.model.parameters",
+                 "identification.fit", "identification.synth")
         loaded = [m for m in heavy if m in sys.modules]
         assert not loaded, loaded
     """)
@@ -217,9 +217,9 @@ def test_a_plugin_adds_its_commands_with_the_core_error_handling(tmp_path, monke
 
 def test_the_integrator_choices_are_cvsjax_solver_integrators():
     """`--integrator` spells its choices out (so that `--help` does not import JAX): they are
-    the keys of `cvsjax.solver.INTEGRATORS`, for every subcommand that takes it."""
+    the keys of `cvsjax.solve.solver.INTEGRATORS`, for every subcommand that takes it."""
     from cvsjax.cli import build_parser
-    from cvsjax.solver import INTEGRATORS
+    from cvsjax.solve.solver import INTEGRATORS
 
     parser = build_parser()
     commands = next(a for a in parser._actions if a.choices and "simulate" in a.choices)
@@ -234,10 +234,10 @@ def test_the_integrator_choices_are_cvsjax_solver_integrators():
 
 def test_the_beat_mode_choices_are_the_manifest_s():
     """`--beats` (fit, posterior) and synth's `--fit-beats` spell out the beat modes: they
-    are `cvsjax.patient.BEAT_MODES`, the manifest's, and the fit's `identification.
+    are `cvsjax.io.patient.BEAT_MODES`, the manifest's, and the fit's `identification.
     recording.MODES`."""
     from cvsjax.cli import build_parser
-    from cvsjax.patient import BEAT_MODES
+    from cvsjax.io.patient import BEAT_MODES
     from identification.recording import MODES
 
     assert tuple(MODES) == tuple(BEAT_MODES)

@@ -7,8 +7,8 @@ import pandas as pd
 import pytest
 
 import cvsjax
-from cvsjax.data import Dataset
-from cvsjax.model import SIGNAL_UNITS
+from cvsjax.io.data import Dataset
+from cvsjax.model.equations import SIGNAL_UNITS
 
 NAMES = ("Ks", "Ees_lvf")
 SIGNALS = ("P_lv", "P_ao", "Q_mt")

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from cvsjax.data import DataError, estimate_heart_rate, load_csv, split_beats, write_csv
+from cvsjax.io.data import DataError, estimate_heart_rate, load_csv, split_beats, write_csv
 
 FS, HR = 500.0, 75.0  # sampling [Hz], heart rate [beats/min]
 

@@ -3,7 +3,7 @@ bit-identical files (simulation, noise and file writing; the sweep's kill/resume
 test_cohort.py checks the same of cohorts). The first run starts from an empty
 compilation cache and fills it, the second loads from it: results do not depend on
 whether the cache was warm. The second run traces none of the exported functions
-(cvsjax.jitcache) and compiles nothing: every executable comes from the cache. The first
+(cvsjax.solve.jitcache) and compiles nothing: every executable comes from the cache. The first
 synth keeps every core (the default), the second runs on one (CVSJAX_ONE_CORE=1):
 results do not depend on that either."""
 
@@ -13,7 +13,7 @@ import subprocess
 import sys
 
 # Runs the command line in this process and prints, as the last line, what came from the
-# caches: JAX's compilation cache events and cvsjax.jitcache's counts.
+# caches: JAX's compilation cache events and cvsjax.solve.jitcache's counts.
 _COUNTING = """
 import json, os, sys
 import jax
@@ -21,7 +21,8 @@ events = {}
 def count(event, **_):
     events[event] = events.get(event, 0) + 1
 jax.monitoring.register_event_listener(count)
-from cvsjax import cli, jitcache
+from cvsjax import cli
+from cvsjax.solve import jitcache
 rc = cli.main(sys.argv[1:], pin=True)  # as the cvsjax program runs it
 print(json.dumps({"rc": rc, "events": events, "exports": jitcache.stats(),
                   "cores": sorted(os.sched_getaffinity(0))}))

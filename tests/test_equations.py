@@ -5,11 +5,11 @@ import pytest
 from configurations import ONE_PER_CONFIGURATION
 
 import cvsjax
-from cvsjax import heart, model, smoothing, valves
-from cvsjax.layout import layout_of
-from cvsjax.model import IDX, apply_switches, modes_from_state
-from cvsjax.model import vector_field as _vector_field
-from cvsjax.options import VALVES, valve_parameter
+from cvsjax.model import equations, heart, smoothing, valves
+from cvsjax.model.equations import IDX, apply_switches, modes_from_state
+from cvsjax.model.equations import vector_field as _vector_field
+from cvsjax.model.layout import layout_of
+from cvsjax.model.options import VALVES, valve_parameter
 
 vector_field = jax.jit(_vector_field, static_argnums=(3,))
 modes_from_state = jax.jit(modes_from_state)
@@ -121,8 +121,8 @@ def test_atrial_equations_are_those_of_model_md_11_1():
 
     @jax.jit
     def at(t, y, q):
-        s = model.signals(t, y, q)
-        return s, model.pressure_drops(s, q)
+        s = equations.signals(t, y, q)
+        return s, equations.pressure_drops(s, q)
 
     sig, drops = jax.vmap(at, in_axes=(0, 0, None))(jnp.asarray(ts), jnp.asarray(ys), p)
     a_t = _wrapped_gaussian(ts, c - delay, b_a, period)

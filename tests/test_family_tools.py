@@ -27,7 +27,7 @@ def test_options_are_set_like_parameters(tmp_path):
 
 def test_the_command_line_knows_every_option():
     from cvsjax.cli import OPTION_NAMES
-    from cvsjax.parameters import OPTIONS
+    from cvsjax.model.parameters import OPTIONS
 
     assert OPTION_NAMES == tuple(OPTIONS)  # --set NAME=VALUE keeps these as strings
 
@@ -54,7 +54,7 @@ def test_the_a_wave_window_is_the_atrial_pulse():
     centre = float(p.C) - float(p.AV_delay)
     assert (lo, hi) == pytest.approx((centre - 2 * sigma, centre + 2 * sigma))
     # the activation there is at least exp(-2) of its peak, outside below it
-    from cvsjax.heart import atrial_activation
+    from cvsjax.model.heart import atrial_activation
 
     assert float(atrial_activation(np.mod(lo + 1e-6, 1.0), p)) >= np.exp(-2.0) - 1e-6
 
@@ -63,7 +63,7 @@ def test_the_a_wave_window_is_the_atrial_pulse():
 def test_a_fit_of_atrial_and_valve_parameters_recovers_the_truth():
     """data/imi_atria_noisy.csv: P_lv, P_la, Q_mt, A_mt of imi_atria (2 % noise) at five
     changed values; a fit from the preset's values holds each inside its 95 % interval."""
-    from cvsjax.data import load_csv
+    from cvsjax.io.data import load_csv
     from identification.fit import fit
 
     data = load_csv(os.path.join(ROOT, "data", "imi_atria_noisy.csv"))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax import plotting
+from cvsjax.analysis import plotting
 from cvsjax.cli import main
 
 BASE_FILES = ["metrics.json", "pv_loop.png", "trace.csv"]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax.data import load_csv
+from cvsjax.io.data import load_csv
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join(ROOT, "data")
@@ -121,7 +121,7 @@ def test_noisy_fit_intervals_cover_the_truth(patient):
 def test_pressures_and_flows_identify_dc_over_amax_but_not_each():
     """Without A_mt the scaled R/L form depends on dc / Amax only (see data/README.md):
     the ratio is recovered, and the reported Amax-dc correlation is ~1."""
-    from cvsjax.data import Dataset
+    from cvsjax.io.data import Dataset
     from identification.fit import fit
 
     data, truth = _patient("imi_a_clean")
@@ -143,7 +143,7 @@ def test_pressures_and_flows_identify_dc_over_amax_but_not_each():
 def test_scalar_observations_alone_recover_two_parameters():
     """ESV and SV of a simulated patient (exact targets, 2 % sigma) determine Ees_lvf and
     dc: a fit of scalars alone, from 20 % off, returns the simulated values."""
-    from cvsjax.data import scalar_dataset
+    from cvsjax.io.data import scalar_dataset
     from identification.fit import fit
 
     base = cvsjax.preset("imi")

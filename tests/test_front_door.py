@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax.results import names_of
+from cvsjax.solve.results import names_of
 
 P = cvsjax.preset("imi")
 

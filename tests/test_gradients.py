@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax.steady import periodic_state, steady_metric_gradient, steady_metrics
+from cvsjax.solve.steady import periodic_state, steady_metric_gradient, steady_metrics
 
 NAMES = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 METRICS = ("ESV", "SV_forward")
@@ -58,7 +58,7 @@ def test_the_heart_rate_moves_the_end_of_the_beat(imi_fixed_point, solver):
     import jax
     import jax.numpy as jnp
 
-    from cvsjax.integrate import beat
+    from cvsjax.solve.integrate import beat
 
     p, y_star = imi_fixed_point
     tight = solver(rtol=1e-10, atol=1e-10)
@@ -83,9 +83,9 @@ def test_forward_derivative_through_traceable_steady_state(imi_fixed_point):
     import jax
     import jax.numpy as jnp
 
-    from cvsjax.integrate import beat
-    from cvsjax.metrics import beat_metrics
-    from cvsjax.steady import steady_state
+    from cvsjax.model.metrics import beat_metrics
+    from cvsjax.solve.integrate import beat
+    from cvsjax.solve.steady import steady_state
 
     p, y_star = imi_fixed_point
     names = ("Ks", "Ees_lvf")
@@ -110,8 +110,8 @@ def test_ift_gradient_equals_the_derivative_of_a_long_brute_force_run(steady):
     import jax
     import jax.numpy as jnp
 
-    from cvsjax.integrate import beat
-    from cvsjax.metrics import beat_metrics
+    from cvsjax.model.metrics import beat_metrics
+    from cvsjax.solve.integrate import beat
 
     p = cvsjax.preset("imi")
     y_star = jnp.asarray(steady("imi", "smooth").y_start)
@@ -215,7 +215,7 @@ def _reverse_case(preset, y_ref):
     import jax
     import jax.numpy as jnp
 
-    from cvsjax.steady import steady_state
+    from cvsjax.solve.steady import steady_state
 
     p, names = cvsjax.preset(preset), REVERSE[preset]
     y_ref = jnp.asarray(y_ref)

@@ -225,7 +225,7 @@ def test_analyse_reuses_the_jacobian_and_writes_json_and_png(sens, tmp_path):
 
 
 def _subset(data, signals):
-    from cvsjax.data import Dataset
+    from cvsjax.io.data import Dataset
 
     return Dataset(
         path=data.path, t=data.t, signals={s: data.signals[s] for s in signals},

@@ -1,4 +1,4 @@
-"""cvsjax.jitcache: a function exported once is loaded by a later instance (as a fresh
+"""cvsjax.solve.jitcache: a function exported once is loaded by a later instance (as a fresh
 process would), with the same numbers; a new static value or shape is a new key; a
 function that cannot be exported runs jitted, with a marker; a damaged file is exported
 again; with no cache folder it is the plain jitted function. Small functions, seconds."""
@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cvsjax import jitcache
+from cvsjax.solve import jitcache
 
 
 class _Tree(eqx.Module):

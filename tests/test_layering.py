@@ -125,20 +125,22 @@ def test_identification_uses_only_the_extension_api():
              "API (docs/api.md)" for path in FILES for line, module, name in _cvsjax_uses(path)
              if name not in api.get(module, ())]  # fmt: skip
     assert not found, "\n".join(found)
-    assert "cvsjax.steady" in api and "steady_state" in api["cvsjax.steady"]  # the block read
+    assert (
+        "cvsjax.solve.steady" in api and "steady_state" in api["cvsjax.solve.steady"]
+    )  # the block read
 
 
 COMPONENT_NAMES = r"""["'](aperture|heaviside|smith)["']"""
 COMPARISON = re.compile(rf"(==|!=)\s*{COMPONENT_NAMES}|{COMPONENT_NAMES}\s*(==|!=)|"
                         rf"{COMPONENT_NAMES}\s+if\b")  # fmt: skip
-COMPONENT_MODULES = ("cvsjax/valves/",)
+COMPONENT_MODULES = ("cvsjax/model/valves/",)
 """Where a valve law's name may be compared: its own module (the tests' independent
 reference implementation and the tests themselves name laws as users do)."""
 
 
 def test_valve_laws_are_asked_not_named():
     """Outside the valve-law modules, no code compares a law's name: it asks the law
-    (`cvsjax.valves.law_of(params, valve)` and its facts)."""
+    (`cvsjax.model.valves.law_of(params, valve)` and its facts)."""
     hits = []
     for folder in ("cvsjax", "identification", "benchmarks"):
         for path in sorted(glob.glob(os.path.join(ROOT, folder, "**", "*.py"), recursive=True)):

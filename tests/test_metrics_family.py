@@ -8,7 +8,6 @@ import json
 import math
 import os
 import re
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -17,11 +16,11 @@ import pytest
 from scipy.signal import find_peaks
 
 import cvsjax
-from cvsjax import targets
+from cvsjax.analysis import targets
 from cvsjax.cli import main
-from cvsjax.options import VALVES
+from cvsjax.model import metrics as M
+from cvsjax.model.options import VALVES
 
-M = sys.modules["cvsjax.metrics"]  # the module (cvsjax.metrics is the function)
 HERE = os.path.dirname(os.path.abspath(__file__))
 FAMILY = ("healthy_atria", "imi_atria", "healthy_dynamic_valves")
 PAPER = ("smith2004", "healthy_heaviside", "healthy", "imi")

@@ -14,11 +14,11 @@ import pytest
 from reference_scipy import reference_beat, reference_rhs, state_names, state_scale
 
 import cvsjax
-from cvsjax.integrate import beat
-from cvsjax.layout import layout_of
-from cvsjax.model import modes_from_state, vector_field
-from cvsjax.options import VALVES
-from cvsjax.plotting import family_figures
+from cvsjax.analysis.plotting import family_figures
+from cvsjax.model.equations import modes_from_state, vector_field
+from cvsjax.model.layout import layout_of
+from cvsjax.model.options import VALVES
+from cvsjax.solve.integrate import beat
 
 PRESET = "healthy_mynard"
 
@@ -106,7 +106,7 @@ def test_metrics_figures_and_native_refusal(steady, tmp_path):
 def _exact_law_record(path, noise=0.01, rate=500.0, seed=0):
     """One beat of the exact law's steady state (Rodas4 at 1e-9), P_lv, P_ao, P_la, Q_mt
     at `rate`, noise `noise` x each signal's range, with its sidecar."""
-    from cvsjax.data import write_csv
+    from cvsjax.io.data import write_csv
 
     p = cvsjax.preset(PRESET)
     sol = cvsjax.simulate(p, valve_law="exact", solver=cvsjax.Rodas4(rtol=1e-9, atol=1e-9),
@@ -130,7 +130,7 @@ def test_fit_recovers_mynard_parameters_from_exact_law_data(tmp_path):
     A_ann_mt and Ees_lvf inside their 95 % intervals. The widths are a fifth of the
     defaults: the valve closes at a drop of a few tenths of a mmHg, where the default
     pressure width (0.1 mmHg) moves K_vc_mt by ~2 standard errors (docs/model.md 11.8)."""
-    from cvsjax.data import load_csv
+    from cvsjax.io.data import load_csv
     from identification.fit import fit
 
     path = tmp_path / "mynard.csv"

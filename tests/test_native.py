@@ -1,4 +1,4 @@
-"""The native integrator (cvsjax/native.py, numba; `cvsjax.NativeRodas4`) computes cvsjax's
+"""The native integrator (cvsjax/solve/native.py, numba; `cvsjax.NativeRodas4`) computes cvsjax's
 smooth law: the same right-hand side to 1e-11 and Jacobian to 1e-6 (relative to the size of
 each rate's terms) on every configuration, the same beat as the XLA Rodas4 (same steps, the
 end state to 1e-8) on every configuration, and the same steady states; inside jit, vmap and
@@ -16,12 +16,12 @@ pytest.importorskip("numba", reason="the native integrator needs numba: pip inst
 from configurations import slow_beyond  # noqa: E402
 
 import cvsjax  # noqa: E402
-from cvsjax import native  # noqa: E402
-from cvsjax.integrate import beat  # noqa: E402
-from cvsjax.layout import layout_of  # noqa: E402
-from cvsjax.model import vector_field  # noqa: E402
-from cvsjax.options import VALVES  # noqa: E402
-from cvsjax.valves import law_of  # noqa: E402
+from cvsjax.model.equations import vector_field  # noqa: E402
+from cvsjax.model.layout import layout_of  # noqa: E402
+from cvsjax.model.options import VALVES  # noqa: E402
+from cvsjax.model.valves import law_of  # noqa: E402
+from cvsjax.solve import native  # noqa: E402
+from cvsjax.solve.integrate import beat  # noqa: E402
 
 NATIVE_PRESETS = tuple(
     name for name in cvsjax.PRESETS

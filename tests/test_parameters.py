@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax.parameters import FIELDS, OPTIONS
+from cvsjax.model.parameters import FIELDS, OPTIONS
 
 
 @pytest.mark.parametrize("name", cvsjax.PRESETS)

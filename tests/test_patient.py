@@ -6,8 +6,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from cvsjax.data import DataError, write_csv
-from cvsjax.patient import load_patient, patient_from_files, write_manifest
+from cvsjax.io.data import DataError, write_csv
+from cvsjax.io.patient import load_patient, patient_from_files, write_manifest
 
 KPA = 7.500616827  # mmHg per kPa
 

@@ -13,7 +13,7 @@ import pytest
 from scipy import stats
 
 import cvsjax
-from cvsjax.data import load_csv
+from cvsjax.io.data import load_csv
 from identification.distributions import ConfigError, Distribution
 from identification.nuts import Likelihood, axis_corrected, log_density_fn, sample
 from identification.posterior import build, default_priors, load_priors
@@ -336,7 +336,7 @@ def test_the_model_log_density_gradient_matches_central_differences():
     tight tolerances (traced: the fit's compiled functions are reused). Slow (~4-7 min):
     the default suite checks the same custom JVP on a toy
     (`test_the_host_gradient_is_the_gradient_of_the_log_density`)."""
-    from cvsjax.solver import Rodas4
+    from cvsjax.solve.solver import Rodas4
     from identification.nuts import log_density_fn
     from identification.problem import STARTS, batched
 
@@ -368,7 +368,7 @@ def test_the_sampler_integrator_moves_the_log_likelihood_by_little():
     """The log likelihood the sampler uses (`SAMPLER_SOLVER`, rtol 1e-5) against a tight
     integration (rtol 1e-9, steady state 1e-10) at points around the truth of the README's
     patient: far below the changes of order 1 that set the posterior's width."""
-    from cvsjax.solver import Rodas4
+    from cvsjax.solve.solver import Rodas4
     from identification.posterior import SAMPLER_SOLVER
     from identification.problem import STARTS, batched
 

@@ -20,10 +20,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import cvsjax
-from cvsjax.layout import layout_of
-from cvsjax.metrics import WAVEFORM_METRICS
-from cvsjax.parameters import NAMES
-from cvsjax.simulate import RESULT_NAMES
+from cvsjax.model.layout import layout_of
+from cvsjax.model.metrics import WAVEFORM_METRICS
+from cvsjax.model.parameters import NAMES
+from cvsjax.solve.simulate import RESULT_NAMES
 
 SETTINGS = dict(deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow])  # fmt: skip

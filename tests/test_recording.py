@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax.data import load_csv, write_csv
-from cvsjax.patient import load_patient
+from cvsjax.io.data import load_csv, write_csv
+from cvsjax.io.patient import load_patient
 from identification.problem import batched, project_off
 from identification.recording import arrange, baseline_estimates, prepare_recording
 from identification.results import Outcome, misfit

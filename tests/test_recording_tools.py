@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import cvsjax
-from cvsjax.patient import load_patient
+from cvsjax.io.patient import load_patient
 from identification.synth import parse_source, write_synthetic_patient
 
 NAMES = ("Ks", "Ees_lvf")

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from cvsjax.data import DataError
-from cvsjax.records import WFDB_ALIASES, load_wfdb, load_wfdb_annotations
+from cvsjax.io.data import DataError
+from cvsjax.io.records import WFDB_ALIASES, load_wfdb, load_wfdb_annotations
 
 wfdb = pytest.importorskip("wfdb")
 

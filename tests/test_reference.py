@@ -17,12 +17,12 @@ from reference_scipy import (
 )
 
 import cvsjax
-from cvsjax.integrate import beat
-from cvsjax.layout import layout_of
-from cvsjax.metrics import event_metrics
-from cvsjax.model import modes_from_state, vector_field
-from cvsjax.options import VALVES
-from cvsjax.valves import law_of
+from cvsjax.model.equations import modes_from_state, vector_field
+from cvsjax.model.layout import layout_of
+from cvsjax.model.metrics import event_metrics
+from cvsjax.model.options import VALVES
+from cvsjax.model.valves import law_of
+from cvsjax.solve.integrate import beat
 
 TIGHT = {"rodas4": cvsjax.Rodas4(rtol=1e-10, atol=1e-10),
          "kvaerno5": cvsjax.Kvaerno5(rtol=1e-10, atol=1e-10)}  # fmt: skip

@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 import cvsjax
-from cvsjax.results import RESULTS, STEADY_RESULT_NAMES, classify, names_of
+from cvsjax.solve.results import RESULTS, STEADY_RESULT_NAMES, classify, names_of
 from identification import cohort
 
 # 900 steps per beat at rtol 1e-6: too few at 60 bpm (~950 needed), enough at 130 bpm; at
@@ -46,7 +46,7 @@ def test_a_cohort_classifies_as_simulate(members):
 def test_a_fits_steady_state_classifies_as_simulate(members):
     """A fit's residuals go through `Problem.steady_state` (no range check: the beat is
     sampled at the data's times only): it agrees with simulate on the other results."""
-    from cvsjax.data import Dataset
+    from cvsjax.io.data import Dataset
     from identification.problem import prepare
 
     _, params = members
@@ -69,7 +69,7 @@ def test_the_vocabulary():
 
 
 def test_steady_state_throws_when_asked():
-    from cvsjax.steady import steady_state
+    from cvsjax.solve.steady import steady_state
 
     p = cvsjax.preset("imi")
     found = steady_state(p, max_beats=5)  # not steady in 5 beats: reported, not raised

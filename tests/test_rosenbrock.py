@@ -11,11 +11,11 @@ import pytest
 from configurations import ONE_PER_CONFIGURATION, slow_beyond
 
 import cvsjax
-from cvsjax import rosenbrock
-from cvsjax.layout import layout_of
-from cvsjax.model import modes_from_state, vector_field
-from cvsjax.smoothing import Smoothing
-from cvsjax.solver import sparsity_of as _sparsity
+from cvsjax.model.equations import modes_from_state, vector_field
+from cvsjax.model.layout import layout_of
+from cvsjax.model.smoothing import Smoothing
+from cvsjax.solve import _rosenbrock as rosenbrock
+from cvsjax.solve.solver import sparsity_of as _sparsity
 
 
 @functools.cache
@@ -273,7 +273,7 @@ def test_a_ros34pw2_beat_of_the_model_is_rodas4s(steady):
     """On the model (IMI's steady beat, smooth law), ROS34PW2 and Rodas4 at rtol 1e-9 give
     the same samples to 3e-7 relative to |state| + 1 (measured 1.0e-7: ROS34PW2's error,
     order 3, is ~100x its rtol here; Rodas4's is below it)."""
-    from cvsjax.integrate import beat
+    from cvsjax.solve.integrate import beat
 
     sol = steady("imi", "smooth")
     p, y0 = sol.params, jnp.asarray(sol.y_start)

@@ -3,11 +3,11 @@ import pytest
 from configurations import ONE_PER_CONFIGURATION, slow_beyond
 
 import cvsjax
-from cvsjax.integrate import compiled_beat
-from cvsjax.layout import layout_of
-from cvsjax.metrics import PV_EVENTS
-from cvsjax.model import signal_names
-from cvsjax.simulate import _anderson_jit
+from cvsjax.model.equations import signal_names
+from cvsjax.model.layout import layout_of
+from cvsjax.model.metrics import PV_EVENTS
+from cvsjax.solve.integrate import compiled_beat
+from cvsjax.solve.simulate import _anderson_jit
 
 LAWS = ("exact", "smooth")
 
@@ -209,7 +209,7 @@ def test_a_solver_that_is_not_an_integrator_is_refused():
 def test_an_integrator_carries_its_beat():
     """An `Integrator` without its beat functions cannot be made; one without events is
     refused for the exact law by its own flag, before anything is traced."""
-    from cvsjax.solver import Integrator
+    from cvsjax.solve.solver import Integrator
 
     class Incomplete(Integrator):
         pass

@@ -5,9 +5,9 @@ import pytest
 from configurations import slow_beyond
 
 import cvsjax
-from cvsjax.options import VALVES
-from cvsjax.parameters import NAMES
-from cvsjax.valves import law_of
+from cvsjax.model.options import VALVES
+from cvsjax.model.parameters import NAMES
+from cvsjax.model.valves import law_of
 
 
 def _compare(p, law, tol):
@@ -59,7 +59,7 @@ def test_anderson_matches_brute_force_random_imi(seed):
 
 @pytest.mark.parametrize("preset", slow_beyond(("imi",), ("healthy", "imi")))
 def test_anderson_smooth_law_reaches_the_newton_fixed_point(preset):
-    from cvsjax.steady import periodic_state
+    from cvsjax.solve.steady import periodic_state
 
     p = cvsjax.preset(preset)
     tight = cvsjax.Rodas4(rtol=1e-8, atol=1e-8)
@@ -81,7 +81,7 @@ def test_traceable_steady_state_matches_simulate_and_vmaps():
     import equinox as eqx
     import jax
 
-    from cvsjax.steady import steady_state
+    from cvsjax.solve.steady import steady_state
 
     def solve(p):
         s = steady_state(p, valve_law="exact", tol=1e-8)

@@ -1,17 +1,17 @@
 """How a beat is integrated: one object per integrator, tolerances as array leaves, and
 the integrator's own way of running a beat.
 
-`Rodas4` (`cvsjax.rosenbrock`; the default of both laws, the exact law's events located on
-its continuous extension), `Ros34PW2`, `NativeRodas4` (`cvsjax.native`, smooth law) and
+`Rodas4` (`cvsjax.solve._rosenbrock`; the default of both laws, the exact law's events located on
+its continuous extension), `Ros34PW2`, `NativeRodas4` (`cvsjax.solve.native`, smooth law) and
 `Kvaerno5` (diffrax's, events by diffrax) are equinox modules: pass one as `solver=` to
-`cvsjax.simulate`, `cvsjax.steady.steady_state`, `identification.fit.fit`,
+`cvsjax.simulate`, `cvsjax.solve.steady.steady_state`, `identification.fit.fit`,
 `identification.cohort.simulate_cohort`, ... . Their `rtol` and `atol` are array leaves, so
 a new tolerance reuses the compiled function; `max_steps` is static (it sizes nothing, but
 bounds a loop the compiler sees).
 
 Each is an `Integrator`: it carries its smooth-law beat (`smooth_beat`) and its exact-law
 segment (`exact_segment`, the solve from a time to the first valve event or T), and says
-whether it has events and save times of any order. `cvsjax.integrate` runs a beat through
+whether it has events and save times of any order. `cvsjax.solve.integrate` runs a beat through
 these methods only; a new integrator is one subclass here.
 """
 
@@ -28,9 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from . import rosenbrock
-from .layout import Layout, layout_of
-from .model import event_conditions, vector_field
+from ..model.equations import event_conditions, vector_field
+from ..model.layout import Layout, layout_of
+from . import _rosenbrock as rosenbrock
 
 VALVE_LAWS = ("smooth", "exact")
 
@@ -77,7 +77,7 @@ class Integrator(eqx.Module):
 
 
 class _Rosenbrock(Integrator):
-    """A `cvsjax.rosenbrock` method (its `tableau`), both valve laws."""
+    """A `cvsjax.solve._rosenbrock` method (its `tableau`), both valve laws."""
 
     tableau: ClassVar[rosenbrock.Tableau]
 
@@ -107,7 +107,7 @@ class _Rosenbrock(Integrator):
 
 
 class Rodas4(_Rosenbrock):
-    """Adaptive Rodas4 (`cvsjax.rosenbrock`), both valve laws (the exact law segment by
+    """Adaptive Rodas4 (`cvsjax.solve._rosenbrock`), both valve laws (the exact law segment by
     segment between valve events, each located on the event step's continuous extension).
 
     **Fields:** `rtol`, `atol`: step-size controller tolerances (states in ml, ml/s, cm^2,
@@ -119,7 +119,7 @@ class Rodas4(_Rosenbrock):
 
 
 class Ros34PW2(_Rosenbrock):
-    """ROS34PW2 (`cvsjax.rosenbrock.ROS34PW2`), a Rosenbrock-W method of order 3, both
+    """ROS34PW2 (`cvsjax.solve._rosenbrock.ROS34PW2`), a Rosenbrock-W method of order 3, both
     valve laws. Its derivatives (`jax.jvp`, `jacfwd`, the steady state's rules) are the
     forward sensitivity equations integrated with each step's own stage matrix: first
     derivatives of the vector field only, where `Rodas4`'s tangents also differentiate the
@@ -133,7 +133,7 @@ class Ros34PW2(_Rosenbrock):
 
 @jax.custom_jvp
 def _native_beat(params, smoothing, y0, ts, solver):
-    """`NativeRodas4`'s beat (`cvsjax.native`, imported here: numba only when asked for)."""
+    """`NativeRodas4`'s beat (`cvsjax.solve.native`, imported here: numba only when asked for)."""
     try:
         from . import native
     except ModuleNotFoundError as err:
@@ -161,7 +161,7 @@ def _native_beat_jvp(primals, tangents):
 
 
 class NativeRodas4(Integrator):
-    """The same Rodas4, compiled to native code (`cvsjax.native`, numba; the `native`
+    """The same Rodas4, compiled to native code (`cvsjax.solve.native`, numba; the `native`
     extra), smooth valve law only: a beat is one `jax.pure_callback`, ~4-7x faster than the
     XLA step (docs/numerics.md section 2.7). jit and vmap go through it (a vmapped batch's
     lanes are split over the process's cores). Derivatives (`jax.jvp`, `jacfwd`, `grad`
@@ -187,7 +187,7 @@ class NativeRodas4(Integrator):
 class Kvaerno5(Integrator):
     """diffrax's Kvaerno5 (ESDIRK, full Newton) with a PID step-size controller; the exact
     law runs it segment by segment between valve events located by diffrax
-    (`cvsjax.integrate`). Slower than `Rodas4` on this model (docs/numerics.md section 2).
+    (`cvsjax.solve.integrate`). Slower than `Rodas4` on this model (docs/numerics.md section 2).
     Saves at increasing times only (the beat's default grid).
 
     **Fields:** `rtol`, `atol`: controller (and Newton) tolerances; `max_steps`: steps
@@ -279,7 +279,7 @@ def resolve(solver: Solver | None, valve_law: str) -> Solver:
     check_valve_law(valve_law)
     if not isinstance(solver, Integrator):
         raise ValueError(
-            f"solver = {solver!r}: expected a cvsjax.solver.Integrator: cvsjax.Rodas4(...), "
+            f"solver = {solver!r}: expected a cvsjax.solve.solver.Integrator: cvsjax.Rodas4(...), "
             "cvsjax.Ros34PW2(...), cvsjax.NativeRodas4(...) or cvsjax.Kvaerno5(...)"
         )
     if valve_law == "exact" and not solver.events:

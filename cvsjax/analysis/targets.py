@@ -12,8 +12,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from .metrics import aperture_kinetics, event_metrics, metrics
-from .valves import law_of
+from ..model.metrics import aperture_kinetics, event_metrics, metrics
+from ..model.valves import law_of
 
 
 class Target(NamedTuple):
@@ -53,7 +53,7 @@ AORTIC_TARGETS = (
     Target("regurgitant_fraction_av", None, 0.03, "-", "a competent aortic valve (< 0.03)"),
 )  # fmt: skip
 """The targets of a dynamic (aperture) aortic valve; opening and closing times by
-`cvsjax.metrics.aperture_kinetics`."""
+`cvsjax.model.metrics.aperture_kinetics`."""
 COLUMNS = ("quantity", "target", "value", "unit", "met")
 
 
@@ -131,8 +131,8 @@ def target_table(solution, reference) -> list[dict]:
 def reference_metrics(valve_law="exact", **simulate_args) -> dict:
     """The `healthy` preset's metrics (the operating point's reference), simulated with
     `valve_law` and `simulate_args` (e.g. `n_points`, `tol`)."""
-    from .parameters import preset
-    from .simulate import simulate
+    from ..model.parameters import preset
+    from ..solve.simulate import simulate
 
     return metrics(simulate(preset("healthy"), valve_law=valve_law, throw=True, **simulate_args))
 

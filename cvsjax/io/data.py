@@ -1,8 +1,8 @@
 """Measured pressure/flow/volume curves: CSV in (converted to model units), beats, CSV out.
 
 CSV: a header row `t [s]` (or `t [ms]`) and `NAME [unit]` columns, NAME from
-`cvsjax.model.SIGNAL_UNITS` or `ECG` (`[mV]`, `[uV]`), any order. An empty cell is a missing
-sample (NaN in the Dataset; NaN = missing, never compared); `t` has no missing cells. An
+`cvsjax.model.equations.SIGNAL_UNITS` or `ECG` (`[mV]`, `[uV]`), any order. An empty cell is a
+missing sample (NaN in the Dataset; NaN = missing, never compared); `t` has no missing cells. An
 optional sidecar `FILE.json` beside `FILE.csv`
 gives per-signal noise std (in the column's unit), weights and scalar observations (model
 units). `FILE.truth.json` (true parameters of synthetic data) is never a sidecar.
@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import atomic_write_text
-from .model import SIGNAL_UNITS
+from ..files import atomic_write_text
+from ..model.equations import SIGNAL_UNITS
 
 TIME_UNITS = {"s": 1.0, "ms": 1e-3}
 """Accepted units of the `t` column -> factor to seconds."""

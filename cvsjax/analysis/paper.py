@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .metrics import PV_EVENTS
+from ..model.metrics import PV_EVENTS
 
 # (case, metric, paper value, unit). Timings are times within the beat [s].
 PAPER_VALUES = (

@@ -1,9 +1,9 @@
 """WFDB records (PhysioNet's format: a `.hea` header and its signal files) in, as a Dataset in
-model units; WFDB beat annotations in, as `cvsjax.beats.Annotations`.
+model units; WFDB beat annotations in, as `cvsjax.io.beats.Annotations`.
 
 Needs the optional `wfdb` package (`pip install -e ".[wfdb]"`). Channels are named by the
 record (`LVP`, `ABP`, `II`, ...) and mapped to cvsjax names by `columns` or `WFDB_ALIASES`;
-channels that map to nothing are ignored. Every problem raises `cvsjax.data.DataError`
+channels that map to nothing are ignored. Every problem raises `cvsjax.io.data.DataError`
 naming the record and, where it applies, the channel, the sample and the value.
 """
 

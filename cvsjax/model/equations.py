@@ -1,5 +1,5 @@
 """The closed loop: signals, vector field and the exact law's events of any configuration
-(its state layout: `cvsjax.layout`)."""
+(its state layout: `cvsjax.model.layout`)."""
 
 from __future__ import annotations
 

@@ -14,8 +14,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from .equations import SIGNAL_UNITS
 from .layout import layout_of
-from .model import SIGNAL_UNITS
 from .options import VALVES
 from .valves import law_of
 
@@ -144,7 +144,7 @@ def beat_metrics(params, ts, trace):
 
     Traceable and differentiable: the one path from a beat to its metrics in JAX.
     """
-    from .model import signals_on_grid
+    from .equations import signals_on_grid
 
     return waveform_metrics(ts, signals_on_grid(params, ts, trace), params)
 

@@ -3,7 +3,7 @@
 
 The beat map Phi (start-of-beat state -> state one beat later) conserves total volume, so
 it has an eigenvalue 1 along it: the fixed point is sought in the reduced coordinates z of
-`cvsjax.layout.Layout.reduce` (one fewer than the states).
+`cvsjax.model.layout.Layout.reduce` (one fewer than the states).
 Derivatives (forward and reverse mode) follow the implicit function theorem at the fixed
 point, with the beat map's Jacobians taken in forward mode through the smooth law's solve
 from the primal values only: the rules are linear in the tangents, so `jax.grad` transposes
@@ -23,13 +23,13 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Bool, Float, Int
 
+from ..model.equations import vector_field
+from ..model.layout import layout_of
+from ..model.metrics import beat_metrics
+from ..model.parameters import Parameters, initial_state, with_values
+from ..model.smoothing import Smoothing
 from .integrate import Beat, beat, state_scale
-from .layout import layout_of
-from .metrics import beat_metrics
-from .model import vector_field
-from .parameters import Parameters, initial_state, with_values
 from .results import RESULTS, classify
-from .smoothing import Smoothing
 from .solver import Solver, resolve
 
 ANDERSON_MEMORY = 5
@@ -46,9 +46,9 @@ class SteadyState(eqx.Module):
     - `y_start`: the start-of-beat state whose beat changes it by `change` (< `tol` when
       converged); differentiable (smooth law, forward and reverse mode) by the implicit
       function theorem.
-    - `change`: the last beat's `cvsjax.integrate.state_change`; `beats`: beats integrated.
+    - `change`: the last beat's `cvsjax.solve.integrate.state_change`; `beats`: beats integrated.
     - `result`: a `cvsjax.RESULTS` item (converged, max_beats or solver_failure; the
-      nonphysical check needs the sampled beat: `cvsjax.metrics.physical`).
+      nonphysical check needs the sampled beat: `cvsjax.model.metrics.physical`).
     - `history`: (max_beats,) the change after each beat (inf past `beats`, NaN for a
       failed beat); `best_y`: the start state of the smallest change.
     - `last`: the last beat integrated (`anderson_loop` only; None from `steady_state`).
@@ -149,7 +149,7 @@ def steady_metric_gradient(
     function theorem: dz*/dtheta = -(dF/dz)^-1 dF/dtheta with F(z) = Phi(z) - z.
 
     **Arguments:** `names`: flat parameter names; `metric`: a name of
-    `cvsjax.metrics.waveform_metrics`. **Returns:** `(value, {name: derivative})`.
+    `cvsjax.model.metrics.waveform_metrics`. **Returns:** `(value, {name: derivative})`.
     """
     smoothing = Smoothing.or_default(smoothing)
     solver = resolve(solver, "smooth")

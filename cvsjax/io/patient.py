@@ -2,7 +2,7 @@
 Dataset on its own clock, plus scalar observations; read from a TOML manifest, a CSV or a
 WFDB record (data/README.md, "Patients: manifests").
 
-Every problem of a manifest raises `cvsjax.data.DataError` naming the manifest, the source
+Every problem of a manifest raises `cvsjax.io.data.DataError` naming the manifest, the source
 (by name or number) and the key, the value and what was expected, before any data is used.
 """
 
@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import atomic_write_text
 from .beats import Annotations, load_annotations
 from .data import (
     SCALAR_NAMES,
@@ -31,7 +32,6 @@ from .data import (
     load_csv,
     per_signal,
 )
-from .files import atomic_write_text
 from .records import load_wfdb, load_wfdb_annotations
 
 MANIFEST_KEYS = ("patient", "source")

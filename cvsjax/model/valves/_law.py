@@ -65,7 +65,7 @@ def valve_parameters(params, valve: str) -> ValveParameters:
 class ValveLaw:
     """A valve law: everything the rest of the model asks of the law on one valve. Every
     method takes the valve (mt, av, tc, pv) first; a law is a class of static methods,
-    registered by name in `cvsjax.valves.VALVE_MODEL_TYPES`.
+    registered by name in `cvsjax.model.valves.VALVE_MODEL_TYPES`.
 
     Its parameters: `parameter_rows` (name -> unit, lower bound, inclusive, description),
     `defaults` (their values), `check` (constraints between them); every law's parameters
@@ -80,7 +80,7 @@ class ValveLaw:
     and kinetics), `range_signals` and `physical_ranges` (what a physical steady state
     keeps), `metric_signals`, `backflow` (the chambers see Q_v < 0), `switches` (the exact law
     has events), and `native_code` (the
-    law's number in `cvsjax.native`, None if the native kernel does not cover it)."""
+    law's number in `cvsjax.solve.native`, None if the native kernel does not cover it)."""
 
     name: str
     description: str

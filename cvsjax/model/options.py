@@ -1,12 +1,12 @@
 """The model's options (its configuration) and the names they give to valves' parameters.
 
-The vocabulary only, below everything that uses it (`cvsjax.parameters` holds the values).
+The vocabulary only, below everything that uses it (`cvsjax.model.parameters` holds the values).
 """
 
 from __future__ import annotations
 
 VALVE_MODEL_ALIASES = {"smith": "heaviside"}
-"""Other names of valve laws (the laws themselves: `cvsjax.valves.VALVE_MODEL_TYPES`)."""
+"""Other names of valve laws (the laws themselves: `cvsjax.model.valves.VALVE_MODEL_TYPES`)."""
 ATRIA = ("none", "active")
 RL_FORMS = ("scaled", "poiseuille")
 APERTURE_STOPS = ("none", "amax")
@@ -18,7 +18,7 @@ VALVE_OPTIONS = {"mt": "mitral", "av": "aortic", "tc": "tricuspid", "pv": "pulmo
 OTHER_OPTIONS: dict[str, tuple[str, ...]] = {
     "atria": ATRIA, "rl_form": RL_FORMS, "aperture_stop": APERTURE_STOPS,
 }  # fmt: skip
-"""The options other than a valve's law -> their values (all options: `cvsjax.parameters.
+"""The options other than a valve's law -> their values (all options: `cvsjax.model.parameters.
 OPTIONS`)."""
 APERTURE_PARAMETERS = ("Ks", "omega", "D", "Amax", "dc")
 

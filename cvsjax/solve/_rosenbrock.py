@@ -8,7 +8,7 @@ per step one Jacobian (forward mode, all 12 columns at once), one 12x12 LU facto
 and six linear solves, with no Newton iterations. Written as one `lax.while_loop`, it is
 traceable: jit, vmap and forward-mode differentiation (`jax.jvp`, `jax.jacfwd`) go
 through it. Reverse mode does not (use the implicit-function-theorem rules of
-`cvsjax.steady`). It can stop at an event (`solve(event=...)`, the exact valve law's
+`cvsjax.solve.steady`). It can stop at an event (`solve(event=...)`, the exact valve law's
 switches), located by bisection on the event step's continuous extension.
 
 `solve(method=ROS34PW2)` runs the Rosenbrock-W method ROS34PW2 (order 3) instead, whose

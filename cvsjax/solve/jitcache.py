@@ -33,7 +33,7 @@ import jax
 import numpy as np
 from equinox._module._flatten import MISSING
 
-from .files import atomic_write
+from ..files import atomic_write
 
 FOLDER = "cvsjax-export"
 """Subfolder of JAX's compilation cache folder that holds the exported functions."""

@@ -1,9 +1,9 @@
 """Simulation to the periodic steady state, and its Solution.
 
-`simulate` runs the Anderson iteration of `cvsjax.steady.anderson_loop` as one compiled
+`simulate` runs the Anderson iteration of `cvsjax.solve.steady.anderson_loop` as one compiled
 loop (default) or brute force beat by beat, then keeps the last beat on a fine grid.
 Under a trace (`jax.jit`, `jax.vmap`, `jax.grad`, `jax.jacfwd` of a function that calls
-it) it takes the traceable path instead, `cvsjax.steady.steady_beat`.
+it) it takes the traceable path instead, `cvsjax.solve.steady.steady_beat`.
 """
 
 from __future__ import annotations
@@ -17,14 +17,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..model.equations import signal_names, signals_on_grid
+from ..model.layout import layout_of
+from ..model.metrics import extremes, nonphysical_detail, physical
+from ..model.parameters import Parameters, initial_state
+from ..model.smoothing import Smoothing
 from .integrate import N_POINTS, Beat, compiled_beat
 from .jitcache import cached_jit
-from .layout import layout_of
-from .metrics import extremes, nonphysical_detail, physical
-from .model import signal_names, signals_on_grid
-from .parameters import Parameters, initial_state
 from .results import RESULTS, STEADY_RESULT_NAMES, names_of, with_physical_check
-from .smoothing import Smoothing
 from .solver import Solver, resolve
 from .steady import anderson_loop, steady_beat
 
@@ -191,7 +191,7 @@ def simulate(
     The steady state is a start-of-beat state whose beat changes it by less than `tol`
     (`state_change`). `method="brute"` runs beat by beat (docs/model.md section 10: 75-100
     beats for 1e-6); `method="anderson"` (default) accelerates the volume-constrained beat
-    map after 4 plain beats (8-16 beats, one compiled loop: `cvsjax.steady.anderson_loop`)
+    map after 4 plain beats (8-16 beats, one compiled loop: `cvsjax.solve.steady.anderson_loop`)
     and falls back to brute force from the best state found if it has not converged
     within 40 beats (`Solution.method` says so).
 
@@ -203,7 +203,7 @@ def simulate(
       `cvsjax.NativeRodas4`; new tolerances reuse the compilation.
     - `tol`: steady-state tolerance; `max_beats`, `min_beats`: beat limits (all methods).
     - `n_points`: samples of the saved beat.
-    - `y0`: start state in `cvsjax.layout.layout_of(params).names` order; default Smith's
+    - `y0`: start state in `cvsjax.model.layout.layout_of(params).names` order; default Smith's
       (`initial_state`).
     - `progress`: True prints the beat and change to stderr; or a callable(beat, change).
     - `throw`: raise `RuntimeError` unless the result is "converged" (under a trace: an
@@ -213,7 +213,7 @@ def simulate(
     integrator, n_points): new parameter values and tolerances reuse the compiled beat.
 
     Under a trace (a function of `params` under `jax.jit`, `jax.vmap`, `jax.grad` or
-    `jax.jacfwd`) it runs `cvsjax.steady.steady_beat` (Anderson, no brute-force fallback;
+    `jax.jacfwd`) it runs `cvsjax.solve.steady.steady_beat` (Anderson, no brute-force fallback;
     `method`, `min_beats` and `progress` do not apply), differentiable with the smooth law.
     """
     if method not in METHODS:

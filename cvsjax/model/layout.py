@@ -6,7 +6,7 @@ The paper's configurations (atria "none", Smith's law on av, tc, pv) have the 12
 of section 2 in that order; active atria append V_la, V_ra, and an aperture valve v other
 than the mitral appends A_v, dA_v (its valve model's `extra_states`). A new chamber type
 adds its chambers and connections in `connections`; a new valve model registers in
-`cvsjax.valves.VALVE_MODEL_TYPES`: the layout follows.
+`cvsjax.model.valves.VALVE_MODEL_TYPES`: the layout follows.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ Traced code (the steady state inside `jit`/`vmap`) returns `RESULTS` items; host
 results (`Solution.result`, a cohort row's `status`, a fit's `result`) carry the item's
 name, a plain string such as "converged". `classify` is the one rule that turns what the
 steady-state iteration saw into a result, and `with_physical_check` applies the one range
-check of a steady beat (`cvsjax.metrics.physical`): `cvsjax.simulate`, cohorts and fits
+check of a steady beat (`cvsjax.model.metrics.physical`): `cvsjax.simulate`, cohorts and fits
 all use them, so the same inputs get the same result everywhere.
 `identification.results.FIT_RESULTS` extends `RESULTS` with the ways a fit stops.
 """

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .files import atomic_write_text
+from ..files import atomic_write_text
 from .options import (  # noqa: F401  (re-exported: the options belong to the parameters)
     APERTURE_PARAMETERS,
     APERTURE_STOPS,
@@ -43,7 +43,7 @@ from .options import (  # noqa: F401  (re-exported: the options belong to the pa
 from .valves import VALVE_MODEL_TYPES
 
 VALVE_MODELS = tuple(VALVE_MODEL_TYPES)
-"""Valve laws (the registered `cvsjax.valves.ValveLaw`s): "heaviside", Smith's "open on
+"""Valve laws (the registered `cvsjax.model.valves.ValveLaw`s): "heaviside", Smith's "open on
 pressure, close on flow" law; "aperture", Paeme's."""
 OPTIONS: dict[str, tuple[str, ...]] = {
     **{VALVE_OPTIONS[v]: VALVE_MODELS for v in VALVES}, **OTHER_OPTIONS,
@@ -377,7 +377,7 @@ def initial_state(params: Parameters) -> Float[Array, "... n"]:
     """Smith's start state scaled to V_total: volumes [ml], flows 0, each valve law's own
     states as its `start` says (an aperture's A = dc, dA = 0); active atria start at 40 ml
     each, taken from V_pu and V_vc (the steady state does not depend on the split). States
-    in `cvsjax.layout.layout_of(params).names` order."""
+    in `cvsjax.model.layout.layout_of(params).names` order."""
     from .layout import CARRIED_MITRAL_LAW, layout_of
 
     names = layout_of(params).names

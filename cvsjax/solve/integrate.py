@@ -2,7 +2,7 @@
 
 One beat is one solve from tau = 0 to T (the driver restarts every beat):
 - smooth law: a single stiff solve (the closed aperture has R/L ~ 2e6 /s): Rodas4
-  (`cvsjax.rosenbrock`, default) or diffrax's Kvaerno5 with a full Newton root finder;
+  (`cvsjax.solve._rosenbrock`, default) or diffrax's Kvaerno5 with a full Newton root finder;
 - exact law: segment by segment between valve events, by Rodas4 (default; each event
   located by bisection on the event step's continuous extension) or Kvaerno5 (diffrax's
   events). One event condition, the minimum over the valves of a value that is > 0 while
@@ -12,7 +12,7 @@ One beat is one solve from tau = 0 to T (the driver restarts every beat):
   segment starts (from the last accepted step size), inside a `lax.while_loop`.
 
 The integrator's own part (a smooth beat, an exact-law segment) is its `Integrator`
-method (`cvsjax.solver`); this module runs them.
+method (`cvsjax.solve.solver`); this module runs them.
 """
 
 from __future__ import annotations
@@ -26,9 +26,9 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
-from .layout import Layout, layout_of
-from .model import apply_switches, event_conditions, modes_from_state
-from .smoothing import Smoothing
+from ..model.equations import apply_switches, event_conditions, modes_from_state
+from ..model.layout import Layout, layout_of
+from ..model.smoothing import Smoothing
 from .solver import SEGMENT_H0, VALVE_LAWS, Solver, resolve
 
 MAX_SEGMENTS = 48
@@ -49,7 +49,7 @@ class Beat(eqx.Module):
     **Fields:** `y_start`, `y_end`: the states at t = 0 and t = T; `ts`: save times [s];
     `trace`: the states there; `steps`: solver steps (accepted and rejected); `ok`: the
     integrator reached T; `segments`: event segments (exact law; 1 for the smooth law);
-    `layout`: the configuration's `cvsjax.layout.Layout`.
+    `layout`: the configuration's `cvsjax.model.layout.Layout`.
     """
 
     y_start: Float[Array, "... n"]
@@ -114,7 +114,7 @@ def beat(
 
     **Arguments:** `valve_law`: "smooth" or "exact"; `smoothing`: the smooth law's widths;
     `solver`: `Rodas4`, `Ros34PW2`, `NativeRodas4` (smooth law) or `Kvaerno5` (default:
-    `cvsjax.solver.default_solver`); `ts`: save times in [0, T] [s] (any order; not
+    `cvsjax.solve.solver.default_solver`); `ts`: save times in [0, T] [s] (any order; not
     Kvaerno5), else `n_points`
     evenly spaced over [0, T] inclusive.
 

@@ -8,10 +8,10 @@ import os
 import numpy as np
 from matplotlib.figure import Figure
 
-from .files import atomic_write
-from .metrics import event_metrics, has_valve_metrics
-from .options import VALVE_OPTIONS, VALVES
-from .valves import law_of
+from ..files import atomic_write
+from ..model.metrics import event_metrics, has_valve_metrics
+from ..model.options import VALVE_OPTIONS, VALVES
+from ..model.valves import law_of
 
 # The paper's convention: reference red dotted, new model blue solid.
 REFERENCE_STYLE = dict(color="tab:red", linestyle=":", linewidth=2.0)
@@ -154,7 +154,7 @@ FILLING_MARKS = ("t_mv_open", "t_mv_close", "t_E_peak", "t_A_peak", "E_peak", "A
 
 def filling_marks(sol) -> dict:
     """Mitral opening and closing and the E and A waves of a beat with active atria, as
-    `cvsjax.metrics` locates them (`metrics.event_metrics`): t_mv_open, t_mv_close,
+    `cvsjax.model.metrics.event_metrics` locates them: t_mv_open, t_mv_close,
     t_E_peak, t_A_peak [s, mod T], E_peak, A_peak [ml/s]; NaN where there is none (no A
     wave without atrial contraction or when the waves merge)."""
     ev = event_metrics(sol.t, sol.traces, sol.params, sol.valve_law, sol.smoothing)

@@ -6,8 +6,9 @@ derivatives, exact-law mode, event and reset, Jacobian rows, and the facts the t
 it (signals, closure test, area curve, physical range, metric signals, native code). All
 laws share one code path: a law supplies the gate and the positive part, exactly
 (event-driven modes, hard max) or smoothly (`smoothing` surrogates). A new law is a new
-module registered in `VALVE_MODEL_TYPES`; `cvsjax.layout`, `cvsjax.model`,
-`cvsjax.metrics`, `cvsjax.plotting` and `cvsjax.targets` ask the law through `law_of`.
+module registered in `VALVE_MODEL_TYPES`; `cvsjax.model.layout`, `cvsjax.model.equations`,
+`cvsjax.model.metrics`, `cvsjax.analysis.plotting` and `cvsjax.analysis.targets` ask the law
+through `law_of`.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from .smith import SmithValve, smith_flow_rate, smith_flow_seen, smith_gate_smoo
 VALVE_MODEL_TYPES: dict[str, type[ValveLaw]] = {
     law.name: law for law in (SmithValve, ApertureValve, MynardValve)
 }
-"""Valve model name (the values of `cvsjax.parameters.VALVE_MODELS`) -> its law."""
+"""Valve model name (the values of `cvsjax.model.parameters.VALVE_MODELS`) -> its law."""
 
 
 def law_of(params, valve: str) -> type[ValveLaw]:

@@ -9,19 +9,19 @@ here, behind `jax.pure_callback`, and the JAX model stays the source of truth:
 tests/test_native.py checks this right-hand side against cvsjax's on every configuration
 (1e-11), and the native beat and steady state against the JAX ones.
 
-It is written from cvsjax's equations (cvsjax/model.py, heart.py, valves/, smoothing.py,
-layout.py; the smooth surrogates are cvsjax's, not MODEL.md's) and does not call them:
+It is written from cvsjax's equations (cvsjax/model/: equations.py, heart.py, valves/,
+smoothing.py, layout.py; the smooth surrogates are cvsjax's, not MODEL.md's) and does not call them:
 parameters are the flat dict of `Parameters.to_dict()` (`Model`) or, traced, packed by
 `pack`; the smoothing widths are `cvsjax.Smoothing`'s fields. Every configuration of
 cvsjax is covered: the valve model of each valve (heaviside or aperture), atria none or
 active, the mitral's rl_form scaled or poiseuille, aperture_stop none or amax; the state
 order is `cvsjax.layout_of(params).names`.
 
-The integrator is cvsjax/rosenbrock.py's Rodas4 (its tableau, error norm, step-size
+The integrator is cvsjax/solve/_rosenbrock.py's Rodas4 (its tableau, error norm, step-size
 controller, first step, continuous extension and count of accepted and rejected steps),
 with an analytic Jacobian and an LU factorisation with partial pivoting instead of forward
 mode and a Gauss-Jordan inverse. The steady state for the benchmark is brute force beat by
-beat, or the same type-II Anderson acceleration as `cvsjax.steady.anderson_loop` (a Python
+beat, or the same type-II Anderson acceleration as `cvsjax.solve.steady.anderson_loop` (a Python
 loop over native beats: one Python call per beat, none per step).
 
 `beat_cvode` integrates the same vector field with SUNDIALS CVODE (BDF, scikit-sundae), a
@@ -42,9 +42,9 @@ import jax.numpy as jnp
 import numba
 import numpy as np
 
-from . import rosenbrock
-from .layout import layout_of
-from .valves import VALVE_MODEL_TYPES, SmithValve
+from ..model.layout import layout_of
+from ..model.valves import VALVE_MODEL_TYPES, SmithValve
+from . import _rosenbrock as rosenbrock
 
 VALVES = ("mt", "av", "tc", "pv")
 BASE_STATES = ("V_pu", "Q_mt", "V_lv", "Q_av", "V_ao", "V_vc",
@@ -213,7 +213,7 @@ def _positive_part(x, w):
 @_jit
 def _wall(v, e, wp):
     """Wall pressure [mmHg], its dP/dV with the exponent's cap, dP/de, and the Newton slope
-    (cvsjax.heart.wall_stiffness: no cap indicator)."""
+    (cvsjax.model.heart.wall_stiffness: no cap indicator)."""
     u = wp[LAM] * (v - wp[V0])
     capped = u < MAX_EXPONENT
     em1 = math.expm1(u if capped else MAX_EXPONENT)
@@ -227,7 +227,7 @@ def _wall(v, e, wp):
 
 @_jit
 def _septum(v_lv, v_rv, e, walls):
-    """V_spt [ml] as cvsjax.heart.septum_volume: Newton from V0_spt (steps clipped to 10 ml)
+    """V_spt [ml] as cvsjax.model.heart.septum_volume: Newton from V0_spt (steps clipped to 10 ml)
     to a step below 1e-13 relative, NaN if not converged to 1e-6, then one more step."""
     lvf, rvf, spt = walls[0], walls[1], walls[2]
     s = spt[V0]
@@ -338,7 +338,7 @@ def _smith(k, dp, gdp, y, vp, sc, f, J, flows, fgrad, jac):
 
 @_jit
 def _aperture(k, dp, gdp, y, vp, sc, cfg, f, J, flows, fgrad, jac):
-    """Paeme's aperture on valve k, smooth (cvsjax.valves.ApertureValve.derivatives)."""
+    """Paeme's aperture on valve k, smooth (cvsjax.model.valves.ApertureValve.derivatives)."""
     iq, ia, ida = Q_STATE[k], cfg[IA0 + k], cfg[IDA0 + k]
     q, area, d_area = y[iq], y[ia], y[ida]
     wa = sc[W_AREA]
@@ -546,7 +546,7 @@ def _lu_solve(a, piv, b):
 
 @_jit
 def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg, ts, order, ys):
-    """cvsjax.rosenbrock.solve: (y(t1), attempted steps, reached t1); the states at the
+    """cvsjax.solve._rosenbrock.solve: (y(t1), attempted steps, reached t1); the states at the
     save times `ts` (m,) into `ys` (m, n) from the continuous extension (`order`: the
     argsort of ts; a time never reached keeps its row)."""
     n = y0.shape[0]
@@ -745,7 +745,7 @@ def _anderson_step(xs, gs, count):
 
 def steady_state_anderson(model: Model, y0, tol=1e-6, rtol=1e-6, atol=1e-6, max_beats=60,
                           max_steps=20000):  # fmt: skip
-    """`cvsjax.steady.anderson_loop`'s iteration (4 plain beats, then type-II Anderson of
+    """`cvsjax.solve.steady.anderson_loop`'s iteration (4 plain beats, then type-II Anderson of
     memory 5 on the reduced, scaled beat map; a failed beat restarts from the best state)
     over native beats. Returns (start state, beats, total steps, converged)."""
     keep = np.array([i for i in range(model.n) if i != 0])  # V_pu eliminated
@@ -877,7 +877,7 @@ class _Fields:
 
 def solve_beat(params, smoothing, y0, ts, rtol, atol, max_steps):
     """One smooth-law beat from `y0` natively, traceable (jit, vmap; no derivatives: see
-    `cvsjax.integrate`): `(y(T), states at ts (m, n), attempted steps, reached T)`."""
+    `cvsjax.solve.integrate`): `(y(T), states at ts (m, n), attempted steps, reached T)`."""
     names = layout_of(params).names
     cfg = configuration(params.options, names)
     sc, walls, valves = _packed(_Fields(params), _Fields(smoothing), jnp.stack)

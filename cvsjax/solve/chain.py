@@ -23,11 +23,11 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
+from ..model.equations import signals_on_grid
+from ..model.layout import Layout, layout_of
+from ..model.parameters import Parameters, with_values
+from ..model.smoothing import Smoothing
 from .integrate import beat
-from .layout import Layout, layout_of
-from .model import signals_on_grid
-from .parameters import Parameters, with_values
-from .smoothing import Smoothing
 from .solver import Solver, resolve
 
 RUN_IN_BEATS = 5
@@ -78,7 +78,7 @@ def chain(
     """Integrate beats one after another: beat k lasts `rr[k]` [s], starts where beat k-1
     ended (beat 0 at `y0`), and is saved at `ts[k]` (m,) [s from its onset, in [0, rr[k]]].
 
-    **Arguments:** as `cvsjax.integrate.beat` (`valve_law`, `smoothing`, `solver`: a
+    **Arguments:** as `cvsjax.solve.integrate.beat` (`valve_law`, `smoothing`, `solver`: a
     Rosenbrock integrator, since save times are given). `params.HR` is not used: each
     beat's heart rate is 60 / rr[k].
 
