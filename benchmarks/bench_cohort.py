@@ -2,7 +2,7 @@
 
     python benchmarks/bench_cohort.py [--n 1024] [--scipy-members 3] [--integrators ...]
 
-Runs `identification.cohort.run_sweep` on the TOML config below (IMI; Ks uniform, Ees_lvf
+Runs `identification.studies.cohort.run_sweep` on the TOML config below (IMI; Ks uniform, Ees_lvf
 normal, dc log-uniform) into a temporary folder, after one warm-up chunk that compiles the
 chunk function, once per integrator (`--integrators rodas4 native`); and, as the baseline
 measured in the same run, SciPy steady states of the first few members
@@ -28,7 +28,7 @@ import reference_scipy  # noqa: E402
 from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
-from identification import cohort  # noqa: E402
+from identification.studies import cohort  # noqa: E402
 
 CONFIG = """preset = "imi"
 n = {n}
@@ -111,7 +111,7 @@ def main():
     rows.append((f"SciPy LSODA brute force, {args.scipy_members} members, extrapolated",
                  f"{scipy_total:.0f}", f"{1 / per_scipy:.2f}"))  # fmt: skip
     lines = "\n".join(f"| {a} | {b} | {c} |" for a, b, c in rows)
-    text = f"""## Cohorts: a {len(members)}-member sweep (`identification.cohort.run_sweep`)
+    text = f"""## Cohorts: a {len(members)}-member sweep (`identification.studies.cohort.run_sweep`)
 
 Run {datetime.date.today().isoformat()} by `python benchmarks/bench_cohort.py` on this
 machine ({os.cpu_count()} cores, CPU, one JAX device). Config: IMI, Ks uniform

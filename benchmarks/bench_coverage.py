@@ -1,4 +1,4 @@
-"""Calibration of `identification.posterior`: a coverage study on synthetic patients drawn
+"""Calibration of `identification.bayes.posterior`: a coverage study on synthetic patients drawn
 from the prior.
 
     python benchmarks/bench_coverage.py [--patients 10] [--warmup 20] [--draws 50]
@@ -35,9 +35,9 @@ from _results import update_section  # noqa: E402
 import cvsjax  # noqa: E402
 from cvsjax.files import atomic_write_text  # noqa: E402
 from cvsjax.io.data import load_csv  # noqa: E402
+from identification.bayes.posterior import posterior  # noqa: E402
 from identification.distributions import Distribution  # noqa: E402
-from identification.posterior import posterior  # noqa: E402
-from identification.synth import write_synthetic  # noqa: E402
+from identification.studies.synthetic import write_synthetic  # noqa: E402
 
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 SIGNALS = ("P_lv", "P_ao", "P_pu", "Q_mt", "A_mt")

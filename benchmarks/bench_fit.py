@@ -30,7 +30,7 @@ from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
 from cvsjax.io.data import load_csv  # noqa: E402
-from identification.fit import fit  # noqa: E402
+from identification.fitting.fit import fit  # noqa: E402
 
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 PATIENTS = ("imi_a_noisy", "imi_b_noisy")

@@ -8,12 +8,12 @@ ROS34PW2's forward sensitivity equations integrated with each step's own stage m
 For the IMI patient of the README (data/imi_a_noisy.csv, six parameters), in one process
 pinned to one core: the forward steady state and, per use,
 - a fit's Jacobian per iteration (`Problem.residuals_and_jacobian`, forward mode), which is
-  also a posterior's gradient (`identification.nuts` contracts it with the residuals): from
+  also a posterior's gradient (`identification.bayes.nuts` contracts it with the residuals): from
   the model's initial state (a first iteration) and from the steady state at the same
   parameters (every later iteration: Levenberg-Marquardt asks for the Jacobian where its
   residuals call has just found the steady state, and passes that as the warm start),
 - reverse mode: `jax.grad` of ESV through `cvsjax.simulate` (the steady beat's rule),
-- a sensitivity table (`identification.sensitivity.local`, metrics and waveforms),
+- a sensitivity table (`identification.studies.sensitivity.local`, metrics and waveforms),
 each timed (median of N after the first call) and its error against the same quantity by
 Rodas4 at rtol 1e-10 and steady states to 1e-10 (relative, in the Frobenius norm). Writes
 the "gradients" section of benchmarks/RESULTS.md.
@@ -42,8 +42,8 @@ from _results import update_section  # noqa: E402
 from bench_steady_state import code_version, machine  # noqa: E402
 
 from cvsjax.io.data import load_csv  # noqa: E402
-from identification.problem import prepare  # noqa: E402
-from identification.sensitivity import local  # noqa: E402
+from identification.fitting.problem import prepare  # noqa: E402
+from identification.studies.sensitivity import local  # noqa: E402
 
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 RULES = {

@@ -24,9 +24,9 @@ sys.path.insert(0, HERE)
 from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
-import identification.levenberg_marquardt as lm  # noqa: E402
+import identification.fitting.levenberg_marquardt as lm  # noqa: E402
 from cvsjax.io.data import load_csv  # noqa: E402
-from identification.fit import fit  # noqa: E402
+from identification.fitting.fit import fit  # noqa: E402
 
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 FITS = (

@@ -54,8 +54,8 @@ def run_command(out, core=None):
 def gradient_costs(summary):
     import jax.numpy as jnp
 
-    from identification.posterior import build
-    from identification.problem import STARTS, batched
+    from identification.bayes.posterior import build
+    from identification.fitting.problem import STARTS, batched
 
     data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
     model = build(data, cvsjax.preset("imi"), SIX)

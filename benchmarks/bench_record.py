@@ -6,7 +6,7 @@ For each shipped chained record (`data/example_patient_no_ecg`: the exact law at
 1e-8, the echo device without an ECG on a clock stated 37 ms off; `data/example_patient`:
 the README's example, the smooth law, an ECG on both devices): the six-parameter fit in
 each mode from the preset's values, with its estimates against the truth, 95 % intervals,
-the echo clock, the residuals' lag-1 autocorrelation (`identification.uncertainty.
+the echo clock, the residuals' lag-1 autocorrelation (`identification.fitting.uncertainty.
 residual_structure`), the result and the time. The chained fit runs twice in this process:
 the first compiles (or loads the persistent cache), the second is the warm-cache time the
 target (< 60 s on 2 cores) is about. Baseline measured in the same run: one SciPy steady
@@ -32,7 +32,7 @@ from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
 from cvsjax.io.patient import load_patient  # noqa: E402
-from identification.fit import fit  # noqa: E402
+from identification.fitting.fit import fit  # noqa: E402
 
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 RECORDS = ("example_patient_no_ecg", "example_patient")
@@ -112,7 +112,8 @@ def main():
         "P_lv drift projected off. Each cell: estimate [95 % interval] (**out**: the truth is",
         "outside). Clock: the fitted echo clock offset less the true one [ms]. lag-1: the",
         "weighted residuals' autocorrelation within beats (noise ~0; `misfit` above",
-        "`identification.results.STRUCTURE_LIMIT`). Time [s] includes the compilation where",
+        "`identification.fitting.results.STRUCTURE_LIMIT`). Time [s] includes the compilation "
+        "where",
         "said; the last column is the time over one SciPy steady state of the same patient",
         "measured in this run.",
         "",

@@ -12,7 +12,7 @@ stated off by a seeded 10-60 ms), then `cvsjax fit`'s default (mode chain, smoot
 the preset's values. If the intervals are right, the truth falls inside a central 50 % (90 %)
 interval in 50 % (90 %) of the parameter-records, up to binomial noise. A correct model's
 residuals should pass the structure test (lag-1 autocorrelation below
-`identification.results.STRUCTURE_LIMIT`) on at least 95 % of the records. Each record's
+`identification.fitting.results.STRUCTURE_LIMIT`) on at least 95 % of the records. Each record's
 outcome is saved in OUT as it finishes: a rerun skips the records done. Writes the
 "record_coverage" section of benchmarks/RESULTS.md from every record in OUT.
 
@@ -44,10 +44,10 @@ from bench_coverage import SIX, binomial_range, posterior_outcome, study_priors 
 import cvsjax  # noqa: E402
 from cvsjax.files import atomic_write_text  # noqa: E402
 from cvsjax.io.patient import load_patient  # noqa: E402
-from identification.fit import fit  # noqa: E402
-from identification.posterior import posterior  # noqa: E402
-from identification.results import STRUCTURE_LIMIT  # noqa: E402
-from identification.synth import parse_source, write_synthetic_patient  # noqa: E402
+from identification.bayes.posterior import posterior  # noqa: E402
+from identification.fitting.fit import fit  # noqa: E402
+from identification.fitting.results import STRUCTURE_LIMIT  # noqa: E402
+from identification.studies.synthetic import parse_source, write_synthetic_patient  # noqa: E402
 
 PROBS = (0.5, 0.9)
 

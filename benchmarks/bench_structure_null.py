@@ -1,5 +1,5 @@
 """How often a correct model passes the residual-structure test, over noise seeds: the
-calibration of `identification.results.STRUCTURE_LIMIT`.
+calibration of `identification.fitting.results.STRUCTURE_LIMIT`.
 
     python benchmarks/bench_structure_null.py [--seeds 20] [--out results/structure_null]
 
@@ -33,8 +33,8 @@ from bench_coverage import SIX  # noqa: E402
 from bench_record_coverage import PROBS, fitted_row, saved_rows  # noqa: E402
 
 import cvsjax  # noqa: E402
-from identification.results import STRUCTURE_LIMIT  # noqa: E402
-from identification.synth import parse_source, write_synthetic_patient  # noqa: E402
+from identification.fitting.results import STRUCTURE_LIMIT  # noqa: E402
+from identification.studies.synthetic import parse_source, write_synthetic_patient  # noqa: E402
 
 ROOT = os.path.dirname(HERE)
 

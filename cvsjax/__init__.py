@@ -75,7 +75,7 @@ def pin_to_one_core() -> int | None:
     XLA's CPU runtime spreads one small solve over every core it may use and is slower
     for it: its threads keep both cores of this 2-core machine busy (process CPU/wall 1.96)
     for no gain (docs/numerics.md 7). Results are bit-identical. A cohort wants every core
-    (`identification.cohort`): do not pin a process that runs one."""
+    (`identification.studies.cohort`): do not pin a process that runs one."""
     setaffinity = getattr(_os, "sched_setaffinity", None)
     jax = _sys.modules.get("jax")
     if setaffinity is None:

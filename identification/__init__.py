@@ -1,4 +1,7 @@
-"""Identification on top of cvsjax: synthetic patients (`synth`), fits of parameters to
-measured curves and scalar observations (`fit`, `cohort_fit`; built on `problem`,
-`levenberg_marquardt`, `runners`, `uncertainty` and `results`), identifiability, cohorts,
-sensitivity studies and the paper-constants study (`paper_study`)."""
+"""Identification on top of cvsjax: fits of parameters to measured curves and scalar
+observations (`fitting`), posteriors (`bayes`), studies built on the model and the fits
+(`studies`: cohorts, sensitivity, identifiability, synthetic patients, the paper's
+constants), the parameter distributions that sweeps and priors share (`distributions`),
+and the command line's identification commands (`cli`)."""
+
+__all__ = ["bayes", "cli", "distributions", "fitting", "studies"]

@@ -20,7 +20,7 @@ imports nothing heavy (a test ties the two)."""
 
 
 def cmd_synth(args, h) -> int:
-    from identification.synth import DEFAULT_SIGNALS, write_synthetic
+    from identification.studies.synthetic import DEFAULT_SIGNALS, write_synthetic
 
     params = h.params_from_args(args)
     how = "cvsjax " + " ".join(args.argv) if args.how is None else args.how
@@ -37,7 +37,7 @@ def cmd_synth(args, h) -> int:
 
 def _synth_patient(args, h, params, how) -> int:
     from cvsjax.solve.solver import Rodas4
-    from identification.synth import parse_source, write_synthetic_patient
+    from identification.studies.synthetic import parse_source, write_synthetic_patient
 
     sources = [parse_source(text) for text in args.source]
     paths = write_synthetic_patient(
@@ -93,7 +93,7 @@ def _rate_from(args) -> str:
 
 
 def cmd_fit(args, h) -> int:
-    from identification.fit import fit, plot_fit
+    from identification.fitting.fit import fit, plot_fit
 
     data = _load_patient(args, h)
     params = h.params_from_args(args)
@@ -119,7 +119,7 @@ def cmd_fit(args, h) -> int:
 
 
 def cmd_posterior(args, h) -> int:
-    from identification.posterior import CHECKPOINT, checkpoint_files, load_priors, posterior
+    from identification.bayes.posterior import CHECKPOINT, checkpoint_files, load_priors, posterior
 
     data = _load_patient(args, h)
     params = h.params_from_args(args)
@@ -154,9 +154,9 @@ def cmd_posterior(args, h) -> int:
 
 def _posterior_along(args, h, data, params, names, priors, noise, where) -> int:
     """`cvsjax posterior --along NAMES`: the fit, then the posterior along each name."""
-    from identification.along import along, write
-    from identification.posterior import read_draws, start
-    from identification.posterior_plots import DEPARTS
+    from identification.bayes.along_axis import along, write
+    from identification.bayes.posterior import read_draws, start
+    from identification.bayes.posterior_plots import DEPARTS
 
     wanted = list(h.names(args.along, "along"))
     for n in wanted:  # before the fit, not after it
@@ -177,7 +177,7 @@ def _posterior_along(args, h, data, params, names, priors, noise, where) -> int:
 def cmd_sweep(args, h) -> int:
     import jax
 
-    from identification.cohort import STATUSES, run_sweep
+    from identification.studies.cohort import STATUSES, run_sweep
 
     cohort = run_sweep(args.config, args.out, resume=args.resume)
     if jax.process_index() != 0:  # several processes: process 0 wrote the files
@@ -189,7 +189,7 @@ def cmd_sweep(args, h) -> int:
 
 
 def cmd_sensitivity(args, h) -> int:
-    from identification import sensitivity
+    from identification.studies import sensitivity
 
     params = h.params_from_args(args)
     written = sensitivity.run(
@@ -203,7 +203,7 @@ def cmd_sensitivity(args, h) -> int:
 
 
 def cmd_identifiability(args, h) -> int:
-    from identification import identifiability
+    from identification.studies import identifiability
 
     params = h.params_from_args(args)
     names, signals = h.names(args.names, "names"), h.names(args.signals, "signals")
@@ -348,7 +348,7 @@ def register(sub, helpers) -> None:
     p.add_argument("--resume", action="store_true",
                    help="go on from OUT/posterior_checkpoint.npz after a kill (the same "
                    "command otherwise): the same draws as a run never stopped")  # fmt: skip
-    # one_core=False: CVSJAX_ONE_CORE=1 would leave XLA one thread (identification.nuts)
+    # one_core=False: CVSJAX_ONE_CORE=1 would leave XLA one thread (identification.bayes.nuts)
     p.set_defaults(func=command(cmd_posterior), average_beats=False, baseline=None, one_core=False)
     w = sub.add_parser(
         "sweep",

@@ -1,6 +1,7 @@
-"""identification.global_sensitivity against SALib (the field's library): the same designs, the
-same indices from the same outputs, and both at the Ishigami function's exact values; then a
-model study (`identification.sensitivity.sobol` / `morris` on a cohort) re-analysed by SALib."""
+"""identification.studies.global_sensitivity against SALib (the field's library): the same
+designs, the same indices from the same outputs, and both at the Ishigami function's exact
+values; then a model study (`identification.studies.sensitivity.sobol` / `morris` on a cohort)
+re-analysed by SALib."""
 
 import itertools
 import warnings
@@ -10,8 +11,8 @@ import pytest
 from test_global_sensitivity import S1_ISH, ST_ISH, ishigami
 
 import cvsjax
-from identification import sensitivity
-from identification.global_sensitivity import (
+from identification.studies import sensitivity
+from identification.studies.global_sensitivity import (
     morris_indices,
     morris_sample,
     saltelli_sample,

@@ -1,11 +1,11 @@
 """cvsjax.io.beats.r_peaks against wfdb's XQRS detector (the field's library) and the truth, on
-the project's synthetic ECG (identification.synth.synthetic_ecg) with known R times."""
+the project's synthetic ECG (identification.studies.synthetic.synthetic_ecg) with known R times."""
 
 import numpy as np
 import pytest
 
 from cvsjax.io.beats import BeatError, r_peaks
-from identification.synth import synthetic_ecg
+from identification.studies.synthetic import synthetic_ecg
 
 processing = pytest.importorskip("wfdb.processing")
 

@@ -1,5 +1,5 @@
-"""The posterior along one parameter (identification.along): on a curved, skewed toy ridge
-whose marginal is known in closed form, and (slow) on the model without a measured aperture,
+"""The posterior along one parameter (identification.bayes.along_axis): on a curved, skewed toy
+ridge whose marginal is known in closed form, and (slow) on the model without a measured aperture,
 where the ridge dc/Amax = const is known and the marginal is checked by brute-force
 quadrature of the log density."""
 
@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from identification.along import along, conditional_modes
+from identification.bayes.along_axis import along, conditional_modes
 
 BEND, WIDTH, SKEW = 0.8, 0.01, 0.5
 """The toy: log p(a, b) = -a^2/2 - (b - BEND a^2)^2 / (2 s(a)^2), s(a) = WIDTH exp(SKEW a).
@@ -92,7 +92,7 @@ def test_a_grid_too_narrow_is_extended_past_its_ends():
 
 
 def test_along_writes_its_grid_and_figure(tmp_path):
-    from identification.along import write
+    from identification.bayes.along_axis import write
 
     res = along(TOY_MODEL, "a", np.zeros(2), np.zeros(1), np.diag([1.0, WIDTH**2]),
                 evaluate=_toy_evaluate)  # fmt: skip
@@ -122,9 +122,9 @@ def no_area(tmp_path_factory):
     fitted (no shift), and their posterior along Amax on 9 values."""
     import cvsjax
     from cvsjax.io.data import load_csv
-    from identification.along import along
-    from identification.posterior import start
-    from identification.synth import write_synthetic
+    from identification.bayes.along_axis import along
+    from identification.bayes.posterior import start
+    from identification.studies.synthetic import write_synthetic
 
     path = str(tmp_path_factory.mktemp("along") / "no_area.csv")
     write_synthetic(path, cvsjax.preset("imi"), signals=("P_lv", "P_pu", "Q_mt"), noise=0.05,
@@ -160,7 +160,7 @@ def test_laplace_across_the_ridge_matches_brute_force_quadrature(no_area):
     exp(lp) sqrt(2 pi / H) within 2 % (measured 0.04 %)."""
     import jax.numpy as jnp
 
-    from identification.problem import STARTS, batched
+    from identification.fitting.problem import STARTS, batched
 
     model, res = no_area
     lanes = [0, 2, 4, 6, 8]
@@ -184,7 +184,7 @@ def test_draws_of_an_earlier_posterior_are_read_back(tmp_path):
     """`--along` draws the NUTS draws of OUT/posterior.nc over its figure."""
     import arviz as az
 
-    from identification.posterior import read_draws
+    from identification.bayes.posterior import read_draws
 
     a = np.random.default_rng(1).normal(size=(4, 30))
     path = tmp_path / "posterior.nc"

@@ -15,8 +15,8 @@ import pytest
 import cvsjax
 from cvsjax.io.data import DataError, load_csv
 from cvsjax.io.patient import load_patient
-from identification.cohort import ConfigError, load_sweep_config
-from identification.posterior import build, load_priors
+from identification.bayes.posterior import build, load_priors
+from identification.studies.cohort import ConfigError, load_sweep_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOC = os.path.join(ROOT, "docs", "bad_input.md")
@@ -495,7 +495,7 @@ DOC_HEAD = """# Bad input: what cvsjax says
 Every case below is a test (`tests/test_bad_input.py`): the error type is asserted and
 the message must name the offending file, line, column, key or parameter. Regenerate
 this table with `python tests/test_bad_input.py > docs/bad_input.md` after adding a case.
-Priors files (`cvsjax posterior --priors`) are checked by `identification.posterior`.
+Priors files (`cvsjax posterior --priors`) are checked by `identification.bayes.posterior`.
 Command-line errors exit with status 2 and write no output files. Patient files (manifests,
 their sources, WFDB records) are checked through `cvsjax.io.patient.load_patient`, recordings
 given to a fit (beats, clocks, sampling) through `cvsjax fit`; the tests assert that nothing

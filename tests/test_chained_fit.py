@@ -13,10 +13,10 @@ import pytest
 
 import cvsjax
 from cvsjax.io.patient import load_patient
-from identification.fit import fit
-from identification.problem import STARTS, batched
-from identification.recording import CHAIN_MARGIN, arrange, prepare_recording
-from identification.synth import parse_source, write_synthetic_patient
+from identification.fitting.fit import fit
+from identification.fitting.problem import STARTS, batched
+from identification.fitting.recording import CHAIN_MARGIN, arrange, prepare_recording
+from identification.studies.synthetic import parse_source, write_synthetic_patient
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")

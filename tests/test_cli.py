@@ -135,7 +135,7 @@ def test_the_parser_and_help_load_no_jax():
                 except SystemExit as exit_:
                     assert exit_.code == 0, argv
         heavy = ("jax", "numpy", "cvsjax.model.equations", "cvsjax.model.parameters",
-                 "identification.fit", "identification.synth")
+                 "identification.fitting.fit", "identification.studies.synthetic")
         loaded = [m for m in heavy if m in sys.modules]
         assert not loaded, loaded
     """)
@@ -238,7 +238,7 @@ def test_the_beat_mode_choices_are_the_manifest_s():
     recording.MODES`."""
     from cvsjax.cli import build_parser
     from cvsjax.io.patient import BEAT_MODES
-    from identification.recording import MODES
+    from identification.fitting.recording import MODES
 
     assert tuple(MODES) == tuple(BEAT_MODES)
     parser = build_parser()

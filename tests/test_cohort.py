@@ -13,8 +13,8 @@ import pandas as pd
 import pytest
 
 import cvsjax
-from identification import cohort
-from identification.cohort import ConfigError, Distribution
+from identification.studies import cohort
+from identification.studies.cohort import ConfigError, Distribution
 
 MEMBERS = pd.DataFrame(
     {"Ks": [0.04, 0.06, 0.05, 0.045], "Ees_lvf": [1.3, 1.6, 1.44, 1.2],
@@ -25,7 +25,7 @@ MEMBERS = pd.DataFrame(
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = """
 import sys, pandas as pd, cvsjax
-from identification import cohort
+from identification.studies import cohort
 import jax
 members = pd.read_csv(sys.argv[1])
 df = cohort.simulate_cohort(cvsjax.preset("imi"), members, chunk_size=4, progress=False)

@@ -31,7 +31,7 @@ def _dataset(path, t, signals, hr):
 def cohort():
     """Three clean synthetic patients (two heart rates, two lengths, two column orders) and
     their truth, each start 15 % off the truth."""
-    from identification.synth import synthesize
+    from identification.studies.synthetic import synthesize
 
     base = cvsjax.preset("imi")
     datasets, truths, starts = [], [], []
@@ -52,7 +52,7 @@ def cohort():
 def fitted(cohort):
     """The three patients and a fourth (patient a's data) started where its steady state
     fails, fitted at once."""
-    from identification.cohort_fit import fit_cohort
+    from identification.fitting.cohort_fit import fit_cohort
 
     base, datasets, truths, starts = cohort
     a = datasets[0]
@@ -94,7 +94,7 @@ def test_a_failing_patient_fails_alone(fitted):
 def test_a_cohort_of_failures_returns_their_starts(cohort, fitted):
     """Every patient failing at its start: no Jacobian is taken (the compiled residuals of
     the cohort above serve), and each gets the start's values and NaN elsewhere."""
-    from identification.cohort_fit import fit_cohort
+    from identification.fitting.cohort_fit import fit_cohort
 
     base, datasets, _, _ = cohort
     a = datasets[0]
@@ -125,7 +125,7 @@ def test_cohort_table_and_csv(fitted, tmp_path):
 
 
 def test_statuses_of_the_lm_outcomes():
-    from identification.results import classify
+    from identification.fitting.results import classify
 
     info = {"first_ok": [False, True, True, True, True], "trial_failures": [0, 3, 1, 0, 2],
             "iterations": [0, 3, 4, 60, 30], "done": [True, True, True, False, True]}  # fmt: skip
@@ -137,7 +137,7 @@ def test_statuses_of_the_lm_outcomes():
 
 
 def test_mismatched_signals_name_the_file(cohort):
-    from identification.cohort_fit import fit_cohort
+    from identification.fitting.cohort_fit import fit_cohort
 
     base, datasets, _, _ = cohort
     a, b, c = datasets
@@ -164,8 +164,8 @@ def test_cohort_equals_each_patient_fitted_alone(cohort):
     steady state's tolerance sets the fits' noise floor: at the default 1e-6, rounding
     differences between the batched and the single program led to estimates up to 9e-7
     apart; at 1e-8 (used here), up to 9e-8."""
-    from identification.cohort_fit import fit_cohort
-    from identification.fit import fit
+    from identification.fitting.cohort_fit import fit_cohort
+    from identification.fitting.fit import fit
 
     base, datasets, truths, starts = cohort
     a = datasets[0]

@@ -33,7 +33,7 @@ def test_the_command_line_knows_every_option():
 
 
 def test_a_sweep_config_sets_an_option(tmp_path):
-    from identification.cohort import load_sweep_config
+    from identification.studies.cohort import load_sweep_config
 
     (tmp_path / "s.toml").write_text(
         'preset = "healthy_atria"\nn = 2\n[parameters]\n'
@@ -46,7 +46,7 @@ def test_a_sweep_config_sets_an_option(tmp_path):
 
 
 def test_the_a_wave_window_is_the_atrial_pulse():
-    from identification.identifiability import a_wave_window
+    from identification.studies.identifiability import a_wave_window
 
     p = cvsjax.preset("healthy_atria")
     lo, hi = a_wave_window(p)
@@ -64,7 +64,7 @@ def test_a_fit_of_atrial_and_valve_parameters_recovers_the_truth():
     """data/imi_atria_noisy.csv: P_lv, P_la, Q_mt, A_mt of imi_atria (2 % noise) at five
     changed values; a fit from the preset's values holds each inside its 95 % interval."""
     from cvsjax.io.data import load_csv
-    from identification.fit import fit
+    from identification.fitting.fit import fit
 
     data = load_csv(os.path.join(ROOT, "data", "imi_atria_noisy.csv"))
     with open(os.path.join(ROOT, "data", "imi_atria_noisy.truth.json")) as f:
@@ -79,7 +79,7 @@ def test_a_fit_of_atrial_and_valve_parameters_recovers_the_truth():
 
 
 def test_sensitivity_requests_follow_the_configuration():
-    from identification.sensitivity import check_request
+    from identification.studies.sensitivity import check_request
 
     atria = cvsjax.preset("healthy_atria")
     check_request(("E_act_la",), ("V_la_max", "SV"), "local", atria)  # differentiable there

@@ -33,7 +33,7 @@ def _true_base(truth, fitted):
 
 
 def test_transform_round_trip_and_bounds():
-    from identification.problem import Transform
+    from identification.fitting.problem import Transform
 
     tr = Transform.for_names(("Ks", "dc"))
     u = tr.to_u([0.05, 0.2])
@@ -46,7 +46,7 @@ def test_transform_round_trip_and_bounds():
 
 
 def test_bad_fit_requests_are_named():
-    from identification.fit import fit
+    from identification.fitting.fit import fit
 
     data, _ = _patient("imi_a_clean")
     p = cvsjax.preset("imi")
@@ -60,7 +60,7 @@ def test_bad_fit_requests_are_named():
 
 @pytest.fixture(scope="module")
 def clean_fit():
-    from identification.fit import fit
+    from identification.fitting.fit import fit
 
     data, truth = _patient("imi_a_clean")
     result = fit(data, cvsjax.preset("imi"), SIX, start=_start(truth, SIX), progress=False)
@@ -91,7 +91,7 @@ def test_fit_result_json_has_the_documented_keys(clean_fit, tmp_path):
 
 
 def test_fit_figure_is_written(clean_fit, tmp_path):
-    from identification.fit import plot_fit
+    from identification.fitting.fit import plot_fit
 
     result, _ = clean_fit
     plot_fit(result, tmp_path / "fit.png")
@@ -104,7 +104,7 @@ def test_noisy_fit_intervals_cover_the_truth(patient):
     """2 % noise: the 95 % interval holds the truth (allowing one miss in ten over the
     patients is the criterion; per patient we allow one of six), and a parameter
     reported to better than +-10 % is within 5 % of the truth."""
-    from identification.fit import fit
+    from identification.fitting.fit import fit
 
     data, truth = _patient(patient)
     result = fit(data, cvsjax.preset("imi"), SIX, start=_start(truth, SIX), progress=False)
@@ -122,7 +122,7 @@ def test_pressures_and_flows_identify_dc_over_amax_but_not_each():
     """Without A_mt the scaled R/L form depends on dc / Amax only (see data/README.md):
     the ratio is recovered, and the reported Amax-dc correlation is ~1."""
     from cvsjax.io.data import Dataset
-    from identification.fit import fit
+    from identification.fitting.fit import fit
 
     data, truth = _patient("imi_a_clean")
     keep = ("P_lv", "P_ao", "P_pu", "Q_mt")
@@ -144,7 +144,7 @@ def test_scalar_observations_alone_recover_two_parameters():
     """ESV and SV of a simulated patient (exact targets, 2 % sigma) determine Ees_lvf and
     dc: a fit of scalars alone, from 20 % off, returns the simulated values."""
     from cvsjax.io.data import scalar_dataset
-    from identification.fit import fit
+    from identification.fitting.fit import fit
 
     base = cvsjax.preset("imi")
     truth = {"Ees_lvf": 1.6, "dc": 0.25}
@@ -162,7 +162,7 @@ def test_scalar_observations_alone_recover_two_parameters():
 @pytest.mark.slow
 @pytest.mark.parametrize("optimizer", ["optimistix", "adam", "lbfgs"])
 def test_other_optimizers_lower_the_loss(optimizer):
-    from identification.fit import fit
+    from identification.fitting.fit import fit
 
     data, truth = _patient("imi_a_clean")
     names = ("Ks", "Ees_lvf")
@@ -174,7 +174,7 @@ def test_other_optimizers_lower_the_loss(optimizer):
 
 @pytest.mark.slow
 def test_multistart_and_continuation_run_together():
-    from identification.fit import fit
+    from identification.fitting.fit import fit
 
     data, truth = _patient("imi_a_clean")
     names = ("Ks", "Ees_lvf")
@@ -193,8 +193,8 @@ def _toy_lm(monkeypatch, residual_ok, jacobian_ok, max_iter=60, **loop):
     `residual_ok(u)` is False and the Jacobian NaN where `jacobian_ok(u)` is False."""
     import jax.numpy as jnp
 
-    from identification import levenberg_marquardt as lm
-    from identification.problem import Batched
+    from identification.fitting import levenberg_marquardt as lm
+    from identification.fitting.problem import Batched
 
     target = np.ones(2)
 
@@ -241,7 +241,7 @@ def test_lm_rejects_a_step_whose_jacobian_is_not_finite(monkeypatch):
 def test_lm_resumed_from_any_saved_iteration_ends_as_the_uninterrupted_run(monkeypatch, tmp_path):
     """The LM state saved after an iteration (to a file and back), picked at random points,
     continues to the same result, bit for bit, as the run never stopped."""
-    from identification import levenberg_marquardt as lm
+    from identification.fitting import levenberg_marquardt as lm
 
     states = []
     full = _toy_lm(monkeypatch, lambda u: True, lambda u: u[0] <= 0.9, save=states.append)
@@ -306,7 +306,7 @@ def test_the_fit_jacobian_is_the_central_differences_of_its_residuals():
     a derivative) and the time shift, on the IMI patient's five signals."""
     import jax.numpy as jnp
 
-    from identification.problem import STARTS, batched, prepare
+    from identification.fitting.problem import STARTS, batched, prepare
 
     data, _ = _patient("imi_a_noisy")
     tight = 1e-9

@@ -1,11 +1,12 @@
-"""Sobol' indices and Morris screening (identification.global_sensitivity) on known functions."""
+"""Sobol' indices and Morris screening (identification.studies.global_sensitivity) on known
+functions."""
 
 import warnings
 
 import numpy as np
 import pytest
 
-from identification.global_sensitivity import (
+from identification.studies.global_sensitivity import (
     morris_indices,
     morris_sample,
     saltelli_sample,

@@ -43,7 +43,7 @@ def _fisher(columns):
 def test_assess_names_a_pair_that_only_a_product_determines():
     """w's column equals x's: ln x + t, ln w - t leaves every residual unchanged, so only
     the product w*x is identifiable (rank 3 of 4); y and z stay identifiable."""
-    from identification.identifiability import assess
+    from identification.studies.identifiability import assess
 
     rng = np.random.default_rng(0)
     x, y, z = 10.0 * rng.standard_normal((3, 200))
@@ -60,7 +60,7 @@ def test_assess_names_a_pair_that_only_a_product_determines():
 
 
 def test_assess_a_parameter_without_effect_is_not_identifiable():
-    from identification.identifiability import assess
+    from identification.studies.identifiability import assess
 
     x = np.random.default_rng(2).standard_normal(100)
     result = assess(_fisher([x, np.zeros(100)]), ("x", "idle"), theta={"x": 2.0, "idle": 1.0})
@@ -75,7 +75,7 @@ def test_assess_ratio_exponent_and_practical_weakness():
     """Columns a and 2a: the residuals depend on ln a + 2 ln b only, the null direction is
     (2, -1), and what the data fix is b * a^0.5. A parameter that is merely weakly
     determined (stderr 250 %) is not identifiable, but not structurally so."""
-    from identification.identifiability import assess
+    from identification.studies.identifiability import assess
 
     rng = np.random.default_rng(1)
     a, c = rng.standard_normal((2, 400))
@@ -91,7 +91,7 @@ def test_assess_ratio_exponent_and_practical_weakness():
 
 
 def test_bad_requests_are_named():
-    from identification.identifiability import assess, observation_jacobian
+    from identification.studies.identifiability import assess, observation_jacobian
 
     p = cvsjax.preset("imi")
     with pytest.raises(ValueError, match="unknown parameter 'Kss'"):
@@ -111,7 +111,7 @@ def test_bad_requests_are_named():
 
 @pytest.fixture(scope="module")
 def sens():
-    from identification.identifiability import observation_jacobian
+    from identification.studies.identifiability import observation_jacobian
 
     return observation_jacobian(cvsjax.preset("imi"), SIX, ALL)
 
@@ -121,7 +121,7 @@ def fd(sens):
     """The same sensitivities by central differences of `Problem.residuals` in ln(theta),
     the truth and all 2k perturbed points in one batched (vmapped) evaluation. Returns
     the finite-difference `Sensitivity` and the residuals at the truth."""
-    from identification.problem import STARTS, batched
+    from identification.fitting.problem import STARTS, batched
 
     k = len(SIX)
     steps = np.concatenate([np.zeros((1, k)), FD_STEP * np.eye(k), -FD_STEP * np.eye(k)])
@@ -202,7 +202,7 @@ def test_verdicts_agree_with_a_finite_difference_fisher(sens, fd, label):
 
 def test_analyse_reuses_the_jacobian_and_writes_json_and_png(sens, tmp_path):
     """`analyse` with the fixture's signals hits the compiled Jacobian (seconds)."""
-    from identification.identifiability import analyse, write
+    from identification.studies.identifiability import analyse, write
 
     result = analyse(cvsjax.preset("imi"), SIX, ALL)
     expected = sens.identifiability()
@@ -238,7 +238,7 @@ def _subset(data, signals):
 def test_profile_likelihood_brackets_the_truth_like_the_fisher_interval(sens):
     """Amax profiled, dc refitted, on the noise-free curves with the aperture: the 95 %
     interval holds the truth, and its half-widths match 1.96 Fisher standard errors."""
-    from identification.identifiability import profile_likelihood
+    from identification.studies.identifiability import profile_likelihood
 
     signals = SETS["with the aperture"]
     data = _subset(sens.data, signals)
@@ -263,7 +263,7 @@ def test_profile_likelihood_brackets_the_truth_like_the_fisher_interval(sens):
 def test_profile_of_dc_without_the_aperture_is_flat(sens):
     """From P_lv, P_pu and Q_mt, Amax follows dc (ratio kept): the profile never rises
     to the threshold from -20 % to +25 %, so the interval is unbounded on both sides."""
-    from identification.identifiability import profile_likelihood
+    from identification.studies.identifiability import profile_likelihood
 
     data = _subset(sens.data, SETS["pressures and flow"])
     values = 0.2 * np.array([0.8, 1.0, 1.25])
@@ -279,8 +279,8 @@ def test_profile_of_dc_without_the_aperture_is_flat(sens):
 def test_scalar_observations_enter_the_fisher_matrix():
     """ESV and SV (2 % sigma) determine Ees_lvf and dc (as a fit of them does); their
     Jacobian rows match central differences of the residuals."""
-    from identification.identifiability import observation_jacobian
-    from identification.problem import STARTS, batched
+    from identification.fitting.problem import STARTS, batched
+    from identification.studies.identifiability import observation_jacobian
 
     names = ("Ees_lvf", "dc")
     s = observation_jacobian(cvsjax.preset("imi"), names, ("P_ao",), scalars=("ESV", "SV"))

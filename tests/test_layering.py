@@ -1,6 +1,8 @@
-"""Layering: identification is built on cvsjax and never the other way round (the
-import-linter contract of pyproject.toml), and identification uses only the public names of
-the modules it imports (read from the source with `ast`; no JAX, a second or two)."""
+"""Layering: identification is built on cvsjax and never the other way round, and each
+package's subpackages are layered (the import-linter contracts of pyproject.toml);
+identification uses only the public names of the modules it imports, and of cvsjax only the
+extension API of docs/api.md, which every module's `__all__` declares (read from the source
+with `ast`; no JAX, a second or two)."""
 
 import ast
 import glob
@@ -21,10 +23,18 @@ def test_cvsjax_never_imports_identification():
     assert run.returncode == 0, run.stdout + run.stderr
 
 
+def _package_of(path):
+    """The dotted package that holds the file `path` (its folders from the last one named as
+    one of PACKAGES)."""
+    folders = os.path.normpath(os.path.dirname(path)).split(os.sep)
+    start = max(i for i, f in enumerate(folders) if f in PACKAGES)
+    return folders[start:]
+
+
 def _imports(path):
     """(line, module, name) of each import of `path`: name is None for `import module`;
     a relative module is made absolute."""
-    package = os.path.basename(os.path.dirname(path))
+    package = _package_of(path)
     for node in ast.walk(ast.parse(open(path).read(), path)):
         if isinstance(node, ast.Import):
             for alias in node.names:
@@ -32,7 +42,8 @@ def _imports(path):
         elif isinstance(node, ast.ImportFrom):
             module = node.module or ""
             if node.level:
-                module = ".".join(p for p in (package, module) if p)
+                base = package[: len(package) - node.level + 1]
+                module = ".".join(base + ([module] if module else []))
             for alias in node.names:
                 yield node.lineno, module, alias.name
 
@@ -43,20 +54,25 @@ def _private(name):
 
 def _violations(path):
     """(package, message) of each import in `path` of a private module (`import cvsjax._x`,
-    `from cvsjax._x import y`, `from cvsjax import _x`) or of a private name of a module
-    (`from identification.fit import _y`, `from .fit import _y`), package being the
-    imported one."""
+    `from cvsjax._x import y`, `from cvsjax import _x`) by a module beside which it does not
+    stand,
+    or of a private name of a module (`from identification.fitting.fit import _y`,
+    `from .fit import _y`), package being the imported one."""
     here = os.path.relpath(path, ROOT)
+    importer = ".".join(_package_of(path))
     out = []
     for line, module, name in _imports(path):
         dotted = module.split(".")
         if dotted[0] not in PACKAGES:
             continue
-        if name is not None and len(dotted) == 1:  # from a package: a module or a name
+        package = os.path.join(ROOT, *dotted, "__init__.py")
+        if name is not None and (len(dotted) == 1 or os.path.exists(package)):
+            # from a package: a module or a name
             dotted, name = dotted + [name], None
         for i in range(1, len(dotted)):
             prefix = ".".join(dotted[: i + 1])
-            if _private(dotted[i]) and prefix not in PRIVATE_MODULES_ALLOWED:
+            holder = ".".join(dotted[:i])
+            if _private(dotted[i]) and importer != holder and prefix not in PRIVATE_MODULES_ALLOWED:
                 out.append((dotted[0], f"{here}:{line}: private module {prefix}"))
                 break
         if name is not None and _private(name):
@@ -64,7 +80,11 @@ def _violations(path):
     return out
 
 
-FILES = sorted(glob.glob(os.path.join(ROOT, "identification", "*.py")))
+def _sources(package):
+    return sorted(glob.glob(os.path.join(ROOT, package, "**", "*.py"), recursive=True))
+
+
+FILES = _sources("identification")
 
 
 def test_identification_uses_no_private_module_or_name_of_cvsjax():
@@ -78,12 +98,14 @@ def test_identification_modules_use_no_private_name_of_each_other():
 
 
 def test_the_checks_see_what_they_forbid(tmp_path):
-    bad = tmp_path / "identification" / "bad.py"
-    bad.parent.mkdir()
+    bad = tmp_path / "identification" / "fitting" / "bad.py"
+    bad.parent.mkdir(parents=True)
     bad.write_text(
         "import cvsjax._secret\nfrom cvsjax import _secret\nfrom cvsjax._io import atomic_write\n"
         "from cvsjax.fit import _helper\nfrom .fit import _lm, fit\n"
         "from cvsjax import __version__\nimport numpy._core\nfrom identification._x.y import z\n"
+        "from ._optimizers import run\nfrom ..bayes._nuts import sample\n"
+        "from identification.fitting import _optimizers\n"
     )
     found = [(package, v.rsplit("bad.py:", 1)[1]) for package, v in _violations(str(bad))]
     assert sorted(found) == sorted([
@@ -91,8 +113,9 @@ def test_the_checks_see_what_they_forbid(tmp_path):
         ("cvsjax", "2: private module cvsjax._secret"),
         ("cvsjax", "3: private module cvsjax._io"),
         ("cvsjax", "4: from cvsjax.fit import _helper"),
-        ("identification", "5: from identification.fit import _lm"),
+        ("identification", "5: from identification.fitting.fit import _lm"),
         ("identification", "8: private module identification._x"),
+        ("identification", "10: private module identification.bayes._nuts"),
     ])  # fmt: skip
 
 

@@ -131,7 +131,7 @@ def test_fit_recovers_mynard_parameters_from_exact_law_data(tmp_path):
     defaults: the valve closes at a drop of a few tenths of a mmHg, where the default
     pressure width (0.1 mmHg) moves K_vc_mt by ~2 standard errors (docs/model.md 11.8)."""
     from cvsjax.io.data import load_csv
-    from identification.fit import fit
+    from identification.fitting.fit import fit
 
     path = tmp_path / "mynard.csv"
     truth = _exact_law_record(path)
@@ -147,8 +147,8 @@ def test_fit_recovers_mynard_parameters_from_exact_law_data(tmp_path):
 
 @pytest.mark.slow
 def test_sensitivity_and_cohort_on_mynard():
-    from identification.cohort import simulate_cohort
-    from identification.sensitivity import local
+    from identification.studies.cohort import simulate_cohort
+    from identification.studies.sensitivity import local
 
     p = cvsjax.preset(PRESET)
     table, _ = local(p, ("K_vo_mt", "A_ann_av", "Ees_lvf"), ("SV", "EDV"))

@@ -14,9 +14,9 @@ from scipy import stats
 
 import cvsjax
 from cvsjax.io.data import load_csv
+from identification.bayes.nuts import Likelihood, axis_corrected, log_density_fn, sample
+from identification.bayes.posterior import build, default_priors, load_priors
 from identification.distributions import ConfigError, Distribution
-from identification.nuts import Likelihood, axis_corrected, log_density_fn, sample
-from identification.posterior import build, default_priors, load_priors
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -337,8 +337,8 @@ def test_the_model_log_density_gradient_matches_central_differences():
     the default suite checks the same custom JVP on a toy
     (`test_the_host_gradient_is_the_gradient_of_the_log_density`)."""
     from cvsjax.solve.solver import Rodas4
-    from identification.nuts import log_density_fn
-    from identification.problem import STARTS, batched
+    from identification.bayes.nuts import log_density_fn
+    from identification.fitting.problem import STARTS, batched
 
     six = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
     data = load_csv(os.path.join(ROOT, "data", "imi_a_clean.csv"))
@@ -369,8 +369,8 @@ def test_the_sampler_integrator_moves_the_log_likelihood_by_little():
     integration (rtol 1e-9, steady state 1e-10) at points around the truth of the README's
     patient: far below the changes of order 1 that set the posterior's width."""
     from cvsjax.solve.solver import Rodas4
-    from identification.posterior import SAMPLER_SOLVER
-    from identification.problem import STARTS, batched
+    from identification.bayes.posterior import SAMPLER_SOLVER
+    from identification.fitting.problem import STARTS, batched
 
     six = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
     data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
@@ -398,8 +398,8 @@ def test_laplace_in_values_and_departures_from_it():
     """`PosteriorResult.laplace` maps the z covariance to the labels' values (delta method):
     against the moments of Gaussian z draws pushed through the transforms; `departures`
     names exactly the labels whose draws are wider, or shifted, by more than `DEPARTS`."""
-    from identification.posterior import PosteriorResult
-    from identification.posterior_plots import DEPARTS, departures
+    from identification.bayes.posterior import PosteriorResult
+    from identification.bayes.posterior_plots import DEPARTS, departures
 
     data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
     model = build(data, cvsjax.preset("imi"), ("Ks", "dc"))
@@ -437,7 +437,7 @@ def test_chains_that_disagree_are_said_to_be_not_converged():
     pair.png show, naming the worst label; chains of one distribution give none."""
     import arviz as az
 
-    from identification.posterior import PosteriorResult
+    from identification.bayes.posterior import PosteriorResult
 
     rng = np.random.default_rng(0)
     same = {"Ks": rng.normal(size=(4, 300)), "dc": rng.normal(size=(4, 300))}
@@ -456,7 +456,7 @@ def test_a_process_started_on_one_core_is_refused_not_left_waiting():
     import sys
 
     code = ("import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
-            "from identification.nuts import check_threads; check_threads()")  # fmt: skip
+            "from identification.bayes.nuts import check_threads; check_threads()")  # fmt: skip
     run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                          text=True, timeout=120)  # fmt: skip
     assert run.returncode != 0

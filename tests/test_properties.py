@@ -106,7 +106,7 @@ def _cohort_check(preset, seed, n=50):
     """n sets, every parameter times U(0.6, 1.4) (numpy, from hypothesis's seed), in one
     vmapped cohort: every member has a status, NaN metrics only with a failure status,
     and a reason whenever it is not converged."""
-    from identification.cohort import COHORT_METRICS, STATUSES, simulate_cohort
+    from identification.studies.cohort import COHORT_METRICS, STATUSES, simulate_cohort
 
     base = cvsjax.preset(preset)
     factors = np.random.default_rng(seed).uniform(0.6, 1.4, (n, len(NAMES)))

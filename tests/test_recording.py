@@ -17,10 +17,10 @@ import pytest
 import cvsjax
 from cvsjax.io.data import load_csv, write_csv
 from cvsjax.io.patient import load_patient
-from identification.problem import batched, project_off
-from identification.recording import arrange, baseline_estimates, prepare_recording
-from identification.results import Outcome, misfit
-from identification.synth import parse_source
+from identification.fitting.problem import batched, project_off
+from identification.fitting.recording import arrange, baseline_estimates, prepare_recording
+from identification.fitting.results import Outcome, misfit
+from identification.studies.synthetic import parse_source
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FITTED = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
@@ -156,7 +156,7 @@ def test_coarse_sampling_is_refused_naming_the_rate(tmp_path):
     coarse = tmp_path / "coarse.csv"
     keep = slice(None, None, 62)  # 500 Hz -> ~8 samples per beat
     write_csv(coarse, data.t[keep], {s: v[keep] for s, v in data.signals.items()})
-    from identification.fit import fit
+    from identification.fitting.fit import fit
 
     with pytest.raises(ValueError, match=r"coarse\.csv: 'P_lv' is sampled at 8.06 Hz, too "
                        r"coarse to resolve the valve events .* at least 40 Hz"):  # fmt: skip
@@ -301,7 +301,7 @@ def test_a_shipped_record_is_fitted_as_before(name):
     """A shipped synthetic patient (one CSV, HR in its sidecar) read as a Patient is fitted
     in mode "record" with exactly the problem and observations of the Dataset path (the
     fit of before beat detection): the same compiled function on the same arrays."""
-    from identification.problem import prepare
+    from identification.fitting.problem import prepare
 
     path = os.path.join(ROOT, "data", f"{name}.csv")
     params = cvsjax.preset("imi")

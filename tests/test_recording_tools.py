@@ -10,7 +10,7 @@ import pytest
 
 import cvsjax
 from cvsjax.io.patient import load_patient
-from identification.synth import parse_source, write_synthetic_patient
+from identification.studies.synthetic import parse_source, write_synthetic_patient
 
 NAMES = ("Ks", "Ees_lvf")
 TRUTHS = ({"Ks": 0.04, "Ees_lvf": 1.7}, {"Ks": 0.055, "Ees_lvf": 1.4})
@@ -37,7 +37,7 @@ def patients(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cohort(patients):
-    from identification.cohort_fit import fit_cohort
+    from identification.fitting.cohort_fit import fit_cohort
 
     return fit_cohort(patients, cvsjax.preset("imi"), NAMES, progress=False)
 
@@ -58,7 +58,7 @@ def test_a_cohort_of_recordings_recovers_each_patients_truth(patients, cohort):
 @pytest.mark.slow  # ~40 s: another compiled chain (one patient, not the cohort's batch)
 def test_a_cohort_fit_is_each_recording_fitted_alone(patients, cohort):
     """Padded to the cohort's beats, slots and samples, patient 0's fit is its own fit."""
-    from identification.fit import fit
+    from identification.fitting.fit import fit
 
     alone = fit(patients[0], cvsjax.preset("imi"), NAMES, progress=False)
     res = cohort.results[0]
@@ -71,7 +71,7 @@ def test_a_cohort_fit_is_each_recording_fitted_alone(patients, cohort):
 
 
 def test_a_cohort_refuses_records_arranged_differently(patients):
-    from identification.cohort_fit import fit_cohort
+    from identification.fitting.cohort_fit import fit_cohort
 
     with pytest.raises(ValueError, match="p1.*each.*one compiled model|groups of beats"):
         fit_cohort(patients, cvsjax.preset("imi"), NAMES, beats="each", progress=False)
@@ -84,7 +84,7 @@ def test_a_recordings_identifiability_is_its_fits_uncertainty(patients, cohort):
     """At the fit's estimates, the Fisher standard errors of the recording's design (the
     shifts, start volumes and drift profiled out) are the fit's Gauss-Newton ones (its
     residual variance ~1: the noise is as stated)."""
-    from identification.identifiability import recording_identifiability
+    from identification.studies.identifiability import recording_identifiability
 
     res = cohort.results[0]
     at = cvsjax.with_values(cvsjax.preset("imi"), **{n: res.estimates[n] for n in NAMES})
@@ -97,7 +97,7 @@ def test_a_recordings_identifiability_is_its_fits_uncertainty(patients, cohort):
 
 @pytest.mark.slow  # ~40 s: another arrangement, another compiled Jacobian
 def test_a_recording_without_its_echo_knows_the_valve_less(patients):
-    from identification.identifiability import recording_identifiability
+    from identification.studies.identifiability import recording_identifiability
 
     at = cvsjax.with_values(cvsjax.preset("imi"), **TRUTHS[0])
     both = recording_identifiability(patients[0], at, NAMES)
@@ -110,7 +110,7 @@ def test_the_posteriors_likelihood_of_a_recording_has_its_gradient(patients):
     """The posterior of a chained recording (the start volumes sampled too, in ml): its
     per-signal sums of squares and their gradient (the chain's forward-mode Jacobian)
     against central differences."""
-    from identification.posterior import build
+    from identification.bayes.posterior import build
 
     model = build(patients[0], cvsjax.preset("imi"), NAMES)
     assert model.problem.chain is not None

@@ -9,7 +9,7 @@ import pytest
 
 import cvsjax
 from cvsjax.solve.results import RESULTS, STEADY_RESULT_NAMES, classify, names_of
-from identification import cohort
+from identification.studies import cohort
 
 # 900 steps per beat at rtol 1e-6: too few at 60 bpm (~950 needed), enough at 130 bpm; at
 # 160 bpm this weaker IMI ventricle steadies with a negative vena cava volume (test_cohort.py)
@@ -47,7 +47,7 @@ def test_a_fits_steady_state_classifies_as_simulate(members):
     """A fit's residuals go through `Problem.steady_state` (no range check: the beat is
     sampled at the data's times only): it agrees with simulate on the other results."""
     from cvsjax.io.data import Dataset
-    from identification.problem import prepare
+    from identification.fitting.problem import prepare
 
     _, params = members
     for p, expected in zip(params, EXPECTED):

@@ -6,7 +6,7 @@ import pytest
 
 import cvsjax
 from cvsjax.cli import main
-from identification import sensitivity
+from identification.studies import sensitivity
 
 NAMES = ("Ks", "dc", "Ees_lvf")
 METRICS = ("ESV", "SV", "EF", "regurgitant_fraction")

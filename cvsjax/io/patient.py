@@ -44,7 +44,7 @@ SOURCE_KEYS = (
 BEAT_MODES = ("auto", "chain", "record", "ensemble", "each")
 """How beats are used: chosen by the fit ("auto"), the beats chained as the heart beat them,
 the whole record at one heart rate, one ensemble-averaged beat, or each beat as the steady
-state of its own RR interval (`identification.recording`)."""
+state of its own RR interval (`identification.fitting.recording`)."""
 FIT_BEATS = ("accepted", "all")
 """Which chained beats' samples enter the residuals: those the RR rule accepts, or all."""
 BASELINES = ("offset", "drift")
@@ -86,9 +86,9 @@ class Patient:
     of the source whose beats time the others (None: the fit chooses); `fit_beats` one of
     FIT_BEATS (mode "chain": which beats' samples are fitted; every beat is integrated);
     `exclude` reference beats (their indices, as a fit reports them) whose samples are not
-    fitted; `fit_run_in` fits the chain's run-in RR interval (`identification.problem.
+    fitted; `fit_run_in` fits the chain's run-in RR interval (`identification.fitting.problem.
     RUN_IN`); `fit_start` (default) the chain's start volumes, as departures from the
-    run-in's steady state (`identification.problem.START`): the rhythm before a record is
+    run-in's steady state (`identification.fitting.problem.START`): the rhythm before a record is
     unknown and the model relaxes over many beats.
     """
 

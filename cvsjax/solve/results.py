@@ -6,7 +6,7 @@ name, a plain string such as "converged". `classify` is the one rule that turns 
 steady-state iteration saw into a result, and `with_physical_check` applies the one range
 check of a steady beat (`cvsjax.model.metrics.physical`): `cvsjax.simulate`, cohorts and fits
 all use them, so the same inputs get the same result everywhere.
-`identification.results.FIT_RESULTS` extends `RESULTS` with the ways a fit stops.
+`identification.fitting.results.FIT_RESULTS` extends `RESULTS` with the ways a fit stops.
 """
 
 from __future__ import annotations

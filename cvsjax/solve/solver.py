@@ -4,8 +4,8 @@ the integrator's own way of running a beat.
 `Rodas4` (`cvsjax.solve._rosenbrock`; the default of both laws, the exact law's events located on
 its continuous extension), `Ros34PW2`, `NativeRodas4` (`cvsjax.solve.native`, smooth law) and
 `Kvaerno5` (diffrax's, events by diffrax) are equinox modules: pass one as `solver=` to
-`cvsjax.simulate`, `cvsjax.solve.steady.steady_state`, `identification.fit.fit`,
-`identification.cohort.simulate_cohort`, ... . Their `rtol` and `atol` are array leaves, so
+`cvsjax.simulate`, `cvsjax.solve.steady.steady_state`, `identification.fitting.fit.fit`,
+`identification.studies.cohort.simulate_cohort`, ... . Their `rtol` and `atol` are array leaves, so
 a new tolerance reuses the compiled function; `max_steps` is static (it sizes nothing, but
 bounds a loop the compiler sees).
 

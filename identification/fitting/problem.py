@@ -637,7 +637,7 @@ class Setup:
     """Signal -> the noise std the data stated [model unit] (sidecar or manifest), for the
     misfit check."""
     recording: object = None
-    """What was found in a recording (`identification.recording.Arrangement`), or None."""
+    """What was found in a recording (`identification.fitting.recording.Arrangement`), or None."""
 
 
 def check_start(names, params: Parameters, start, bounds, caller: str, context: str = ""):

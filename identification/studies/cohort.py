@@ -73,7 +73,7 @@ from cvsjax.solve.solver import (
 )
 from cvsjax.solve.steady import anderson_loop, steady_state
 
-from .distributions import ConfigError, Distribution
+from ..distributions import ConfigError, Distribution
 
 STATUSES = STEADY_RESULT_NAMES
 """A member's `status`: a name of `cvsjax.RESULTS`."""

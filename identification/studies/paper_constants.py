@@ -1,11 +1,11 @@
 """Which unstated constants of Paeme 2011 bring the model nearest to the paper's numbers?
 
-    python -m identification.paper_study [--out DIR]
+    python -m identification.studies.paper_constants [--out DIR]
 
 The paper does not state R_sys, R_pul or the stressed volume V_total (docs/model.md sections 8
 and 10), and its Ks unit is ambiguous. This fits R_sys, V_total and Ks of the `healthy`
 preset to the paper's healthy scalar results (ESV, SV, peak transmitral flow; 2 % sigma
-each) through `identification.fit.fit` on scalar observations alone, then simulates healthy
+each) through `identification.fitting.fit.fit` on scalar observations alone, then simulates healthy
 and IMI (`imi` with the same three constants) with the exact law at the fitted constants
 and prints paper / preset / fitted values, including the valve timings, which have no
 derivative and were not fitted. Writes DIR/paper_study.json and DIR/paper_study.md.
@@ -21,7 +21,7 @@ import cvsjax
 from cvsjax.analysis.paper import PAPER_VALUES
 from cvsjax.files import atomic_write_text
 from cvsjax.io.data import scalar_dataset
-from identification.fit import fit
+from identification.fitting.fit import fit
 
 CONSTANTS = ("R_sys", "V_total", "Ks")
 FITTED_TO = ("ESV", "SV", "Q_mt_peak")

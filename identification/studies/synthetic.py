@@ -381,7 +381,7 @@ def write_synthetic_patient(
         "shift": 0.0, "sources": truth_sources,
         "note": "beat k starts (tau = 0) at beat_starts[k] on the true (reference) clock; a "
                 "device's clock reads true time - clock_offset; a beat timed by its R peak "
-                "starts ecg_lag before it, as identification.recording.LEADS assumes, so a "
+                "starts ecg_lag before it, as identification.fitting.recording.LEADS assumes, so a "
                 "fit's shift is 0; baselines add offset_at_t0 + slope x t (t on the device's "
                 "clock) to the signal; " + (
                     "the beats are chained, each from the state the previous one ended in "

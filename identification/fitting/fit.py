@@ -1,9 +1,10 @@
 """Fit valve and ventricle parameters to measured curves, through the periodic steady state.
 
-`fit` runs an optimizer (`identification.runners`; Levenberg-Marquardt by default,
-`identification.levenberg_marquardt`) on the residuals of `identification.problem`, from
-one or several starts at once, and reports the best start's estimates with Gauss-Newton
-uncertainty (`identification.uncertainty`) as a `FitResult`.
+`fit` runs an optimizer (`OPTIMIZERS`; Levenberg-Marquardt by default,
+`identification.fitting.levenberg_marquardt`) on the residuals of
+`identification.fitting.problem`, from one or several starts at once, and reports the best
+start's estimates with Gauss-Newton uncertainty (`identification.fitting.uncertainty`) as a
+`FitResult`.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from cvsjax.model.parameters import Parameters
 from cvsjax.model.smoothing import Smoothing
 from cvsjax.solve.solver import Solver
 
+from ._optimizers import OPTIMIZERS, run_optimizer
 from .levenberg_marquardt import fingerprint, load_checkpoint, save_checkpoint
 from .problem import (
     DEFAULT_BOUNDS,
@@ -47,7 +49,6 @@ from .recording import (
     prepare_recording,
 )
 from .results import STRUCTURE_LIMIT, classify, misfit
-from .runners import OPTIMIZERS, run_optimizer
 from .uncertainty import gauss_newton, residual_structure, signal_ranges
 
 
@@ -55,7 +56,7 @@ from .uncertainty import gauss_newton, residual_structure, signal_ranges
 class FitResult:
     """Estimates with Gauss-Newton uncertainty. Units: each parameter's (`cvsjax.UNITS`),
     shift in s, rms per signal in the signal's model unit. `result`: how the fit ended, a
-    name of `identification.results.FIT_OUTCOMES` ("converged", "max_iter", "failed" or
+    name of `identification.fitting.results.FIT_OUTCOMES` ("converged", "max_iter", "failed" or
     "misfit"); `detail`: why ("" when converged)."""
 
     names: tuple[str, ...]
@@ -85,7 +86,7 @@ class FitResult:
     """The unknowns at the estimates (parameters in u space, then the shifts)."""
     arrangement: object = dataclasses.field(repr=False, default=None)
     structure: dict | None = None
-    """Is what the fit left noise? (`identification.uncertainty.residual_structure`): per
+    """Is what the fit left noise? (`identification.fitting.uncertainty.residual_structure`): per
     signal the lag-1 autocorrelation of its weighted residuals within beats, per beat their
     RMS."""
     smoothing: Smoothing | None = dataclasses.field(repr=False, default=None)
@@ -165,12 +166,12 @@ def fit(
 ) -> FitResult:
     """Fit `names` (flat parameter names) to the curves of `data` (a `Dataset`: one record
     on one time axis at its sidecar's heart rate; or a `cvsjax.io.patient.Patient`: one or
-    more sources, its beats found and fitted as `beats` says, `identification.recording`);
+    more sources, its beats found and fitted as `beats` says, `identification.fitting.recording`);
     everything else stays at `params`.
 
     **Arguments:**
     - `start`: start values (name -> value); default the values in `params`.
-    - `optimizer`: "lm" (Levenberg-Marquardt, `identification.levenberg_marquardt`,
+    - `optimizer`: "lm" (Levenberg-Marquardt, `identification.fitting.levenberg_marquardt`,
       default), "optimistix" (its LevenbergMarquardt), "adam" or "lbfgs" (optax).
     - `starts`: number of starting points, fitted at once (vmapped): the first is `start`,
       the others drawn log-uniformly within +-`spread` of it (seed `seed`).
@@ -190,7 +191,7 @@ def fit(
       did not reach 1e-9 within the 40 beats allowed). `solver`: the integrator (default
       `cvsjax.Rodas4()`, rtol = atol = 1e-6).
     - `beats`: how a `Patient`'s beats are fitted: "auto" (default, or the manifest's),
-      "chain", "record", "ensemble" or "each" (`identification.recording.MODES`);
+      "chain", "record", "ensemble" or "each" (`identification.fitting.recording.MODES`);
       `rate_from`: how `params.HR` was given, reported when a record of fewer than two
       beats takes its heart rate from it.
     - `checkpoint`: a file (.npz) where the LM loop's state is saved (atomically) after
@@ -199,8 +200,8 @@ def fit(
       result as a run never stopped; without `resume` an existing checkpoint is replaced.
 
     **Returns:** a `FitResult` of the best start; its `result` says how that start's fit
-    ended ("converged", "max_iter" or "failed", `identification.results.classify`; "misfit"
-    when it converged to residuals beyond the noise, `identification.results.misfit`).
+    ended ("converged", "max_iter" or "failed", `identification.fitting.results.classify`; "misfit"
+    when it converged to residuals beyond the noise, `identification.fitting.results.misfit`).
     """
     if optimizer not in OPTIMIZERS:
         raise ValueError(f"fit: optimizer = {optimizer!r}: expected one of "
@@ -350,7 +351,7 @@ def fitted_curves(result: FitResult, ts=None, smoothing: Smoothing | None = None
     if ts is None:
         ts = np.arange(data.t[0], data.t[-1], 2e-3)
     if result.arrangement is not None:
-        raise ValueError("fitted_curves: a patient's fit; see identification.recording")
+        raise ValueError("fitted_curves: a patient's fit; see identification.fitting.recording")
     ts = np.asarray(ts, float)
     grid = Dataset("grid", ts, {s: np.zeros_like(ts) for s in data.names}, {})
     obs = observations_of(grid, (), heart_rate=float(result.params.HR))

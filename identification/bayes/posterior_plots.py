@@ -1,4 +1,4 @@
-"""Figures of a posterior (`identification.posterior.PosteriorResult`): trace plots, a pair
+"""Figures of a posterior (`identification.bayes.posterior.PosteriorResult`): trace plots, a pair
 (corner) plot with the Laplace ellipse of the fit over the draws, and posterior-predictive
 bands of every fitted signal over the data. PNGs; the matplotlib backend is left alone."""
 
@@ -134,7 +134,7 @@ def plot_predictive(result, path, curves, noise_draws: int = 20) -> None:
     the 90 % band of new data (each posterior draw's curve of `curves` plus `noise_draws`
     draws of the noise); and the model's own 90 % band about its median, on its own scale
     (at the data's noise it is far narrower than the noise). `curves`: (model curves of
-    posterior draws, their noise std), as `identification.posterior.predictive_curves`
+    posterior draws, their noise std), as `identification.bayes.posterior.predictive_curves`
     gives them."""
     from matplotlib.ticker import MaxNLocator
 
@@ -201,7 +201,7 @@ def plot_predictive(result, path, curves, noise_draws: int = 20) -> None:
 
 
 def plot_along(along, path, draws=None) -> None:
-    """The posterior along one parameter (`identification.along.Along`): its marginal
+    """The posterior along one parameter (`identification.bayes.along_axis.Along`): its marginal
     density (Laplace along the grid, black) against the fit's Laplace approximation (red),
     and per other label its conditional mode against the Laplace conditional mean with the
     Laplace 95 % contour (mapped to the units); NUTS `draws` (label -> array) in grey when

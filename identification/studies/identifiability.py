@@ -1,10 +1,10 @@
 """Which parameters can a set of measurements determine? Fisher information and profiles.
 
 Local (Fisher) analysis at a parameter point theta: noise-free synthetic curves of the
-model at theta (`identification.synth.synthesize`), each signal with the noise std
-sigma = `noise` x its range (the sigma `identification.fit` uses for a sidecar's noise),
+model at theta (`identification.studies.synthetic.synthesize`), each signal with the noise std
+sigma = `noise` x its range (the sigma `identification.fitting.fit` uses for a sidecar's noise),
 each scalar observation with sigma = `SCALAR_REL_SIGMA` x its value (fit's default).
-The residuals r = (model - data) / sigma are those of `identification.problem.Problem` (no
+The residuals r = (model - data) / sigma are those of `identification.fitting.problem.Problem` (no
 time shift), and
 
     J = dr / d ln(theta)        (dimensionless: residuals per relative change)
@@ -58,8 +58,8 @@ from cvsjax.model.equations import SIGNAL_UNITS
 from cvsjax.model.parameters import UNITS, Parameters, initial_state, with_values
 from cvsjax.model.smoothing import Smoothing
 from cvsjax.solve.solver import Solver, resolve
-from identification.fit import fit
-from identification.problem import (
+from identification.fitting.fit import fit
+from identification.fitting.problem import (
     SCALAR_REL_SIGMA,
     STARTS,
     Observations,
@@ -70,8 +70,8 @@ from identification.problem import (
     fittable_scalars,
     observations_of,
 )
-from identification.recording import prepare_recording
-from identification.synth import synthesize
+from identification.fitting.recording import prepare_recording
+from identification.studies.synthetic import synthesize
 
 REL_STDERR_MAX = 1.0
 """A parameter whose relative standard error exceeds this (100 %) is not identifiable."""
@@ -391,7 +391,7 @@ def _jacobian_in_ln_theta(problem: Problem, u, y_star, observations, smoothing):
     """(r, dr / d ln(theta), (steady state, ok)) of the log-space `problem` at `u` = ln(theta),
     warm from its steady state `y_star` (1 x states). Where every value lies well inside
     the bounds of `fit`'s transforms, by the compiled Jacobian of a fit of these names and
-    observations: the problem as `identification.problem.prepare` builds it (its bounded
+    observations: the problem as `identification.fitting.problem.prepare` builds it (its bounded
     transforms, a time shift held at 0, its beat limit, which a converged warm start does
     not reach), the columns scaled by d u / d ln(theta) and the shift's dropped; one
     compilation then serves fits and analyses alike. Otherwise by `problem`'s own."""

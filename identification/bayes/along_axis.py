@@ -29,8 +29,8 @@ import numpy as np
 
 from cvsjax.files import atomic_write_text
 
+from ..fitting.problem import STARTS, batched
 from .posterior_plots import plot_along
-from .problem import STARTS, batched
 
 SPAN = 4.0
 """The grid spans the optimum +- SPAN Laplace standard deviations of z_p."""
@@ -236,7 +236,7 @@ def along(
     where: str = "along",
     evaluate: Callable | None = None,
 ) -> Along:
-    """The posterior of `model` (`identification.posterior.Model`) along `name` (a fitted
+    """The posterior of `model` (`identification.bayes.posterior.Model`) along `name` (a fitted
     parameter or the shift): `points` values of z_name over the optimum `z_opt` +- `span`
     Laplace sds (`cov`), the others at their conditional modes from the Laplace
     approximation's conditional means, steady states from `y_opt`; where the density at an

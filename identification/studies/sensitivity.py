@@ -4,9 +4,9 @@
   and semi-normalised waveform sensitivities theta * d signal(t) / d theta, by forward-mode
   derivatives through the periodic steady state (implicit function theorem; smooth law).
 - `sobol`, `morris`: global indices over uniform ranges (default +-30 % of each value),
-  every design point a member of one vmapped cohort (`identification.cohort`); members
+  every design point a member of one vmapped cohort (`identification.studies.cohort`); members
   that do not converge are NaN and dropped by the estimators
-  (`identification.global_sensitivity`), with the count reported.
+  (`identification.studies.global_sensitivity`), with the count reported.
 """
 
 from __future__ import annotations

@@ -1,11 +1,11 @@
 """With and without a measured A wave: which valve and atrial parameters can be recovered?
 
 The clinical question of the paper's next step (active atria): at the `imi_atria` point, the
-local identifiability (`identification.identifiability`, 2 % noise, 500 Hz, one beat) of
+local identifiability (`identification.studies.identifiability`, 2 % noise, 500 Hz, one beat) of
 the atrial and mitral parameters and the LV elastance from P_lv, P_la (or P_pu), Q_mt and
 A_mt (or echo alone: Q_mt and A_mt), with Q_mt's A wave measured or left out
 (`a_wave_window`). One Jacobian through the steady state serves every row.
-Run: `python -m identification.a_wave_study [OUT.md]`.
+Run: `python -m identification.studies.a_wave [OUT.md]`.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import sys
 
 import cvsjax
 from cvsjax.files import atomic_write_text
-from identification.identifiability import a_wave_window, observation_jacobian
+from identification.studies.identifiability import a_wave_window, observation_jacobian
 
 NAMES = ("E_act_la", "E_pass_la", "AV_delay", "Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 SETS = (

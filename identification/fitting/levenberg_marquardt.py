@@ -2,7 +2,7 @@
 its state saved to a checkpoint after every iteration so that a stopped fit resumes bit
 for bit.
 
-The rows' residuals and Jacobians are one vmapped call each (`identification.problem.
+The rows' residuals and Jacobians are one vmapped call each (`identification.fitting.problem.
 batched`); the damped normal equations are solved on the host, per row. The residuals the
 loop keeps are always those of the plain residual call: the derivative pass computes its
 own, which for chained beats differ by round-off (its program takes other steps), and the
@@ -60,7 +60,7 @@ class RowInfo:
     """(rows, residuals, unknowns) dr/du there."""
 
     def outcome(self, i: int, max_iter: int) -> Outcome:
-        """Row `i`'s result and detail (`identification.results.classify`)."""
+        """Row `i`'s result and detail (`identification.fitting.results.classify`)."""
         return classify(
             first_ok=bool(self.first_ok[i]), iterations=int(self.iterations[i]),
             trial_failures=int(self.trial_failures[i]), converged=bool(self.converged[i]),

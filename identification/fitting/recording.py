@@ -24,7 +24,7 @@ to the model's activation at tau = 0). The modes (`MODES`):
   accepted or not, integrated one after another, each lasting its own RR interval and
   starting from the state the previous one ended in; the first from the periodic steady
   state of the run-in (the median RR of the first `cvsjax.solve.chain.RUN_IN_BEATS` beats) with
-  its volumes moved by fitted departures (`identification.problem.START`; the manifest's
+  its volumes moved by fitted departures (`identification.fitting.problem.START`; the manifest's
   `fit_start = false` keeps the run-in's): the rhythm before the record is unknown, and the
   model relaxes over many beats, so it reaches into every beat of a record. The
   samples are on the reference's clock; those of the beats the RR rule rejects (or the
@@ -89,7 +89,7 @@ the samples near a beat's edges are compared with that beat's own steady state."
 CHAIN_BUCKETS = {"beats": 8, "slots": 128, "samples": 1024}
 """A chained recording's beats, save slots per beat and samples per source are padded up to
 multiples of these, so that records of other lengths and rhythms reuse one compiled fit (a
-padded beat lasts `identification.problem.PAD_RR` and holds no sample; padded samples have
+padded beat lasts `identification.fitting.problem.PAD_RR` and holds no sample; padded samples have
 no data)."""
 CHAIN_MARGIN = 0.5
 """A chained beat holds the samples within this fraction of the median RR of its edges, so
@@ -514,7 +514,7 @@ def prepare_recording(
     solver: Solver | None = None,
     rate_from: str = "",
 ) -> Setup:
-    """`identification.problem.prepare` for a `Patient`: the `Setup` of a fit of `names`
+    """`identification.fitting.problem.prepare` for a `Patient`: the `Setup` of a fit of `names`
     with its beats arranged by `arrange` (mode `beats`). A single record fitted on its own
     time axis takes its heart rate from `record_rate` (`rate_from`: how `params.HR` was
     given, for the report)."""

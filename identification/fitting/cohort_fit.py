@@ -1,14 +1,14 @@
 """Cohort fitting: the same parameters fitted to many patients' datasets at once.
 
-`fit_cohort` runs fit's Levenberg-Marquardt loop (`identification.levenberg_marquardt`) with
-the batch axis over patients instead of starts (`identification.problem.PATIENTS`): each
+`fit_cohort` runs fit's Levenberg-Marquardt loop (`identification.fitting.levenberg_marquardt`) with
+the batch axis over patients instead of starts (`identification.fitting.problem.PATIENTS`): each
 patient has its own data arrays and its own base parameters (the heart rate of its
 sidecar, `data.scalars["HR"]`), so each iteration is one vmapped call of the residuals
 and, for the patients whose trial was accepted, one of their Jacobian. Datasets of
 different lengths are padded to the longest with samples of infinite sigma, whose
 residuals and Jacobian rows are exactly 0, so one compilation serves the cohort. Each
 patient gets a `FitResult` (Gauss-Newton uncertainty of its own samples) and a status
-(`STATUSES`: the result of `identification.results.classify`, as a `fit`'s):
+(`STATUSES`: the result of `identification.fitting.results.classify`, as a `fit`'s):
 
 - "converged": the LM convergence test passed;
 - "max_iter": still iterating after `max_iter` iterations;
@@ -16,7 +16,7 @@ patient gets a `FitResult` (Gauss-Newton uncertainty of its own samples) and a s
   steady state or non-finite residuals), or every trial step was rejected until the
   damping reached its cap (1e12). `CohortFit.details` says which;
 - "misfit": converged, with residuals far above the patient's stated noise
-  (`identification.results.misfit`).
+  (`identification.fitting.results.misfit`).
 
 A failing patient never takes the others down: the patients are separate lanes of every
 vmapped call and separate rows of the host's LM algebra, and a finished patient is not
@@ -243,12 +243,12 @@ def fit_cohort(
     beats: str | None = None,
 ) -> CohortFit:
     """Fit `names` (flat parameter names) to every patient's record at once, each patient
-    alone in its result (as `identification.fit.fit` with optimizer "lm" and one start
+    alone in its result (as `identification.fitting.fit.fit` with optimizer "lm" and one start
     would fit it), all in one vmapped computation per iteration.
 
     **Arguments:**
     - `records`: one per patient, all `Dataset`s (one record on one time axis) or all
-      `cvsjax.io.patient.Patient`s (recordings, `identification.recording`), with the same
+      `cvsjax.io.patient.Patient`s (recordings, `identification.fitting.recording`), with the same
       signals (a recording's: the same sources and signals) and the same scalar
       observations; of any lengths and, recordings, any number of beats. A Dataset's sidecar
       HR (unless HR is fitted) sets that patient's heart rate.

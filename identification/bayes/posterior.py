@@ -1,16 +1,16 @@
-"""Posteriors of fitted parameters by NUTS (`identification.nuts`, blackjax) on the periodic
+"""Posteriors of fitted parameters by NUTS (`identification.bayes.nuts`, blackjax) on the periodic
 steady state, with the outputs people expect: ArviZ InferenceData (`posterior.nc`), a
 summary table (`posterior.csv`), trace, pair and posterior-predictive figures.
 
 The log density, in the fit's unconstrained space z (log, or a scaled logistic onto a
 bounded prior's support) with its Jacobian term, is
     sum_i log prior_i(theta_i(z)) + log |dtheta/dz| + log likelihood,
-the likelihood that of `identification.problem`'s residuals: Gaussian with the stated noise
+the likelihood that of `identification.fitting.problem`'s residuals: Gaussian with the stated noise
 (the sidecar's sigma, as the fit), or, for the signals named in `noise`, an unknown noise
 std per signal with its own prior. The time shift between data and model is sampled too
 (prior `SHIFT_PRIOR`). Chains start from draws around the fit's optimum of the Laplace
 covariance (Gauss-Newton and the prior's curvature) with its axes' widths measured on the
-density (`identification.nuts.axis_corrected`), which is also the mass matrix; each
+density (`identification.bayes.nuts.axis_corrected`), which is also the mass matrix; each
 chain's steady state is warm-started from its last draw's.
 
 Default priors (`default_priors`): lognormal around the preset's value (`PRIOR_SIGMA` of
@@ -39,11 +39,9 @@ from cvsjax.model.parameters import Parameters, suggest
 from cvsjax.model.smoothing import Smoothing
 from cvsjax.solve.solver import Rodas4
 
-from .distributions import ConfigError, Distribution
-from .fit import FitResult, fit
-from .nuts import Chains, Likelihood, axis_corrected, check_lengths, check_threads, sample
-from .posterior_plots import plot_pair, plot_predictive, plot_trace
-from .problem import (
+from ..distributions import ConfigError, Distribution
+from ..fitting.fit import FitResult, fit
+from ..fitting.problem import (
     DEFAULT_BOUNDS,
     SHIFT,
     START,
@@ -54,7 +52,9 @@ from .problem import (
     prepare,
     unit_of,
 )  # fmt: skip
-from .recording import prepare_recording
+from ..fitting.recording import prepare_recording
+from .nuts import Chains, Likelihood, axis_corrected, check_lengths, check_threads, sample
+from .posterior_plots import plot_pair, plot_predictive, plot_trace
 
 PRIOR_SIGMA = 0.5
 """Default prior of a positive parameter: lognormal, median the preset's value, this sigma of
@@ -62,8 +62,8 @@ log (a factor 1.65 for one sd; 95 % within a factor 2.7)."""
 SHIFT_PRIOR = Distribution("normal", (("mean", 0.0), ("std", 0.05)))
 """Prior of a fitted time shift [s]: the data and the model's beat start within ~0.1 s."""
 START_PRIOR = Distribution("normal", (("mean", 0.0), ("std", START_SD)))
-"""Prior of a chained recording's start volume [ml] (`identification.problem.START`): its
-departure from the run-in's steady state, the fit's (`identification.problem.START_SD`)."""
+"""Prior of a chained recording's start volume [ml] (`identification.fitting.problem.START`): its
+departure from the run-in's steady state, the fit's (`identification.fitting.problem.START_SD`)."""
 NOISE_PRIOR_SIGMA = 1.0
 """Default prior of an unknown noise std: lognormal, median the stated (or the fit's
 default) sigma, this sigma of log."""
@@ -205,7 +205,7 @@ class Model:
         return out
 
     def likelihood(self) -> Likelihood:
-        """The host side: batched residuals and their Jacobian (`identification.problem`)
+        """The host side: batched residuals and their Jacobian (`identification.fitting.problem`)
         as per-signal sums of squares (then one part for the scalars)."""
         problem, obs, sm = self.problem, self.setup.observations, self.smoothing
         calls = batched(STARTS)
@@ -529,9 +529,9 @@ def posterior(
 ) -> PosteriorResult:
     """NUTS posterior of `names` given `data` (module docstring): `chains` chains (run
     vmapped), each `warmup` adaptation draws and `draws` kept, from Laplace draws around
-    the optimum of `fit_result` (default: a fit run here, `identification.fit.fit`, with
+    the optimum of `fit_result` (default: a fit run here, `identification.fitting.fit.fit`, with
     the priors' bounds); `seed` sets the starts and the chains. `checkpoint`, `resume`:
-    as `identification.nuts.sample`; the fit's optimum is kept in the checkpoint's
+    as `identification.bayes.nuts.sample`; the fit's optimum is kept in the checkpoint's
     folder so that a resumed run does not fit again. `where` starts the errors about the
     priors (e.g. "posterior: priors.toml"); `solver`: the log density's integrator (the fit
     keeps its own default)."""

@@ -78,7 +78,7 @@ def misfit(outcome: Outcome, rms: dict, stated_noise: dict, ranges: dict,
     [unit]) above `MISFIT_RATIO` x its stated noise std (`stated_noise`), or, with none
     stated, above `MISFIT_FRACTION` x its range (`ranges`: max - min of its data), or with
     a signal of stated noise whose residuals are structured (`structure`:
-    `identification.uncertainty.residual_structure`; lag-1 autocorrelation above
+    `identification.fitting.uncertainty.residual_structure`; lag-1 autocorrelation above
     `STRUCTURE_LIMIT`)."""
     if outcome.result != "converged":
         return outcome
