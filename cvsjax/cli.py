@@ -299,5 +299,12 @@ def program() -> int:
     return main(pin=True)
 
 
+__all__ = [
+    "ENTRY_POINT_GROUP", "BUNDLED_PLUGINS", "PRESET_NAMES", "OPTION_NAMES", "parse_set",
+    "names", "params_from_args", "trace_csv", "cmd_simulate", "REPRODUCE_CASES",
+    "cmd_reproduce", "add_param_args", "HELPERS", "build_parser", "main", "program",
+]  # fmt: skip
+
+
 if __name__ == "__main__":
     sys.exit(program())

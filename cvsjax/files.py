@@ -51,3 +51,6 @@ def finite_or_none(obj):
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     return obj
+
+
+__all__ = ["atomic_write", "atomic_write_text", "finite_or_none"]

@@ -406,3 +406,9 @@ def register(sub, helpers) -> None:
                    "not measured (a preset with active atria)")  # fmt: skip
     i.add_argument("--out", required=True, help="output folder")
     i.set_defaults(func=command(cmd_identifiability))
+
+
+__all__ = [
+    "FIT_CHECKPOINT", "BEAT_MODES", "cmd_synth", "cmd_fit", "cmd_posterior", "cmd_sweep",
+    "cmd_sensitivity", "cmd_identifiability", "register",
+]  # fmt: skip

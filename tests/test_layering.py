@@ -6,6 +6,7 @@ with `ast`; no JAX, a second or two)."""
 
 import ast
 import glob
+import importlib
 import os
 import re
 import subprocess
@@ -148,9 +149,82 @@ def test_identification_uses_only_the_extension_api():
              "API (docs/api.md)" for path in FILES for line, module, name in _cvsjax_uses(path)
              if name not in api.get(module, ())]  # fmt: skip
     assert not found, "\n".join(found)
-    assert (
-        "cvsjax.solve.steady" in api and "steady_state" in api["cvsjax.solve.steady"]
-    )  # the block read
+    assert "steady_state" in api.get("cvsjax.solve.steady", ())  # the block read
+
+
+def _module_name(path):
+    """The dotted module of a source file (a package's `__init__.py`: the package)."""
+    parts = os.path.relpath(path, ROOT)[: -len(".py")].split(os.sep)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+PUBLIC_MODULES = {
+    _module_name(path): path
+    for package in PACKAGES
+    for path in _sources(package)
+    if not any(_private(part) for part in _module_name(path).split("."))
+}
+"""Every public module of both packages (no part of its dotted name private), with its file."""
+
+
+def _bound(body):
+    """The names a module's top-level statements bind (also inside `if` and `try`)."""
+    for node in body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            yield node.name
+        elif isinstance(node, (ast.Assign, ast.AnnAssign, ast.AugAssign)):
+            for target in node.targets if isinstance(node, ast.Assign) else [node.target]:
+                yield from (n.id for n in ast.walk(target) if isinstance(n, ast.Name))
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield from ((a.asname or a.name).split(".")[0] for a in node.names)
+        elif isinstance(node, (ast.If, ast.Try)):
+            for block in (node.body, node.orelse, getattr(node, "finalbody", [])):
+                yield from _bound(block)
+            for handler in getattr(node, "handlers", []):
+                yield from _bound(handler.body)
+
+
+def _declared(module):
+    """`module`'s `__all__` (None: it has none): a literal list, read with `ast`; one that is
+    computed (the top package's) read from the module, imported (`import cvsjax` loads no
+    JAX)."""
+    tree = ast.parse(open(PUBLIC_MODULES[module]).read())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(
+            isinstance(t, ast.Name) and t.id == "__all__" for t in node.targets
+        ):
+            try:
+                return list(ast.literal_eval(node.value))
+            except ValueError:
+                return list(importlib.import_module(module).__all__)
+    return None
+
+
+def test_every_public_module_declares_its_names():
+    missing = sorted(m for m in PUBLIC_MODULES if _declared(m) is None)
+    assert not missing, "public modules without __all__: " + ", ".join(missing)
+
+
+def test_each_name_of_an_all_is_there():
+    """Each name an `__all__` lists is bound in its module or, in a package, is a module."""
+    found = []
+    for module, path in PUBLIC_MODULES.items():
+        bound = set(_bound(ast.parse(open(path).read()).body))
+        if path.endswith("__init__.py"):
+            folder = os.path.dirname(path)
+            bound |= {n[: -len(".py")] if n.endswith(".py") else n for n in os.listdir(folder)}
+        found += [f"{module}.{name}" for name in _declared(module) or () if name not in bound]
+    assert not found, "in __all__ but not in the module: " + ", ".join(found)
+
+
+def test_the_extension_api_is_in_each_modules_all():
+    """Every module that docs/api.md's extension API names exists and lists its names."""
+    api = _extension_api()
+    unknown = sorted(set(api) - set(PUBLIC_MODULES))
+    assert not unknown, f"docs/api.md names modules that are not public modules: {unknown}"
+    found = [f"{module}.{name}" for module, names in api.items()
+             for name in sorted(names - set(_declared(module)))]  # fmt: skip
+    assert not found, "in the extension API (docs/api.md) but not in __all__: " + ", ".join(found)
 
 
 COMPONENT_NAMES = r"""["'](aperture|heaviside|smith)["']"""

@@ -57,3 +57,8 @@ def format_table(rows: list[dict]) -> str:
             f"{r['case']:22s} {r['metric']:18s} {r['paper']:10.4g} {r['cvsjax']:10.4g}  {r['unit']}"
         )
     return "\n".join(lines)
+
+
+__all__ = [
+    "PAPER_VALUES", "PAPER_CORNER_ERRORS", "open_duration", "comparison_rows", "format_table",
+]  # fmt: skip

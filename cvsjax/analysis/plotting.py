@@ -368,3 +368,12 @@ def family_figures(sol, out_dir, title="") -> list[str]:
     for name, fig in figures.items():
         save_figure(fig, os.path.join(out_dir, name))
     return list(figures)
+
+
+__all__ = [
+    "REFERENCE_STYLE", "NEW_STYLE", "new_figure", "save_figure", "aperture_trace", "valve_area",
+    "pv_loops", "pressures_across_mitral", "mitral_area", "transmitral_flow", "single_pv_loop",
+    "paper_figures", "LA_COLOR", "LV_COLOR", "AO_COLOR", "A_WAVE_LEVEL", "FILLING_MARKS",
+    "filling_marks", "family_start", "atrial_filling", "la_pv_loop", "valve_areas",
+    "compare_family", "family_figures",
+]  # fmt: skip

@@ -624,3 +624,12 @@ def scalar_dataset(scalars: dict, label: str = "scalar observations") -> Dataset
             raise DataError(f"{label}: scalar {name} = {value!r}: expected a finite number")
     return Dataset(path=label, t=np.zeros(0), signals={}, units={}, noise={}, weights={},
                    scalars={k: float(v) for k, v in scalars.items()})  # fmt: skip
+
+
+__all__ = [
+    "TIME_UNITS", "UNIT_FACTORS", "ECG", "SCALAR_NAMES", "SIDECAR_KEYS", "P_RANGE",
+    "MIN_SAMPLES_PER_BEAT", "FULL_BEAT", "DataError", "Dataset", "data_error", "accepted_units",
+    "unit_factor", "check_values", "is_number", "FRACTIONS", "check_scalar", "per_signal",
+    "load_csv", "sidecar_of", "estimate_heart_rate", "split_beats", "write_csv",
+    "scalar_dataset",
+]  # fmt: skip

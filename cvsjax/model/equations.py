@@ -164,3 +164,10 @@ def apply_switches(y, modes, switch, params):
         y, mode = model.switch(v, y, idx, vp, modes[k], switch[k], params)
         new.append(mode)
     return y, jnp.stack(new)
+
+
+__all__ = [
+    "STATE_NAMES", "N_STATES", "IDX", "VOLUME_IDX", "SIGNAL_UNITS", "SIGNAL_NAMES",
+    "ATRIAL_SIGNALS", "signal_names", "signals", "signals_on_grid", "pressure_drops",
+    "vector_field", "modes_from_state", "event_conditions", "apply_switches",
+]  # fmt: skip

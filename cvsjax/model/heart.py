@@ -117,3 +117,10 @@ def ventricles(v_lv, v_rv, e, params):
     p_lv = wall_pressure(v_lv - v_spt, e, params, "lvf") + p_peri
     p_rv = wall_pressure(v_rv + v_spt, e, params, "rvf") + p_peri
     return p_lv, p_rv, v_spt, p_peri
+
+
+__all__ = [
+    "SEPTUM_MAX_ITER", "SEPTUM_TOL", "MAX_EXPONENT", "wrapped_distance", "driver",
+    "atrial_activation", "atrial_pressure", "driver_mod", "wall_pressure", "wall_stiffness",
+    "septum_volume", "ventricles",
+]  # fmt: skip

@@ -549,3 +549,13 @@ def metrics(solution) -> dict:
     result = Metrics({k: out[k] for k in metric_names(params)})
     result.notes = events["notes"]
     return result
+
+
+__all__ = [
+    "METRIC_UNITS", "METRIC_NAMES", "ATRIAL_METRICS", "VALVE_METRICS", "PV_EVENTS",
+    "WAVEFORM_METRICS", "ATRIAL_WAVEFORM_METRICS", "VALVE_WAVEFORM_METRICS",
+    "has_valve_metrics", "metric_names", "waveform_metric_names", "waveform_metrics",
+    "beat_metrics", "event_signals", "MERGE_DIP", "PEAK_FLOOR", "filling_waves",
+    "event_metrics", "KINETICS_FRACTION", "aperture_kinetics", "physical_signals", "extremes",
+    "AMAX_SLACK", "physical", "nonphysical_detail", "TracedMetrics", "Metrics", "metrics",
+]  # fmt: skip

@@ -27,3 +27,9 @@ def valve_parameter(name: str, valve: str) -> str:
     """Flat name of an aperture parameter of `valve`: the mitral's keep section 8's names
     (`Ks`), the others carry the valve's suffix (`Ks_av`)."""
     return name if valve == "mt" else f"{name}_{valve}"
+
+
+__all__ = [
+    "VALVE_MODEL_ALIASES", "ATRIA", "RL_FORMS", "APERTURE_STOPS", "VALVES", "VALVE_OPTIONS",
+    "OTHER_OPTIONS", "APERTURE_PARAMETERS", "valve_parameter",
+]  # fmt: skip

@@ -29,7 +29,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..files import atomic_write_text
-from .options import (  # noqa: F401  (re-exported: the options belong to the parameters)
+from .options import (  # re-exported: the options belong to the parameters
     APERTURE_PARAMETERS,
     APERTURE_STOPS,
     ATRIA,
@@ -428,3 +428,11 @@ def load_json(path: str | os.PathLike, base: Parameters | None = None) -> Parame
 def save_json(params: Parameters, path: str | os.PathLike) -> None:
     """Write all parameters as a JSON object of flat name -> value (atomically)."""
     atomic_write_text(path, json.dumps(params.to_dict(), indent=2) + "\n")
+
+
+__all__ = [
+    "VALVE_MODELS", "OPTIONS", "FIELDS", "NAMES", "UNITS", "OPTION_DEFAULTS", "PARAMETERS_DOC",
+    "Parameters", "suggest", "check_names", "with_values", "PRESETS", "preset", "initial_state",
+    "load_json", "save_json", "APERTURE_PARAMETERS", "APERTURE_STOPS", "ATRIA", "OTHER_OPTIONS",
+    "RL_FORMS", "VALVE_MODEL_ALIASES", "VALVE_OPTIONS", "VALVES", "valve_parameter",
+]  # fmt: skip

@@ -54,3 +54,6 @@ def positive_part(x, width):
 def or_gate(a, b):
     """Smooth OR of two gates in [0, 1]: a + b - a b (exact on {0, 1})."""
     return a + b - a * b
+
+
+__all__ = ["Smoothing", "step", "positive_part", "or_gate"]

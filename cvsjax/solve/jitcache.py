@@ -273,3 +273,6 @@ def cached_jit(fn=None, **options):
     if fn is None:
         return functools.partial(cached_jit, **options)
     return CachedJit(fn, **options)
+
+
+__all__ = ["FOLDER", "folder", "CachedJit", "stats", "cached_jit"]

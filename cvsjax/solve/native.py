@@ -888,3 +888,9 @@ def solve_beat(params, smoothing, y0, ts, rtol, atol, max_steps):
               jax.ShapeDtypeStruct((), jnp.int64), jax.ShapeDtypeStruct((), jnp.bool_))  # fmt: skip
     host = functools.partial(_host_beats, cfg, int(max_steps))
     return jax.pure_callback(host, shapes, *args, vmap_method="expand_dims")
+
+
+__all__ = [
+    "Model", "configuration", "state_names", "initial_state", "rhs", "jacobian", "beat",
+    "beat_cvode", "state_change", "steady_state_brute", "steady_state_anderson", "solve_beat",
+]  # fmt: skip

@@ -485,3 +485,10 @@ def _steady_beat_jvp(valve_law, max_beats, n_points, primals, tangents):
 
 
 _steady_beat.defjvp(_steady_beat_jvp, symbolic_zeros=True)
+
+
+__all__ = [
+    "ANDERSON_MEMORY", "ANDERSON_WARMUP", "STEADY_N_POINTS", "SteadyState", "anderson_step",
+    "periodic_state", "steady_metric_gradient", "steady_metrics", "steady_state",
+    "anderson_loop", "steady_beat",
+]  # fmt: skip

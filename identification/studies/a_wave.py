@@ -59,6 +59,9 @@ def table(preset: str = "imi_atria", names=NAMES, sets=SETS) -> str:
     return "\n".join(lines) + "\n"
 
 
+__all__ = ["NAMES", "SETS", "table"]
+
+
 if __name__ == "__main__":
     text = table()
     print(text)

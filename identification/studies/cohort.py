@@ -723,3 +723,12 @@ def plot_cohort(cohort: pd.DataFrame, path) -> None:
                        if (cohort["status"] == s).any())  # fmt: skip
     fig.suptitle(f"Cohort of {len(cohort)} members: {counts}")
     save_figure(fig, path, dpi=110)
+
+
+__all__ = [
+    "STATUSES", "COHORT_RTOL", "RETRY_RTOL", "FIRST_PASS_BEATS", "COHORT_METRICS",
+    "CHUNK_PER_DEVICE", "cohort_metrics", "DESIGNS", "unit_design", "SweepConfig",
+    "load_sweep_config", "read_members_csv", "cohort_solver", "warm_start",
+    "default_chunk_size", "simulate_cohort", "STATE_FILE", "CHUNK_DIR", "run_sweep",
+    "write_cohort", "SUMMARY_METRICS", "plot_cohort",
+]  # fmt: skip

@@ -235,3 +235,6 @@ def morris_indices(x, y, r, n_bootstrap=1000, seed=0, confidence=0.95) -> dict:
     out = {"mu": mu, "mu_star": mu_star, "sigma": sigma}
     out |= {"mu_star_low": low, "mu_star_high": high, "n_used": n_used}
     return {key: v[:, 0] for key, v in out.items()} if flat else out
+
+
+__all__ = ["saltelli_sample", "sobol_indices", "morris_sample", "morris_indices"]

@@ -86,5 +86,8 @@ def main():
     run(ap.parse_args().out)
 
 
+__all__ = ["CONSTANTS", "FITTED_TO", "REPORTED", "run", "main"]
+
+
 if __name__ == "__main__":
     main()

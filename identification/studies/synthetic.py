@@ -396,3 +396,10 @@ def write_synthetic_patient(
     return {"manifest": os.path.join(out_dir, "patient.toml"),
             "truth": os.path.join(out_dir, "truth.json"),
             "data": [os.path.join(out_dir, f"{s.name}.csv") for s in sources]}  # fmt: skip
+
+
+__all__ = [
+    "DEFAULT_SIGNALS", "SYNTH_TOL", "synthesize", "write_synthetic", "ECG_LAG", "PREMATURE",
+    "SourceSpec", "parse_source", "beat_times", "synthetic_ecg", "CHAIN_LEAD",
+    "write_synthetic_patient",
+]  # fmt: skip

@@ -210,3 +210,9 @@ class ApertureValve(ValveLaw):
     def jacobian_rows(valve, drop):
         a, da = f"A_{valve}", f"dA_{valve}"
         return {f"Q_{valve}": [f"Q_{valve}", *drop, a, da], a: [a, da, *drop], da: [a, da, *drop]}
+
+
+__all__ = [
+    "aperture_resistance_inertance", "mitral_resistance_inertance", "aperture_gate_smooth",
+    "aperture_acceleration", "aperture_stop_smooth", "AREA_EVENT_SCALE", "ApertureValve",
+]  # fmt: skip

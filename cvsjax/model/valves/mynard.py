@@ -199,3 +199,9 @@ class MynardValve(ValveLaw):
     @staticmethod
     def metric_signals(valve):
         return (f"A_{valve}",)
+
+
+__all__ = [
+    "DYN_PER_CM2_PER_MMHG", "ZETA_SLACK", "CLOSED_FRACTION", "FIELDS", "DEFAULTS",
+    "mynard_name", "effective_area", "opening_rate", "bernoulli_flow_rate", "MynardValve",
+]  # fmt: skip

@@ -69,3 +69,6 @@ class SmithValve(ValveLaw):
     def jacobian_rows(valve, drop):
         """Rows of the sparsity pattern: state -> what its rate depends on."""
         return {f"Q_{valve}": [f"Q_{valve}", *drop]}
+
+
+__all__ = ["smith_flow_rate", "smith_gate_smooth", "smith_flow_seen", "SmithValve"]
