@@ -3,6 +3,9 @@ process would), with the same numbers; a new static value or shape is a new key;
 function that cannot be exported runs jitted, with a marker; a damaged file is exported
 again; with no cache folder it is the plain jitted function. Small functions, seconds."""
 
+import sys
+import types
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -94,3 +97,19 @@ def test_a_damaged_file_is_exported_again(folder, capsys):
     b = again(tree, y, 1.0, power=2)
     assert (again.hits, again.misses) == (0, 1) and "ignoring" in capsys.readouterr().err
     assert np.array_equal(a[0].x, b[0].x) and _make()(tree, y, 1.0, power=2)[1]["n"] == b[1]["n"]
+
+
+def test_the_key_hashes_the_source_of_every_subpackage(tmp_path, monkeypatch):
+    """The source hash covers the .py files of a package's subfolders (cvsjax's modules live
+    in subpackages): a change in one is a new key."""
+    package = tmp_path / "hashed"
+    (package / "sub").mkdir(parents=True)
+    (package / "__init__.py").write_text("")
+    (package / "sub" / "__init__.py").write_text("")
+    (package / "sub" / "module.py").write_text("X = 1\n")
+    fake = types.ModuleType("hashed")
+    fake.__file__ = str(package / "__init__.py")
+    monkeypatch.setitem(sys.modules, "hashed", fake)
+    before = jitcache._source_hash.__wrapped__(("hashed",))
+    (package / "sub" / "module.py").write_text("X = 2\n")
+    assert jitcache._source_hash.__wrapped__(("hashed",)) != before
