@@ -59,3 +59,16 @@ def test_under_a_trace_the_solution_is_traced_and_events_refused():
     # P_lv crosses 0 a relative tolerance means nothing; 1e-4 mmHg is 1e-6 of its range)
     np.testing.assert_allclose(np.asarray(p_lv), cvsjax.simulate(P)["P_lv"], rtol=1e-5,
                                atol=1e-4)  # fmt: skip
+
+
+def test_the_front_door_names_are_the_functions_beside_their_modules():
+    """`cvsjax.simulate` and `cvsjax.metrics` are the functions, whichever modules are
+    imported: the modules that define them are `cvsjax.solve.simulate` and
+    `cvsjax.model.metrics`."""
+    import importlib
+
+    simulate_module = importlib.import_module("cvsjax.solve.simulate")
+    metrics_module = importlib.import_module("cvsjax.model.metrics")
+    assert cvsjax.simulate is simulate_module.simulate
+    assert cvsjax.metrics is metrics_module.metrics
+    assert set(cvsjax.__all__) <= set(dir(cvsjax))
