@@ -136,7 +136,7 @@ def steady_cvode(name, rtol, repeats):
     """Seconds to the steady state by CVODE brute force at `rtol` (the steady tol is TOL)."""
     params = cvsjax.preset(name)
     model = native.Model(params.to_dict())
-    y0 = native.initial_state(params.to_dict())
+    y0 = np.asarray(cvsjax.initial_state(params))
     t, (y, beats, steps, ok) = _median_time(lambda: cvode_brute(model, y0, TOL, rtol), repeats)
     return dict(seconds=t, beats=beats, steps=steps / beats, ok=ok, y=y, rtol=rtol)
 
@@ -145,7 +145,7 @@ def steady(name, repeats):
     """Seconds to the steady state, native and cvsjax, brute force and Anderson."""
     params = cvsjax.preset(name)
     model = native.Model(params.to_dict())
-    y0 = native.initial_state(params.to_dict())
+    y0 = np.asarray(cvsjax.initial_state(params))
     out = {}
     for method in ("brute", "anderson"):
         run = getattr(native, f"steady_state_{method}")

@@ -110,16 +110,34 @@ def nuts_line(row: dict) -> str:
             f"{sum(v['0.9'] for v in row['inside'].values())}/6")  # fmt: skip
 
 
+def _claim(path: str) -> bool:
+    """Take row `path` for this process: False while another live process holds it (runs
+    side by side, e.g. one per core, share the rows); a dead holder's claim is taken over."""
+    claim = path + ".claim"
+    try:
+        with open(claim) as fh:
+            holder = int(fh.read() or 0)
+        if holder != os.getpid():
+            os.kill(holder, 0)  # raises if the holder is gone
+            return False
+    except (FileNotFoundError, ProcessLookupError, ValueError):
+        pass
+    atomic_write_text(claim, str(os.getpid()))
+    return True
+
+
 def saved_rows(out: str, run, n: int, what: str = "record", describe=fit_line) -> list[dict]:
     """Rows 0..n-1 of `run(k, out)`, each saved in OUT as `{what}_{k}.json` as it finishes
-    and printed by `describe` (a rerun skips the rows done), then every such row in OUT."""
+    and printed by `describe` (a rerun skips the rows done; a row another live process is
+    running is left to it), then every such row in OUT."""
     os.makedirs(out, exist_ok=True)
     for k in range(n):
         path = os.path.join(out, f"{what}_{k}.json")
-        if os.path.exists(path):
+        if os.path.exists(path) or not _claim(path):
             continue
         row = run(k, out)
         atomic_write_text(path, json.dumps(row, indent=2) + "\n")
+        os.remove(path + ".claim")
         print(f"{what} {k}: {describe(row)}", flush=True)
     done = [f for f in os.listdir(out) if f.startswith(f"{what}_") and f.endswith(".json")]
     done.sort(key=lambda f: int(f[len(what) + 1 : -len(".json")]))

@@ -12,10 +12,13 @@ tests/test_native.py checks this right-hand side against cvsjax's on every confi
 It is written from cvsjax's equations (cvsjax/model.py, heart.py, valves/, smoothing.py,
 layout.py; the smooth surrogates are cvsjax's, not MODEL.md's) and does not call them:
 parameters are the flat dict of `Parameters.to_dict()` (`Model`) or, traced, packed by
-`pack`; the smoothing widths are `cvsjax.Smoothing`'s fields. Every configuration of
-cvsjax is covered: the valve model of each valve (heaviside or aperture), atria none or
-active, the mitral's rl_form scaled or poiseuille, aperture_stop none or amax; the state
-order is `cvsjax.layout_of(params).names`.
+`_packed`; the smoothing widths are `cvsjax.Smoothing`'s fields. Its tables come from the
+model's modules: the states and their order from `cvsjax.layout`, a valve row's parameters
+from its law's `parameter_rows`, the unit factors from `cvsjax.valves`, the septum's and the
+exponents' limits from `cvsjax.heart`, the widths' defaults from `cvsjax.Smoothing`. Every
+configuration of cvsjax is covered: each valve's law (one native piece per law:
+`_smith`, `_aperture`, `_mynard`, chosen by `ValveLaw.native_code`), atria none or active,
+the mitral's rl_form scaled or poiseuille, aperture_stop none or amax.
 
 The integrator is cvsjax/rosenbrock.py's Rodas4 (its tableau, error norm, step-size
 controller, first step, continuous extension and count of accepted and rejected steps),
@@ -33,6 +36,7 @@ Units: mmHg, ml, ml/s, s, cm^2.
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import functools
 import math
 import os
@@ -43,15 +47,23 @@ import numba
 import numpy as np
 
 from . import rosenbrock
-from .layout import layout_of
-from .valves import VALVE_MODEL_TYPES, SmithValve
+from .heart import MAX_EXPONENT, SEPTUM_MAX_ITER, SEPTUM_TOL
+from .layout import ATRIAL_STATES, BASE_STATES, CARRIED_MITRAL_LAW, Layout, layout_of
+from .options import VALVE_OPTIONS, VALVES
+from .smoothing import Smoothing
+from .valves import (
+    CM2_TO_M2,
+    PA_PER_MMHG,
+    SI_PER_MMHG_S_PER_ML,
+    VALVE_MODEL_TYPES,
+    SmithValve,
+)  # fmt: skip
+from .valves.mynard import DYN_PER_CM2_PER_MMHG
 
-VALVES = ("mt", "av", "tc", "pv")
-BASE_STATES = ("V_pu", "Q_mt", "V_lv", "Q_av", "V_ao", "V_vc",
-               "Q_tc", "V_rv", "Q_pv", "V_pa", "A_mt", "dA_mt")  # fmt: skip
 WALLS = ("lvf", "rvf", "spt")
 WALL_FIELDS = ("Ees", "Vd", "V0", "lambda", "P0")
-VALVE_FIELDS = ("R", "L", "Ks", "omega", "D", "Amax", "dc")
+LAW_FIELDS = 8
+"""A valve's packed row: R, L, then its law's parameters (`native_fields`), padded to 8."""
 SCALARS = (
     "V0_pcd", "lambda_pcd", "P0_pcd", "E_ao", "E_vc", "E_pa", "E_pu", "R_sys", "R_pul",
     "HR", "P_th", "B", "C", "V_total", "eps", "mu", "rho", "l_mt",
@@ -63,27 +75,31 @@ SCALARS = (
  EPS, MU, RHO, L_MT, E_ACT_LA, E_PASS_LA, V0_LA, E_ACT_RA, E_PASS_RA, V0_RA, B_A, AV_DELAY,
  R_PULA, R_VCRA, W_PRESSURE, W_FLOW, W_AREA, OFFSET, RELAX) = range(len(SCALARS))  # fmt: skip
 EES, VD, V0, LAM, P0 = range(5)
-VR, VL, VKS, VOMEGA, VD_, VAMAX, VDC = range(7)
+VR, VL, VKS, VOMEGA, VD_, VAMAX, VDC = range(7)  # an aperture's row
+MK_VO, MK_VC, MDP_OPEN, MDP_CLOSE, MM_ST, MM_RG, MA_ANN, ML_EFF = range(2, 10)  # Mynard's
+NATIVE_FIELDS = {
+    "heaviside": (),
+    "aperture": ("Ks", "omega", "D", "Amax", "dc"),
+    "mynard": ("K_vo", "K_vc", "dP_open", "dP_close", "M_st", "M_rg", "A_ann", "l_eff"),
+}
+"""Per valve law (by name), the parameters its native piece reads after R, L, in this order
+(each one of the law's `parameter_rows`, checked at import)."""
+SMITH, APERTURE, MYNARD = 0, 1, 2
+"""The native pieces, by `ValveLaw.native_code`."""
 # configuration codes (cfg array): atria, poiseuille mitral, stop at Amax, n, then per valve
-# its model (1 aperture) and the state indices of A_v, dA_v
+# its law's native code and the state indices of its own states (A_v, dA_v; zeta_v)
 ATRIA, POISEUILLE, STOP, NSTATE, MODEL0, IA0, IDA0 = 0, 1, 2, 3, 4, 8, 12
 # chambers (rows of the pressure arrays) and the state index of each chamber's volume
 PU, LV, AO, VC, RV, PA, LA, RA = range(8)
 CHAMBER_NAMES = ("pu", "lv", "ao", "vc", "rv", "pa", "la", "ra")
-VOLUME_STATE = np.array([0, 2, 4, 5, 7, 9, 12, 13])
-Q_STATE = np.array([1, 3, 6, 8])  # Q_mt, Q_av, Q_tc, Q_pv
-
-PA_PER_MMHG = 133.322
-SI_PER_MMHG_S_PER_ML = 1.33322e8
-CM2_TO_M2 = 1e-4
-SEPTUM_MAX_ITER = 60
-SEPTUM_TOL = 1e-13
-MAX_EXPONENT = 60.0
-SMOOTHING = {"pressure": 0.1, "flow": 0.1, "area": 5e-5, "offset": 10.0, "relax": 1e-3}
+VOLUME_STATE = np.array([(BASE_STATES + ATRIAL_STATES).index(f"V_{c}") for c in CHAMBER_NAMES])
+Q_STATE = np.array([BASE_STATES.index(f"Q_{v}") for v in VALVES])
+CARRIED_STATE = np.array(
+    [BASE_STATES.index(n) for n in VALVE_MODEL_TYPES[CARRIED_MITRAL_LAW].extra_states("mt")]
+)
+"""The carried mitral states (A_mt, dA_mt): 0 and unused unless the mitral is an aperture."""
+SMOOTHING = {f.name: f.default for f in dataclasses.fields(Smoothing)}
 """cvsjax.Smoothing()'s defaults: widths [mmHg, ml/s, cm^2], offset [widths], relax [s]."""
-SMITH_VOLUMES = {"V_pu": 808.4579, "V_lv": 94.6812, "V_ao": 133.3381, "V_vc": 329.7803,
-                 "V_rv": 90.7302, "V_pa": 43.0123}  # fmt: skip
-ATRIAL_START = {"V_la": ("V_pu", 40.0), "V_ra": ("V_vc", 40.0)}
 
 
 # ---- configuration and parameters -----------------------------------------------------
@@ -100,18 +116,33 @@ def _model(params: dict, option: str) -> int:
     return law.native_code
 
 
+def _law_name(options: dict, valve: str) -> str:
+    return VALVE_MODEL_TYPES.get(options.get(VALVE_OPTIONS[valve]), SmithValve).name
+
+
 def state_names(params: dict) -> tuple[str, ...]:
-    """The states in cvsjax's order: the 12 of the paper, V_la, V_ra with active atria,
-    then A_v, dA_v of each aperture valve av, tc, pv."""
-    names = BASE_STATES + (("V_la", "V_ra") if params.get("atria") == "active" else ())
-    for v, option in zip(VALVES[1:], ("aortic", "tricuspid", "pulmonary")):
-        if _model(params, option):
-            names += (f"A_{v}", f"dA_{v}")
+    """The states in cvsjax's order (`cvsjax.layout.Layout.names`) of the options in
+    `params` (a flat dict)."""
+    laws = tuple(_law_name(params, v) for v in VALVES)
+    for v in VALVES:
+        _model(params, VALVE_OPTIONS[v])  # refuse a law without a native piece
+    return Layout(params.get("atria") == "active", laws).names
+
+
+def _law_field_names(law: str, valve: str) -> tuple[str, ...]:
+    """The flat names (the law's `parameter_rows`) of `law`'s packed parameters on `valve`,
+    in `NATIVE_FIELDS` order."""
+    rows = tuple(VALVE_MODEL_TYPES[law].parameter_rows(valve))
+    names = tuple(next((n for n in rows if n in (f, f"{f}_{valve}")), None)
+                  for f in NATIVE_FIELDS[law])  # fmt: skip
+    if None in names or len(rows) != len(names):
+        raise AssertionError(f"native: {law}'s parameters {rows} are not {NATIVE_FIELDS[law]}")
     return names
 
 
-def _aperture_name(name: str, valve: str) -> str:
-    return name if valve == "mt" else f"{name}_{valve}"
+for _law in NATIVE_FIELDS:  # the packed order is the law's own
+    for _v in VALVES:
+        _law_field_names(_law, _v)
 
 
 def _scalar(key, params, smoothing):
@@ -121,15 +152,18 @@ def _scalar(key, params, smoothing):
     return params[key]
 
 
-def _packed(params, smoothing, stack):
-    """(scalars, walls (3, 5), valves (4, 7)) from name -> value lookups, by `stack`."""
+def _packed(params, smoothing, stack, options):
+    """(scalars, walls (3, 5), valves (4, 2 + `LAW_FIELDS`)) from name -> value lookups, by
+    `stack`; a valve's row is R, L and its law's parameters (`options` say which law)."""
     scalars = stack([_scalar(k, params, smoothing) for k in SCALARS])
     walls = stack([stack([params[f"{f}_{w}"] for f in WALL_FIELDS]) for w in WALLS])
-    valves = stack(
-        [stack([params[f"R_{v}"], params[f"L_{v}"]]
-               + [params[_aperture_name(f, v)] for f in VALVE_FIELDS[2:]]) for v in VALVES]
-    )  # fmt: skip
-    return scalars, walls, valves
+    rows = []
+    for v in VALVES:
+        own = [params[n] for n in _law_field_names(_law_name(options, v), v)]
+        zero = 0.0 * params[f"R_{v}"]
+        rows.append(stack([params[f"R_{v}"], params[f"L_{v}"], *own]
+                          + [zero] * (LAW_FIELDS - len(own))))  # fmt: skip
+    return scalars, walls, stack(rows)
 
 
 def configuration(options: dict, names: tuple[str, ...]) -> np.ndarray:
@@ -139,12 +173,11 @@ def configuration(options: dict, names: tuple[str, ...]) -> np.ndarray:
     cfg[POISEUILLE] = options.get("rl_form", "scaled") == "poiseuille"
     cfg[STOP] = options.get("aperture_stop", "none") == "amax"
     cfg[NSTATE] = len(names)
-    for k, option in enumerate(("mitral", "aortic", "tricuspid", "pulmonary")):
-        cfg[MODEL0 + k] = _model(options, option)
-        v = VALVES[k]
-        if f"A_{v}" in names:
-            cfg[IA0 + k] = names.index(f"A_{v}")
-            cfg[IDA0 + k] = names.index(f"dA_{v}")
+    for k, v in enumerate(VALVES):
+        cfg[MODEL0 + k] = _model(options, VALVE_OPTIONS[v])
+        own = VALVE_MODEL_TYPES[_law_name(options, v)].extra_states(v)
+        for slot, name in zip((IA0, IDA0), own):
+            cfg[slot + k] = names.index(name)
     return cfg
 
 
@@ -158,7 +191,7 @@ class Model:
     def __init__(self, params: dict, smoothing: dict | None = None):
         sm = {k: float(v) for k, v in {**SMOOTHING, **(smoothing or {})}.items()}
         values = {k: float(v) for k, v in params.items() if not isinstance(v, str)}
-        self.scalars, self.walls, self.valves = _packed(values, sm, np.array)
+        self.scalars, self.walls, self.valves = _packed(values, sm, np.array, params)
         self.names = state_names(params)
         self.n = len(self.names)
         self.cfg = configuration(params, self.names)
@@ -167,22 +200,6 @@ class Model:
         self.volume_idx = np.array([i for i, n in enumerate(self.names) if n.startswith("V_")])
         self.scale = np.array([1.0 if n[0] in "VQ" else 0.01 for n in self.names])
         self.args = (self.scalars, self.walls, self.valves, self.cfg)
-
-
-def initial_state(params: dict) -> np.ndarray:
-    """`cvsjax.initial_state`: Smith's volumes scaled to V_total, flows 0, A = dc, dA = 0;
-    active atria 40 ml each [at 1500 ml] taken from V_pu and V_vc."""
-    names = state_names(params)
-    start = dict(SMITH_VOLUMES)
-    for atrium, (vein, volume) in ATRIAL_START.items():
-        if atrium in names:
-            start[atrium], start[vein] = volume, start[vein] - volume
-    scale = float(params["V_total"]) / 1500.0
-    y = np.array([start[n] * scale if n in start else 0.0 for n in names])
-    for v in VALVES:
-        if f"A_{v}" in names:
-            y[names.index(f"A_{v}")] = float(params[_aperture_name("dc", v)])
-    return y
 
 
 # ---- the vector field -----------------------------------------------------------------
@@ -403,6 +420,42 @@ def _aperture(k, dp, gdp, y, vp, sc, cfg, f, J, flows, fgrad, jac):
 
 
 @_jit
+def _mynard(k, dp, gdp, y, vp, sc, cfg, f, J, flows, fgrad, jac):
+    """Mynard's law on valve k, smooth (cvsjax.valves.MynardValve.derivatives)."""
+    iq, iz = Q_STATE[k], cfg[IA0 + k]
+    q, zeta = y[iq], y[iz]
+    wp = sc[W_PRESSURE]
+    opening, d_open = _positive_part(dp - vp[MDP_OPEN], wp)
+    closing, d_close = _positive_part(vp[MDP_CLOSE] - dp, wp)
+    closing = -closing
+    f[iz] = (1.0 - zeta) * vp[MK_VO] * opening + zeta * vp[MK_VC] * closing
+    span = (vp[MM_ST] - vp[MM_RG]) * vp[MA_ANN]
+    a0 = vp[MM_RG] * vp[MA_ANN] + span * zeta + sc[EPS]
+    if a0 > 0.01 * sc[EPS]:
+        areg, dareg = a0, span
+    else:
+        areg, dareg = 0.01 * sc[EPS], 0.0
+    rho = 1e-3 * sc[RHO]
+    b = rho / (2.0 * areg * areg) / DYN_PER_CM2_PER_MMHG
+    ell = rho * vp[ML_EFF] / areg / DYN_PER_CM2_PER_MMHG
+    rest = dp - b * q * abs(q)
+    f[iq] = rest / ell
+    flows[k] = q
+    if jac:
+        cz = (1.0 - zeta) * vp[MK_VO] * d_open + zeta * vp[MK_VC] * d_close
+        for j in range(gdp.shape[0]):
+            J[iq, j] = gdp[j] / ell
+            J[iz, j] = cz * gdp[j]
+            fgrad[k, j] = 0.0
+        J[iq, 1 + iq] += -2.0 * b * abs(q) / ell
+        db = -2.0 * b / areg * dareg
+        dell = -ell / areg * dareg
+        J[iq, 1 + iz] += -db * q * abs(q) / ell - rest * dell / (ell * ell)
+        J[iz, 1 + iz] += -vp[MK_VO] * opening + vp[MK_VC] * closing
+        fgrad[k, 1 + iq] = 1.0
+
+
+@_jit
 def _field(tau, y, sc, walls, valves, cfg, f, J, P, G, flows, fgrad, gdp, jac):
     """dy/dt into f (n,) and, if `jac`, [df/dtau, df/dy] into J (n, 1 + n)."""
     atria = cfg[ATRIA] == 1
@@ -420,13 +473,15 @@ def _field(tau, y, sc, walls, valves, cfg, f, J, P, G, flows, fgrad, gdp, jac):
         if jac:
             for j in range(m):
                 gdp[j] = G[up, j] - G[down, j]
-        if cfg[MODEL0 + k] == 1:
+        if cfg[MODEL0 + k] == APERTURE:
             _aperture(k, dp, gdp, y, valves[k], sc, cfg, f, J, flows, fgrad, jac)
+        elif cfg[MODEL0 + k] == MYNARD:
+            _mynard(k, dp, gdp, y, valves[k], sc, cfg, f, J, flows, fgrad, jac)
         else:
             _smith(k, dp, gdp, y, valves[k], sc, f, J, flows, fgrad, jac)
-    if cfg[MODEL0] == 0:  # a Heaviside mitral keeps A_mt, dA_mt, unused
-        f[10] = 0.0
-        f[11] = 0.0
+    if cfg[MODEL0] != APERTURE:  # another mitral law keeps A_mt, dA_mt, unused
+        for i in CARRIED_STATE:
+            f[i] = 0.0
     # resistances: (flow slot, up, down, resistance)
     n_res = 4 if atria else 2
     res_up = (AO, PA, PU, VC)
@@ -880,7 +935,7 @@ def solve_beat(params, smoothing, y0, ts, rtol, atol, max_steps):
     `cvsjax.integrate`): `(y(T), states at ts (m, n), attempted steps, reached T)`."""
     names = layout_of(params).names
     cfg = configuration(params.options, names)
-    sc, walls, valves = _packed(_Fields(params), _Fields(smoothing), jnp.stack)
+    sc, walls, valves = _packed(_Fields(params), _Fields(smoothing), jnp.stack, params.options)
     dtype = jnp.float64
     args = [jnp.asarray(x, dtype) for x in (y0, ts, rtol, atol, sc, walls, valves)]
     n, m = len(names), ts.shape[-1]

@@ -1,7 +1,7 @@
 """Mynard's valve law (docs/model.md 11.8) against the SciPy reference written from that
 section (tests/reference_scipy.py): its vector field at random states, an exact-law beat
 from the steady state; the smooth law near the exact one; and every tool on the
-`healthy_mynard` preset (metrics, figures, the native kernel's refusal; slow: a fit of
+`healthy_mynard` preset (metrics, figures, the native kernel; slow: a fit of
 exact-law data, sensitivities, a cohort)."""
 
 import json
@@ -88,7 +88,7 @@ def test_smooth_law_is_near_the_exact_one(steady):
         assert abs(smooth[name] - exact[name]) < 0.5, (name, smooth[name], exact[name])
 
 
-def test_metrics_figures_and_native_refusal(steady, tmp_path):
+def test_metrics_figures_and_the_native_kernel(steady, tmp_path):
     sol = steady(PRESET, "smooth")
     m = cvsjax.metrics(sol)
     for v in VALVES:  # every valve opens and closes once, with a small closing backflow
@@ -99,8 +99,9 @@ def test_metrics_figures_and_native_refusal(steady, tmp_path):
     assert area.max() == pytest.approx(float(sol.params.A_ann_mt), rel=0.05)  # opens fully
     written = family_figures(sol, tmp_path)
     assert "valve_areas.png" in written and (tmp_path / "valve_areas.png").stat().st_size > 1e4
-    with pytest.raises(ValueError, match="mitral = 'mynard': the native kernel"):
-        cvsjax.simulate(sol.params, solver=cvsjax.NativeRodas4())
+    native = cvsjax.simulate(sol.params, solver=cvsjax.NativeRodas4())  # the same Rodas4
+    assert native.result == "converged"  # the same steady state, to its tolerance (1e-6)
+    np.testing.assert_allclose(native.y_start, sol.y_start, rtol=1e-5, atol=1e-6)
 
 
 def _exact_law_record(path, noise=0.01, rate=500.0, seed=0):

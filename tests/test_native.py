@@ -80,7 +80,7 @@ def test_brute_force_steady_state_equals_cvsjax(name):
     """The same Rodas4 beat map, beat by beat to a change < 1e-6: the same beats and state."""
     params = _params(name)
     model = native.Model(params.to_dict())
-    y0 = native.initial_state(params.to_dict())
+    y0 = np.asarray(cvsjax.initial_state(params))
     np.testing.assert_array_equal(y0, np.asarray(cvsjax.initial_state(params)))
     solver = cvsjax.Rodas4(rtol=1e-6, atol=1e-6)
     sol = cvsjax.simulate(params, method="brute", tol=1e-6, solver=solver, n_points=2)
@@ -102,7 +102,7 @@ def test_cvode_beat_is_the_native_rodas4_beat(name):
     pytest.importorskip("sksundae", reason="the CVODE baseline needs scikit-sundae: '.[bench]'")
     params = _params(name)
     model = native.Model(params.to_dict())
-    y0 = native.initial_state(params.to_dict())
+    y0 = np.asarray(cvsjax.initial_state(params))
     ref, _, ok = native.beat(model, y0, 1e-11, 1e-11, max_steps=10**6)
     y, steps, evaluations, ok_cvode = native.beat_cvode(model, y0, 1e-10, 1e-10)
     assert ok and ok_cvode and evaluations >= steps > 100

@@ -86,7 +86,7 @@ class MynardValve(ValveLaw):
 
     name = "mynard"
     description = "Mynard law (opening state)"
-    native_code = None
+    native_code = 2
     moving_area = True
     backflow = True
     switches = False
