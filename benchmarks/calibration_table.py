@@ -24,7 +24,7 @@ from cvsjax.metrics import aperture_kinetics  # noqa: E402
 from cvsjax.options import VALVES  # noqa: E402
 from cvsjax.valves import law_of  # noqa: E402
 
-PRESETS = ("healthy_atria", "imi_atria", "healthy_dynamic_valves")
+PRESETS = ("healthy_atria", "imi_atria", "healthy_dynamic_valves", "healthy_mynard")
 DOC = os.path.join(ROOT, "docs", "calibration.md")
 MARK = "<!-- calibration-table -->", "<!-- /calibration-table -->"
 

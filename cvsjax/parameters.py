@@ -41,6 +41,7 @@ from .options import (  # noqa: F401  (re-exported: the options belong to the pa
     valve_parameter,
 )
 from .valves import VALVE_MODEL_TYPES
+from .valves.mynard import DYN_PER_CM2_PER_MMHG
 
 VALVE_MODELS = tuple(VALVE_MODEL_TYPES)
 """Valve laws (the registered `cvsjax.valves.ValveLaw`s): "heaviside", Smith's "open on
@@ -354,6 +355,9 @@ _PRESETS["healthy_dynamic_valves"] = {
 }  # fmt: skip
 _PRESETS["healthy_mynard"] = {
     **_PRESETS["healthy_atria"], **{VALVE_OPTIONS[v]: "mynard" for v in VALVES},
+    # calibrated to the targets of docs/calibration.md: the aortic valve opens in 20-60 ms
+    # (Mynard's 0.012 cm^2/(dyn s) opens it in 14 ms), E/A <= 2 with a stronger atrium
+    "K_vo_av": 0.0048 * DYN_PER_CM2_PER_MMHG, "E_act_la": 0.348,
 }  # fmt: skip
 PRESETS: tuple[str, ...] = tuple(_PRESETS)
 

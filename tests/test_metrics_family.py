@@ -329,12 +329,13 @@ def _documented_unmet():
     return unmet
 
 
-@pytest.mark.parametrize("preset", FAMILY)
-def test_the_presets_meet_the_calibration_targets(family, reference, preset):
-    rows = targets.target_table(family[preset], reference)
+@pytest.mark.parametrize("preset", (*FAMILY, "healthy_mynard"))
+def test_the_presets_meet_the_calibration_targets(steady, reference, preset):
+    rows = targets.target_table(steady(preset, "exact"), reference)
     quantities = [r["quantity"] for r in rows]
     assert len(quantities) == len(set(quantities)) >= 12
-    assert ("regurgitant_fraction_av" in quantities) == (preset == "healthy_dynamic_valves")
+    moving_av = preset in ("healthy_dynamic_valves", "healthy_mynard")
+    assert ("regurgitant_fraction_av" in quantities) == moving_av
     unmet = {r["quantity"] for r in rows if not r["met"]}
     documented = _documented_unmet()[preset]
     if preset.startswith("healthy"):
