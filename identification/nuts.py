@@ -15,7 +15,8 @@ Warmup: dual averaging of one step size for all chains (their mean acceptance, t
 vmapped chains move in lockstep, so a chain of smaller step would set the pace of all),
 with the inverse mass matrix given (a Gauss-Newton covariance, its axes' widths measured
 on the density by `axis_corrected`), re-estimated once from the
-pooled first half of warmup (shrunk towards the given one) when `adapt_mass`. Draws are
+pooled first half of warmup (shrunk towards the given one; kept from fewer than
+`MIN_DRAWS_PER_DIM` d draws) when `adapt_mass`. Draws are
 made in blocks of `block` (one compiled `lax.scan`); after each block the state is
 checkpointed, and a resumed run gives the same draws as one never stopped.
 """
@@ -41,6 +42,10 @@ TARGET_ACCEPT = 0.8
 """Mean acceptance probability the step size is tuned to (Stan's default)."""
 MAX_DOUBLINGS = 8
 """At most 2^8 - 1 leapfrog steps per draw."""
+MIN_DRAWS_PER_DIM = 10
+"""The mass matrix is re-estimated only from at least 10 d pooled warmup draws: a covariance
+of fewer, autocorrelated early draws in d dimensions is noise (20 draws of a chained record's
+13 unknowns shrank the step until a block of 10 draws took over 40 min)."""
 AXIS_RATIO_RANGE = (0.5, 1e4)
 """`axis_corrected` narrows an axis by at most 100x (1e4 in variance) and widens it by at
 most 1.4x."""
@@ -391,9 +396,11 @@ def _da_array(da_init, step) -> np.ndarray:
 
 def _shrunk(first: np.ndarray, given: np.ndarray) -> np.ndarray:
     """The pooled covariance of the first warmup draws (chains, n, d), shrunk towards
-    `given` (`SHRINK`)."""
+    `given` (`SHRINK`); `given` itself from fewer than `MIN_DRAWS_PER_DIM` d draws."""
     x = first.reshape(-1, first.shape[-1])
     n = x.shape[0]
+    if n < MIN_DRAWS_PER_DIM * x.shape[1]:
+        return given
     cov = np.cov(x, rowvar=False).reshape(given.shape)
     out = (n * cov + SHRINK * given) / (n + SHRINK)
     return 0.5 * (out + out.T)

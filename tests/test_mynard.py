@@ -159,3 +159,22 @@ def test_sensitivity_and_cohort_on_mynard():
     assert list(table["status"]) == ["converged"] * 3
     gradient = table["P_lv_max"] - table["P_ao_sys"]
     assert gradient.iloc[0] > gradient.iloc[2]  # the stenosis raises the LV-aortic gradient
+
+
+@pytest.mark.slow
+def test_posterior_on_mynard_exact_law_data(tmp_path):
+    """NUTS (2 chains) on exact-law data of the Mynard preset: the chains agree (R-hat) and
+    each truth is inside its central 99 % interval."""
+    from cvsjax.data import load_csv
+    from identification.posterior import posterior
+
+    path = tmp_path / "mynard.csv"
+    truth = _exact_law_record(path)
+    names = ("K_vo_mt", "Ees_lvf")
+    result = posterior(load_csv(str(path)), truth, names, chains=2, warmup=40, draws=60,
+                       seed=1, progress=False)  # fmt: skip
+    summary = result.summary()
+    assert float(summary["r_hat"].max()) < 1.1, summary
+    for n in names:
+        lo, hi = result.interval(n, 0.99)
+        assert lo <= float(getattr(truth, n)) <= hi, (n, lo, hi)
