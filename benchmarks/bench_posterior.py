@@ -1,4 +1,4 @@
-"""Speed benchmark of posteriors: the README's `cvsjax posterior` and what one gradient costs.
+"""Speed benchmark of posteriors: docs/posterior.md's `cvsjax posterior` and what one gradient costs.
 
     python benchmarks/bench_posterior.py [--from DIR]
 

@@ -357,7 +357,7 @@ def register(sub, helpers) -> None:
         "(vmapped, chunked, sharded over all devices); write cohort.csv and cohort.png to "
         "--out, checkpointing each chunk.",
     )
-    w.add_argument("config", help="sweep config (TOML; see the README)")
+    w.add_argument("config", help="sweep config (TOML; docs/studies.md)")
     w.add_argument("--out", required=True, help="output folder")
     w.add_argument("--resume", action="store_true", help="continue a killed run in --out")
     w.set_defaults(func=command(cmd_sweep), one_core=False)
