@@ -35,7 +35,7 @@ def update_section(name: str, text: str, path: str = RESULTS) -> None:
     """Replace (or add, in `ORDER`) the section `name` of `path`, atomically."""
     old = open(path).read() if os.path.exists(path) else ""
     sections = dict(re.findall(r"<!-- section:(\w+) -->\n(.*?)<!-- /section:\1 -->\n", old, re.S))
-    if old and not sections:  # a file from before the sections: it was the steady-state one
+    if old and not sections:  # a file without markers is one section: the steady state's
         sections["steady_state"] = old
     sections[name] = text.rstrip("\n") + "\n"
     names = [n for n in ORDER if n in sections] + [n for n in sections if n not in ORDER]

@@ -1,4 +1,4 @@
-"""Speed benchmark of posteriors: docs/posterior.md's `cvsjax posterior` and what one gradient costs.
+"""Speed benchmark of posteriors: the `cvsjax posterior` of docs/posterior.md and a gradient's cost.
 
     python benchmarks/bench_posterior.py [--from DIR]
 
