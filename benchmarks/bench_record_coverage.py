@@ -165,13 +165,14 @@ def run_nuts(k: int, out: str, chains: int, warmup: int, draws: int) -> dict:
 def nuts_section(rows: list[dict], chains: int, warmup: int, draws: int) -> list[str]:
     """The "record_coverage_nuts" section from the NUTS rows."""
     n = len(rows)
+    records = ", ".join(str(r["record"]) for r in rows)
     lines = [
         "# Posterior coverage on chained recordings (`python benchmarks/"
-        f"bench_record_coverage.py --nuts {n} --chains {chains} --warmup {warmup} "
+        f"bench_record_coverage.py --nuts N --chains {chains} --warmup {warmup} "
         f"--draws {draws}`)",
         "",
-        f"Generated on {datetime.datetime.now():%Y-%m-%d %H:%M} (2-core machine): records 0.."
-        f"{n - 1} of the section record_coverage (the same files), `cvsjax posterior`'s steps "
+        f"Generated on {datetime.datetime.now():%Y-%m-%d %H:%M} (2-core machine): records "
+        f"{records} of the section record_coverage (the same files), `cvsjax posterior`'s steps "
         f"under the study's prior (the distribution the truths were drawn from): the fit, then "
         f"NUTS, {chains} chains x ({warmup} warmup + {draws} draws), the shifts and start "
         "volumes sampled beside the six.",
@@ -198,7 +199,8 @@ def nuts_section(rows: list[dict], chains: int, warmup: int, draws: int) -> list
         ],
         "",
         "The pooled range treats the parameters as independent, which they are not within a "
-        "record; chains this short carry Monte Carlo error in each interval.",
+        "record; chains this short carry Monte Carlo error in each interval. Minutes are the "
+        "wall time of a process pinned to one core, which other runs may have shared.",
     ]
     return lines
 
