@@ -4,7 +4,7 @@
 
 The native baseline is cvsjax/solve/native.py (`cvsjax.NativeRodas4`): the same vector field
 (tested equal to cvsjax's to 1e-11, tests/test_native.py), an analytic Jacobian, and the same
-Rodas4 as cvsjax/solve/_rosenbrock.py in one compiled loop (no Python call per step). Timed in
+Rodas4 as cvsjax/solve/rosenbrock.py in one compiled loop (no Python call per step). Timed in
 the same run, after compilation, median of N: one beat from the steady state (ms per beat, steps,
 us per step, error against a tight reference), the steady state by brute force and by
 Anderson (seconds, beats), and the SciPy reference of bench_steady_state.py (exact law,

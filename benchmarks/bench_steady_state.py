@@ -222,7 +222,7 @@ exact law and {rng(ratios["smooth"], "{:.1f}")} for the smooth law; cost per sol
 compile time {rng(comp, "{:.1f}")} s per configuration.
 
 - {beats_note}
-- Within a beat, cvsjax's time is its solver steps, both laws on Rodas4 (`cvsjax.solve._rosenbrock`,
+- Within a beat, cvsjax's time is its solver steps, both laws on Rodas4 (`cvsjax.solve.rosenbrock`,
   one Jacobian and one 12x12 inverse per step, no Newton iterations); the exact law in ~9
   event segments, each event located by bisection on the event step's continuous extension.
   Steps per beat: exact {rng(steps["exact"], "{}")}, smooth {rng(steps["smooth"], "{}")} (the
@@ -301,7 +301,7 @@ def per_beat_section(repeats):
         "where diffrax's Kvaerno5 (`ForwardMode`) is off by ~1 % (one-off check of the 12x12",
         "beat-map Jacobian against central differences at rtol 1e-10, 2026-12-14). The exact",
         "law's events on Rodas4 are located by bisection on the event step's continuous",
-        "extension (`cvsjax.solve._rosenbrock.solve(event=...)`); Kvaerno5's by diffrax.",
+        "extension (`cvsjax.solve.rosenbrock.solve(event=...)`); Kvaerno5's by diffrax.",
     ]
     return "\n".join(lines) + "\n"
 

@@ -22,7 +22,7 @@ from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
 from cvsjax.model.equations import vector_field  # noqa: E402
-from cvsjax.solve import _rosenbrock as rosenbrock  # noqa: E402
+from cvsjax.solve import rosenbrock  # noqa: E402
 from cvsjax.solve.integrate import beat  # noqa: E402
 
 N = 2000

@@ -14,7 +14,7 @@ import cvsjax
 from cvsjax.model.equations import modes_from_state, vector_field
 from cvsjax.model.layout import layout_of
 from cvsjax.model.smoothing import Smoothing
-from cvsjax.solve import _rosenbrock as rosenbrock
+from cvsjax.solve import rosenbrock
 from cvsjax.solve.solver import sparsity_of as _sparsity
 
 

@@ -2,7 +2,7 @@
 
 One beat is one solve from tau = 0 to T (the driver restarts every beat):
 - smooth law: a single stiff solve (the closed aperture has R/L ~ 2e6 /s): Rodas4
-  (`cvsjax.solve._rosenbrock`, default) or diffrax's Kvaerno5 with a full Newton root finder;
+  (`cvsjax.solve.rosenbrock`, default) or diffrax's Kvaerno5 with a full Newton root finder;
 - exact law: segment by segment between valve events, by Rodas4 (default; each event
   located by bisection on the event step's continuous extension) or Kvaerno5 (diffrax's
   events). One event condition, the minimum over the valves of a value that is > 0 while

@@ -21,7 +21,7 @@ each valve's law (one native piece per law: `_smith`, `_aperture`, `_mynard`, ch
 `ValveLaw.native_code`), atria none or active, the mitral's rl_form scaled or poiseuille,
 aperture_stop none or amax.
 
-The integrator is cvsjax/solve/_rosenbrock.py's Rodas4 (its tableau, error norm, step-size
+The integrator is cvsjax/solve/rosenbrock.py's Rodas4 (its tableau, error norm, step-size
 controller, first step, continuous extension and count of accepted and rejected steps),
 with an analytic Jacobian and an LU factorisation with partial pivoting instead of forward
 mode and a Gauss-Jordan inverse. The steady state for the benchmark is brute force beat by
@@ -59,7 +59,7 @@ from ..model.valves import (
     SmithValve,
 )  # fmt: skip
 from ..model.valves.mynard import DYN_PER_CM2_PER_MMHG
-from . import _rosenbrock as rosenbrock
+from . import rosenbrock
 
 WALLS = ("lvf", "rvf", "spt")
 WALL_FIELDS = ("Ees", "Vd", "V0", "lambda", "P0")
@@ -602,7 +602,7 @@ def _lu_solve(a, piv, b):
 
 @_jit
 def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg, ts, order, ys):
-    """cvsjax.solve._rosenbrock.solve: (y(t1), attempted steps, reached t1); the states at the
+    """cvsjax.solve.rosenbrock.solve: (y(t1), attempted steps, reached t1); the states at the
     save times `ts` (m,) into `ys` (m, n) from the continuous extension (`order`: the
     argsort of ts; a time never reached keeps its row)."""
     n = y0.shape[0]

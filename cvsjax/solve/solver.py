@@ -1,7 +1,7 @@
 """How a beat is integrated: one object per integrator, tolerances as array leaves, and
 the integrator's own way of running a beat.
 
-`Rodas4` (`cvsjax.solve._rosenbrock`; the default of both laws, the exact law's events located on
+`Rodas4` (`cvsjax.solve.rosenbrock`; the default of both laws, the exact law's events located on
 its continuous extension), `Ros34PW2`, `NativeRodas4` (`cvsjax.solve.native`, smooth law) and
 `Kvaerno5` (diffrax's, events by diffrax) are equinox modules: pass one as `solver=` to
 `cvsjax.simulate`, `cvsjax.solve.steady.steady_state`, `identification.fitting.fit.fit`,
@@ -30,7 +30,7 @@ import optimistix as optx
 
 from ..model.equations import event_conditions, vector_field
 from ..model.layout import Layout, layout_of
-from . import _rosenbrock as rosenbrock
+from . import rosenbrock
 
 VALVE_LAWS = ("smooth", "exact")
 
@@ -77,7 +77,7 @@ class Integrator(eqx.Module):
 
 
 class _Rosenbrock(Integrator):
-    """A `cvsjax.solve._rosenbrock` method (its `tableau`), both valve laws."""
+    """A `cvsjax.solve.rosenbrock` method (its `tableau`), both valve laws."""
 
     tableau: ClassVar[rosenbrock.Tableau]
 
@@ -107,7 +107,7 @@ class _Rosenbrock(Integrator):
 
 
 class Rodas4(_Rosenbrock):
-    """Adaptive Rodas4 (`cvsjax.solve._rosenbrock`), both valve laws (the exact law segment by
+    """Adaptive Rodas4 (`cvsjax.solve.rosenbrock`), both valve laws (the exact law segment by
     segment between valve events, each located on the event step's continuous extension).
 
     **Fields:** `rtol`, `atol`: step-size controller tolerances (states in ml, ml/s, cm^2,
@@ -119,7 +119,7 @@ class Rodas4(_Rosenbrock):
 
 
 class Ros34PW2(_Rosenbrock):
-    """ROS34PW2 (`cvsjax.solve._rosenbrock.ROS34PW2`), a Rosenbrock-W method of order 3, both
+    """ROS34PW2 (`cvsjax.solve.rosenbrock.ROS34PW2`), a Rosenbrock-W method of order 3, both
     valve laws. Its derivatives (`jax.jvp`, `jacfwd`, the steady state's rules) are the
     forward sensitivity equations integrated with each step's own stage matrix: first
     derivatives of the vector field only, where `Rodas4`'s tangents also differentiate the

@@ -412,3 +412,8 @@ def solve(
         hit,
         h_acc,
     )
+
+
+__all__ = ["GAMMA", "C", "D", "A", "CC", "DENSE", "Tableau", "RODAS4", "ROS34PW2", "Sparsity",
+           "inverse_without_pivoting", "dense_value", "EVENT_BISECTIONS", "Integrated",
+           "SAVE_WINDOW", "solve", "SAFETY", "GROW", "SHRINK"]  # fmt: skip
