@@ -107,6 +107,7 @@ def _simulate(params, args, label):
 def cmd_simulate(args) -> int:
     import cvsjax
     from cvsjax.analysis import plotting
+    from cvsjax.model.chambers import chambers_of
 
     params = params_from_args(args)
     sol = _simulate(params, args, args.preset)
@@ -125,7 +126,7 @@ def cmd_simulate(args) -> int:
     for k in ("EDV", "ESV", "SV", "EF", "CO", "regurgitant_fraction", "P_ao_sys", "P_ao_dia"):
         print(f"{k:22s} {m[k]:10.4g} {cvsjax.METRIC_UNITS[k]}")
     written = ["trace.csv", "metrics.json", "pv_loop.png", *extra]
-    if params.atria == "active" and sol.result == "converged":
+    if chambers_of(params).calibrated and sol.result == "converged":
         _write_targets(sol, args)
         written.append("targets.csv")
     print(f"wrote {args.out}/{', '.join(written)}")

@@ -6,6 +6,7 @@ from configurations import ONE_PER_CONFIGURATION
 
 import cvsjax
 from cvsjax.model import equations, heart, smoothing, valves
+from cvsjax.model.chambers.active_atria import atrial_activation
 from cvsjax.model.equations import IDX, apply_switches, modes_from_state
 from cvsjax.model.equations import vector_field as _vector_field
 from cvsjax.model.layout import layout_of
@@ -96,7 +97,7 @@ def test_atrial_equations_are_those_of_model_md_11_1():
     p = cvsjax.preset("healthy_atria")
     period, c, delay, b_a = (float(getattr(p, n)) for n in ("period", "C", "AV_delay", "B_a"))
     taus = np.linspace(0.0, period, 4001)
-    a = np.asarray(heart.atrial_activation(jnp.asarray(taus), p))
+    a = np.asarray(atrial_activation(jnp.asarray(taus), p))
     np.testing.assert_allclose(a, _wrapped_gaussian(taus, c - delay, b_a, period), rtol=1e-13)
     # C - AV_delay = 0.02 s: the pulse straddles tau = 0, and it is the same at 0 and T
     assert c - delay == pytest.approx(0.02)
@@ -104,15 +105,17 @@ def test_atrial_equations_are_those_of_model_md_11_1():
     assert float(a[0]) == pytest.approx(float(a[-1]), rel=1e-12)
     # a longer delay puts the peak in the previous beat: at C - AV_delay mod T
     late = cvsjax.with_values(p, AV_delay=0.35)
-    a_late = np.asarray(heart.atrial_activation(jnp.asarray(taus), late))
+    a_late = np.asarray(atrial_activation(jnp.asarray(taus), late))
     assert taus[np.argmax(a_late)] == pytest.approx(np.mod(c - 0.35, period), abs=taus[1])
-    assert float(heart.atrial_activation(np.mod(c - 0.35, period), late)) == pytest.approx(1.0)
+    assert float(atrial_activation(np.mod(c - 0.35, period), late)) == pytest.approx(1.0)
     assert float(a_late[0]) == pytest.approx(float(a_late[-1]), rel=1e-12)
     # the ventricular driver is periodic with active atria, literal without (section 3)
-    e = np.asarray(heart.driver(jnp.asarray(taus), p))
+    e = np.asarray(heart.driver(jnp.asarray(taus), p, layout_of(p).group.periodic_driver))
     np.testing.assert_allclose(e, _wrapped_gaussian(taus, c, float(p.B), period), rtol=1e-13)
     assert float(e[0]) == pytest.approx(float(e[-1]), rel=1e-12)
-    e_paper = heart.driver(jnp.asarray([0.0, period]), cvsjax.preset("healthy"))
+    paper = cvsjax.preset("healthy")
+    periodic = layout_of(paper).group.periodic_driver
+    e_paper = heart.driver(jnp.asarray([0.0, period]), paper, periodic)
     assert float(e_paper[0]) == pytest.approx(np.exp(-80 * 0.27**2))
     assert float(e_paper[1]) == pytest.approx(np.exp(-80 * 0.73**2))  # jumps at the boundary
     # P_la, P_ra, the venous flows and the valves' drops at random states

@@ -54,7 +54,7 @@ def test_the_a_wave_window_is_the_atrial_pulse():
     centre = float(p.C) - float(p.AV_delay)
     assert (lo, hi) == pytest.approx((centre - 2 * sigma, centre + 2 * sigma))
     # the activation there is at least exp(-2) of its peak, outside below it
-    from cvsjax.model.heart import atrial_activation
+    from cvsjax.model.chambers.active_atria import atrial_activation
 
     assert float(atrial_activation(np.mod(lo + 1e-6, 1.0), p)) >= np.exp(-2.0) - 1e-6
 

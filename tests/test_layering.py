@@ -227,17 +227,19 @@ def test_the_extension_api_is_in_each_modules_all():
     assert not found, "in the extension API (docs/api.md) but not in __all__: " + ", ".join(found)
 
 
-COMPONENT_NAMES = r"""["'](aperture|heaviside|smith)["']"""
+COMPONENT_NAMES = r"""["'](aperture|heaviside|smith|mynard|active)["']"""
 COMPARISON = re.compile(rf"(==|!=)\s*{COMPONENT_NAMES}|{COMPONENT_NAMES}\s*(==|!=)|"
-                        rf"{COMPONENT_NAMES}\s+if\b")  # fmt: skip
-COMPONENT_MODULES = ("cvsjax/model/valves/",)
-"""Where a valve law's name may be compared: its own module (the tests' independent
-reference implementation and the tests themselves name laws as users do)."""
+                        rf"{COMPONENT_NAMES}\s+if\b|\batria\b[\"']?\)?\s*(==|!=)")  # fmt: skip
+COMPONENT_MODULES = ("cvsjax/model/valves/", "cvsjax/model/chambers/")
+"""Where a valve law's or a chamber group's name may be compared: its own module (the tests'
+independent reference implementation and the tests themselves name them as users do)."""
 
 
-def test_valve_laws_are_asked_not_named():
-    """Outside the valve-law modules, no code compares a law's name: it asks the law
-    (`cvsjax.model.valves.law_of(params, valve)` and its facts)."""
+def test_components_are_asked_not_named():
+    """Outside the valve-law and chamber-group modules, no code compares a law's or a
+    group's name (or the `atria` option): it asks the component
+    (`cvsjax.model.valves.law_of(params, valve)`, `cvsjax.model.chambers.chambers_of(params)`
+    and their facts)."""
     hits = []
     for folder in ("cvsjax", "identification", "benchmarks"):
         for path in sorted(glob.glob(os.path.join(ROOT, folder, "**", "*.py"), recursive=True)):
@@ -247,4 +249,4 @@ def test_valve_laws_are_asked_not_named():
             for k, line in enumerate(open(path), 1):
                 if COMPARISON.search(line.split("#")[0]):
                     hits.append(f"{here}:{k}: {line.strip()}")
-    assert not hits, "a valve law compared by name:\n" + "\n".join(hits)
+    assert not hits, "a component compared by name:\n" + "\n".join(hits)

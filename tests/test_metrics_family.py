@@ -19,6 +19,7 @@ import cvsjax
 from cvsjax.analysis import targets
 from cvsjax.cli import main
 from cvsjax.model import metrics as M
+from cvsjax.model.chambers.active_atria import filling_waves
 from cvsjax.model.options import VALVES
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -197,7 +198,7 @@ def _gaussian_waves(separation, e=300.0, a=150.0, width=0.04):
 def test_filling_waves_of_known_shape():
     t, q = _gaussian_waves(0.4)
     window = np.arange(1000)  # the whole synthetic beat: both waves fully inside
-    out, notes = M.filling_waves(t, q, window, e_act_la=0.3)
+    out, notes = filling_waves(t, q, window, e_act_la=0.3)
     assert not notes
     assert out["E_peak"] == pytest.approx(300.0, rel=1e-4)
     assert out["A_peak"] == pytest.approx(150.0, rel=1e-4)
@@ -205,7 +206,7 @@ def test_filling_waves_of_known_shape():
     assert out["t_A_peak"] == pytest.approx(0.6, abs=1e-4)
     assert out["atrial_filling_fraction"] == pytest.approx(1 / 3, rel=1e-6)  # area ratio
     t, q = _gaussian_waves(0.04)  # merged: one hump
-    out, notes = M.filling_waves(t, q, window, e_act_la=0.3)
+    out, notes = filling_waves(t, q, window, e_act_la=0.3)
     assert math.isnan(out["E_over_A"]) and math.isnan(out["atrial_filling_fraction"])
     assert "merge" in notes["E_over_A"]
 

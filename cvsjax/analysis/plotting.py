@@ -9,6 +9,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from ..files import atomic_write
+from ..model.chambers import chambers_of
 from ..model.metrics import event_metrics, has_valve_metrics
 from ..model.options import VALVE_OPTIONS, VALVES
 from ..model.valves import law_of
@@ -352,17 +353,28 @@ def compare_family(sol_ref, sol_new, labels, title=None, note=None):
     return fig
 
 
+GROUP_FIGURES = {
+    "atria.png": lambda sol, prefix, marks: atrial_filling(sol, f"{prefix}atrial filling", marks),
+    "la_pv_loop.png": lambda sol, prefix, marks: la_pv_loop(
+        sol, f"{prefix}LA pressure-volume loop", marks
+    ),
+}
+"""The figures a chamber group may add (`ChamberGroup.figures`), by file name: (solution,
+title prefix, `filling_marks`) -> figure."""
+
+
 def family_figures(sol, out_dir, title="") -> list[str]:
     """Write the figures of the configuration's extensions to `out_dir` and return their
-    file names: with active atria `atria.png` (`atrial_filling`), `la_pv_loop.png`
-    (`la_pv_loop`); with active atria or an aperture aortic, tricuspid or pulmonary valve
+    file names: its chamber group's (`ChamberGroup.figures` of `GROUP_FIGURES`: active
+    atria's `atria.png`, `atrial_filling`, and `la_pv_loop.png`, `la_pv_loop`); with
+    `has_valve_metrics` (active atria, or an aperture aortic, tricuspid or pulmonary valve)
     `valve_areas.png` (`valve_areas`). None for the paper's configurations."""
     p, prefix = sol.params, f"{title}: " if title else ""
     figures = {}
-    if p.atria == "active":
-        marks = filling_marks(sol)
-        figures["atria.png"] = atrial_filling(sol, f"{prefix}atrial filling", marks)
-        figures["la_pv_loop.png"] = la_pv_loop(sol, f"{prefix}LA pressure-volume loop", marks)
+    names = chambers_of(p).figures
+    marks = filling_marks(sol) if names else None
+    for name in names:
+        figures[name] = GROUP_FIGURES[name](sol, prefix, marks)
     if has_valve_metrics(p):
         figures["valve_areas.png"] = valve_areas(sol, f"{prefix}valve areas")
     for name, fig in figures.items():
@@ -375,5 +387,5 @@ __all__ = [
     "pv_loops", "pressures_across_mitral", "mitral_area", "transmitral_flow", "single_pv_loop",
     "paper_figures", "LA_COLOR", "LV_COLOR", "AO_COLOR", "A_WAVE_LEVEL", "FILLING_MARKS",
     "filling_marks", "family_start", "atrial_filling", "la_pv_loop", "valve_areas",
-    "compare_family", "family_figures",
+    "compare_family", "GROUP_FIGURES", "family_figures",
 ]  # fmt: skip

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..files import atomic_write_text
+from ..model.chambers import CHAMBER_GROUP_TYPES
 from .beats import Annotations, load_annotations
 from .data import (
     SCALAR_NAMES,
@@ -52,8 +53,12 @@ BASELINES = ("offset", "drift")
 BASELINE_UNITS = ("mmHg", "ml", "ml/s", "cm/s")
 """Model units of the signals that may have a baseline: pressures (zeroing), volumes
 (conductance's parallel volume), flows and velocities; not areas, area rates or `e`."""
-PATIENT_SCALARS = (*SCALAR_NAMES, "E_over_A", "V_la_max", "V_la_min", "LA_EF")
-"""Names of [patient.scalars]: the sidecar scalars and echo's E/A, LA volumes [ml], LA EF."""
+PATIENT_SCALARS = (
+    *SCALAR_NAMES,
+    *(n for g in CHAMBER_GROUP_TYPES.values() for n in g.echo_scalars),
+)
+"""Names of [patient.scalars]: the sidecar scalars and the chamber groups' echo scalars
+(`ChamberGroup.echo_scalars`: E/A, LA volumes [ml], LA EF)."""
 
 
 @dataclass(frozen=True, eq=False)

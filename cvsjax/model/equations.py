@@ -8,7 +8,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import valves
-from .heart import atrial_activation, atrial_pressure, driver, ventricles
+from .chambers import CHAMBER_GROUP_TYPES, NoAtria
+from .heart import driver, ventricles
 from .layout import BASE_STATES, Layout, layout_of
 from .options import VALVES
 from .smoothing import Smoothing
@@ -19,7 +20,7 @@ are `layout_of(params).names` (active atria and other aperture valves append the
 N_STATES = len(STATE_NAMES)
 IDX = {n: i for i, n in enumerate(STATE_NAMES)}
 """Index of each of the paper's states: the same in every configuration."""
-_PAPER = Layout(False, ("aperture", "heaviside", "heaviside", "heaviside"))
+_PAPER = Layout(NoAtria.name, ("aperture", "heaviside", "heaviside", "heaviside"))
 VOLUME_IDX = _PAPER.volume_idx
 
 
@@ -31,23 +32,22 @@ SIGNAL_UNITS = {
     "Q_mt": "ml/s", "Q_av": "ml/s", "Q_tc": "ml/s", "Q_pv": "ml/s", "Q_sys": "ml/s",
     "Q_pul": "ml/s",
     "A_mt": "cm^2", "dA_mt": "cm^2/s", "v_mt": "cm/s", "e": "-",
-    # active atria (section 11.2)
-    "P_la": "mmHg", "P_ra": "mmHg", "V_la": "ml", "V_ra": "ml", "Q_pula": "ml/s",
-    "Q_vcra": "ml/s", "e_a": "-",
+    # the chamber groups' signals (active atria: section 11.2)
+    **{n: u for group in CHAMBER_GROUP_TYPES.values() for n, u in group.signal_units.items()},
     # the valve laws' own signals (the aperture's on the other valves: section 11.3)
     **{n: u for law in valves.VALVE_MODEL_TYPES.values() for v in VALVES
        for n, u in law.signals(v).items()},
 }  # fmt: skip
 """Every signal of any configuration and its unit."""
-SIGNAL_NAMES = tuple(SIGNAL_UNITS)[: tuple(SIGNAL_UNITS).index("P_la")]
+SIGNAL_NAMES = tuple(SIGNAL_UNITS)[: tuple(SIGNAL_UNITS).index("e") + 1]
 """The signals of the paper's configurations (docs/model.md section 1)."""
-ATRIAL_SIGNALS = ("P_la", "P_ra", "V_la", "V_ra", "Q_pula", "Q_vcra", "e_a")
 
 
 def signal_names(params) -> tuple[str, ...]:
-    """The signals of `params`' configuration: `SIGNAL_NAMES`, then the atria's, then each
-    valve law's own (`ValveLaw.signals`: the other aperture valves' areas)."""
-    extra = ATRIAL_SIGNALS if layout_of(params).atria else ()
+    """The signals of `params`' configuration: `SIGNAL_NAMES`, then its chamber group's
+    (`ChamberGroup.signal_units`), then each valve law's own (`ValveLaw.signals`: the other
+    aperture valves' areas)."""
+    extra = tuple(layout_of(params).group.signal_units)
     own = (n for v in VALVES for n in valves.law_of(params, v).signals(v))
     return SIGNAL_NAMES + extra + tuple(dict.fromkeys(n for n in own if n not in SIGNAL_NAMES))
 
@@ -56,7 +56,7 @@ def signals(tau, y: Float[Array, "... n"], params) -> dict[str, Float[Array, "..
     """Every signal of docs/model.md sections 1 and 11 at beat time `tau` [s] and state `y`."""
     lay = layout_of(params)
     s = {n: y[..., i] for n, i in lay.idx.items()}
-    e = driver(tau, params)
+    e = driver(tau, params, lay.group.periodic_driver)
     p_lv, p_rv, v_spt, p_peri = ventricles(s["V_lv"], s["V_rv"], e, params)
     p_ao = params.E_ao * s["V_ao"]
     p_vc = params.E_vc * s["V_vc"]
@@ -65,19 +65,13 @@ def signals(tau, y: Float[Array, "... n"], params) -> dict[str, Float[Array, "..
     s.update(
         e=e, P_lv=p_lv, P_rv=p_rv, V_spt=v_spt, P_peri=p_peri, P_ao=p_ao, P_vc=p_vc,
         P_pa=p_pa, P_pu=p_pu,
-        Q_sys=(p_ao - p_vc) / params.R_sys, Q_pul=(p_pa - p_pu) / params.R_pul,
     )  # fmt: skip
+    s.update(lay.group.signals(tau, s, params))
+    for r in lay.resistances:
+        s[r.name] = (s[f"P_{r.up}"] - s[f"P_{r.down}"]) / getattr(params, r.resistance)
     for v in VALVES:
         s.update(valves.law_of(params, v).derived_signals(v, s, params))
     s["v_mt"] = s["Q_mt"] / valves.regularised_area(s["A_mt"], params)
-    if lay.atria:
-        e_a = atrial_activation(tau, params)
-        p_la = atrial_pressure(s["V_la"], e_a, params, "la")
-        p_ra = atrial_pressure(s["V_ra"], e_a, params, "ra")
-        s.update(
-            e_a=e_a, P_la=p_la, P_ra=p_ra, Q_pula=(p_pu - p_la) / params.R_pula,
-            Q_vcra=(p_vc - p_ra) / params.R_vcra,
-        )  # fmt: skip
     return s
 
 
@@ -168,6 +162,6 @@ def apply_switches(y, modes, switch, params):
 
 __all__ = [
     "STATE_NAMES", "N_STATES", "IDX", "VOLUME_IDX", "SIGNAL_UNITS", "SIGNAL_NAMES",
-    "ATRIAL_SIGNALS", "signal_names", "signals", "signals_on_grid", "pressure_drops",
+    "signal_names", "signals", "signals_on_grid", "pressure_drops",
     "vector_field", "modes_from_state", "event_conditions", "apply_switches",
 ]  # fmt: skip

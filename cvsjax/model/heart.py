@@ -1,4 +1,4 @@
-"""Drivers, ventricular free walls, septum, pericardium, atria (docs/model.md 3-4, 11.2)."""
+"""The ventricular driver, free walls, septum and pericardium (docs/model.md sections 3-4)."""
 
 from __future__ import annotations
 
@@ -23,29 +23,18 @@ def wrapped_distance(tau, centre, period):
     return jnp.mod(tau - centre + 0.5 * period, period) - 0.5 * period
 
 
-def driver(tau, params):
+def driver(tau, params, periodic=False):
     """Activation e = exp(-B (tau - C)^2) at time `tau` within the beat [s], 0 <= tau < T;
-    with active atria periodic, exp(-B d^2) with d the wrapped distance (section 11.2)."""
-    if params.atria == "active":
+    `periodic` (a chamber group's `periodic_driver`: active atria, section 11.2):
+    exp(-B d^2) with d the wrapped distance."""
+    if periodic:
         return jnp.exp(-params.B * wrapped_distance(tau, params.C, params.period) ** 2)
     return jnp.exp(-params.B * (tau - params.C) ** 2)
 
 
-def atrial_activation(tau, params):
-    """Atrial activation a = exp(-B_a d^2), d the wrapped distance from C - AV_delay [-]."""
-    centre = params.C - params.AV_delay
-    return jnp.exp(-params.B_a * wrapped_distance(tau, centre, params.period) ** 2)
-
-
-def atrial_pressure(volume, a, params, atrium):
-    """P = (E_pass + E_act a) (V - V0) + P_th [mmHg] of atrium la or ra (section 11.2)."""
-    g = lambda n: getattr(params, f"{n}_{atrium}")  # noqa: E731
-    return (g("E_pass") + g("E_act") * a) * (volume - g("V0")) + params.P_th
-
-
-def driver_mod(t, params):
+def driver_mod(t, params, periodic=False):
     """Activation at absolute time `t` [s]: the driver of `t mod T`."""
-    return driver(jnp.mod(t, params.period), params)
+    return driver(jnp.mod(t, params.period), params, periodic)
 
 
 def _wall(params, wall):
@@ -121,6 +110,6 @@ def ventricles(v_lv, v_rv, e, params):
 
 __all__ = [
     "SEPTUM_MAX_ITER", "SEPTUM_TOL", "MAX_EXPONENT", "wrapped_distance", "driver",
-    "atrial_activation", "atrial_pressure", "driver_mod", "wall_pressure", "wall_stiffness",
+    "driver_mod", "wall_pressure", "wall_stiffness",
     "septum_volume", "ventricles",
 ]  # fmt: skip

@@ -3,9 +3,10 @@ order, which are volumes, the volume constraint's reduced coordinates and the Ja
 sparsity pattern, all derived from the options (docs/model.md sections 2 and 11).
 
 The paper's configurations (atria "none", Smith's law on av, tc, pv) have the 12 states
-of section 2 in that order; active atria append V_la, V_ra, and an aperture valve v other
-than the mitral appends A_v, dA_v (its valve model's `extra_states`). A new chamber type
-adds its chambers and connections in `connections`; a new valve model registers in
+of section 2 in that order; a chamber group appends its chambers' volumes (active atria:
+V_la, V_ra), and an aperture valve v other than the mitral appends A_v, dA_v (its valve
+model's `extra_states`). A new chamber group registers in
+`cvsjax.model.chambers.CHAMBER_GROUP_TYPES`, a new valve model in
 `cvsjax.model.valves.VALVE_MODEL_TYPES`: the layout follows.
 """
 
@@ -19,6 +20,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from .chambers import CHAMBER_GROUP_TYPES, ChamberGroup, Resistance, chambers_of
 from .options import VALVES
 
 BASE_STATES = (
@@ -30,7 +32,6 @@ every configuration (0 and unused for a Heaviside mitral valve)."""
 CARRIED_MITRAL_LAW = "aperture"
 """The law whose states (A_mt, dA_mt) and Jacobian rows the mitral has in every
 configuration (the paper's layout)."""
-ATRIAL_STATES = ("V_la", "V_ra")
 ELIMINATED = "V_pu"
 """The volume the constraint eliminates: V_pu = V_total - the other volumes."""
 
@@ -45,49 +46,72 @@ class Connection(NamedTuple):
     valve: str | None = None
 
 
-def connections(atria: bool) -> tuple[Connection, ...]:
-    """The closed loop's connections, in the order of the circulation."""
-    left, right = ("la", "ra") if atria else ("pu", "vc")
+LOOP_CHAMBERS = ("pu", "lv", "ao", "vc", "rv", "pa")
+"""The six chambers of section 2, each with a volume state V_c."""
+LOOP_RESISTANCES = (
+    Resistance("Q_sys", "ao", "vc", "R_sys"),
+    Resistance("Q_pul", "pa", "pu", "R_pul"),
+)
+"""The paper's ungated connections: the systemic and pulmonary resistances."""
+
+
+def connections(group: type[ChamberGroup]) -> tuple[Connection, ...]:
+    """The closed loop's connections with chamber group `group`, in the order of the
+    circulation, then the group's resistances."""
+    sys, pul = LOOP_RESISTANCES
     loop = [
-        Connection("Q_mt", left, "lv", "mt"),
+        Connection("Q_mt", group.feeds["mt"], "lv", "mt"),
         Connection("Q_av", "lv", "ao", "av"),
-        Connection("Q_sys", "ao", "vc"),
-        Connection("Q_tc", right, "rv", "tc"),
+        Connection(sys.name, sys.up, sys.down),
+        Connection("Q_tc", group.feeds["tc"], "rv", "tc"),
         Connection("Q_pv", "rv", "pa", "pv"),
-        Connection("Q_pul", "pa", "pu"),
+        Connection(pul.name, pul.up, pul.down),
     ]
-    if atria:
-        loop += [Connection("Q_pula", "pu", "la"), Connection("Q_vcra", "vc", "ra")]
-    return tuple(loop)
+    return tuple(loop + [Connection(r.name, r.up, r.down) for r in group.resistances])
 
 
 PRESSURE_DEPENDS = {
-    "pu": ("V_pu",), "la": ("t", "V_la"), "lv": ("t", "V_lv", "V_rv"),
-    "rv": ("t", "V_lv", "V_rv"), "ao": ("V_ao",), "vc": ("V_vc",), "ra": ("t", "V_ra"),
-    "pa": ("V_pa",),
+    "pu": ("V_pu",), "lv": ("t", "V_lv", "V_rv"), "rv": ("t", "V_lv", "V_rv"),
+    "ao": ("V_ao",), "vc": ("V_vc",), "pa": ("V_pa",),
 }  # fmt: skip
-"""What each chamber's pressure depends on (time through a driver; both ventricles
-through the septum and pericardium)."""
+"""What each of the loop's chamber pressures depends on (time through the driver; both
+ventricles through the septum and pericardium); a group's: its `pressure_depends`."""
 
 
 @dataclasses.dataclass(frozen=True)
 class Layout:
     """The states of one configuration (hashable: a static argument of compiled code).
 
-    **Fields:** `atria`: active atria; `models`: the valve model of each valve of `VALVES`.
+    **Fields:** `chamber_group`: the chamber group's name (the `atria` option); `models`:
+    the valve model of each valve of `VALVES`.
     """
 
-    atria: bool
+    chamber_group: str
     models: tuple[str, ...]
+
+    @property
+    def group(self) -> type[ChamberGroup]:
+        """The `ChamberGroup`."""
+        return CHAMBER_GROUP_TYPES[self.chamber_group]
 
     @cached_property
     def connections(self) -> tuple[Connection, ...]:
-        return connections(self.atria)
+        return connections(self.group)
+
+    @cached_property
+    def resistances(self) -> tuple[Resistance, ...]:
+        """The ungated connections: the loop's, then the chamber group's."""
+        return LOOP_RESISTANCES + self.group.resistances
 
     @cached_property
     def chambers(self) -> tuple[str, ...]:
-        """Chambers with a volume state: the six of section 2, then the atria."""
-        return ("pu", "lv", "ao", "vc", "rv", "pa") + (("la", "ra") if self.atria else ())
+        """Chambers with a volume state: the six of section 2, then the group's."""
+        return LOOP_CHAMBERS + self.group.chambers
+
+    @cached_property
+    def pressure_depends(self) -> dict[str, tuple[str, ...]]:
+        """What each chamber's pressure depends on (t and states)."""
+        return {**PRESSURE_DEPENDS, **self.group.pressure_depends}
 
     @cached_property
     def valve_connection(self) -> dict[str, Connection]:
@@ -100,7 +124,7 @@ class Layout:
 
         extra = [n for v, m in zip(VALVES, self.models)
                  for n in VALVE_MODEL_TYPES[m].extra_states(v) if n not in BASE_STATES]  # fmt: skip
-        return BASE_STATES + (ATRIAL_STATES if self.atria else ()) + tuple(extra)
+        return BASE_STATES + tuple(f"V_{c}" for c in self.group.chambers) + tuple(extra)
 
     @property
     def n(self) -> int:
@@ -173,7 +197,7 @@ class Layout:
         from .valves import VALVE_MODEL_TYPES
 
         def of(*chambers):
-            return [d for c in chambers for d in PRESSURE_DEPENDS[c]]
+            return [d for c in chambers for d in self.pressure_depends[c]]
 
         flow = {c.name: [c.name] if c.valve else of(c.up, c.down) for c in self.connections}
         rows: dict[str, list[str]] = {}
@@ -198,13 +222,13 @@ class Layout:
 
 
 @functools.cache
-def _layout(atria: bool, models: tuple[str, ...]) -> Layout:
-    return Layout(atria, models)
+def _layout(chamber_group: str, models: tuple[str, ...]) -> Layout:
+    return Layout(chamber_group, models)
 
 
 def layout_of(params) -> Layout:
     """The `Layout` of a `Parameters` tree's options (cached: one object per configuration)."""
-    return _layout(params.atria == "active", tuple(params.valve_model(v) for v in VALVES))
+    return _layout(chambers_of(params).name, tuple(params.valve_model(v) for v in VALVES))
 
 
 __all__ = [
@@ -213,6 +237,8 @@ __all__ = [
     "layout_of",
     "connections",
     "BASE_STATES",
-    "ATRIAL_STATES",
+    "LOOP_CHAMBERS",
+    "LOOP_RESISTANCES",
+    "PRESSURE_DEPENDS",
     "ELIMINATED",
 ]

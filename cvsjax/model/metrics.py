@@ -5,8 +5,10 @@ units exact.
 differentiable; `event_metrics` (valve timings, EDP, PV corners, the E and A waves, the
 left atrium's a and v waves) locates events on the sampled beat with sub-sample
 interpolation, in numpy. The metrics follow the configuration (`metric_names`): the paper's
-configurations have `METRIC_NAMES`; active atria add `ATRIAL_METRICS`; active atria or an
-aperture valve other than the mitral add `VALVE_METRICS` (four per valve).
+configurations have `METRIC_NAMES`; a chamber group adds its own (`ChamberGroup.metric_units`:
+active atria's E and A waves, LA pressures and volumes); a chamber group with
+`valve_metrics` (active atria) or an aperture valve other than the mitral adds
+`VALVE_METRICS` (four per valve).
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from .chambers import CHAMBER_GROUP_TYPES, chambers_of
+from .curves import parabola_vertex, trapezoid
 from .equations import SIGNAL_UNITS
 from .layout import layout_of
 from .options import VALVES
@@ -26,23 +30,17 @@ _PAPER_UNITS = {
     "Q_mt_peak": "ml/s", "t_Q_mt_peak": "s", "t_mv_open": "s", "t_A_max": "s",
     "t_mv_close": "s", "pv_corners": "ml, mmHg",
 }  # fmt: skip
-_ATRIAL_UNITS = {
-    "E_peak": "ml/s", "A_peak": "ml/s", "E_over_A": "-", "atrial_filling_fraction": "-",
-    "P_la_mean": "mmHg", "P_la_a": "mmHg", "P_la_v": "mmHg",
-    "pulmonary_vein_reversal_volume": "ml", "V_la_max": "ml", "V_la_min": "ml", "LA_EF": "-",
-}  # fmt: skip
+_GROUP_UNITS = {n: u for g in CHAMBER_GROUP_TYPES.values() for n, u in g.metric_units.items()}
 _VALVE_UNITS = {
     name: unit
     for v in VALVES
     for name, unit in ((f"t_{v}_open", "s"), (f"t_{v}_close", "s"),
                        (f"regurgitant_volume_{v}", "ml"), (f"regurgitant_fraction_{v}", "-"))
 }  # fmt: skip
-METRIC_UNITS = {**_PAPER_UNITS, **_ATRIAL_UNITS, **_VALVE_UNITS}
+METRIC_UNITS = {**_PAPER_UNITS, **_GROUP_UNITS, **_VALVE_UNITS}
 """Every metric of any configuration and its unit."""
 METRIC_NAMES = tuple(_PAPER_UNITS)
 """The metrics of the paper's configurations (docs/model.md section 10)."""
-ATRIAL_METRICS = tuple(_ATRIAL_UNITS)
-"""The metrics active atria add (section 11.3)."""
 VALVE_METRICS = tuple(_VALVE_UNITS)
 """The per-valve metrics (section 11.3) of a configuration with atria or another aperture."""
 PV_EVENTS = ("mv_close", "av_open", "av_close", "mv_open")
@@ -52,34 +50,29 @@ WAVEFORM_METRICS = ("EDV", "ESV", "SV", "EF", "SV_forward", "CO", "regurgitant_v
 """The metrics of `waveform_metrics` of the paper's configurations: extrema and integrals,
 always defined and differentiable (valve timings and EDP are located events: NaN where one
 is missing). `waveform_metric_names` gives any configuration's."""
-ATRIAL_WAVEFORM_METRICS = ("P_la_mean", "pulmonary_vein_reversal_volume", "V_la_max",
-                           "V_la_min", "LA_EF")  # fmt: skip
 VALVE_WAVEFORM_METRICS = tuple(n for n in VALVE_METRICS if n.startswith("regurgitant"))
 
 
 def has_valve_metrics(params) -> bool:
-    """Whether the configuration has the valve metrics and the valve-area figure: active
-    atria, or a moving area on a valve other than the mitral."""
-    return params.atria == "active" or any(law_of(params, v).moving_area for v in VALVES[1:])
+    """Whether the configuration has the valve metrics and the valve-area figure: a chamber
+    group with `valve_metrics` (active atria), or a moving area on a valve other than the
+    mitral."""
+    moving = any(law_of(params, v).moving_area for v in VALVES[1:])
+    return chambers_of(params).valve_metrics or moving
 
 
 def metric_names(params) -> tuple[str, ...]:
-    """The metrics of `params`' configuration, in order: `METRIC_NAMES`, then
-    `ATRIAL_METRICS` with active atria, then `VALVE_METRICS` with active atria or an
-    aperture law on the aortic, tricuspid or pulmonary valve."""
-    atria = ATRIAL_METRICS if params.atria == "active" else ()
-    return METRIC_NAMES + atria + (VALVE_METRICS if has_valve_metrics(params) else ())
+    """The metrics of `params`' configuration, in order: `METRIC_NAMES`, then its chamber
+    group's (`ChamberGroup.metric_units`), then `VALVE_METRICS` if `has_valve_metrics`."""
+    group = tuple(chambers_of(params).metric_units)
+    return METRIC_NAMES + group + (VALVE_METRICS if has_valve_metrics(params) else ())
 
 
 def waveform_metric_names(params) -> tuple[str, ...]:
     """The differentiable metrics (`waveform_metrics`) of `params`' configuration."""
-    atria = ATRIAL_WAVEFORM_METRICS if params.atria == "active" else ()
+    group = chambers_of(params).waveform_metric_names
     valves = VALVE_WAVEFORM_METRICS if has_valve_metrics(params) else ()
-    return WAVEFORM_METRICS + atria + valves
-
-
-def _trapezoid(t, f):
-    return jnp.sum(0.5 * (f[1:] + f[:-1]) * (t[1:] - t[:-1]))
+    return WAVEFORM_METRICS + group + valves
 
 
 def _backflow(traces, params, valve):
@@ -96,17 +89,18 @@ def waveform_metrics(t, traces, params):
 
     Differentiable (jax.numpy). The paper's: EDV, ESV, SV, EF, SV_forward, CO,
     regurgitant_volume, regurgitant_fraction (the mitral's), P_ao_sys, P_ao_dia, P_lv_max,
-    Q_mt_peak. Active atria add P_la_mean (absolute), pulmonary_vein_reversal_volume
-    (integral of max(-Q_pula, 0)), V_la_max, V_la_min, LA_EF; active atria or another
-    aperture valve add regurgitant_volume_v and regurgitant_fraction_v of each valve: the
-    mitral's are section 10's; the others' are backflow over forward volume through the
-    valve (integral of max(-Q_v, 0) / integral of max(Q_v, 0): the clinical fraction of
-    aortic regurgitation); 0 for a Smith valve, which has no backflow.
+    Q_mt_peak. A chamber group adds its own (`ChamberGroup.waveform_metrics`: active
+    atria's P_la_mean, pulmonary_vein_reversal_volume, V_la_max, V_la_min, LA_EF); with
+    `has_valve_metrics`, the configuration adds regurgitant_volume_v and
+    regurgitant_fraction_v of each valve: the mitral's are section 10's; the others' are
+    backflow over forward volume through the valve (integral of max(-Q_v, 0) / integral
+    of max(Q_v, 0): the clinical fraction of aortic regurgitation); 0 for a Smith valve,
+    which has no backflow.
     """
     v_lv = traces["V_lv"]
     edv, esv = jnp.max(v_lv), jnp.min(v_lv)
-    sv_forward = _trapezoid(t, jnp.maximum(traces["Q_av"], 0.0))
-    regurgitant = _trapezoid(t, _backflow(traces, params, "mt"))
+    sv_forward = trapezoid(t, jnp.maximum(traces["Q_av"], 0.0))
+    regurgitant = trapezoid(t, _backflow(traces, params, "mt"))
     out = {
         "EDV": edv,
         "ESV": esv,
@@ -121,19 +115,13 @@ def waveform_metrics(t, traces, params):
         "P_lv_max": jnp.max(traces["P_lv"]),
         "Q_mt_peak": jnp.max(traces["Q_mt"]),
     }
-    if params.atria == "active":
-        v_max, v_min = jnp.max(traces["V_la"]), jnp.min(traces["V_la"])
-        out.update(
-            P_la_mean=_trapezoid(t, traces["P_la"]) / (t[-1] - t[0]),
-            pulmonary_vein_reversal_volume=_trapezoid(t, jnp.maximum(-traces["Q_pula"], 0.0)),
-            V_la_max=v_max, V_la_min=v_min, LA_EF=(v_max - v_min) / v_max,
-        )  # fmt: skip
+    out.update(chambers_of(params).waveform_metrics(t, traces, params, trapezoid))
     if has_valve_metrics(params):
         out.update(regurgitant_volume_mt=regurgitant,
                    regurgitant_fraction_mt=out["regurgitant_fraction"])  # fmt: skip
         for v in VALVES[1:]:
-            back = _trapezoid(t, _backflow(traces, params, v))
-            forward = _trapezoid(t, jnp.maximum(traces[f"Q_{v}"], 0.0))
+            back = trapezoid(t, _backflow(traces, params, v))
+            forward = trapezoid(t, jnp.maximum(traces[f"Q_{v}"], 0.0))
             out[f"regurgitant_volume_{v}"] = back
             out[f"regurgitant_fraction_{v}"] = back / forward
     return {k: out[k] for k in waveform_metric_names(params)}
@@ -213,18 +201,11 @@ def _valve_events(t, closed, distance, dp, period):
     return float(np.mod(t_close, period)), float(np.mod(t_open, period))
 
 
-def _vertex(fm, f0, fp):
-    """(shift in samples, value) of the parabola through three samples around a maximum."""
-    denom = fm - 2 * f0 + fp
-    shift = float(np.clip(0.5 * (fm - fp) / denom, -0.5, 0.5)) if denom < 0 else 0.0
-    return shift, float(f0 - 0.25 * (fm - fp) * shift)
-
-
 def _peak_time(t, f):
     """Time of the maximum of f, refined by a parabola through the three top samples."""
     k = int(np.argmax(f))
     n = len(f)
-    shift, _ = _vertex(f[(k - 1) % n], f[k], f[(k + 1) % n])
+    shift, _ = parabola_vertex(f[(k - 1) % n], f[k], f[(k + 1) % n])
     return float(t[k] + shift * (t[1] - t[0]))
 
 
@@ -269,80 +250,15 @@ def event_signals(params) -> tuple[str, ...]:
         c = lay.valve_connection[v]
         names += [f"P_{c.up}", f"P_{c.down}", f"Q_{v}"]
         names += list(law_of(params, v).metric_signals(v))
-    names += ["P_la"] if lay.atria else []
+    names += list(lay.group.event_signals)
     return tuple(dict.fromkeys(names))
-
-
-MERGE_DIP = 0.10
-"""The E and A waves are told apart when the flow between them dips at least 10 % below
-the smaller peak; a shallower dip is one merged wave."""
-PEAK_FLOOR = 0.05
-"""A local maximum of the forward mitral flow below 5 % of the filling window's maximum
-is no wave (a ripple at the valve's closure)."""
-
-
-def filling_waves(t, q_mt, window, e_act_la) -> tuple[dict, dict]:
-    """The E and A waves of the mitral flow `q_mt` [ml/s] on samples `t` [s] (one beat,
-    uniform) in its filling window (`window`: sample indices from mitral opening to the
-    next closure, cyclic: the A wave crosses tau = 0).
-
-    Returns (values, notes): E_peak, A_peak [ml/s] (first and last local maximum of the
-    forward flow, parabola-refined), their times t_E_peak, t_A_peak [s, mod T], E_over_A,
-    atrial_filling_fraction (forward volume after the E-A trough / all forward volume of
-    the window); NaN with a reason in `notes` when the waves merge (one peak, or a dip of
-    less than `MERGE_DIP`). Without atrial contraction (`e_act_la` = 0) there is no A
-    wave: A_peak and E_over_A NaN, atrial_filling_fraction 0.
-    """
-    nan = float("nan")
-    names = ("E_peak", "A_peak", "t_E_peak", "t_A_peak", "E_over_A", "atrial_filling_fraction")
-    out = dict.fromkeys(names, nan)
-    if window is None:
-        return out, dict.fromkeys(names, "the mitral valve does not open and close in the beat")
-    dt = t[1] - t[0]
-    period = len(t) * dt
-    w = q_mt[window]
-    forward = np.maximum(w, 0.0)
-    inner = (w[1:-1] > w[:-2]) & (w[1:-1] >= w[2:]) & (w[1:-1] > PEAK_FLOOR * w.max())
-    peaks = np.flatnonzero(inner) + 1
-
-    def peak(k):
-        shift, value = _vertex(w[k - 1], w[k], w[k + 1])
-        return value, float(np.mod(t[window[k]] + shift * dt, period))
-
-    if len(peaks):
-        out["E_peak"], out["t_E_peak"] = peak(peaks[0])
-    if e_act_la == 0:
-        out["atrial_filling_fraction"] = 0.0
-        why = "no atrial contraction (E_act_la = 0): no A wave"
-        return out, {"A_peak": why, "t_A_peak": why, "E_over_A": why}
-    trough = peaks[0] + int(np.argmin(w[peaks[0] : peaks[-1] + 1])) if len(peaks) else 0
-    if len(peaks) < 2 or w[trough] > (1.0 - MERGE_DIP) * min(w[peaks[0]], w[peaks[-1]]):
-        out["E_peak"] = out["t_E_peak"] = nan
-        why = "the E and A waves merge (no dip between them)"
-        return out, {k: why for k in names}
-    out["A_peak"], out["t_A_peak"] = peak(peaks[-1])
-    out["E_over_A"] = out["E_peak"] / out["A_peak"]
-    out["atrial_filling_fraction"] = float(
-        np.trapezoid(forward[trough:], dx=dt) / np.trapezoid(forward, dx=dt)
-    )
-    return out, {}
-
-
-def _atrial_waves(t, tr, params, closed_mt):
-    """P_la_a: peak P_la within +-2 sigma of the atrial pulse (sigma = 1/sqrt(2 B_a));
-    P_la_v: peak P_la while the mitral valve is closed [mmHg]."""
-    period = float(params.period)
-    centre = float(params.C) - float(params.AV_delay)
-    d = np.mod(t - centre + 0.5 * period, period) - 0.5 * period
-    a_wave = np.abs(d) <= 2.0 / np.sqrt(2.0 * float(params.B_a))
-    p_la = tr["P_la"]
-    return float(p_la[a_wave].max()), float(p_la[closed_mt].max()) if closed_mt.any() else np.nan
 
 
 def event_metrics(t, traces, params, valve_law="exact", smoothing=None):
     """The located metrics of a beat: valve timings [s, mod T], EDP [mmHg] and PV corners
-    (V_lv [ml], P_lv [mmHg]); with active atria the E and A waves (`filling_waves`) and
-    P_la_a, P_la_v [mmHg]; with per-valve metrics t_v_open, t_v_close of each valve.
+    (V_lv [ml], P_lv [mmHg]); a chamber group's (`ChamberGroup.event_metrics`: active
+    atria's E and A waves and P_la_a, P_la_v [mmHg]); with per-valve metrics t_v_open,
+    t_v_close of each valve.
 
     `traces` needs `event_signals(params)`. Besides the metrics it returns t_av_open,
     t_av_close (always), t_E_peak, t_A_peak (atria) and `notes`: metric -> why it is NaN.
@@ -377,14 +293,10 @@ def event_metrics(t, traces, params, valve_law="exact", smoothing=None):
     if has_valve_metrics(params):
         for v, (close, open_) in times.items():
             out[f"t_{v}_open"], out[f"t_{v}_close"] = open_, close
-    if params.atria == "active":
-        window = _open_window(closed["mt"])
-        waves, notes = filling_waves(t, tr["Q_mt"], window, float(params.E_act_la))
-        out.update(waves)
-        closed_stretch = closed["mt"] if window is None else np.ones(len(t), bool)
-        if window is not None:
-            closed_stretch[window] = False
-        out["P_la_a"], out["P_la_v"] = _atrial_waves(t, tr, params, closed_stretch)
+    group, notes = chambers_of(params).event_metrics(
+        t, tr, params, _open_window(closed["mt"]), closed["mt"]
+    )
+    out.update(group)
     out["notes"] = notes
     return out
 
@@ -552,10 +464,10 @@ def metrics(solution) -> dict:
 
 
 __all__ = [
-    "METRIC_UNITS", "METRIC_NAMES", "ATRIAL_METRICS", "VALVE_METRICS", "PV_EVENTS",
-    "WAVEFORM_METRICS", "ATRIAL_WAVEFORM_METRICS", "VALVE_WAVEFORM_METRICS",
+    "METRIC_UNITS", "METRIC_NAMES", "VALVE_METRICS", "PV_EVENTS",
+    "WAVEFORM_METRICS", "VALVE_WAVEFORM_METRICS",
     "has_valve_metrics", "metric_names", "waveform_metric_names", "waveform_metrics",
-    "beat_metrics", "event_signals", "MERGE_DIP", "PEAK_FLOOR", "filling_waves",
+    "beat_metrics", "event_signals",
     "event_metrics", "KINETICS_FRACTION", "aperture_kinetics", "physical_signals", "extremes",
     "AMAX_SLACK", "physical", "nonphysical_detail", "TracedMetrics", "Metrics", "metrics",
 ]  # fmt: skip

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 VALVE_MODEL_ALIASES = {"smith": "heaviside"}
 """Other names of valve laws (the laws themselves: `cvsjax.model.valves.VALVE_MODEL_TYPES`)."""
-ATRIA = ("none", "active")
 RL_FORMS = ("scaled", "poiseuille")
 APERTURE_STOPS = ("none", "amax")
 """An aperture's travel: unbounded (the paper's), or stopped at Amax (docs/model.md 11.5)."""
@@ -15,11 +14,11 @@ VALVES = ("mt", "av", "tc", "pv")
 """The four valves, in the order of the exact law's modes and events."""
 VALVE_OPTIONS = {"mt": "mitral", "av": "aortic", "tc": "tricuspid", "pv": "pulmonary"}
 """The option that sets each valve's model."""
-OTHER_OPTIONS: dict[str, tuple[str, ...]] = {
-    "atria": ATRIA, "rl_form": RL_FORMS, "aperture_stop": APERTURE_STOPS,
-}  # fmt: skip
-"""The options other than a valve's law -> their values (all options: `cvsjax.model.parameters.
-OPTIONS`)."""
+CHAMBER_OPTION = "atria"
+"""The option that selects the chamber group (`cvsjax.model.chambers.CHAMBER_GROUP_TYPES`)."""
+OTHER_OPTIONS: dict[str, tuple[str, ...]] = {"rl_form": RL_FORMS, "aperture_stop": APERTURE_STOPS}
+"""The options other than a valve's law and the chamber group -> their values (all options:
+`cvsjax.model.parameters.OPTIONS`)."""
 APERTURE_PARAMETERS = ("Ks", "omega", "D", "Amax", "dc")
 
 
@@ -30,6 +29,6 @@ def valve_parameter(name: str, valve: str) -> str:
 
 
 __all__ = [
-    "VALVE_MODEL_ALIASES", "ATRIA", "RL_FORMS", "APERTURE_STOPS", "VALVES", "VALVE_OPTIONS",
-    "OTHER_OPTIONS", "APERTURE_PARAMETERS", "valve_parameter",
+    "VALVE_MODEL_ALIASES", "CHAMBER_OPTION", "RL_FORMS", "APERTURE_STOPS", "VALVES",
+    "VALVE_OPTIONS", "OTHER_OPTIONS", "APERTURE_PARAMETERS", "valve_parameter",
 ]  # fmt: skip

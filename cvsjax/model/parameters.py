@@ -29,10 +29,11 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..files import atomic_write_text
+from .chambers import CHAMBER_GROUP_TYPES
 from .options import (  # re-exported: the options belong to the parameters
     APERTURE_PARAMETERS,
     APERTURE_STOPS,
-    ATRIA,
+    CHAMBER_OPTION,
     OTHER_OPTIONS,
     RL_FORMS,
     VALVE_MODEL_ALIASES,
@@ -46,8 +47,11 @@ from .valves.mynard import DYN_PER_CM2_PER_MMHG
 VALVE_MODELS = tuple(VALVE_MODEL_TYPES)
 """Valve laws (the registered `cvsjax.model.valves.ValveLaw`s): "heaviside", Smith's "open on
 pressure, close on flow" law; "aperture", Paeme's."""
+CHAMBER_GROUPS = tuple(CHAMBER_GROUP_TYPES)
+"""Chamber groups (the registered `cvsjax.model.chambers.ChamberGroup`s): "none", "active"."""
 OPTIONS: dict[str, tuple[str, ...]] = {
-    **{VALVE_OPTIONS[v]: VALVE_MODELS for v in VALVES}, **OTHER_OPTIONS,
+    **{VALVE_OPTIONS[v]: VALVE_MODELS for v in VALVES}, CHAMBER_OPTION: CHAMBER_GROUPS,
+    **OTHER_OPTIONS,
 }  # fmt: skip
 """Options (static fields, strings) -> their values; set like parameters (`with_values`,
 `--set atria=active`, JSON files, sweep configs)."""
@@ -66,19 +70,6 @@ def _walls():
         rows[f"V0_{w}"] = ("ml", *_ANY, f"EDPVR volume at zero pressure, {what}")
         rows[f"lambda_{w}"] = ("1/ml", *_POS, f"EDPVR stiffness, {what}")
         rows[f"P0_{w}"] = ("mmHg", *_POS, f"EDPVR pressure scale, {what}")
-    return rows
-
-
-def _atria():
-    rows = {}
-    for c, what in (("la", "left atrium"), ("ra", "right atrium")):
-        rows[f"E_act_{c}"] = ("mmHg/ml", *_NONNEG, f"active elastance, {what} (0: no contraction)")
-        rows[f"E_pass_{c}"] = ("mmHg/ml", *_POS, f"passive elastance, {what}")
-        rows[f"V0_{c}"] = ("ml", *_ANY, f"volume at zero transmural pressure, {what}")
-    rows["B_a"] = ("s^-2", *_POS, "atrial activation width")
-    rows["AV_delay"] = ("s", *_ANY, "atrio-ventricular delay (atrial peak before the ventricular)")
-    rows["R_pula"] = ("mmHg s/ml", *_POS, "pulmonary vein - left atrium resistance")
-    rows["R_vcra"] = ("mmHg s/ml", *_POS, "vena cava - right atrium resistance")
     return rows
 
 
@@ -117,7 +108,7 @@ FIELDS: dict[str, tuple[str, float, bool, str]] = {
     "mu": ("Pa s", *_POS, "blood viscosity (poiseuille form)"),
     "rho": ("kg/m^3", *_POS, "blood density (poiseuille form)"),
     "l_mt": ("m", *_POS, "blood column length (poiseuille form)"),
-    **_atria(),
+    **{n: row for g in CHAMBER_GROUP_TYPES.values() for n, row in g.parameter_rows().items()},
     **_law_rows(VALVES[1:]),
 }
 NAMES: tuple[str, ...] = tuple(FIELDS)
@@ -311,17 +302,8 @@ _HEALTHY = {
     "mu": 0.004,
     "rho": 1060.0,
     "l_mt": 0.01,
-    # active atria (docs/model.md section 11.2; unused while atria = "none")
-    "E_act_la": 0.29,
-    "E_pass_la": 0.12,
-    "V0_la": 4.0,
-    "E_act_ra": 0.06,
-    "E_pass_ra": 0.07,
-    "V0_ra": 4.0,
-    "B_a": 290.0,
-    "AV_delay": 0.25,
-    "R_pula": 0.024,
-    "R_vcra": 0.01,
+    # every chamber group's parameters (unused where the configuration has another group)
+    **{n: x for g in CHAMBER_GROUP_TYPES.values() for n, x in g.defaults().items()},
     # every valve law's parameters of every valve (unused where the valve has another law;
     # the mitral aperture's are the paper's, section 8): `ValveLaw.defaults`
     **{
@@ -373,22 +355,19 @@ def preset(name: str) -> Parameters:
     return Parameters.from_dict(_PRESETS[name])
 
 
-_ATRIAL_START = {"V_la": ("V_pu", 40.0), "V_ra": ("V_vc", 40.0)}
-"""Start volumes of the atria [ml at 1500 ml], taken from the veins that feed them."""
-
-
 def initial_state(params: Parameters) -> Float[Array, "... n"]:
     """Smith's start state scaled to V_total: volumes [ml], flows 0, each valve law's own
-    states as its `start` says (an aperture's A = dc, dA = 0); active atria start at 40 ml
-    each, taken from V_pu and V_vc (the steady state does not depend on the split). States
+    states as its `start` says (an aperture's A = dc, dA = 0); a chamber group's volumes
+    as its `start_volumes` say, taken from the veins (active atria: 40 ml each from V_pu and
+    V_vc; the steady state does not depend on the split). States
     in `cvsjax.model.layout.layout_of(params).names` order."""
+    from .chambers import chambers_of
     from .layout import CARRIED_MITRAL_LAW, layout_of
 
     names = layout_of(params).names
     start = dict(_SMITH_VOLUMES)
-    for atrium, (vein, volume) in _ATRIAL_START.items():
-        if atrium in names:
-            start[atrium], start[vein] = volume, start[vein] - volume
+    for chamber, (vein, volume) in chambers_of(params).start_volumes.items():
+        start[chamber], start[vein] = volume, start[vein] - volume
     scale = params.V_total / 1500.0
     zero = jnp.zeros_like(params.V_total)
     y = [start[n] * scale if n in start else zero for n in names]
@@ -437,6 +416,7 @@ def save_json(params: Parameters, path: str | os.PathLike) -> None:
 __all__ = [
     "VALVE_MODELS", "OPTIONS", "FIELDS", "NAMES", "UNITS", "OPTION_DEFAULTS", "PARAMETERS_DOC",
     "Parameters", "suggest", "check_names", "with_values", "PRESETS", "preset", "initial_state",
-    "load_json", "save_json", "APERTURE_PARAMETERS", "APERTURE_STOPS", "ATRIA", "OTHER_OPTIONS",
-    "RL_FORMS", "VALVE_MODEL_ALIASES", "VALVE_OPTIONS", "VALVES", "valve_parameter",
+    "load_json", "save_json", "APERTURE_PARAMETERS", "APERTURE_STOPS", "CHAMBER_GROUPS",
+    "CHAMBER_OPTION", "OTHER_OPTIONS", "RL_FORMS", "VALVE_MODEL_ALIASES", "VALVE_OPTIONS",
+    "VALVES", "valve_parameter",
 ]  # fmt: skip

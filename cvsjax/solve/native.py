@@ -18,8 +18,9 @@ row's parameters from its law's `parameter_rows`, the unit factors from
 `cvsjax.model.valves`, the septum's and the exponents' limits from `cvsjax.model.heart`,
 the widths' defaults from `cvsjax.Smoothing`. Every configuration of cvsjax is covered:
 each valve's law (one native piece per law: `_smith`, `_aperture`, `_mynard`, chosen by
-`ValveLaw.native_code`), atria none or active, the mitral's rl_form scaled or poiseuille,
-aperture_stop none or amax.
+`ValveLaw.native_code`), each chamber group (`_active_atria` by `ChamberGroup.native_code`;
+the topology, each flow's chambers, from the layout's connections), the mitral's rl_form
+scaled or poiseuille, aperture_stop none or amax.
 
 The integrator is cvsjax/solve/rosenbrock.py's Rodas4 (its tableau, error norm, step-size
 controller, first step, continuous extension and count of accepted and rejected steps),
@@ -47,9 +48,11 @@ import jax.numpy as jnp
 import numba
 import numpy as np
 
+from ..model.chambers import CHAMBER_GROUP_TYPES, ActiveAtria, chambers_of
 from ..model.heart import MAX_EXPONENT, SEPTUM_MAX_ITER, SEPTUM_TOL
-from ..model.layout import ATRIAL_STATES, BASE_STATES, CARRIED_MITRAL_LAW, Layout, layout_of
+from ..model.layout import BASE_STATES, CARRIED_MITRAL_LAW, LOOP_CHAMBERS, Layout, layout_of
 from ..model.options import VALVE_OPTIONS, VALVES
+from ..model.parameters import FIELDS
 from ..model.smoothing import Smoothing
 from ..model.valves import (
     CM2_TO_M2,
@@ -65,16 +68,28 @@ WALLS = ("lvf", "rvf", "spt")
 WALL_FIELDS = ("Ees", "Vd", "V0", "lambda", "P0")
 LAW_FIELDS = 8
 """A valve's packed row: R, L, then its law's parameters (`native_fields`), padded to 8."""
-SCALARS = (
-    "V0_pcd", "lambda_pcd", "P0_pcd", "E_ao", "E_vc", "E_pa", "E_pu", "R_sys", "R_pul",
-    "HR", "P_th", "B", "C", "V_total", "eps", "mu", "rho", "l_mt",
-    "E_act_la", "E_pass_la", "V0_la", "E_act_ra", "E_pass_ra", "V0_ra", "B_a", "AV_delay",
-    "R_pula", "R_vcra",
-    "w_pressure", "w_flow", "w_area", "offset", "relax",
-)  # fmt: skip
+_OWNED = {
+    *(f"{f}_{w}" for f in WALL_FIELDS for w in WALLS),
+    *(f"{x}_{v}" for x in ("R", "L") for v in VALVES),
+    *(n for law in VALVE_MODEL_TYPES.values() for v in VALVES for n in law.parameter_rows(v)),
+    *(n for g in CHAMBER_GROUP_TYPES.values() for n in g.parameter_rows()),
+}
+LOOP_SCALARS = tuple(n for n in FIELDS if n not in _OWNED)
+"""The parameters of neither a wall, a valve nor a chamber group, in `FIELDS` order."""
+GROUP_SCALARS = tuple(n for g in CHAMBER_GROUP_TYPES.values() for n in g.parameter_rows())
+"""Every chamber group's parameters (`ChamberGroup.parameter_rows`)."""
+SMOOTHING_SCALARS = ("w_pressure", "w_flow", "w_area", "offset", "relax")
+SCALARS = LOOP_SCALARS + GROUP_SCALARS + SMOOTHING_SCALARS
+"""The packed scalars: the loop's parameters, the chamber groups', the smoothing widths."""
+_S = {n: i for i, n in enumerate(SCALARS)}
 (V0_PCD, LAMBDA_PCD, P0_PCD, E_AO, E_VC, E_PA, E_PU, R_SYS, R_PUL, HR, P_TH, B, C, V_TOTAL,
- EPS, MU, RHO, L_MT, E_ACT_LA, E_PASS_LA, V0_LA, E_ACT_RA, E_PASS_RA, V0_RA, B_A, AV_DELAY,
- R_PULA, R_VCRA, W_PRESSURE, W_FLOW, W_AREA, OFFSET, RELAX) = range(len(SCALARS))  # fmt: skip
+ EPS, MU, RHO, L_MT) = (_S[n] for n in (
+    "V0_pcd", "lambda_pcd", "P0_pcd", "E_ao", "E_vc", "E_pa", "E_pu", "R_sys", "R_pul", "HR",
+    "P_th", "B", "C", "V_total", "eps", "mu", "rho", "l_mt"))  # fmt: skip
+(E_ACT_LA, E_PASS_LA, V0_LA, E_ACT_RA, E_PASS_RA, V0_RA, B_A, AV_DELAY) = (
+    _S[n] for n in ("E_act_la", "E_pass_la", "V0_la", "E_act_ra", "E_pass_ra", "V0_ra", "B_a",
+                    "AV_delay"))  # fmt: skip
+W_PRESSURE, W_FLOW, W_AREA, OFFSET, RELAX = (_S[n] for n in SMOOTHING_SCALARS)
 EES, VD, V0, LAM, P0 = range(5)
 VR, VL, VKS, VOMEGA, VD_, VAMAX, VDC = range(7)  # an aperture's row
 MK_VO, MK_VC, MDP_OPEN, MDP_CLOSE, MM_ST, MM_RG, MA_ANN, ML_EFF = range(2, 10)  # Mynard's
@@ -87,13 +102,27 @@ NATIVE_FIELDS = {
 (each one of the law's `parameter_rows`, checked at import)."""
 SMITH, APERTURE, MYNARD = 0, 1, 2
 """The native pieces, by `ValveLaw.native_code`."""
-# configuration codes (cfg array): atria, poiseuille mitral, stop at Amax, n, then per valve
-# its law's native code and the state indices of its own states (A_v, dA_v; zeta_v)
-ATRIA, POISEUILLE, STOP, NSTATE, MODEL0, IA0, IDA0 = 0, 1, 2, 3, 4, 8, 12
-# chambers (rows of the pressure arrays) and the state index of each chamber's volume
-PU, LV, AO, VC, RV, PA, LA, RA = range(8)
-CHAMBER_NAMES = ("pu", "lv", "ao", "vc", "rv", "pa", "la", "ra")
-VOLUME_STATE = np.array([(BASE_STATES + ATRIAL_STATES).index(f"V_{c}") for c in CHAMBER_NAMES])
+ACTIVE_ATRIA = ActiveAtria.native_code
+"""The native piece of a chamber group, by `ChamberGroup.native_code` (0: none)."""
+CHAMBER_ROWS = LOOP_CHAMBERS + tuple(c for g in CHAMBER_GROUP_TYPES.values() for c in g.chambers)
+"""The rows of the pressure arrays: the loop's chambers, then every group's."""
+PU, LV, AO, VC, RV, PA = (CHAMBER_ROWS.index(c) for c in LOOP_CHAMBERS)
+LA, RA = (CHAMBER_ROWS.index(c) for c in ActiveAtria.chambers)
+N_CHAMBERS = len(CHAMBER_ROWS)
+MAX_FLOWS = 16
+"""Flow slots: the four valves, then the layout's resistances."""
+I_PU, I_LV, I_AO, I_VC, I_RV, I_PA = (BASE_STATES.index(f"V_{c}") for c in LOOP_CHAMBERS)
+"""The state indices of the loop's volumes (the same in every configuration)."""
+# configuration codes (cfg array): the chamber group's native code, poiseuille mitral, stop
+# at Amax, n, per valve its law's native code and the state indices of its own states (A_v,
+# dA_v; zeta_v), the periodic driver, and the topology: the number of flows, each flow's up
+# and down chamber rows, each resistance's scalar index, each chamber row's volume state
+GROUP, POISEUILLE, STOP, NSTATE, MODEL0, IA0, IDA0, PERIODIC, NFLOW = 0, 1, 2, 3, 4, 8, 12, 16, 17
+FLOW_UP0 = 18
+FLOW_DOWN0 = FLOW_UP0 + MAX_FLOWS
+RES_R0 = FLOW_DOWN0 + MAX_FLOWS
+VOL0 = RES_R0 + MAX_FLOWS
+N_CODES = VOL0 + N_CHAMBERS
 Q_STATE = np.array([BASE_STATES.index(f"Q_{v}") for v in VALVES])
 CARRIED_STATE = np.array(
     [BASE_STATES.index(n) for n in VALVE_MODEL_TYPES[CARRIED_MITRAL_LAW].extra_states("mt")]
@@ -127,7 +156,7 @@ def state_names(params: dict) -> tuple[str, ...]:
     laws = tuple(_law_name(params, v) for v in VALVES)
     for v in VALVES:
         _model(params, VALVE_OPTIONS[v])  # refuse a law without a native piece
-    return Layout(params.get("atria") == "active", laws).names
+    return Layout(chambers_of(params).name, laws).names
 
 
 def _law_field_names(law: str, valve: str) -> tuple[str, ...]:
@@ -148,7 +177,7 @@ for _law in NATIVE_FIELDS:  # the packed order is the law's own
 
 def _scalar(key, params, smoothing):
     """A packed scalar: a parameter, or a smoothing width (w_pressure -> pressure, ...)."""
-    if key in ("w_pressure", "w_flow", "w_area", "offset", "relax"):
+    if key in SMOOTHING_SCALARS:
         return smoothing[key.removeprefix("w_")]
     return params[key]
 
@@ -168,9 +197,13 @@ def _packed(params, smoothing, stack, options):
 
 
 def configuration(options: dict, names: tuple[str, ...]) -> np.ndarray:
-    """The int64 codes `cfg` of a configuration: its options and state names."""
-    cfg = np.zeros(16, np.int64)
-    cfg[ATRIA] = options.get("atria") == "active"
+    """The int64 codes `cfg` of a configuration: its options, state names and topology (the
+    layout's connections)."""
+    group = chambers_of(options)
+    lay = Layout(group.name, tuple(_law_name(options, v) for v in VALVES))
+    cfg = np.zeros(N_CODES, np.int64)
+    cfg[GROUP] = group.native_code
+    cfg[PERIODIC] = group.periodic_driver
     cfg[POISEUILLE] = options.get("rl_form", "scaled") == "poiseuille"
     cfg[STOP] = options.get("aperture_stop", "none") == "amax"
     cfg[NSTATE] = len(names)
@@ -179,6 +212,16 @@ def configuration(options: dict, names: tuple[str, ...]) -> np.ndarray:
         own = VALVE_MODEL_TYPES[_law_name(options, v)].extra_states(v)
         for slot, name in zip((IA0, IDA0), own):
             cfg[slot + k] = names.index(name)
+    ends = [lay.valve_connection[v] for v in VALVES] + list(lay.resistances)
+    cfg[NFLOW] = len(ends)
+    for j, c in enumerate(ends):
+        cfg[FLOW_UP0 + j] = CHAMBER_ROWS.index(c.up)
+        cfg[FLOW_DOWN0 + j] = CHAMBER_ROWS.index(c.down)
+    for j, r in enumerate(lay.resistances):
+        cfg[RES_R0 + j] = _S[r.resistance]
+    cfg[VOL0 : VOL0 + N_CHAMBERS] = -1
+    for c in lay.chambers:
+        cfg[VOL0 + CHAMBER_ROWS.index(c)] = names.index(f"V_{c}")
     return cfg
 
 
@@ -273,18 +316,36 @@ def _wrapped(tau, centre, period):
 
 
 @_jit
-def _pressures(tau, y, sc, walls, cfg, P, G, jac):
-    """Chamber pressures P[8] [mmHg] and, if `jac`, their gradients G[8, 1 + n] (column 0
-    d/dtau, column 1 + i d/dy_i)."""
-    atria = cfg[ATRIA] == 1
+def _active_atria(tau, y, sc, cfg, P, G, jac):
+    """Section 11.2's atria (cvsjax.model.chambers.ActiveAtria.signals): P_la, P_ra into P
+    and, if `jac`, their gradients into G."""
     period = 60.0 / sc[HR]
-    if atria:
+    da = _wrapped(tau, sc[C] - sc[AV_DELAY], period)
+    ea = math.exp(-sc[B_A] * da * da)
+    dea = -2.0 * sc[B_A] * da * ea
+    il, ir = cfg[VOL0 + LA], cfg[VOL0 + RA]
+    P[LA] = (sc[E_PASS_LA] + sc[E_ACT_LA] * ea) * (y[il] - sc[V0_LA]) + sc[P_TH]
+    P[RA] = (sc[E_PASS_RA] + sc[E_ACT_RA] * ea) * (y[ir] - sc[V0_RA]) + sc[P_TH]
+    if jac:
+        G[LA, 0] = sc[E_ACT_LA] * dea * (y[il] - sc[V0_LA])
+        G[LA, 1 + il] = sc[E_PASS_LA] + sc[E_ACT_LA] * ea
+        G[RA, 0] = sc[E_ACT_RA] * dea * (y[ir] - sc[V0_RA])
+        G[RA, 1 + ir] = sc[E_PASS_RA] + sc[E_ACT_RA] * ea
+
+
+@_jit
+def _pressures(tau, y, sc, walls, cfg, P, G, jac):
+    """Chamber pressures P[`N_CHAMBERS`] [mmHg] and, if `jac`, their gradients
+    G[`N_CHAMBERS`, 1 + n] (column 0 d/dtau, column 1 + i d/dy_i): the loop's, then the
+    chamber group's piece (by `ChamberGroup.native_code`)."""
+    period = 60.0 / sc[HR]
+    if cfg[PERIODIC] == 1:
         d = _wrapped(tau, sc[C], period)
     else:
         d = tau - sc[C]
     e = math.exp(-sc[B] * d * d)
     de = -2.0 * sc[B] * d * e
-    v_lv, v_rv = y[2], y[7]
+    v_lv, v_rv = y[I_LV], y[I_RV]
     s = _septum(v_lv, v_rv, e, walls)
     a = _wall(s, e, walls[2])
     lf = _wall(v_lv - s, e, walls[0])
@@ -295,40 +356,30 @@ def _pressures(tau, y, sc, walls, cfg, P, G, jac):
     p_peri = sc[P0_PCD] * math.expm1(uc) + sc[P_TH]
     P[LV] = lf[0] + p_peri
     P[RV] = rf[0] + p_peri
-    P[AO] = sc[E_AO] * y[4]
-    P[VC] = sc[E_VC] * y[5]
-    P[PA] = sc[E_PA] * y[9] + sc[P_TH]
-    P[PU] = sc[E_PU] * y[0] + sc[P_TH]
-    if atria:
-        da = _wrapped(tau, sc[C] - sc[AV_DELAY], period)
-        ea = math.exp(-sc[B_A] * da * da)
-        dea = -2.0 * sc[B_A] * da * ea
-        P[LA] = (sc[E_PASS_LA] + sc[E_ACT_LA] * ea) * (y[12] - sc[V0_LA]) + sc[P_TH]
-        P[RA] = (sc[E_PASS_RA] + sc[E_ACT_RA] * ea) * (y[13] - sc[V0_RA]) + sc[P_TH]
-    if not jac:
-        return
-    G[:, :] = 0.0
-    # septum by the implicit function theorem: F = P_spt(s) - P_lvf(V_lv - s) + P_rvf(V_rv + s)
-    k = a[3] + lf[3] + rf[3]
-    ds_dlv = lf[1] / k
-    ds_drv = -rf[1] / k
-    ds_de = -(a[2] - lf[2] + rf[2]) / k
-    kp = sc[P0_PCD] * sc[LAMBDA_PCD] * math.exp(uc) if capped else 0.0
-    G[LV, 0] = (lf[2] - lf[1] * ds_de) * de
-    G[LV, 3] = lf[1] * (1.0 - ds_dlv) + kp
-    G[LV, 8] = -lf[1] * ds_drv + kp
-    G[RV, 0] = (rf[2] + rf[1] * ds_de) * de
-    G[RV, 3] = rf[1] * ds_dlv + kp
-    G[RV, 8] = rf[1] * (1.0 + ds_drv) + kp
-    G[AO, 5] = sc[E_AO]
-    G[VC, 6] = sc[E_VC]
-    G[PA, 10] = sc[E_PA]
-    G[PU, 1] = sc[E_PU]
-    if atria:
-        G[LA, 0] = sc[E_ACT_LA] * dea * (y[12] - sc[V0_LA])
-        G[LA, 13] = sc[E_PASS_LA] + sc[E_ACT_LA] * ea
-        G[RA, 0] = sc[E_ACT_RA] * dea * (y[13] - sc[V0_RA])
-        G[RA, 14] = sc[E_PASS_RA] + sc[E_ACT_RA] * ea
+    P[AO] = sc[E_AO] * y[I_AO]
+    P[VC] = sc[E_VC] * y[I_VC]
+    P[PA] = sc[E_PA] * y[I_PA] + sc[P_TH]
+    P[PU] = sc[E_PU] * y[I_PU] + sc[P_TH]
+    if jac:
+        G[:, :] = 0.0
+        # septum by the implicit function theorem: F = P_spt(s) - P_lvf(V_lv - s) + P_rvf(V_rv + s)
+        k = a[3] + lf[3] + rf[3]
+        ds_dlv = lf[1] / k
+        ds_drv = -rf[1] / k
+        ds_de = -(a[2] - lf[2] + rf[2]) / k
+        kp = sc[P0_PCD] * sc[LAMBDA_PCD] * math.exp(uc) if capped else 0.0
+        G[LV, 0] = (lf[2] - lf[1] * ds_de) * de
+        G[LV, 1 + I_LV] = lf[1] * (1.0 - ds_dlv) + kp
+        G[LV, 1 + I_RV] = -lf[1] * ds_drv + kp
+        G[RV, 0] = (rf[2] + rf[1] * ds_de) * de
+        G[RV, 1 + I_LV] = rf[1] * ds_dlv + kp
+        G[RV, 1 + I_RV] = rf[1] * (1.0 + ds_drv) + kp
+        G[AO, 1 + I_AO] = sc[E_AO]
+        G[VC, 1 + I_VC] = sc[E_VC]
+        G[PA, 1 + I_PA] = sc[E_PA]
+        G[PU, 1 + I_PU] = sc[E_PU]
+    if cfg[GROUP] == ACTIVE_ATRIA:
+        _active_atria(tau, y, sc, cfg, P, G, jac)
 
 
 @_jit
@@ -459,17 +510,12 @@ def _mynard(k, dp, gdp, y, vp, sc, cfg, f, J, flows, fgrad, jac):
 @_jit
 def _field(tau, y, sc, walls, valves, cfg, f, J, P, G, flows, fgrad, gdp, jac):
     """dy/dt into f (n,) and, if `jac`, [df/dtau, df/dy] into J (n, 1 + n)."""
-    atria = cfg[ATRIA] == 1
     _pressures(tau, y, sc, walls, cfg, P, G, jac)
     if jac:
         J[:, :] = 0.0
-    left = LA if atria else PU
-    right = RA if atria else VC
-    ups = (left, LV, right, RV)
-    downs = (LV, AO, RV, PA)
     m = J.shape[1]
     for k in range(4):
-        up, down = ups[k], downs[k]
+        up, down = cfg[FLOW_UP0 + k], cfg[FLOW_DOWN0 + k]
         dp = P[up] - P[down]
         if jac:
             for j in range(m):
@@ -483,36 +529,33 @@ def _field(tau, y, sc, walls, valves, cfg, f, J, P, G, flows, fgrad, gdp, jac):
     if cfg[MODEL0] != APERTURE:  # another mitral law keeps A_mt, dA_mt, unused
         for i in CARRIED_STATE:
             f[i] = 0.0
-    # resistances: (flow slot, up, down, resistance)
-    n_res = 4 if atria else 2
-    res_up = (AO, PA, PU, VC)
-    res_down = (VC, PU, LA, RA)
-    res_r = (sc[R_SYS], sc[R_PUL], sc[R_PULA], sc[R_VCRA])
-    for j in range(n_res):
-        flows[4 + j] = (P[res_up[j]] - P[res_down[j]]) / res_r[j]
+    # resistances: the flows after the valves'
+    n_flow = cfg[NFLOW]
+    for j in range(4, n_flow):
+        up, down, r = cfg[FLOW_UP0 + j], cfg[FLOW_DOWN0 + j], sc[cfg[RES_R0 + j - 4]]
+        flows[j] = (P[up] - P[down]) / r
         if jac:
             for i in range(m):
-                fgrad[4 + j, i] = (G[res_up[j], i] - G[res_down[j], i]) / res_r[j]
-    # volumes: inflow - outflow, flows in slots mt 0, av 1, tc 2, pv 3, sys 4, pul 5,
-    # pula 6, vcra 7
-    if atria:
-        ins = (5, 0, 1, 4, 2, 3, 6, 7)  # pu, lv, ao, vc, rv, pa, la, ra
-        outs = (6, 1, 4, 7, 3, 5, 0, 2)
-    else:
-        ins = (5, 0, 1, 4, 2, 3, 0, 0)
-        outs = (0, 1, 4, 2, 3, 5, 0, 0)
-    for c in range(8 if atria else 6):
-        iv = VOLUME_STATE[c]
-        f[iv] = flows[ins[c]] - flows[outs[c]]
+                fgrad[j, i] = (G[up, i] - G[down, i]) / r
+    # volumes: inflow - outflow over the layout's connections
+    for c in range(N_CHAMBERS):
+        if cfg[VOL0 + c] >= 0:
+            f[cfg[VOL0 + c]] = 0.0
+    for j in range(n_flow):
+        iu, idn = cfg[VOL0 + cfg[FLOW_UP0 + j]], cfg[VOL0 + cfg[FLOW_DOWN0 + j]]
+        f[iu] -= flows[j]
+        f[idn] += flows[j]
         if jac:
             for i in range(m):
-                J[iv, i] = fgrad[ins[c], i] - fgrad[outs[c], i]
+                J[iu, i] -= fgrad[j, i]
+                J[idn, i] += fgrad[j, i]
 
 
 @_jit
 def _workspace(n):
     """Scratch arrays of `_field`: P, G, flows, their gradients, a gradient row."""
-    return (np.zeros(8), np.zeros((8, n + 1)), np.zeros(8), np.zeros((8, n + 1)), np.zeros(n + 1))
+    return (np.zeros(N_CHAMBERS), np.zeros((N_CHAMBERS, n + 1)), np.zeros(MAX_FLOWS),
+            np.zeros((MAX_FLOWS, n + 1)), np.zeros(n + 1))  # fmt: skip
 
 
 @_jit

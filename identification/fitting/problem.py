@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cvsjax.io.data import Dataset
+from cvsjax.model.chambers import chambers_of, group_providing
 from cvsjax.model.equations import signals_on_grid
 from cvsjax.model.layout import ELIMINATED, layout_of
 from cvsjax.model.metrics import WAVEFORM_METRICS, beat_metrics, waveform_metric_names
@@ -82,10 +83,6 @@ SCALAR_FITTABLE = (
 )  # fmt: skip
 """Scalar observations with derivatives (`cvsjax.model.metrics.waveform_metrics`); valve timings
 and EDP are located on the sampled beat and have none, so they cannot be fitted."""
-ATRIAL_SCALARS = ("E_over_A", "V_la_max", "V_la_min", "LA_EF")
-"""Echo scalars a patient may state that only a model with atria has (MODEL.md 11.3); of
-them V_la_max, V_la_min and LA_EF can be fitted (E/A is located on the beat: no
-derivative)."""
 SCALAR_REL_SIGMA = 0.02
 """Default sigma of a scalar observation: 2 % of its value."""
 
@@ -602,16 +599,15 @@ def check_sampling(path: str, name: str, t: np.ndarray, x: np.ndarray, heart_rat
 def check_model_signals(path: str, names: Sequence[str], params: Parameters) -> None:
     """ValueError for a data signal that the model's configuration does not have (P_la
     without active atria, A_av without an aperture aortic valve), naming the option."""
-    from cvsjax.model.equations import ATRIAL_SIGNALS, signal_names
+    from cvsjax.model.equations import signal_names
 
     have = signal_names(params)
     for name in names:
         if name in have:
             continue
-        if name in ATRIAL_SIGNALS:
-            need = (
-                "active atria (atria = 'active', e.g. --preset healthy_atria or --set atria=active)"
-            )
+        group = group_providing(name)
+        if group is not None:
+            need = group.choose
         else:
             valve = name.split("_")[-1]
             need = f"the aperture law on that valve (--set {VALVE_OPTIONS[valve]}=aperture)"
@@ -668,10 +664,11 @@ def fitted_scalars(observed: Mapping, path: str, caller: str, params: Parameters
     for n in scalars:
         if n in fittable:
             continue
-        if n in ATRIAL_SCALARS and params.atria != "active":
+        group = group_providing(n)
+        if group is not None and group is not chambers_of(params):
             raise ValueError(
-                f"{caller}: scalar observation {n!r} of {path} needs the model with active "
-                "atria (docs/model.md section 11: --preset healthy_atria or --set atria=active)"
+                f"{caller}: scalar observation {n!r} of {path} needs the model with "
+                f"{group.choose} (docs/model.md section 11)"
             )
         raise ValueError(
             f"{caller}: scalar observation {n!r} of {path} cannot be fitted (no "

@@ -54,6 +54,7 @@ import numpy as np
 from cvsjax.files import atomic_write_text, finite_or_none
 from cvsjax.io.data import Dataset
 from cvsjax.io.patient import Patient
+from cvsjax.model.chambers import chambers_of
 from cvsjax.model.equations import SIGNAL_UNITS
 from cvsjax.model.parameters import UNITS, Parameters, initial_state, with_values
 from cvsjax.model.smoothing import Smoothing
@@ -313,11 +314,17 @@ A_WAVE_SIGNALS = ("Q_mt", "v_mt")
 
 
 def a_wave_window(params) -> tuple[float, float]:
-    """(start, end) [s, beat time, may wrap past T] of atrial systole: the atrial pulse's
-    peak C - AV_delay +- 2 sigma, sigma = 1 / sqrt(2 B_a) (MODEL.md 11.3's a-wave window)."""
-    peak = float(params.C) - float(params.AV_delay)
-    half = 2.0 / math.sqrt(2.0 * float(params.B_a))
-    return peak - half, peak + half
+    """(start, end) [s, beat time, may wrap past T] of atrial systole: the chamber group's
+    `contraction_window` (active atria: the atrial pulse's peak C - AV_delay +- 2 sigma,
+    sigma = 1 / sqrt(2 B_a), MODEL.md 11.3's a-wave window). ValueError if the model's
+    atria do not contract."""
+    group = chambers_of(params)
+    window = group.contraction_window(params)
+    if window is None:
+        raise ValueError(f"identifiability: without_a_wave needs atria that contract (the "
+                         f"option atria, e.g. --set atria=active); this model has "
+                         f"{group.description}: there is no A wave")  # fmt: skip
+    return window
 
 
 @dataclasses.dataclass
@@ -532,9 +539,8 @@ def analyse(
 
     To compare several measurement sets, compute `observation_jacobian` once for all their
     signals and call its `identifiability(observed)` per set (no new Jacobian)."""
-    if without_a_wave and params.atria != "active":
-        raise ValueError("identifiability: without_a_wave needs a model with active atria "
-                         "(atria = 'active'): without them there is no A wave")  # fmt: skip
+    if without_a_wave:
+        a_wave_window(params)  # a clear error before the Jacobian if there is no A wave
     sens = observation_jacobian(params, names, signals, **options)
     return sens.identifiability(without_a_wave=without_a_wave, rel_stderr_max=rel_stderr_max,
                                 correlation_max=correlation_max, rank_rtol=rank_rtol)  # fmt: skip
