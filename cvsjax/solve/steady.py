@@ -193,6 +193,15 @@ def _metric_jacobians(params, smoothing, z, theta, solver, names, metric):
     return value, jacobians
 
 
+def _steady_inputs(params, y0, valve_law, smoothing, solver, tol):
+    """The arguments of `steady_state` and `steady_beat` made concrete: the start state
+    (default `initial_state`), the smoothing widths, the law's integrator and `tol` as a
+    float64 array."""
+    y0 = initial_state(params) if y0 is None else jnp.asarray(y0)
+    smoothing = Smoothing.or_default(smoothing)
+    return y0, smoothing, resolve(solver, valve_law), jnp.asarray(tol, dtype=jnp.float64)
+
+
 def steady_state(
     params: Parameters,
     y0: Float[Array, " n"] | None = None,
@@ -223,10 +232,7 @@ def steady_state(
 
     **Returns:** a `SteadyState` (`last` None).
     """
-    y0 = initial_state(params) if y0 is None else jnp.asarray(y0)
-    smoothing = Smoothing.or_default(smoothing)
-    solver = resolve(solver, valve_law)
-    tol = jnp.asarray(tol, dtype=jnp.float64)
+    y0, smoothing, solver, tol = _steady_inputs(params, y0, valve_law, smoothing, solver, tol)
     out = SteadyState(*_steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats))
     if throw:
         out = eqx.tree_at(lambda s: s.y_start, out,
@@ -417,10 +423,7 @@ def steady_beat(
     rate's period) moves each sample along the vector field, d trace = f(ts, trace) dts,
     in the same pass as the parameters' derivatives.
     """
-    y0 = initial_state(params) if y0 is None else jnp.asarray(y0)
-    smoothing = Smoothing.or_default(smoothing)
-    solver = resolve(solver, valve_law)
-    tol = jnp.asarray(tol, dtype=jnp.float64)
+    y0, smoothing, solver, tol = _steady_inputs(params, y0, valve_law, smoothing, solver, tol)
     ts = None if ts is None else jnp.asarray(ts, dtype=jnp.float64)
     steady, out = _steady_beat(params, y0, smoothing, solver, tol, ts, valve_law, max_beats,
                                n_points)  # fmt: skip
