@@ -640,6 +640,16 @@ class Setup:
     """What was found in a recording (`identification.fitting.recording.Arrangement`), or None."""
 
 
+def unknowns_at_start(problem: Problem, start: Mapping) -> np.ndarray:
+    """The start in u of `problem`'s unknowns: the fitted parameters' `start` values
+    through its transform, then 0 for the rest of `problem.labels` (shifts, a chain's
+    run-in and start volumes)."""
+    theta = [start[n] for n in problem.names]
+    return np.concatenate(
+        [problem.transform.to_u(theta), np.zeros(len(problem.labels) - len(theta))]
+    )
+
+
 def check_start(names, params: Parameters, start, bounds, caller: str, context: str = ""):
     """Checked `names`, start values (name -> value) and their `Transform`."""
     names = tuple(names)
@@ -710,7 +720,7 @@ def prepare(
     fit_shift = fit_shift and bool(data.names)
     problem = Problem(params, names, data.names, transform, fit_shift, scalars, tol,
                       solver=resolve(solver, "smooth"))  # fmt: skip
-    u0 = np.concatenate([transform.to_u([start[n] for n in names]), [0.0] if fit_shift else []])
+    u0 = unknowns_at_start(problem, start)
     observations = observations_of(data, scalars, scalar_sigma, float(params.HR))
     return Setup(
         problem=problem, observations=observations, start=start, u0=u0,
@@ -724,5 +734,5 @@ __all__ = [
     "Observations", "sigmas_of", "observations_of", "scalar_observations", "Problem",
     "ChainPlan", "project_off", "curves", "BatchAxes", "STARTS", "PATIENTS", "Batched", "batched",
     "check_fitted_names", "MIN_RATE", "check_sampling", "Setup", "check_start",
-    "fitted_scalars", "fittable_scalars", "prepare",
+    "unknowns_at_start", "fitted_scalars", "fittable_scalars", "prepare",
 ]  # fmt: skip

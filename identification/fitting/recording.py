@@ -72,6 +72,7 @@ from .problem import (
     fitted_scalars,
     scalar_observations,
     sigmas_of,
+    unknowns_at_start,
 )
 
 MODES = ("auto", "chain", "record", "ensemble", "each")
@@ -549,8 +550,7 @@ def prepare_recording(
         shift_names=shift_names if fit_shift else (SHIFT,), fixed_rows=fixed,
         chain=arrangement.plan,
     )  # fmt: skip
-    n_extra = len(problem.labels) - len(names)  # the shifts, then a chain's run-in
-    u0 = np.concatenate([transform.to_u([start[n] for n in names]), np.zeros(n_extra)])
+    u0 = unknowns_at_start(problem, start)
     y0 = np.tile(np.asarray(initial_state(params)), hrs.size)
     noise = {}
     for src in patient.sources:
