@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+from ..model.heart import wrapped_distance
 from ..model.metrics import aperture_kinetics, event_metrics, metrics
 from ..model.valves import law_of
 
@@ -57,11 +58,6 @@ AORTIC_TARGETS = (
 COLUMNS = ("quantity", "target", "value", "unit", "met")
 
 
-def _wrapped(dt, period):
-    """A time difference on the beat's circle, in [-T/2, T/2) [s]."""
-    return (dt + 0.5 * period) % period - 0.5 * period
-
-
 def target_values(solution, m=None) -> dict[str, float]:
     """quantity -> value of every target of `TARGETS` and `AORTIC_TARGETS` that applies to
     `solution`'s configuration (the aortic ones only for an aperture aortic valve);
@@ -78,7 +74,9 @@ def target_values(solution, m=None) -> dict[str, float]:
         "pulmonary_vein_reversal_volume": m["pulmonary_vein_reversal_volume"],
         "V_la_max": m["V_la_max"],
         "V_la_min": m["V_la_min"],
-        "t_mv_close - t_A_peak": _wrapped(m["t_mv_close"] - events["t_A_peak"], period),
+        "t_mv_close - t_A_peak": float(
+            wrapped_distance(m["t_mv_close"], events["t_A_peak"], period)
+        ),
         "t_av_open - t_mv_close": (events["t_av_open"] - m["t_mv_close"]) % period,
     }
     if law_of(params, "av").moving_area:
