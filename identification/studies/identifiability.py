@@ -321,8 +321,8 @@ def a_wave_window(params) -> tuple[float, float]:
     group = chambers_of(params)
     window = group.contraction_window(params)
     if window is None:
-        raise ValueError(f"identifiability: without_a_wave needs atria that contract (the "
-                         f"option atria, e.g. --set atria=active); this model has "
+        raise ValueError(f"identifiability: without_a_wave needs atria that contract (active "
+                         f"atria: atria = 'active', e.g. --set atria=active); this model has "
                          f"{group.description}: there is no A wave")  # fmt: skip
     return window
 
