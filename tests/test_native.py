@@ -27,7 +27,7 @@ NATIVE_PRESETS = tuple(
     name for name in cvsjax.PRESETS
     if all(law_of(cvsjax.preset(name), v).native_code is not None for v in VALVES)
 )  # fmt: skip
-"""The presets whose valve laws the native kernel covers (Mynard's it does not)."""
+"""The presets whose valve laws the native kernel covers (every registered law's)."""
 CONFIGURATIONS = {
     **{name: {} for name in NATIVE_PRESETS},
     "imi_poiseuille": {"rl_form": "poiseuille"},
@@ -171,8 +171,8 @@ def test_vmapped_native_lanes_are_each_their_own_beat():
 
 
 def test_derivatives_are_the_xla_rodas4s(imi_steady_states):
-    """jacfwd and grad through the steady state: the JAX model differentiated at the native
-    fixed point, equal to Rodas4's derivatives to the fixed points' difference."""
+    """grad through the steady state: the native beats' derivatives at the native fixed
+    point, equal to Rodas4's derivatives to the fixed points' difference."""
     p, sols = imi_steady_states
 
     def esv(e, solver):
@@ -181,6 +181,92 @@ def test_derivatives_are_the_xla_rodas4s(imi_steady_states):
     d_native = jax.grad(esv)(2.8, cvsjax.NativeRodas4())
     d_xla = jax.grad(esv)(2.8, cvsjax.Rodas4())
     assert np.isfinite(d_native) and abs(d_native - d_xla) < 1e-4 * abs(d_xla), (d_native, d_xla)
+
+
+DERIVATIVE_NAMES = ("Ees_lvf", "HR", "R_sys", "C")
+"""Parameters whose derivatives the beat tests take (the LV wall, the beat's length, the
+loop, the driver), with each configuration's own component parameters added."""
+
+
+def _beat_outputs(params, names, solver, y0, ts):
+    """(theta, y0, shift) -> y(T) and the states at ts + shift, flattened."""
+    import dataclasses
+
+    def outputs(theta, y, shift):
+        q = dataclasses.replace(params, **{n: theta[i] for i, n in enumerate(names)})
+        y1, ys = solver.smooth_beat(q, cvsjax.Smoothing(), y, ts + shift, None)[:2]
+        return jnp.concatenate([y1, ys.ravel()])
+
+    theta = jnp.array([float(getattr(params, n)) for n in names])
+    return outputs, (theta, jnp.asarray(y0), 0.0)
+
+
+def _own_names(params):
+    """Each configuration's component parameters: the mitral's first law parameter, an
+    atrial elastance with atria, an aortic law parameter when it has one."""
+    names = list(law_of(params, "mt").parameter_rows("mt"))[:1]
+    names += ["E_act_la"] if layout_of(params).group.chambers else []
+    names += list(law_of(params, "av").parameter_rows("av"))[:1]
+    return [n for n in names if float(getattr(params, n)) != 0.0]
+
+
+@pytest.mark.parametrize("name", slow_beyond(NATIVE_DEFAULT, list(CONFIGURATIONS)))
+def test_native_beat_derivatives_are_the_xla_rodas4s(name):
+    """jacfwd of a beat's end state and samples with respect to parameters, the start state
+    and the sample times: NativeRodas4's own tangents against Rodas4's (both the exact
+    derivative of the discrete steps, the steps held), column by column within 2e-5 of the
+    column's size (the two step sequences differ by round-off)."""
+    params = _params(name)
+    sol = cvsjax.simulate(params, solver=cvsjax.NativeRodas4(), max_beats=30)
+    names = [*DERIVATIVE_NAMES, *_own_names(params)]
+    ts = jnp.linspace(0.0, float(params.period), 12)[1:-1]
+    jac = {}
+    for solver in (cvsjax.NativeRodas4(rtol=1e-8, atol=1e-8), cvsjax.Rodas4(rtol=1e-8, atol=1e-8)):
+        fn, args = _beat_outputs(params, names, solver, sol.y_start, ts)
+        jac[type(solver).__name__] = jax.jit(jax.jacfwd(fn, argnums=(0, 1, 2)))(*args)
+    for which, a, b in zip(("parameters", "y0", "shift"), jac["NativeRodas4"], jac["Rodas4"]):
+        a, b = np.asarray(a).reshape(len(a), -1), np.asarray(b).reshape(len(b), -1)
+        err = np.max(np.abs(a - b), axis=0) / (np.max(np.abs(b), axis=0) + 1e-12)
+        assert err.max() < 2e-5, (which, err)
+
+
+def test_native_beat_derivatives_are_central_differences():
+    """The native tangents of a beat against central differences of the native beat itself
+    at rtol 1e-11 (step 1e-4 relative: the steps' noise ~1e-7 of the derivative), along a
+    parameter and along the start state."""
+    params = cvsjax.preset("imi_atria")
+    sol = cvsjax.simulate(params, solver=cvsjax.NativeRodas4(), max_beats=30)
+    ts = jnp.linspace(0.0, float(params.period), 6)[1:-1]
+    solver = cvsjax.NativeRodas4(rtol=1e-11, atol=1e-11)
+    fn, (theta, y0, shift) = _beat_outputs(params, ("Ees_lvf", "B"), solver, sol.y_start, ts)
+    fn = jax.jit(fn)
+    direction = (jnp.array([0.3, -0.2]) * theta, 0.01 * y0)
+    _, tangent = jax.jit(lambda t, y: jax.jvp(lambda a, b: fn(a, b, shift), (t, y), direction))(
+        theta, y0
+    )
+    h = 1e-4
+    central = (fn(theta + h * direction[0], y0 + h * direction[1], shift)
+               - fn(theta - h * direction[0], y0 - h * direction[1], shift)) / (2 * h)  # fmt: skip
+    scale = np.max(np.abs(np.asarray(central)))
+    assert np.max(np.abs(np.asarray(tangent - central))) < 1e-5 * scale
+
+
+def test_reverse_mode_through_a_native_beat_is_its_forward_mode():
+    """jax.grad through one native beat (its derivative rule is linear in the tangents, so
+    it transposes) equals jacfwd, with respect to parameters and the sample times."""
+    params = cvsjax.preset("imi")
+    ts = jnp.linspace(0.0, float(params.period), 8)[1:-1]
+    fn, args = _beat_outputs(params, ("Ees_lvf", "Ks"), cvsjax.NativeRodas4(),
+                             cvsjax.initial_state(params), ts)  # fmt: skip
+    weights = jnp.linspace(-1.0, 1.0, fn(*args).shape[0])
+
+    def loss(theta, shift):
+        return jnp.dot(weights, fn(theta, args[1], shift))
+
+    backward = jax.jit(jax.grad(loss, argnums=(0, 1)))(args[0], 0.01)
+    forward = jax.jit(jax.jacfwd(loss, argnums=(0, 1)))(args[0], 0.01)
+    for b, f in zip(backward, forward):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(f), rtol=1e-12, atol=1e-12)
 
 
 def test_the_exact_law_refuses_native_rodas4():

@@ -81,6 +81,7 @@ GROUP_SCALARS = tuple(n for g in CHAMBER_GROUP_TYPES.values() for n in g.paramet
 SMOOTHING_SCALARS = ("w_pressure", "w_flow", "w_area", "offset", "relax")
 SCALARS = LOOP_SCALARS + GROUP_SCALARS + SMOOTHING_SCALARS
 """The packed scalars: the loop's parameters, the chamber groups', the smoothing widths."""
+N_SCALARS = len(SCALARS)
 _S = {n: i for i, n in enumerate(SCALARS)}
 (V0_PCD, LAMBDA_PCD, P0_PCD, E_AO, E_VC, E_PA, E_PU, R_SYS, R_PUL, HR, P_TH, B, C, V_TOTAL,
  EPS, MU, RHO, L_MT) = (_S[n] for n in (
@@ -644,15 +645,31 @@ def _lu_solve(a, piv, b):
 
 
 @_jit
-def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg, ts, order, ys):
+def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg, ts, order, ys, tan):
     """cvsjax.solve.rosenbrock.solve: (y(t1), attempted steps, reached t1); the states at the
     save times `ts` (m,) into `ys` (m, n) from the continuous extension (`order`: the
-    argsort of ts; a time never reached keeps its row)."""
+    argsort of ts; a time never reached keeps its row).
+
+    `tan` (`_no_tangents` for none): the forward tangents of p directions, (S (p, n): dy0
+    in, dy(t1) out; dsc (p, scalars), dwalls (p, 3, 5), dvalves (p, 4, 2 + LAW_FIELDS): the
+    packed parameters' tangents; rates (m, n) out: d ys / d ts, the continuous extension's
+    rate (f(t0, y0) at a time <= t0); dys (p, m, n) out), the exact derivative of the
+    discrete steps (`_tangent_step`) with the step sizes held, as the XLA Rodas4's; the end
+    time's T = 60 / HR moves y(t1) by f(t1, y) dT."""
     n = y0.shape[0]
     m = ts.shape[0]
+    S, dsc, dwalls, dvalves, rates, dys = tan
+    p = S.shape[0]
+    tangents = rates.shape[0] > 0
     nxt = 0
     while nxt < m and ts[order[nxt]] <= t0:
         ys[order[nxt]] = y0
+        for d in range(p):
+            dys[d, order[nxt]] = S[d]
+        if tangents:
+            P0, G0, fl0, fg0, gd0 = _workspace(n)
+            _field(t0, y0, sc, walls, valves, cfg, rates[order[nxt]], np.zeros((0, 0)), P0, G0,
+                   fl0, fg0, gd0, False)  # fmt: skip
         nxt += 1
     f0 = np.zeros(n)
     fi = np.zeros(n)
@@ -663,6 +680,8 @@ def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg, ts, order
     yi = np.zeros(n)
     y_new = np.zeros(n)
     P, G, flows, fgrad, gdp = _workspace(n)
+    S_new, dks = np.zeros((p, n)), np.zeros((p, 6, n))
+    work = _tangent_workspace(n, sc, walls, valves)
     y = y0.copy()
     span = t1 - t0
     h = 1e-4 * span
@@ -716,16 +735,34 @@ def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg, ts, order
         h_next = min(h / fac, h) if (accept and rejected) else h / fac
         if accept:
             t_end = t1 if t1 - (t + h) < 1e-12 * span else t + h
+            if p > 0:
+                _tangent_shared(t, h, y, ks, J, sc, walls, valves, cfg, work)
+            for d in range(p):
+                _tangent_step(t, h, y, ks, W, piv, S[d], dsc[d], dwalls[d], dvalves[d], sc,
+                              walls, valves, cfg, dks[d], S_new[d], work)  # fmt: skip
             while nxt < m and ts[order[nxt]] <= t_end:
-                _dense_into(ys[order[nxt]], y, y_new, ks, (ts[order[nxt]] - t) / h)
+                s_at = (ts[order[nxt]] - t) / h
+                _dense_into(ys[order[nxt]], y, y_new, ks, s_at)
+                for d in range(p):
+                    _dense_into(dys[d, order[nxt]], S[d], S_new[d], dks[d], s_at)
+                if tangents:
+                    rates[order[nxt]] = 0.0
+                    _dense_rate_add(rates[order[nxt]], y, y_new, ks, s_at, 1.0 / h)
                 nxt += 1
             t = t_end
             y[:] = y_new
+            S[:] = S_new
             h_old = h
             err_old = max(err, 1e-2)
         rejected = not accept
         h = h_next
         steps += 1
+    if p > 0 and t >= t1:  # the end time T = 60 / HR: dy(t1) += f(t1, y) dT
+        _field(t1, y, sc, walls, valves, cfg, fi, J, P, G, flows, fgrad, gdp, False)
+        for d in range(p):
+            d_end = -60.0 * dsc[d, HR] / (sc[HR] * sc[HR])
+            for i in range(n):
+                S[d, i] += fi[i] * d_end
     return y, steps, t >= t1
 
 
@@ -743,6 +780,182 @@ def _dense_into(out, y0, y1, ks, s):
         out[i] = y0[i] * s1 + s * (y1[i] + s1 * (d0 + s * d1))
 
 
+@_jit
+def _dense_rate_add(out, y0, y1, ks, s, scale):
+    """out += scale d/ds of the continuous extension at s in [0, 1] (`_dense_into`)."""
+    s = min(max(s, 0.0), 1.0)
+    s1 = 1.0 - s
+    for i in range(y0.shape[0]):
+        d0 = 0.0
+        d1 = 0.0
+        for j in range(5):
+            d0 += DENSE_[0, j] * ks[j, i]
+            d1 += DENSE_[1, j] * ks[j, i]
+        q = d0 + s * d1
+        out[i] += scale * (-y0[i] + y1[i] + s1 * q + s * (s1 * d1 - q))
+
+
+FD_STEP = 1e-6
+"""The relative size of a central difference along a tangent direction (state and packed
+parameters together): the largest component moves by 1e-6 of its magnitude (+ 1e-3)."""
+
+
+@_jit
+def _fd_eps(y, dy, sc, dsc, walls, dwalls, valves, dvalves):
+    """The step along (dy, dsc, dwalls, dvalves) of `FD_STEP`; 0 for a zero direction."""
+    r = 0.0
+    for i in range(y.shape[0]):
+        r = max(r, abs(dy[i]) / (abs(y[i]) + 1e-3))
+    for i in range(sc.shape[0]):
+        r = max(r, abs(dsc[i]) / (abs(sc[i]) + 1e-3))
+    for i in range(walls.shape[0]):
+        for j in range(walls.shape[1]):
+            r = max(r, abs(dwalls[i, j]) / (abs(walls[i, j]) + 1e-3))
+    for i in range(valves.shape[0]):
+        for j in range(valves.shape[1]):
+            r = max(r, abs(dvalves[i, j]) / (abs(valves[i, j]) + 1e-3))
+    return FD_STEP / r if r > 0.0 else 0.0
+
+
+@_jit
+def _tangent_workspace(n, sc, walls, valves):
+    """Scratch arrays of `_tangent_shared`, `_tangent_step` and `_field_along`: f and J
+    pairs, a state, a stage tangent, perturbed packed parameters, `_workspace`'s; the
+    stages' Jacobians Js (6, n, n + 1), their second derivatives along the stages Ks (6, n,
+    n) and along time Kt (n, n); the parameter direction's dJ (n, n + 1)."""
+    P, G, flows, fgrad, gdp = _workspace(n)
+    return (np.zeros(n), np.zeros(n), np.zeros((n, n + 1)), np.zeros((n, n + 1)),
+            np.zeros(n), np.zeros(n), np.zeros_like(sc), np.zeros_like(walls),
+            np.zeros_like(valves), P, G, flows, fgrad, gdp, np.zeros((6, n, n + 1)),
+            np.zeros((6, n, n)), np.zeros((n, n)), np.zeros((n, n + 1)))  # fmt: skip
+
+
+@_jit
+def _field_along(t, y, dy, eps, sc, dsc, walls, dwalls, valves, dvalves, cfg, f, J, work, jac):
+    """f (and, if `jac`, J) at (y + eps dy, parameters + eps their tangents)."""
+    yp, scp, wp, vp = work[4], work[6], work[7], work[8]
+    for i in range(y.shape[0]):
+        yp[i] = y[i] + eps * dy[i]
+    for i in range(sc.shape[0]):
+        scp[i] = sc[i] + eps * dsc[i]
+    for i in range(walls.shape[0]):
+        for j in range(walls.shape[1]):
+            wp[i, j] = walls[i, j] + eps * dwalls[i, j]
+    for i in range(valves.shape[0]):
+        for j in range(valves.shape[1]):
+            vp[i, j] = valves[i, j] + eps * dvalves[i, j]
+    _field(t, yp, scp, wp, vp, cfg, f, J, work[9], work[10], work[11], work[12], work[13], jac)
+
+
+@_jit
+def _stage_state(y, ks, s, out):
+    """The stage state y + sum_j<s a_sj k_j of a Rodas4 step into `out`."""
+    for i in range(y.shape[0]):
+        acc = y[i]
+        for j in range(s):
+            acc += A_[s, j] * ks[j, i]
+        out[i] = acc
+
+
+@_jit
+def _tangent_shared(t, h, y, ks, J, sc, walls, valves, cfg, work):
+    """What every direction's tangent of an accepted step shares: the stages' Jacobians
+    Js[s] (Js[0] = J, the step's), the second derivatives Ks[s] = d(df/dy)/dy along k_s and
+    Kt = d(df/dy)/dt (one-sided differences of `FD_STEP`)."""
+    n = y.shape[0]
+    f, yi, Jp = work[0], work[1], work[2]
+    Js, Ks, Kt = work[14], work[15], work[16]
+    zero = np.zeros_like(sc), np.zeros_like(walls), np.zeros_like(valves)
+    Js[0] = J
+    for s in range(1, 6):
+        _stage_state(y, ks, s, yi)
+        _field(t + C_[s] * h, yi, sc, walls, valves, cfg, f, Js[s], work[9], work[10],
+               work[11], work[12], work[13], True)  # fmt: skip
+    for s in range(6):
+        eps = _fd_eps(y, ks[s], sc, zero[0], walls, zero[1], valves, zero[2])
+        if eps == 0.0:
+            Ks[s] = 0.0
+            continue
+        _field_along(t, y, ks[s], eps, sc, zero[0], walls, zero[1], valves, zero[2], cfg, f, Jp,
+                     work, True)  # fmt: skip
+        for i in range(n):
+            for j in range(n):
+                Ks[s, i, j] = (Jp[i, 1 + j] - J[i, 1 + j]) / eps
+    dt = FD_STEP * (abs(t) + h)
+    _field(t + dt, y, sc, walls, valves, cfg, f, Jp, work[9], work[10], work[11], work[12],
+           work[13], True)  # fmt: skip
+    for i in range(n):
+        for j in range(n):
+            Kt[i, j] = (Jp[i, 1 + j] - J[i, 1 + j]) / dt
+
+
+@_jit
+def _tangent_step(t, h, y, ks, W, piv, dy, dsc, dwalls, dvalves, sc, walls, valves, cfg, dks,
+                  dy_new, work):  # fmt: skip
+    """The tangent of one accepted Rodas4 step (y, ks: its stages, W: the LU of I / (gamma h)
+    - df/dy; `_tangent_shared` done) along (dy, dsc, dwalls, dvalves), h held:
+    W dk_s = df_s + h d_s d(f_t) + sum_j c_sj dk_j / h + d(df/dy) k_s, with df_s = J_s dy_s +
+    df/dtheta dtheta. The state part is exact (Js, Ks, Kt); the parameters' by central
+    differences (`_fd_eps`), skipped for a direction without one. dy_new: dy(t + h); dks
+    (6, n): the stages' tangents."""
+    n = y.shape[0]
+    fp, fm, Jp, Jm, yi, dyi = work[0], work[1], work[2], work[3], work[4], work[5]
+    Js, Ks, Kt, dJ = work[14], work[15], work[16], work[17]
+    zero_y = np.zeros(n)
+    eps = _fd_eps(y, zero_y, sc, dsc, walls, dwalls, valves, dvalves)
+    theta = eps > 0.0
+    if theta:  # d[f_t, df/dy] / dtheta and df/dtheta at the step's start
+        _field_along(t, y, zero_y, eps, sc, dsc, walls, dwalls, valves, dvalves, cfg, fp, Jp,
+                     work, True)  # fmt: skip
+        _field_along(t, y, zero_y, -eps, sc, dsc, walls, dwalls, valves, dvalves, cfg, fm, Jm,
+                     work, True)  # fmt: skip
+        for i in range(n):
+            for j in range(n + 1):
+                dJ[i, j] = (Jp[i, j] - Jm[i, j]) / (2.0 * eps)
+    else:
+        dJ[:, :] = 0.0
+    dft = np.zeros(n)  # d(f_t) = Kt dy + d(f_t)/dtheta
+    for i in range(n):
+        acc = dJ[i, 0]
+        for j in range(n):
+            acc += Kt[i, j] * dy[j]
+        dft[i] = acc
+    for s in range(6):
+        for i in range(n):
+            acc = dy[i]
+            for j in range(s):
+                acc += A_[s, j] * dks[j, i]
+            dyi[i] = acc
+        if theta:  # df/dtheta at the stage state
+            if s == 0:
+                for i in range(n):
+                    fp[i] = (fp[i] - fm[i]) / (2.0 * eps)
+            else:
+                _stage_state(y, ks, s, yi)
+                _field_along(t + C_[s] * h, yi, zero_y, eps, sc, dsc, walls, dwalls, valves,
+                             dvalves, cfg, fp, Jp, work, False)  # fmt: skip
+                _field_along(t + C_[s] * h, yi, zero_y, -eps, sc, dsc, walls, dwalls, valves,
+                             dvalves, cfg, fm, Jp, work, False)  # fmt: skip
+                for i in range(n):
+                    fp[i] = (fp[i] - fm[i]) / (2.0 * eps)
+        for i in range(n):
+            acc = 0.0
+            for j in range(s):
+                acc += CC_[s, j] * dks[j, i]
+            r = h * D_[s] * dft[i] + acc / h
+            if theta:
+                r += fp[i]
+            for j in range(n):
+                r += Js[s, i, 1 + j] * dyi[j] + (Ks[s, i, j] * dy[j] + dJ[i, 1 + j] * ks[s, j])
+            dks[s, i] = r
+        _lu_solve(W, piv, dks[s])
+    for i in range(n):
+        v = dy[i]
+        for j in range(5):
+            v += A_[5, j] * dks[j, i]
+        dy_new[i] = v + dks[5, i]
+
+
 _NO_TIMES = (np.zeros(0), np.zeros(0, np.int64))
 
 
@@ -750,10 +963,18 @@ def _no_saves(n):
     return (*_NO_TIMES, np.zeros((0, n)))
 
 
+@_jit
+def _no_tangents(n):
+    """`_rodas4`'s `tan` of no direction."""
+    return (np.zeros((0, n)), np.zeros((0, N_SCALARS)), np.zeros((0, 3, 5)),
+            np.zeros((0, 4, 2 + LAW_FIELDS)), np.zeros((0, n)), np.zeros((0, 0, n)))  # fmt: skip
+
+
 def beat(model: Model, y0, rtol=1e-6, atol=1e-6, max_steps=20000):
     """One beat from `y0` (tau 0 to T): (y(T), attempted steps, ok)."""
     y, steps, ok = _rodas4(np.asarray(y0, np.float64), 0.0, model.period, rtol, atol,
-                           max_steps, *model.args, *_no_saves(model.n))  # fmt: skip
+                           max_steps, *model.args, *_no_saves(model.n),
+                           _no_tangents(model.n))  # fmt: skip
     return y, int(steps), bool(ok)
 
 
@@ -804,9 +1025,10 @@ def _brute(y0, tol, max_beats, min_beats, period, scale, rtol, atol, max_steps, 
     y = y0.copy()
     steps = 0
     ts, order, ys = np.zeros(0), np.zeros(0, np.int64), np.zeros((0, y0.shape[0]))
+    tan = _no_tangents(y0.shape[0])
     for k in range(1, max_beats + 1):
         y1, s, ok = _rodas4(y, 0.0, period, rtol, atol, max_steps, sc, walls, valves, cfg,
-                            ts, order, ys)  # fmt: skip
+                            ts, order, ys, tan)  # fmt: skip
         steps += s
         if not ok:
             return y, k, steps, -1
@@ -886,13 +1108,27 @@ def steady_state_anderson(model: Model, y0, tol=1e-6, rtol=1e-6, atol=1e-6, max_
 def _beats(y0, ts, rtol, atol, max_steps, sc, walls, valves, cfg, y1, ys, steps, ok):
     """Lanes of beats, each from tau 0 to its own T = 60 / HR, into y1 (B, n), ys
     (B, m, n), steps (B,), ok (B,)."""
+    tan = _no_tangents(y0.shape[1])
     for k in range(y0.shape[0]):
         order = np.argsort(ts[k])
         y, s, reached = _rodas4(y0[k], 0.0, 60.0 / sc[k, HR], rtol[k], atol[k], max_steps,
-                                sc[k], walls[k], valves[k], cfg, ts[k], order, ys[k])  # fmt: skip
+                                sc[k], walls[k], valves[k], cfg, ts[k], order, ys[k],
+                                tan)  # fmt: skip
         y1[k] = y
         steps[k] = s
         ok[k] = reached
+
+
+@_jit
+def _beat_tangents(y0, ts, rtol, atol, max_steps, sc, walls, valves, cfg, S, dsc, dwalls,
+                   dvalves, ys, dys, rates):  # fmt: skip
+    """One beat (tau 0 to T = 60 / HR) and its tangents along p directions: S (p, n) dy0 in,
+    dy(T) out; dys (p, m, n), rates (m, n) out (`_rodas4`'s `tan`). Returns (y(T), steps,
+    reached T)."""
+    order = np.argsort(ts)
+    tan = (S, dsc, dwalls, dvalves, rates, dys)
+    return _rodas4(y0, 0.0, 60.0 / sc[HR], rtol, atol, max_steps, sc, walls, valves, cfg, ts,
+                   order, ys, tan)  # fmt: skip
 
 
 CORE_NDIM = (1, 1, 0, 0, 1, 2, 2)
@@ -964,6 +1200,75 @@ def _run_lanes(cfg, max_steps, inputs, out):
             list(pool.map(run, bounds[:-1], bounds[1:]))
 
 
+JACOBIAN_CORE_NDIM = (*CORE_NDIM, 2, 2, 3, 3)
+"""One lane's dimensions of `_host_beat_jacobian`'s arguments: `CORE_NDIM`'s, then the
+directions' dy0 (p, n), dscalars, dwalls, dvalves."""
+
+
+def _host_beat_jacobian(cfg, max_steps, *arrays):
+    """`jax.pure_callback`'s host side of `beat_jacobian` (vmap_method="expand_dims"): the
+    batch dimensions broadcast are lanes, each one beat with all its directions
+    (`_beat_tangents`); one lane's directions are split over the threads (each integrating
+    the primal again). Returns (y(T), ys, steps, reached, dy(T) (p, n), dys (p, m, n),
+    rates (m, n): d ys / d ts)."""
+    lead = np.broadcast_shapes(*(a.shape[: a.ndim - c] for a, c in zip(arrays, JACOBIAN_CORE_NDIM)))
+    flat = [np.ascontiguousarray(np.broadcast_to(a, lead + a.shape[a.ndim - c :]))
+            .reshape((-1, *a.shape[a.ndim - c :]))
+            for a, c in zip(arrays, JACOBIAN_CORE_NDIM)]  # fmt: skip
+    lanes, n, m, p = flat[0].shape[0], flat[0].shape[1], flat[1].shape[1], flat[7].shape[1]
+    out = (np.zeros((lanes, n)), np.zeros((lanes, m, n)), np.zeros(lanes, np.int64),
+           np.zeros(lanes, np.bool_), np.zeros((lanes, p, n)), np.zeros((lanes, p, m, n)),
+           np.zeros((lanes, m, n)))  # fmt: skip
+    threads = _threads(lanes * max(p, 1))
+    parts = max(1, min(p, threads // lanes)) if lanes < threads else 1
+    edges = np.linspace(0, p, parts + 1).astype(int)
+    work = [(k, a, b) for k in range(lanes) for a, b in zip(edges[:-1], edges[1:])]
+
+    def run(k, a, b):
+        y0, ts, rtol, atol, sc, walls, valves = (x[k] for x in flat[:7])
+        S = flat[7][k, a:b].copy()
+        ys, dys, rates = np.zeros((m, n)), np.zeros((b - a, m, n)), np.zeros((m, n))
+        y, steps, ok = _beat_tangents(y0, ts, float(rtol), float(atol), max_steps, sc, walls,
+                                      valves, cfg, S, flat[8][k, a:b], flat[9][k, a:b],
+                                      flat[10][k, a:b], ys, dys, rates)  # fmt: skip
+        if a == 0:
+            out[0][k], out[1][k], out[2][k], out[3][k], out[6][k] = y, ys, steps, ok, rates
+        out[4][k, a:b], out[5][k, a:b] = S, dys
+
+    if len(work) == 1:
+        run(*work[0])
+    else:
+        with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+            list(pool.map(lambda w: run(*w), work))
+    return tuple(o.reshape(lead + o.shape[1:]) for o in out)
+
+
+def beat_jacobian(params, smoothing, y0, ts, rtol, atol, max_steps, directions):
+    """One smooth-law beat natively with its derivatives along p `directions` (dy0 (p, n),
+    and the packed parameters' (p, scalars), (p, 3, 5), (p, 4, 2 + LAW_FIELDS)), traceable
+    (jit, vmap): `solve_beat`'s outputs and (dy(T) (p, n), dys (p, m, n), d ys / d ts (m,
+    n)), the exact derivatives of the discrete steps (`_tangent_step`)."""
+    names = layout_of(params).names
+    cfg = configuration(params.options, names)
+    sc, walls, valves = pack(params, smoothing)
+    dtype = jnp.float64
+    args = [jnp.asarray(x, dtype) for x in (y0, ts, rtol, atol, sc, walls, valves, *directions)]
+    n, m, p = len(names), ts.shape[-1], directions[0].shape[-2]
+    shape = jax.ShapeDtypeStruct
+    shapes = (shape((n,), dtype), shape((m, n), dtype), shape((), jnp.int64),
+              shape((), jnp.bool_), shape((p, n), dtype), shape((p, m, n), dtype),
+              shape((m, n), dtype))  # fmt: skip
+    host = functools.partial(_host_beat_jacobian, cfg, int(max_steps))
+    out = jax.pure_callback(host, shapes, *args, vmap_method="expand_dims")
+    return out[:4], out[4:]
+
+
+def pack(params, smoothing):
+    """The packed (scalars, walls (3, 5), valves (4, 2 + LAW_FIELDS)) of a `Parameters` tree
+    and a `Smoothing` (traceable: the native kernel's arguments)."""
+    return _packed(_Fields(params), _Fields(smoothing), jnp.stack, params.options)
+
+
 class _Fields:
     """`obj[name]` as `getattr(obj, name)` (for `_packed` on traced modules)."""
 
@@ -979,7 +1284,7 @@ def solve_beat(params, smoothing, y0, ts, rtol, atol, max_steps):
     `cvsjax.solve.integrate`): `(y(T), states at ts (m, n), attempted steps, reached T)`."""
     names = layout_of(params).names
     cfg = configuration(params.options, names)
-    sc, walls, valves = _packed(_Fields(params), _Fields(smoothing), jnp.stack, params.options)
+    sc, walls, valves = pack(params, smoothing)
     dtype = jnp.float64
     args = [jnp.asarray(x, dtype) for x in (y0, ts, rtol, atol, sc, walls, valves)]
     n, m = len(names), ts.shape[-1]
@@ -990,6 +1295,6 @@ def solve_beat(params, smoothing, y0, ts, rtol, atol, max_steps):
 
 
 __all__ = [
-    "Model", "configuration", "state_names", "rhs", "jacobian", "beat",
+    "Model", "configuration", "state_names", "rhs", "jacobian", "beat", "beat_jacobian", "pack",
     "beat_cvode", "state_change", "steady_state_brute", "steady_state_anderson", "solve_beat",
 ]  # fmt: skip

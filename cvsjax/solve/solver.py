@@ -27,10 +27,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jax.custom_derivatives import SymbolicZero
 
 from ..model.equations import event_conditions, vector_field
 from ..model.layout import Layout, layout_of
 from . import rosenbrock
+from .tangents import live_leaves, with_leaves
 
 VALVE_LAWS = ("smooth", "exact")
 
@@ -134,6 +136,12 @@ class Ros34PW2(_Rosenbrock):
 @jax.custom_jvp
 def _native_beat(params, smoothing, y0, ts, solver):
     """`NativeRodas4`'s beat (`cvsjax.solve.native`, imported here: numba only when asked for)."""
+    native = _native()
+    return native.solve_beat(params, smoothing, y0, ts, solver.rtol, solver.atol,
+                             solver.max_steps)  # fmt: skip
+
+
+def _native():
     try:
         from . import native
     except ModuleNotFoundError as err:
@@ -141,23 +149,59 @@ def _native_beat(params, smoothing, y0, ts, solver):
             f"solver = NativeRodas4 needs numba ({err}): pip install -c constraints.txt -e "
             "'.[native]'"
         ) from None
-
-    return native.solve_beat(params, smoothing, y0, ts, solver.rtol, solver.atol,
-                             solver.max_steps)  # fmt: skip
+    return native
 
 
-@_native_beat.defjvp
 def _native_beat_jvp(primals, tangents):
-    """The native primal; tangents of the XLA Rodas4 at the same tolerances (the JAX model
-    is the one differentiated: the two beats agree to the integrator's tolerance)."""
-    out = _native_beat(*primals)
+    """The native beat and its native derivatives (`cvsjax.solve.native.beat_jacobian`: the
+    exact derivatives of the discrete Rodas4 steps, the step sizes held, as `Rodas4`'s) along
+    every live input (a leaf of the parameters or the smoothing widths, y0, ts), contracted
+    with the tangents: linear in them, so that `jax.grad` transposes it."""
+    native = _native()
+    params, smoothing, y0, ts, solver = primals
+    d_tree, dy0, dts = (params, smoothing), tangents[2], tangents[3]
+    leaves, t_leaves, live = live_leaves((params, smoothing), (tangents[0], tangents[1]))
+    y0_live, ts_live = (not isinstance(t, SymbolicZero) for t in (dy0, dts))
+    n = jnp.shape(y0)[-1]
 
-    def jax_beat(params, smoothing, y0, ts, solver):
-        return solver.jax_solver().smooth_beat(params, smoothing, y0, ts, None)[:2]
+    def packed(values):
+        return native.pack(*with_leaves(d_tree, live, values))
 
-    _, (dy1, dys) = jax.jvp(jax_beat, primals, tangents)
+    values = [leaves[i] for i in live]
+    (d_sc, d_walls, d_valves) = jax.jacfwd(packed)(values) if live else ((), (), ())
+    rows = []  # the directions: e_i of y0 (if live), then one per element of each live leaf
+    for k, i in enumerate(live):
+        size = int(np.prod(jnp.shape(leaves[i]), dtype=int))
+        flat = [jnp.moveaxis(x[k].reshape(x[k].shape[: x[k].ndim - jnp.ndim(leaves[i])] + (size,)),
+                             -1, 0) for x in (d_sc, d_walls, d_valves)]  # fmt: skip
+        rows.append((jnp.zeros((size, n)), *flat))
+    sc, walls, valves = native.pack(params, smoothing)
+    if y0_live:
+        rows.insert(0, (jnp.eye(n), jnp.zeros((n, *sc.shape)), jnp.zeros((n, *walls.shape)),
+                        jnp.zeros((n, *valves.shape))))  # fmt: skip
+    if rows:
+        directions = [jnp.concatenate([r[j] for r in rows]) for j in range(4)]
+    else:
+        directions = [jnp.zeros((0, n)), jnp.zeros((0, *sc.shape)), jnp.zeros((0, *walls.shape)),
+                      jnp.zeros((0, *valves.shape))]  # fmt: skip
+    out, (j_y1, j_ys, rates) = native.beat_jacobian(
+        params, smoothing, y0, ts, solver.rtol, solver.atol, solver.max_steps, directions
+    )
+    coefficients = [jnp.ravel(jnp.asarray(t_leaves[i])) for i in live]
+    if y0_live:
+        coefficients.insert(0, dy0)
+    if coefficients:
+        c = jnp.concatenate(coefficients)
+        dy1, dys = c @ j_y1, jnp.tensordot(c, j_ys, axes=1)
+    else:
+        dy1, dys = jnp.zeros_like(out[0]), jnp.zeros_like(out[1])
+    if ts_live:
+        dys = dys + rates * dts[..., None]
     no_tangent = [np.zeros(jnp.shape(x), jax.dtypes.float0) for x in out[2:]]
     return out, (dy1, dys, *no_tangent)
+
+
+_native_beat.defjvp(_native_beat_jvp, symbolic_zeros=True)
 
 
 class NativeRodas4(Integrator):

@@ -31,6 +31,7 @@ from ..model.smoothing import Smoothing
 from .integrate import Beat, beat, state_scale
 from .results import RESULTS, classify
 from .solver import Solver, resolve
+from .tangents import contract, live_leaves, with_leaves
 
 ANDERSON_MEMORY = 5
 ANDERSON_WARMUP = 4
@@ -304,33 +305,6 @@ def _float0_zeros(x):
     return np.zeros(jnp.shape(x), jax.dtypes.float0)
 
 
-def _live_leaves(params, t_params):
-    """The parameter leaves, their tangents and the indices of those not symbolically zero
-    (the only ones a derivative rule differentiates with respect to)."""
-    from jax.custom_derivatives import SymbolicZero
-
-    leaves, treedef = jax.tree.flatten(params)
-    t_leaves = treedef.flatten_up_to(t_params)
-    live = tuple(i for i, t in enumerate(t_leaves) if not isinstance(t, SymbolicZero))
-    return leaves, t_leaves, live
-
-
-def _with_leaves(params, live, values):
-    leaves, treedef = jax.tree.flatten(params)
-    for i, v in zip(live, values):
-        leaves[i] = v
-    return jax.tree.unflatten(treedef, leaves)
-
-
-def _contract(jacobians, leaves, t_leaves, live, like):
-    """Tangents of the outputs `like` from their Jacobians with respect to the `live` leaves:
-    linear in the tangents, with no solve inside, so that reverse mode transposes it."""
-    if not live:
-        return [jnp.zeros_like(x) for x in like]
-    return [sum(jnp.tensordot(j[k], jnp.asarray(t_leaves[i]), axes=jnp.ndim(leaves[i]))
-                for k, i in enumerate(live)) for j in jacobians]  # fmt: skip
-
-
 def _per_leaf(jacobian, unravel, k):
     """A Jacobian (*out, k) over the raveled live leaves as a tuple, per leaf, of shape
     (*out, *leaf shape)."""
@@ -359,10 +333,10 @@ def _fixed_point_pass(params, y_star, smoothing, solver, live, valve_law, n_poin
     k, lay = v_star.shape[0], layout_of(params)
 
     def full(z, v):
-        return lay.full(z, _with_leaves(params, live, unravel(v)).V_total)
+        return lay.full(z, with_leaves(params, live, unravel(v)).V_total)
 
     def sampled(z, v):
-        p = _with_leaves(params, live, unravel(v))
+        p = with_leaves(params, live, unravel(v))
         b = _sampled_beat(p, full(z, v), smoothing, solver, valve_law, n_points, ts)
         return lay.reduce(b.y_end), (b.y_end, b.ts, b.trace)
 
@@ -387,9 +361,9 @@ def _fixed_point_jacobian(params, y_star, smoothing, solver, live, valve_law):
 def _steady_state_jvp(valve_law, max_beats, primals, tangents):
     params, y0, smoothing, solver, tol = primals
     out = _steady_state(params, y0, smoothing, solver, tol, valve_law, max_beats)
-    leaves, t_leaves, live = _live_leaves(params, tangents[0])
+    leaves, t_leaves, live = live_leaves(params, tangents[0])
     jac = _fixed_point_jacobian(params, out[0], smoothing, solver, live, valve_law) if live else ()
-    (dy,) = _contract([jac], leaves, t_leaves, live, [out[0]])
+    (dy,) = contract([jac], leaves, t_leaves, live, [out[0]])
     t_result = jax.tree.map(_float0_zeros, out[3])
     return out, (dy, jnp.zeros_like(out[1]), _float0_zeros(out[2]), t_result,
                  jnp.zeros_like(out[4]), jnp.zeros_like(out[5]))  # fmt: skip
@@ -470,11 +444,11 @@ def _steady_beat_jvp(valve_law, max_beats, n_points, primals, tangents):
     # the primal is the plain one (not the derivative pass's own beat, which takes other
     # steps by round-off): residuals and their Jacobian's residuals agree bit for bit
     out = _steady_beat(params, y0, smoothing, solver, tol, ts, valve_law, max_beats, n_points)
-    leaves, t_leaves, live = _live_leaves(params, tangents[0])
+    leaves, t_leaves, live = live_leaves(params, tangents[0])
     steady, b = out
     jac = (_steady_beat_jacobian(params, steady[0], smoothing, solver, ts, live, valve_law,
                                  n_points) if live else ())  # fmt: skip
-    dy, dy_end, d_ts, d_trace = _contract(jac, leaves, t_leaves, live,
+    dy, dy_end, d_ts, d_trace = contract(jac, leaves, t_leaves, live,
                                           [steady[0], b.y_end, b.ts, b.trace])  # fmt: skip
     t_ts = tangents[5]
     if ts is not None and not isinstance(t_ts, SymbolicZero):
