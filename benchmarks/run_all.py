@@ -4,7 +4,8 @@ in a fresh process, on one quiet machine.
     python benchmarks/run_all.py [--with-posterior]
 
 Runs bench_steady_state (steady state, per beat, shooting, traceable gradients against
-SciPy), bench_native (the native baseline and NativeRodas4), bench_family, profile_step,
+SciPy), bench_native (the native baseline and NativeRodas4), bench_native_derivatives (a
+fit's Jacobian on the native tangents), bench_family, profile_step,
 bench_fit, bench_lm_rule (LM's noise-floor stop on the shipped fits), bench_record (a
 chained recording's modes), bench_gradients (the two derivative rules) and bench_cohort, in
 that order;
@@ -30,7 +31,8 @@ sys.path.insert(0, HERE)
 from _results import update_section  # noqa: E402
 from bench_steady_state import code_version, machine  # noqa: E402
 
-SCRIPTS = ("bench_steady_state.py", "bench_native.py", "bench_family.py", "profile_step.py",
+SCRIPTS = ("bench_steady_state.py", "bench_native.py", "bench_native_derivatives.py",
+           "bench_family.py", "profile_step.py",
            "bench_fit.py", "bench_lm_rule.py", "bench_record.py", "bench_gradients.py",
            "bench_cohort.py")  # fmt: skip
 """The solver-speed benchmarks, in the order they run."""

@@ -1280,7 +1280,7 @@ class _Fields:
 
 
 def solve_beat(params, smoothing, y0, ts, rtol, atol, max_steps):
-    """One smooth-law beat from `y0` natively, traceable (jit, vmap; no derivatives: see
+    """One smooth-law beat from `y0` natively, traceable (jit, vmap; derivatives: see
     `cvsjax.solve.integrate`): `(y(T), states at ts (m, n), attempted steps, reached T)`."""
     names = layout_of(params).names
     cfg = configuration(params.options, names)

@@ -208,18 +208,15 @@ class NativeRodas4(Integrator):
     """The same Rodas4, compiled to native code (`cvsjax.solve.native`, numba; the `native`
     extra), smooth valve law only: a beat is one `jax.pure_callback`, ~4-7x faster than the
     XLA step (docs/numerics.md section 2.7). jit and vmap go through it (a vmapped batch's
-    lanes are split over the process's cores). Derivatives (`jax.jvp`, `jacfwd`, `grad`
-    through `steady_state`) are those of `Rodas4` at the same tolerances: the JAX model
-    is differentiated, at its cost.
+    lanes are split over the process's cores). Derivatives (`jax.jvp`, `jacfwd`, `grad`,
+    through one beat or `steady_state`) are native too: the forward tangents integrated
+    beside the state, the exact derivative of the discrete steps as `Rodas4`'s (docs/
+    numerics.md section 2.7).
 
     **Fields:** as `Rodas4`'s.
     """
 
     events: ClassVar[bool] = False
-
-    def jax_solver(self) -> Rodas4:
-        """The XLA `Rodas4` with these settings (the one differentiated)."""
-        return Rodas4(self.rtol, self.atol, self.max_steps)
 
     def smooth_beat(self, params, smoothing, y0, ts, adjoint):
         return _native_beat(params, smoothing, y0, ts, self)
