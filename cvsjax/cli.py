@@ -92,7 +92,7 @@ def _simulate(params, args, label):
     n_points = int(round(float(params.period) / 1e-3)) + 1  # 1 ms samples
     from cvsjax.solve.solver import named
 
-    solver = named(args.integrator)
+    solver = named(args.integrator) if args.integrator else None
     sol = cvsjax.simulate(
         params, valve_law=args.valve_law, tol=args.tol, max_beats=args.max_beats,
         n_points=n_points, progress=True, solver=solver,
@@ -198,9 +198,10 @@ def _add_solver_args(p, default_law):
     p.add_argument(
         "--integrator",
         choices=("rodas4", "native"),  # cvsjax.solve.solver.INTEGRATORS (not imported for --help)
-        default="rodas4",
-        help="rodas4 (XLA, default) or native (the same Rodas4 compiled by numba: the smooth "
-        "law only, ~3x less to compile and ~4x faster; needs pip install -e '.[native]')",
+        default=None,
+        help="rodas4 (XLA) or native (the same Rodas4 compiled by numba: the smooth law only, "
+        "~3x less to compile and ~4x faster; needs numba, pip install -e '.[native]'); "
+        "default: rodas4, or CVSJAX_INTEGRATOR's for the smooth law",
     )
     p.add_argument("--tol", type=float, default=1e-6, help="steady-state tolerance (1e-6)")
     p.add_argument("--max-beats", type=int, default=300, help="beat limit (300)")

@@ -311,3 +311,18 @@ def test_the_command_line_simulates_on_the_native_integrator(imi_steady_states, 
     expected = cvsjax.metrics(sol)
     for name in ("EDV", "ESV", "regurgitant_fraction", "P_ao_sys"):
         assert written[name] == pytest.approx(expected[name], rel=1e-9), name
+
+
+def test_the_integrator_switch_chooses_the_smooth_laws_default(monkeypatch):
+    """CVSJAX_INTEGRATOR picks the smooth law's default integrator for every caller without a
+    solver; the exact law keeps Rodas4 (events); a wrong value is a clear error."""
+    from cvsjax.solve.solver import INTEGRATOR_ENV, default_solver
+
+    monkeypatch.delenv(INTEGRATOR_ENV, raising=False)
+    assert type(default_solver("smooth")) is cvsjax.Rodas4
+    monkeypatch.setenv(INTEGRATOR_ENV, "native")
+    assert type(default_solver("smooth")) is cvsjax.NativeRodas4
+    assert type(default_solver("exact")) is cvsjax.Rodas4
+    monkeypatch.setenv(INTEGRATOR_ENV, "fast")
+    with pytest.raises(ValueError, match="CVSJAX_INTEGRATOR = 'fast': expected one of rodas4"):
+        default_solver("smooth")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import abc
 import functools
+import os
 from typing import ClassVar
 
 import diffrax
@@ -302,10 +303,30 @@ def named(integrator: str, **fields) -> Rodas4 | NativeRodas4:
     return INTEGRATORS[integrator](**fields)
 
 
-def default_solver(valve_law: str) -> Solver:
-    """`Rodas4()`, for either law (`valve_law` is checked)."""
+INTEGRATOR_ENV = "CVSJAX_INTEGRATOR"
+"""The one switch of the smooth law's default integrator: "rodas4" (unset) or "native" (a
+key of `INTEGRATORS`), for every command and API that integrates without a `solver`."""
+
+
+def default_integrator(valve_law: str) -> str:
+    """The default integrator's name (a key of `INTEGRATORS`): "rodas4" for the exact law
+    (events); for the smooth law `CVSJAX_INTEGRATOR` (`INTEGRATOR_ENV`), "rodas4" if unset.
+    "native" makes fits and their derivatives several times faster on the CPU (RESULTS
+    "native", "native_derivatives"), but a compiled program that holds its callback is not
+    kept in the persistent compilation cache: each process compiles it again."""
     check_valve_law(valve_law)
-    return Rodas4()
+    if valve_law == "exact":
+        return "rodas4"
+    choice = os.environ.get(INTEGRATOR_ENV) or "rodas4"
+    if choice not in INTEGRATORS:
+        raise ValueError(f"{INTEGRATOR_ENV} = {choice!r}: expected one of "
+                         f"{', '.join(INTEGRATORS)}")  # fmt: skip
+    return choice
+
+
+def default_solver(valve_law: str) -> Solver:
+    """The default integrator of `valve_law` (`default_integrator`) at its default settings."""
+    return INTEGRATORS[default_integrator(valve_law)]()
 
 
 def check_valve_law(valve_law: str) -> None:
@@ -335,5 +356,6 @@ def with_tolerance(solver: Solver, rtol, atol=None) -> Solver:
 
 
 __all__ = ["Integrator", "Rodas4", "Ros34PW2", "NativeRodas4", "Kvaerno5", "Solver",
-           "default_solver", "resolve", "with_tolerance", "VALVE_LAWS", "INTEGRATORS", "named",
-           "sparsity_of", "SEGMENT_H0"]  # fmt: skip
+           "default_solver", "default_integrator", "INTEGRATOR_ENV",
+           "resolve", "with_tolerance", "VALVE_LAWS", "INTEGRATORS", "named", "sparsity_of",
+           "SEGMENT_H0"]  # fmt: skip

@@ -67,6 +67,7 @@ from cvsjax.solve.solver import (
     NativeRodas4,
     Rodas4,
     Solver,
+    default_integrator,
     named,
     resolve,
     with_tolerance,
@@ -140,7 +141,7 @@ class SweepConfig:
     max_beats: int = 60
     members_csv: str | None = None
     text_sha256: str = ""
-    integrator: str = "rodas4"
+    integrator: str = dataclasses.field(default_factory=lambda: default_integrator("smooth"))
 
     def base(self):
         return with_values(cvsjax.preset(self.preset), **self.set_values)
@@ -207,7 +208,7 @@ def load_sweep_config(path) -> SweepConfig:
     design = raw.get("design", "random")
     if design not in DESIGNS:
         raise ConfigError(f"{path}: design = {design!r}: expected one of {', '.join(DESIGNS)}")
-    integrator = raw.get("integrator", "rodas4")
+    integrator = raw.get("integrator", default_integrator("smooth"))
     if integrator not in INTEGRATORS:
         raise ConfigError(f"{path}: integrator = {integrator!r}: expected one of "
                           f"{', '.join(INTEGRATORS)}")  # fmt: skip
