@@ -41,8 +41,10 @@ def _params(name):
 
 
 def _states(params):
-    """Six (tau, y) of one smooth beat from the start state: valves open and closed."""
-    b = beat(params, cvsjax.initial_state(params), valve_law="smooth", n_points=6)
+    """Six (tau, y) of one smooth beat from the start state: valves open and closed (the XLA
+    Rodas4's beat, whatever the default integrator)."""
+    b = beat(params, cvsjax.initial_state(params), valve_law="smooth", n_points=6,
+             solver=cvsjax.Rodas4())  # fmt: skip
     return list(zip(np.asarray(b.ts), np.asarray(b.trace)))
 
 

@@ -380,7 +380,8 @@ def test_the_sampler_integrator_moves_the_log_likelihood_by_little():
                   solver=Rodas4(rtol=1e-9, atol=1e-9))  # fmt: skip
     truth = json.load(open(os.path.join(ROOT, "data", "imi_a_noisy.truth.json")))["parameters"]
     z0 = np.concatenate([fast.problem.transform.to_u([truth[n] for n in six]), [0.0]])
-    y = np.asarray(cvsjax.simulate(fast.problem.params_at(z0), valve_law="smooth").y_start)
+    y = np.asarray(cvsjax.simulate(fast.problem.params_at(z0), valve_law="smooth",
+                                   solver=Rodas4()).y_start)  # fmt: skip
     residuals = batched(STARTS).residuals
     rng = np.random.default_rng(0)
     moved = []
