@@ -767,16 +767,23 @@ def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg, ts, order
 
 
 @_jit
+def _dense_terms(ks, i):
+    """The continuous extension's two stage combinations (`rosenbrock.DENSE`) of state i."""
+    d0 = 0.0
+    d1 = 0.0
+    for j in range(5):
+        d0 += DENSE_[0, j] * ks[j, i]
+        d1 += DENSE_[1, j] * ks[j, i]
+    return d0, d1
+
+
+@_jit
 def _dense_into(out, y0, y1, ks, s):
     """The continuous extension at s in [0, 1] (`rosenbrock.dense_value`) into `out`."""
     s = min(max(s, 0.0), 1.0)
     s1 = 1.0 - s
     for i in range(y0.shape[0]):
-        d0 = 0.0
-        d1 = 0.0
-        for j in range(5):
-            d0 += DENSE_[0, j] * ks[j, i]
-            d1 += DENSE_[1, j] * ks[j, i]
+        d0, d1 = _dense_terms(ks, i)
         out[i] = y0[i] * s1 + s * (y1[i] + s1 * (d0 + s * d1))
 
 
@@ -786,11 +793,7 @@ def _dense_rate_add(out, y0, y1, ks, s, scale):
     s = min(max(s, 0.0), 1.0)
     s1 = 1.0 - s
     for i in range(y0.shape[0]):
-        d0 = 0.0
-        d1 = 0.0
-        for j in range(5):
-            d0 += DENSE_[0, j] * ks[j, i]
-            d1 += DENSE_[1, j] * ks[j, i]
+        d0, d1 = _dense_terms(ks, i)
         q = d0 + s * d1
         out[i] += scale * (-y0[i] + y1[i] + s1 * q + s * (s1 * d1 - q))
 
