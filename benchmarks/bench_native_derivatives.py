@@ -90,8 +90,8 @@ def section(rows, args) -> str:
         "# A fit's Jacobian on the native integrator's tangents "
         "(`python benchmarks/bench_native_derivatives.py`)",
         "",
-        f"Generated on {datetime.datetime.now():%Y-%m-%d %H:%M} on {machine()}, "
-        f"{code_version()}; median of {args.repeats} "
+        f"Generated on {datetime.datetime.now():%Y-%m-%d %H:%M} on {machine()}, this process "
+        f"on {len(os.sched_getaffinity(0))} of them, {code_version()}; median of {args.repeats} "
         "after compilation. The Jacobian: `jax.jacfwd` of the steady beat sampled at "
         f"{SAMPLES} times with respect to {', '.join(FIT_NAMES)}, from the steady state as "
         "the guess (a fit's iteration). Target: the native Jacobian <= "

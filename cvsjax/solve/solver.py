@@ -311,9 +311,10 @@ key of `INTEGRATORS`), for every command and API that integrates without a `solv
 def default_integrator(valve_law: str) -> str:
     """The default integrator's name (a key of `INTEGRATORS`): "rodas4" for the exact law
     (events); for the smooth law `CVSJAX_INTEGRATOR` (`INTEGRATOR_ENV`), "rodas4" if unset.
-    "native" makes fits and their derivatives several times faster on the CPU (RESULTS
-    "native", "native_derivatives"), but a compiled program that holds its callback is not
-    kept in the persistent compilation cache: each process compiles it again."""
+    "native" makes the forward solves several times faster on the CPU (RESULTS "native"),
+    and so a fit's iterations; a Jacobian alone costs about the XLA one's (RESULTS
+    "native_derivatives"). A compiled program that holds its callback is not kept in the
+    persistent compilation cache: each process compiles it again."""
     check_valve_law(valve_law)
     if valve_law == "exact":
         return "rodas4"
