@@ -19,9 +19,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import statistics
 import sys
-import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -41,6 +39,7 @@ from cvsjax.solve.steady import steady_beat  # noqa: E402
 sys.path.insert(0, os.path.join(ROOT, "tests"))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 from _results import RESULTS, update_section  # noqa: E402
+from bench_native import _median_time  # noqa: E402
 from bench_steady_state import code_version, machine, time_scipy  # noqa: E402
 
 FIT_NAMES = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
@@ -51,13 +50,8 @@ TARGET = 1.5
 
 def _median(fn, repeats):
     """(median seconds, last output) of `fn()` after one call that compiles."""
-    out = jax.block_until_ready(fn())
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
+    jax.block_until_ready(fn())
+    return _median_time(fn, repeats)
 
 
 def measure(name, repeats):

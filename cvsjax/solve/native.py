@@ -830,7 +830,9 @@ def _tangent_workspace(n, sc, walls, valves):
     return (np.zeros(n), np.zeros(n), np.zeros((n, n + 1)), np.zeros((n, n + 1)),
             np.zeros(n), np.zeros(n), np.zeros_like(sc), np.zeros_like(walls),
             np.zeros_like(valves), P, G, flows, fgrad, gdp, np.zeros((6, n, n + 1)),
-            np.zeros((6, n, n)), np.zeros((n, n)), np.zeros((n, n + 1)))  # fmt: skip
+            np.zeros((6, n, n)), np.zeros((n, n)), np.zeros((n, n + 1)), np.zeros(n),
+            np.zeros_like(sc), np.zeros_like(walls), np.zeros_like(valves),
+            np.zeros(n))  # fmt: skip
 
 
 @_jit
@@ -868,7 +870,7 @@ def _tangent_shared(t, h, y, ks, J, sc, walls, valves, cfg, work):
     n = y.shape[0]
     f, yi, Jp = work[0], work[1], work[2]
     Js, Ks, Kt = work[14], work[15], work[16]
-    zero = np.zeros_like(sc), np.zeros_like(walls), np.zeros_like(valves)
+    zero = work[19], work[20], work[21]
     Js[0] = J
     for s in range(1, 6):
         _stage_state(y, ks, s, yi)
@@ -904,7 +906,7 @@ def _tangent_step(t, h, y, ks, W, piv, dy, dsc, dwalls, dvalves, sc, walls, valv
     n = y.shape[0]
     fp, fm, Jp, Jm, yi, dyi = work[0], work[1], work[2], work[3], work[4], work[5]
     Js, Ks, Kt, dJ = work[14], work[15], work[16], work[17]
-    zero_y = np.zeros(n)
+    zero_y = work[18]
     eps = _fd_eps(y, zero_y, sc, dsc, walls, dwalls, valves, dvalves)
     theta = eps > 0.0
     if theta:  # d[f_t, df/dy] / dtheta and df/dtheta at the step's start
@@ -917,7 +919,7 @@ def _tangent_step(t, h, y, ks, W, piv, dy, dsc, dwalls, dvalves, sc, walls, valv
                 dJ[i, j] = (Jp[i, j] - Jm[i, j]) / (2.0 * eps)
     else:
         dJ[:, :] = 0.0
-    dft = np.zeros(n)  # d(f_t) = Kt dy + d(f_t)/dtheta
+    dft = work[22]  # d(f_t) = Kt dy + d(f_t)/dtheta
     for i in range(n):
         acc = dJ[i, 0]
         for j in range(n):
@@ -1146,6 +1148,15 @@ def _threads(lanes: int) -> int:
     return max(1, min(lanes, cores or 1))
 
 
+def _as_lanes(arrays, core_ndims):
+    """(the broadcast batch shape, each array as (lanes, *its core shape)): the batch
+    dimensions that `vmap_method="expand_dims"` prepends, broadcast and flattened."""
+    lead = np.broadcast_shapes(*(a.shape[: a.ndim - c] for a, c in zip(arrays, core_ndims)))
+    flat = [np.ascontiguousarray(np.broadcast_to(a, lead + a.shape[a.ndim - c :]))
+            .reshape((-1, *a.shape[a.ndim - c :])) for a, c in zip(arrays, core_ndims)]  # fmt: skip
+    return lead, flat
+
+
 _last: dict[bytes, tuple] = {}
 """The lanes of the last batched call, by their exact inputs -> their outputs."""
 
@@ -1159,9 +1170,7 @@ def _host_beats(cfg, max_steps, *arrays):
     converged lane keeps its state while the others go on, and would otherwise be integrated
     again every iteration. A single beat is always integrated (so timings are honest)."""
     global _last
-    lead = np.broadcast_shapes(*(a.shape[: a.ndim - c] for a, c in zip(arrays, CORE_NDIM)))
-    flat = [np.ascontiguousarray(np.broadcast_to(a, lead + a.shape[a.ndim - c :]))
-            .reshape((-1, *a.shape[a.ndim - c :])) for a, c in zip(arrays, CORE_NDIM)]  # fmt: skip
+    lead, flat = _as_lanes(arrays, CORE_NDIM)
     lanes, n, m = flat[0].shape[0], flat[0].shape[1], flat[1].shape[1]
     out = (np.zeros((lanes, n)), np.zeros((lanes, m, n)), np.zeros(lanes, np.int64),
            np.zeros(lanes, np.bool_))  # fmt: skip
@@ -1214,10 +1223,7 @@ def _host_beat_jacobian(cfg, max_steps, *arrays):
     (`_beat_tangents`); one lane's directions are split over the threads (each integrating
     the primal again). Returns (y(T), ys, steps, reached, dy(T) (p, n), dys (p, m, n),
     rates (m, n): d ys / d ts)."""
-    lead = np.broadcast_shapes(*(a.shape[: a.ndim - c] for a, c in zip(arrays, JACOBIAN_CORE_NDIM)))
-    flat = [np.ascontiguousarray(np.broadcast_to(a, lead + a.shape[a.ndim - c :]))
-            .reshape((-1, *a.shape[a.ndim - c :]))
-            for a, c in zip(arrays, JACOBIAN_CORE_NDIM)]  # fmt: skip
+    lead, flat = _as_lanes(arrays, JACOBIAN_CORE_NDIM)
     lanes, n, m, p = flat[0].shape[0], flat[0].shape[1], flat[1].shape[1], flat[7].shape[1]
     out = (np.zeros((lanes, n)), np.zeros((lanes, m, n)), np.zeros(lanes, np.int64),
            np.zeros(lanes, np.bool_), np.zeros((lanes, p, n)), np.zeros((lanes, p, m, n)),

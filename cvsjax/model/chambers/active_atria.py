@@ -172,7 +172,7 @@ class ActiveAtria(ChamberGroup):
         period = float(params.period)
         lo, hi = ActiveAtria.contraction_window(params)
         centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        a_wave = np.abs(np.mod(t - centre + 0.5 * period, period) - 0.5 * period) <= half
+        a_wave = np.abs(np.asarray(wrapped_distance(t, centre, period))) <= half
         p_la = traces["P_la"]
         out["P_la_a"] = float(p_la[a_wave].max())
         out["P_la_v"] = float(p_la[closed].max()) if closed.any() else np.nan
