@@ -69,22 +69,17 @@ ONE_CORE_ENV = "CVSJAX_ONE_CORE"
 def pin_to_one_core() -> int | None:
     """Run this process on one core from now on (`os.sched_setaffinity`): the core it was
     last running on, so that processes started side by side keep to different cores.
-    Returns the core, or None (the OS has no affinity, or JAX's backend has started: XLA
-    sizes its thread pool from the cores the process may use when the backend starts).
+    Returns the core, or None where the OS has no affinity. Call it before JAX's backend
+    starts (before the first array): XLA sizes its thread pool from the cores the process
+    may use then, and a pool sized earlier shares the one core.
 
     XLA's CPU runtime spreads one small solve over every core it may use and is slower
     for it: its threads keep both cores of this 2-core machine busy (process CPU/wall 1.96)
     for no gain (docs/numerics.md 7). Results are bit-identical. A cohort wants every core
     (`identification.studies.cohort`): do not pin a process that runs one."""
     setaffinity = getattr(_os, "sched_setaffinity", None)
-    jax = _sys.modules.get("jax")
     if setaffinity is None:
         return None
-    if jax is not None:
-        from jax._src import xla_bridge
-
-        if xla_bridge.backends_are_initialized():
-            return None
     allowed = sorted(_os.sched_getaffinity(0))
     try:  # field 39 of /proc/self/stat: the CPU this process last ran on
         with open("/proc/self/stat") as f:

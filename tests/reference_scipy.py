@@ -7,11 +7,11 @@ aperture law on any valve; and from docs/model.md section 11.8 for Mynard's valv
 
 The configuration comes from the parameter dict's options: `atria` ("none" or "active") and a
 law per valve, `mitral`, `aortic`, `tricuspid`, `pulmonary` ("smith" or its synonym
-"heaviside", "aperture" or "mynard"). The states are, in order (`state_names`): the 12 of
-section 2; V_la, V_ra with active atria (section 11.1); then per valve in the order mt, av,
-tc, pv: A_v, dA_v of an aperture valve other than the mitral (section 11.2), zeta_v of a
-Mynard valve (11.8). A mitral valve of another law keeps its A_mt, dA_mt states, unused
-(their rates are 0). A Mynard valve has one mode (its rates are continuous in dP): no events.
+"heaviside", "aperture" or "mynard"). The states are, in order (`state_names`): Smith's 10
+of section 2; the mitral's own (A_mt, dA_mt of an aperture mitral: the 12 of section 2;
+zeta_mt of a Mynard mitral); V_la, V_ra with active atria (section 11.1); then per valve in
+the order av, tc, pv: A_v, dA_v of an aperture valve (section 11.2), zeta_v of a Mynard
+valve (11.8). A Mynard valve has one mode (its rates are continuous in dP): no events.
 
 The exact law has hard switches. Each valve carries a mode (Smith valves: open/closed; aperture
 valves: moving/frozen); between mode changes the right-hand side is smooth and is integrated by
@@ -112,12 +112,14 @@ def aperture_name(name: str, valve: str) -> str:
 
 def state_names(params: dict) -> tuple[str, ...]:
     """The states of the configuration of `params`, in order (see the module's docstring)."""
-    names = STATE_NAMES + (("V_la", "V_ra") if _atria(params) else ())
-    for v in VALVES:
-        if _law(params, v) == "aperture" and v != "mt":
-            names += (f"A_{v}", f"dA_{v}")
-        elif _law(params, v) == "mynard":
-            names += (f"zeta_{v}",)
+
+    def own(v):
+        own = {"aperture": (f"A_{v}", f"dA_{v}"), "mynard": (f"zeta_{v}",)}
+        return own.get(_law(params, v), ())
+
+    names = STATE_NAMES[:10] + own("mt") + (("V_la", "V_ra") if _atria(params) else ())
+    for v in VALVES[1:]:
+        names += own(v)
     return names
 
 

@@ -94,13 +94,15 @@ def test_a_warm_simulate_loads_its_traced_functions_and_compiles_nothing(tmp_pat
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
 
 
-def test_pinning_after_jax_started_is_refused():
-    """XLA sizes its thread pool when its backend starts: pinning later would not help, so
-    `pin_to_one_core` leaves the process as it is (this one has started JAX)."""
-    import jax.numpy as jnp
-
-    import cvsjax
-
-    jnp.zeros(1).block_until_ready()
-    before = os.sched_getaffinity(0)
-    assert cvsjax.pin_to_one_core() is None and os.sched_getaffinity(0) == before
+def test_pinning_keeps_the_process_on_one_core_even_after_jax_started():
+    """`pin_to_one_core` in a fresh process that has already computed: the process keeps to
+    the returned core, which is one it was allowed, and JAX still computes there."""
+    code = (
+        "import os, jax.numpy as jnp, cvsjax\n"
+        "allowed = os.sched_getaffinity(0)\n"
+        "x = float(jnp.sum(jnp.arange(4.0)))\n"
+        "core = cvsjax.pin_to_one_core()\n"
+        "assert core in allowed and os.sched_getaffinity(0) == {core}, (core, allowed)\n"
+        "assert float(jnp.sum(jnp.arange(4.0) ** 2)) == 14.0 and x == 6.0\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=300)

@@ -64,9 +64,7 @@ def _states(preset, n=20, seed=0):
     rng = np.random.default_rng(seed)
     ys = y0 * (1 + 0.2 * rng.uniform(-1, 1, (n, lay.n)))
     ys[:, [1, 3, 6, 8]] = rng.uniform(-50, 400, (n, 4))
-    ys[:, 10] = rng.uniform(float(p.dc), float(p.Amax), n)
-    ys[:, 11] = rng.uniform(-20, 20, n)
-    for v in VALVES[1:]:  # the other aperture valves (none in the paper's configurations)
+    for v in VALVES:  # the aperture valves (the mitral in the paper's configurations)
         if f"A_{v}" in lay.idx:
             dc, amax = (float(getattr(p, valve_parameter(k, v))) for k in ("dc", "Amax"))
             ys[:, lay.idx[f"A_{v}"]] = rng.uniform(dc, amax, n)

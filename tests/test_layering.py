@@ -98,6 +98,32 @@ def test_identification_modules_use_no_private_name_of_each_other():
     assert not found, "\n".join(found)
 
 
+DEPENDENCY_PRIVATES_ALLOWED = {"equinox._module._flatten.MISSING"}
+"""equinox's unflatten tests its field sentinel by identity and exports no public name for it:
+the exported functions' pickled tree definitions need that very object
+(`cvsjax.solve.jitcache`)."""
+
+
+def _dependency_privates(path):
+    """Each import in `path` of a dependency's private module or name (`from jax._src import
+    x`, `from numba.core import _y`) but those of `DEPENDENCY_PRIVATES_ALLOWED`."""
+    here = os.path.relpath(path, ROOT)
+    out = []
+    for line, module, name in _imports(path):
+        if module.split(".")[0] in PACKAGES:
+            continue
+        parts = module.split(".") + ([name] if name else [])
+        dotted = ".".join(parts)
+        if any(_private(p) for p in parts) and dotted not in DEPENDENCY_PRIVATES_ALLOWED:
+            out.append(f"{here}:{line}: {dotted}")
+    return out
+
+
+def test_no_dependency_private_is_imported():
+    found = [v for p in _sources("cvsjax") + FILES for v in _dependency_privates(p)]
+    assert not found, "\n".join(found)
+
+
 def test_the_checks_see_what_they_forbid(tmp_path):
     bad = tmp_path / "identification" / "fitting" / "bad.py"
     bad.parent.mkdir(parents=True)
@@ -118,6 +144,8 @@ def test_the_checks_see_what_they_forbid(tmp_path):
         ("identification", "8: private module identification._x"),
         ("identification", "10: private module identification.bayes._nuts"),
     ])  # fmt: skip
+    found = [v.rsplit("bad.py:", 1)[1] for v in _dependency_privates(str(bad))]
+    assert found == ["7: numpy._core"]
 
 
 def _extension_api():

@@ -27,8 +27,7 @@ def test_states_parameters_and_layout():
     p = cvsjax.preset(PRESET)
     names = layout_of(p).names
     assert names == state_names(p.to_dict())
-    assert names[-4:] == ("zeta_mt", "zeta_av", "zeta_tc", "zeta_pv")
-    assert layout_of(p).unmoved  # the carried A_mt, dA_mt are unused
+    assert names[10] == "zeta_mt" and names[-3:] == ("zeta_av", "zeta_tc", "zeta_pv")
     assert float(p.K_vo_mt) == pytest.approx(0.03 * 1333.22) and float(p.A_ann_av) == 6.8
     with pytest.raises(ValueError, match="M_rg_av = 1.5 is invalid: expected M_rg_av < M_st_av"):
         cvsjax.with_values(p, M_rg_av=1.5)

@@ -6,6 +6,7 @@ derivatives. Its speed is measured in benchmarks/bench_native.py only."""
 
 import json
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -269,6 +270,20 @@ def test_reverse_mode_through_a_native_beat_is_its_forward_mode():
     forward = jax.jit(jax.jacfwd(loss, argnums=(0, 1)))(args[0], 0.01)
     for b, f in zip(backward, forward):
         np.testing.assert_allclose(np.asarray(b), np.asarray(f), rtol=1e-12, atol=1e-12)
+
+
+def test_a_batch_differentiated_without_vmap_is_refused():
+    """Native derivatives take one member's scalar parameters: a batched leaf is refused with
+    its name, and the member's derivative vmapped is the way to take a batch's."""
+    params = cvsjax.preset("imi")
+    y0 = cvsjax.initial_state(params)
+
+    def y_end(ees):
+        p = eqx.tree_at(lambda q: q.Ees_lvf, params, ees)
+        return beat(p, jnp.stack([y0, y0]), solver=cvsjax.NativeRodas4(), n_points=5).y_end
+
+    with pytest.raises(ValueError, match=r"params.Ees_lvf has shape \(2,\), expected a scalar"):
+        jax.jvp(y_end, (jnp.array([1.4, 1.5]),), (jnp.ones(2),))
 
 
 def test_the_exact_law_refuses_native_rodas4():

@@ -73,13 +73,7 @@ def test_exact_law_matches_scipy_on_one_beat(steady, preset, integrator):
     y1_ref, trace_ref, info = reference_beat_info(p.to_dict(), np.asarray(y0), tight.t)
     scale = state_scale(names)
     err_end = np.max(np.abs(tight.y_final - y1_ref) / (np.abs(y1_ref) + scale))
-    # a signal of the mitral's law that shadows a carried state (Mynard's A_mt, the effective
-    # area, over the unused state A_mt) is not that state: compared by the end state only
-    mitral = law_of(p, "mt")
-    shown = [k for k, n in enumerate(names)
-             if not (n in mitral.signals("mt") and n not in mitral.extra_states("mt"))]  # fmt: skip
-    err_trace = np.max(np.abs(trace - trace_ref)[:, shown]
-                       / (np.max(np.abs(trace_ref), 0) + scale)[shown])  # fmt: skip
+    err_trace = np.max(np.abs(trace - trace_ref) / (np.max(np.abs(trace_ref), 0) + scale))
     assert err_end < 1e-6 and err_trace < 1e-6, (err_end, err_trace)
     # the metrics' valve timings at the reference's events: openings where dP crosses 0
     # (interpolated between the 1 ms samples), closures where Q or A - dc reaches its

@@ -10,17 +10,19 @@ from jaxtyping import Array, Float
 from . import valves
 from .chambers import CHAMBER_GROUP_TYPES, NoAtria
 from .heart import driver, ventricles
-from .layout import BASE_STATES, Layout, layout_of
+from .layout import Layout, layout_of
 from .options import VALVES
 from .smoothing import Smoothing
 
-STATE_NAMES = BASE_STATES
-"""The states of the paper's configurations (docs/model.md section 2); any configuration's
-are `layout_of(params).names` (active atria and other aperture valves append theirs)."""
+_PAPER = Layout(NoAtria.name, ("aperture", "heaviside", "heaviside", "heaviside"))
+STATE_NAMES = _PAPER.names
+"""The 12 states of the paper's configurations (docs/model.md section 2); any configuration's
+are `layout_of(params).names` (the first 10 and, with an aperture mitral, all 12 of these in
+this order; active atria and the other valves' laws append theirs)."""
 N_STATES = len(STATE_NAMES)
 IDX = {n: i for i, n in enumerate(STATE_NAMES)}
-"""Index of each of the paper's states: the same in every configuration."""
-_PAPER = Layout(NoAtria.name, ("aperture", "heaviside", "heaviside", "heaviside"))
+"""Index of each of the paper's states: the same in every configuration with an aperture
+mitral."""
 VOLUME_IDX = _PAPER.volume_idx
 
 
@@ -41,6 +43,11 @@ SIGNAL_UNITS = {
 """Every signal of any configuration and its unit."""
 SIGNAL_NAMES = tuple(SIGNAL_UNITS)[: tuple(SIGNAL_UNITS).index("e") + 1]
 """The signals of the paper's configurations (docs/model.md section 1)."""
+
+
+MITRAL_AREA_SIGNALS = ("A_mt", "dA_mt")
+"""The mitral's area [cm^2] and its rate [cm^2/s]: the aperture's states, Mynard's effective
+area; 0 where the mitral's law has no area (Smith's)."""
 
 
 def signal_names(params) -> tuple[str, ...]:
@@ -71,6 +78,8 @@ def signals(tau, y: Float[Array, "... n"], params) -> dict[str, Float[Array, "..
         s[r.name] = (s[f"P_{r.up}"] - s[f"P_{r.down}"]) / getattr(params, r.resistance)
     for v in VALVES:
         s.update(valves.law_of(params, v).derived_signals(v, s, params))
+    for name in MITRAL_AREA_SIGNALS:  # section 1's, in every configuration
+        s.setdefault(name, jnp.zeros_like(s["V_lv"]))
     s["v_mt"] = s["Q_mt"] / valves.regularised_area(s["A_mt"], params)
     return s
 
@@ -107,8 +116,7 @@ def vector_field(
     lay = layout_of(params)
     s = signals(tau, y, params)
     drops = pressure_drops(s, params)
-    d = {"A_mt": jnp.zeros_like(s["A_mt"]), "dA_mt": jnp.zeros_like(s["A_mt"])}
-    seen = {}
+    d, seen = {}, {}
     for k, (v, model) in enumerate(zip(VALVES, _valve_models(params))):
         mode = None if modes is None else modes[k]
         rates, seen[v] = model.derivatives(

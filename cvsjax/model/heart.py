@@ -37,9 +37,14 @@ def driver_mod(t, params, periodic=False):
     return driver(jnp.mod(t, params.period), params, periodic)
 
 
+WALLS = {"lvf": "LV free wall", "rvf": "RV free wall", "spt": "septum"}
+"""The ventricles' walls (section 4) -> what each is."""
+WALL_FIELDS = ("Ees", "Vd", "V0", "lambda", "P0")
+"""A wall's parameters (`Ees_lvf`, ...), in the order `wall_pressure` reads them."""
+
+
 def _wall(params, wall):
-    g = lambda n: getattr(params, f"{n}_{wall}")  # noqa: E731
-    return g("Ees"), g("Vd"), g("V0"), g("lambda"), g("P0")
+    return tuple(getattr(params, f"{n}_{wall}") for n in WALL_FIELDS)
 
 
 def wall_pressure(volume, e, params, wall):
@@ -109,7 +114,8 @@ def ventricles(v_lv, v_rv, e, params):
 
 
 __all__ = [
-    "SEPTUM_MAX_ITER", "SEPTUM_TOL", "MAX_EXPONENT", "wrapped_distance", "driver",
+    "SEPTUM_MAX_ITER", "SEPTUM_TOL", "MAX_EXPONENT", "WALLS", "WALL_FIELDS", "wrapped_distance",
+    "driver",
     "driver_mod", "wall_pressure", "wall_stiffness",
     "septum_volume", "ventricles",
 ]  # fmt: skip

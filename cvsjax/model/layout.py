@@ -2,10 +2,11 @@
 order, which are volumes, the volume constraint's reduced coordinates and the Jacobian's
 sparsity pattern, all derived from the options (docs/model.md sections 2 and 11).
 
-The paper's configurations (atria "none", Smith's law on av, tc, pv) have the 12 states
-of section 2 in that order; a chamber group appends its chambers' volumes (active atria:
-V_la, V_ra), and an aperture valve v other than the mitral appends A_v, dA_v (its valve
-model's `extra_states`). A new chamber group registers in
+Every configuration starts with the loop's 10 states (Smith's six volumes and four flows)
+and the mitral law's own states (`extra_states`): with the aperture mitral these are the
+12 states of section 2 in that order. A chamber group appends its chambers' volumes
+(active atria: V_la, V_ra), then each other valve its law's states (an aperture A_v, dA_v;
+Mynard's zeta_v) in valve order. A new chamber group registers in
 `cvsjax.model.chambers.CHAMBER_GROUP_TYPES`, a new valve model in
 `cvsjax.model.valves.VALVE_MODEL_TYPES`: the layout follows.
 """
@@ -23,15 +24,11 @@ import numpy as np
 from .chambers import CHAMBER_GROUP_TYPES, ChamberGroup, Resistance, chambers_of
 from .options import VALVES
 
-BASE_STATES = (
+LOOP_STATES = (
     "V_pu", "Q_mt", "V_lv", "Q_av", "V_ao", "V_vc",
-    "Q_tc", "V_rv", "Q_pv", "V_pa", "A_mt", "dA_mt",
+    "Q_tc", "V_rv", "Q_pv", "V_pa",
 )  # fmt: skip
-"""The 12 states of the paper's model (section 2); the mitral's A_mt, dA_mt are states of
-every configuration (0 and unused for a Heaviside mitral valve)."""
-CARRIED_MITRAL_LAW = "aperture"
-"""The law whose states (A_mt, dA_mt) and Jacobian rows the mitral has in every
-configuration (the paper's layout)."""
+"""The first 10 states of every configuration: Smith's volumes and valve flows (section 2)."""
 ELIMINATED = "V_pu"
 """The volume the constraint eliminates: V_pu = V_total - the other volumes."""
 
@@ -119,12 +116,14 @@ class Layout:
 
     @cached_property
     def names(self) -> tuple[str, ...]:
-        """State names in order."""
+        """State names in order: the loop's, the mitral law's, the group's volumes, the
+        other valves' laws'."""
         from .valves import VALVE_MODEL_TYPES
 
-        extra = [n for v, m in zip(VALVES, self.models)
-                 for n in VALVE_MODEL_TYPES[m].extra_states(v) if n not in BASE_STATES]  # fmt: skip
-        return BASE_STATES + tuple(f"V_{c}" for c in self.group.chambers) + tuple(extra)
+        laws = {v: VALVE_MODEL_TYPES[m].extra_states(v) for v, m in zip(VALVES, self.models)}
+        others = [n for v, states in laws.items() if v != "mt" for n in states]
+        volumes = tuple(f"V_{c}" for c in self.group.chambers)
+        return LOOP_STATES + laws["mt"] + volumes + tuple(others)
 
     @property
     def n(self) -> int:
@@ -153,27 +152,6 @@ class Layout:
         return tuple(self.keep.index(i) for i in self.volume_idx if i != eliminated)
 
     @cached_property
-    def unmoved(self) -> tuple[int, ...]:
-        """Reduced coordinates that no beat moves: A_mt, dA_mt of a Heaviside mitral valve
-        (carried, unused). The beat map has eigenvalue 1 along them, so a fixed point is
-        not unique there and its derivative is taken as 0 (`pin_unmoved`)."""
-        from .valves import VALVE_MODEL_TYPES
-
-        if "A_mt" in VALVE_MODEL_TYPES[self.models[VALVES.index("mt")]].extra_states("mt"):
-            return ()
-        return tuple(self.keep.index(self.idx[n]) for n in ("A_mt", "dA_mt"))
-
-    def pin_unmoved(self, matrix, rhs):
-        """The linear system `matrix @ x = rhs` of a fixed point's derivative (reduced
-        coordinates; `rhs` a vector or columns) with x = 0 along `unmoved`: their rows of
-        `matrix` (zero rows of I - dPhi/dz) become identity rows, their `rhs` rows zero."""
-        if not self.unmoved:
-            return matrix, rhs
-        rows = jnp.array(self.unmoved)
-        matrix = matrix.at[rows].set(jnp.eye(matrix.shape[-1], dtype=matrix.dtype)[rows])
-        return matrix, rhs.at[rows].set(0.0)
-
-    @cached_property
     def scale(self) -> np.ndarray:
         """Per-state scale of `state_change`: 1 ml, 1 ml/s; 0.01 cm^2, 0.01 cm^2/s."""
         return np.array([1.0 if n[0] in "VQ" else 0.01 for n in self.names])
@@ -191,8 +169,7 @@ class Layout:
     def jacobian_pattern(self) -> np.ndarray:
         """Which entries of [df/dt, df/dy] can be nonzero (n, n + 1), from the equations: a
         volume's rate on its connections' flows (a valve's flow state, a resistance's two
-        pressures); a valve's rows as its model says (the mitral's always those of
-        `CARRIED_MITRAL_LAW`, as in the paper's layout). Checked against the dense Jacobian
+        pressures); a valve's rows as its law says. Checked against the dense Jacobian
         per configuration (tests/test_equations.py)."""
         from .valves import VALVE_MODEL_TYPES
 
@@ -208,12 +185,7 @@ class Layout:
         for valve, model in zip(VALVES, self.models):
             c = self.valve_connection[valve]
             drop = of(c.up, c.down)
-            law = VALVE_MODEL_TYPES[model]
-            if valve == "mt":  # the carried A_mt, dA_mt; the law's rows if it adds states
-                rows.update(VALVE_MODEL_TYPES[CARRIED_MITRAL_LAW].jacobian_rows(valve, drop))
-                if set(law.extra_states(valve)) <= set(BASE_STATES):
-                    continue
-            rows.update(law.jacobian_rows(valve, drop))
+            rows.update(VALVE_MODEL_TYPES[model].jacobian_rows(valve, drop))
         columns = ("t", *self.names)
         pattern = np.zeros((self.n, len(columns)), bool)
         for name, deps in rows.items():
@@ -236,7 +208,7 @@ __all__ = [
     "Connection",
     "layout_of",
     "connections",
-    "BASE_STATES",
+    "LOOP_STATES",
     "LOOP_CHAMBERS",
     "LOOP_RESISTANCES",
     "PRESSURE_DEPENDS",

@@ -30,6 +30,7 @@ from jaxtyping import Array, Float
 
 from ..files import atomic_write_text
 from .chambers import CHAMBER_GROUP_TYPES
+from .heart import WALLS
 from .options import (  # re-exported: the options belong to the parameters
     APERTURE_PARAMETERS,
     APERTURE_STOPS,
@@ -64,7 +65,7 @@ _NONNEG = (0.0, True)
 
 def _walls():
     rows = {}
-    for w, what in (("lvf", "LV free wall"), ("rvf", "RV free wall"), ("spt", "septum")):
+    for w, what in WALLS.items():
         rows[f"Ees_{w}"] = ("mmHg/ml", *_POS, f"end-systolic elastance, {what}")
         rows[f"Vd_{w}"] = ("ml", *_ANY, f"ESPVR volume at zero pressure, {what}")
         rows[f"V0_{w}"] = ("ml", *_ANY, f"EDPVR volume at zero pressure, {what}")
@@ -362,7 +363,7 @@ def initial_state(params: Parameters) -> Float[Array, "... n"]:
     V_vc; the steady state does not depend on the split). States
     in `cvsjax.model.layout.layout_of(params).names` order."""
     from .chambers import chambers_of
-    from .layout import CARRIED_MITRAL_LAW, layout_of
+    from .layout import layout_of
 
     names = layout_of(params).names
     start = dict(_SMITH_VOLUMES)
@@ -372,13 +373,9 @@ def initial_state(params: Parameters) -> Float[Array, "... n"]:
     zero = jnp.zeros_like(params.V_total)
     y = [start[n] * scale if n in start else zero for n in names]
     for valve in VALVES:
-        laws = [VALVE_MODEL_TYPES[params.valve_model(valve)]]
-        if valve == "mt":  # the carried A_mt, dA_mt first (the paper's layout)
-            laws.insert(0, VALVE_MODEL_TYPES[CARRIED_MITRAL_LAW])
-        for law in laws:
-            for name, value in law.start(valve, params).items():
-                if name in names:
-                    y[names.index(name)] = value + zero
+        law = VALVE_MODEL_TYPES[params.valve_model(valve)]
+        for name, value in law.start(valve, params).items():
+            y[names.index(name)] = value + zero
     return jnp.stack(y, axis=-1)
 
 

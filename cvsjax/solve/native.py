@@ -49,8 +49,9 @@ import numba
 import numpy as np
 
 from ..model.chambers import CHAMBER_GROUP_TYPES, ActiveAtria, chambers_of
-from ..model.heart import MAX_EXPONENT, SEPTUM_MAX_ITER, SEPTUM_TOL
-from ..model.layout import BASE_STATES, CARRIED_MITRAL_LAW, LOOP_CHAMBERS, Layout, layout_of
+from ..model.heart import MAX_EXPONENT, SEPTUM_MAX_ITER, SEPTUM_TOL, WALL_FIELDS
+from ..model.heart import WALLS as HEART_WALLS
+from ..model.layout import LOOP_CHAMBERS, LOOP_STATES, Layout, layout_of
 from ..model.options import VALVE_OPTIONS, VALVES
 from ..model.parameters import FIELDS
 from ..model.smoothing import Smoothing
@@ -59,15 +60,16 @@ from ..model.valves import (
     PA_PER_MMHG,
     SI_PER_MMHG_S_PER_ML,
     VALVE_MODEL_TYPES,
+    ApertureValve,
+    MynardValve,
     SmithValve,
 )  # fmt: skip
 from ..model.valves.mynard import DYN_PER_CM2_PER_MMHG
 from . import rosenbrock
 
-WALLS = ("lvf", "rvf", "spt")
-WALL_FIELDS = ("Ees", "Vd", "V0", "lambda", "P0")
+WALLS = tuple(HEART_WALLS)
 LAW_FIELDS = 8
-"""A valve's packed row: R, L, then its law's parameters (`native_fields`), padded to 8."""
+"""A valve's packed row: R, L, then its law's parameters (`parameter_rows` order), padded."""
 _OWNED = {
     *(f"{f}_{w}" for f in WALL_FIELDS for w in WALLS),
     *(f"{x}_{v}" for x in ("R", "L") for v in VALVES),
@@ -91,17 +93,26 @@ _S = {n: i for i, n in enumerate(SCALARS)}
     _S[n] for n in ("E_act_la", "E_pass_la", "V0_la", "E_act_ra", "E_pass_ra", "V0_ra", "B_a",
                     "AV_delay"))  # fmt: skip
 W_PRESSURE, W_FLOW, W_AREA, OFFSET, RELAX = (_S[n] for n in SMOOTHING_SCALARS)
-EES, VD, V0, LAM, P0 = range(5)
-VR, VL, VKS, VOMEGA, VD_, VAMAX, VDC = range(7)  # an aperture's row
-MK_VO, MK_VC, MDP_OPEN, MDP_CLOSE, MM_ST, MM_RG, MA_ANN, ML_EFF = range(2, 10)  # Mynard's
-NATIVE_FIELDS = {
-    "heaviside": (),
-    "aperture": ("Ks", "omega", "D", "Amax", "dc"),
-    "mynard": ("K_vo", "K_vc", "dP_open", "dP_close", "M_st", "M_rg", "A_ann", "l_eff"),
-}
-"""Per valve law (by name), the parameters its native piece reads after R, L, in this order
-(each one of the law's `parameter_rows`, checked at import)."""
-SMITH, APERTURE, MYNARD = 0, 1, 2
+EES, VD, V0, LAM, P0 = (WALL_FIELDS.index(f) for f in ("Ees", "Vd", "V0", "lambda", "P0"))
+VR, VL = 0, 1  # a valve's row: R, L, then its law's parameters
+
+
+def _law_fields(law) -> tuple[str, ...]:
+    """A law's parameters (its `parameter_rows` on a suffixed valve, the suffix dropped), in
+    their packed order."""
+    return tuple(n.removesuffix("_tc") for n in law.parameter_rows("tc"))
+
+
+def _slots(law, *fields) -> tuple[int, ...]:
+    """The packed row's slots of a law's `fields`."""
+    return tuple(2 + _law_fields(law).index(f) for f in fields)
+
+
+VKS, VOMEGA, VD_, VAMAX, VDC = _slots(ApertureValve, "Ks", "omega", "D", "Amax", "dc")
+MK_VO, MK_VC, MDP_OPEN, MDP_CLOSE, MM_ST, MM_RG, MA_ANN, ML_EFF = _slots(
+    MynardValve, "K_vo", "K_vc", "dP_open", "dP_close", "M_st", "M_rg", "A_ann", "l_eff"
+)
+SMITH, APERTURE, MYNARD = (law.native_code for law in (SmithValve, ApertureValve, MynardValve))
 """The native pieces, by `ValveLaw.native_code`."""
 ACTIVE_ATRIA = ActiveAtria.native_code
 """The native piece of a chamber group, by `ChamberGroup.native_code` (0: none)."""
@@ -112,7 +123,7 @@ LA, RA = (CHAMBER_ROWS.index(c) for c in ActiveAtria.chambers)
 N_CHAMBERS = len(CHAMBER_ROWS)
 MAX_FLOWS = 16
 """Flow slots: the four valves, then the layout's resistances."""
-I_PU, I_LV, I_AO, I_VC, I_RV, I_PA = (BASE_STATES.index(f"V_{c}") for c in LOOP_CHAMBERS)
+I_PU, I_LV, I_AO, I_VC, I_RV, I_PA = (LOOP_STATES.index(f"V_{c}") for c in LOOP_CHAMBERS)
 """The state indices of the loop's volumes (the same in every configuration)."""
 # configuration codes (cfg array): the chamber group's native code, poiseuille mitral, stop
 # at Amax, n, per valve its law's native code and the state indices of its own states (A_v,
@@ -124,11 +135,7 @@ FLOW_DOWN0 = FLOW_UP0 + MAX_FLOWS
 RES_R0 = FLOW_DOWN0 + MAX_FLOWS
 VOL0 = RES_R0 + MAX_FLOWS
 N_CODES = VOL0 + N_CHAMBERS
-Q_STATE = np.array([BASE_STATES.index(f"Q_{v}") for v in VALVES])
-CARRIED_STATE = np.array(
-    [BASE_STATES.index(n) for n in VALVE_MODEL_TYPES[CARRIED_MITRAL_LAW].extra_states("mt")]
-)
-"""The carried mitral states (A_mt, dA_mt): 0 and unused unless the mitral is an aperture."""
+Q_STATE = np.array([LOOP_STATES.index(f"Q_{v}") for v in VALVES])
 SMOOTHING = {f.name: f.default for f in dataclasses.fields(Smoothing)}
 """cvsjax.Smoothing()'s defaults: widths [mmHg, ml/s, cm^2], offset [widths], relax [s]."""
 
@@ -160,22 +167,6 @@ def state_names(params: dict) -> tuple[str, ...]:
     return Layout(chambers_of(params).name, laws).names
 
 
-def _law_field_names(law: str, valve: str) -> tuple[str, ...]:
-    """The flat names (the law's `parameter_rows`) of `law`'s packed parameters on `valve`,
-    in `NATIVE_FIELDS` order."""
-    rows = tuple(VALVE_MODEL_TYPES[law].parameter_rows(valve))
-    names = tuple(next((n for n in rows if n in (f, f"{f}_{valve}")), None)
-                  for f in NATIVE_FIELDS[law])  # fmt: skip
-    if None in names or len(rows) != len(names):
-        raise AssertionError(f"native: {law}'s parameters {rows} are not {NATIVE_FIELDS[law]}")
-    return names
-
-
-for _law in NATIVE_FIELDS:  # the packed order is the law's own
-    for _v in VALVES:
-        _law_field_names(_law, _v)
-
-
 def _scalar(key, params, smoothing):
     """A packed scalar: a parameter, or a smoothing width (w_pressure -> pressure, ...)."""
     if key in SMOOTHING_SCALARS:
@@ -190,7 +181,7 @@ def _packed(params, smoothing, stack, options):
     walls = stack([stack([params[f"{f}_{w}"] for f in WALL_FIELDS]) for w in WALLS])
     rows = []
     for v in VALVES:
-        own = [params[n] for n in _law_field_names(_law_name(options, v), v)]
+        own = [params[n] for n in VALVE_MODEL_TYPES[_law_name(options, v)].parameter_rows(v)]
         zero = 0.0 * params[f"R_{v}"]
         rows.append(stack([params[f"R_{v}"], params[f"L_{v}"], *own]
                           + [zero] * (LAW_FIELDS - len(own))))  # fmt: skip
@@ -527,9 +518,6 @@ def _field(tau, y, sc, walls, valves, cfg, f, J, P, G, flows, fgrad, gdp, jac):
             _mynard(k, dp, gdp, y, valves[k], sc, cfg, f, J, flows, fgrad, jac)
         else:
             _smith(k, dp, gdp, y, valves[k], sc, f, J, flows, fgrad, jac)
-    if cfg[MODEL0] != APERTURE:  # another mitral law keeps A_mt, dA_mt, unused
-        for i in CARRIED_STATE:
-            f[i] = 0.0
     # resistances: the flows after the valves'
     n_flow = cfg[NFLOW]
     for j in range(4, n_flow):

@@ -164,18 +164,25 @@ def _native_beat_jvp(primals, tangents):
     leaves, t_leaves, live = live_leaves((params, smoothing), (tangents[0], tangents[1]))
     y0_live, ts_live = (not isinstance(t, SymbolicZero) for t in (dy0, dts))
     n = jnp.shape(y0)[-1]
+    paths = [f"{owner}{jax.tree_util.keystr(k)}"
+             for owner, tree in zip(("params", "smoothing"), d_tree)
+             for k, _ in jax.tree_util.tree_leaves_with_path(tree)]  # fmt: skip
+    for i in live:
+        if jnp.ndim(leaves[i]):
+            raise ValueError(
+                f"NativeRodas4 differentiates one set of parameters at a time: the leaf "
+                f"{paths[i]} has shape {jnp.shape(leaves[i])}, expected a scalar; for a batch, "
+                "take the derivative of one member and jax.vmap it"
+            )
 
     def packed(values):
         return native.pack(*with_leaves(d_tree, live, values))
 
     values = [leaves[i] for i in live]
     (d_sc, d_walls, d_valves) = jax.jacfwd(packed)(values) if live else ((), (), ())
-    rows = []  # the directions: e_i of y0 (if live), then one per element of each live leaf
-    for k, i in enumerate(live):
-        size = int(np.prod(jnp.shape(leaves[i]), dtype=int))
-        flat = [jnp.moveaxis(x[k].reshape(x[k].shape[: x[k].ndim - jnp.ndim(leaves[i])] + (size,)),
-                             -1, 0) for x in (d_sc, d_walls, d_valves)]  # fmt: skip
-        rows.append((jnp.zeros((size, n)), *flat))
+    rows = []  # the directions: e_i of y0 (if live), then one per live leaf
+    for k, _ in enumerate(live):
+        rows.append((jnp.zeros((1, n)), *(x[k][None] for x in (d_sc, d_walls, d_valves))))
     sc, walls, valves = native.pack(params, smoothing)
     if y0_live:
         rows.insert(0, (jnp.eye(n), jnp.zeros((n, *sc.shape)), jnp.zeros((n, *walls.shape)),

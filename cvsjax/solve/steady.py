@@ -128,7 +128,7 @@ def periodic_state(
         res, jac, ok = _newton_pieces(params, smoothing, z, solver)
         if not bool(ok):
             return lay.full(z, params.V_total), it, False
-        step = jnp.linalg.solve(*lay.pin_unmoved(jac, -res))
+        step = jnp.linalg.solve(jac, -res)
         z = z + step
         size = float(jnp.max(jnp.abs(step) / scale))
         if size < tol or (size > 0.5 * last and size < 1e3 * tol):
@@ -160,7 +160,7 @@ def steady_metric_gradient(
     value, ((f_z, f_theta), (m_z, m_theta)) = _metric_jacobians(
         params, smoothing, z_star, theta, solver, names, metric
     )
-    dz_dtheta = -jnp.linalg.solve(*layout_of(params).pin_unmoved(f_z, f_theta))
+    dz_dtheta = -jnp.linalg.solve(f_z, f_theta)
     grad = m_theta + m_z @ dz_dtheta
     return float(value), {n: float(g) for n, g in zip(names, grad)}
 
@@ -342,7 +342,7 @@ def _fixed_point_pass(params, y_star, smoothing, solver, live, valve_law, n_poin
 
     z_star = lay.reduce(y_star)
     (phi_z, phi_v), outputs = jax.jacfwd(sampled, argnums=(0, 1))(z_star, v_star)
-    dz = jnp.linalg.solve(*lay.pin_unmoved(jnp.eye(phi_z.shape[0]) - phi_z, phi_v))
+    dz = jnp.linalg.solve(jnp.eye(phi_z.shape[0]) - phi_z, phi_v)
     full_z, full_v = jax.jacfwd(full, argnums=(0, 1))(z_star, v_star)
     moved = [jnp.tensordot(out_z, dz, axes=1) + out_v for out_z, out_v in outputs]
     return _per_leaf(full_z @ dz + full_v, unravel, k), tuple(
