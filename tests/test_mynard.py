@@ -170,7 +170,7 @@ def test_posterior_on_mynard_exact_law_data(tmp_path):
     path = tmp_path / "mynard.csv"
     truth = _exact_law_record(path)
     names = ("K_vo_mt", "Ees_lvf")
-    result = posterior(load_csv(str(path)), truth, names, chains=2, warmup=40, draws=60,
+    result = posterior(load_csv(str(path)), truth, names, chains=2, warmup=80, draws=150,
                        seed=1, progress=False)  # fmt: skip
     summary = result.summary()
     assert float(summary["r_hat"].max()) < 1.1, summary

@@ -293,8 +293,9 @@ def test_the_exact_law_refuses_native_rodas4():
 
 def test_a_batch_integrates_only_the_lanes_that_changed(monkeypatch):
     """In a vmapped call, lanes bit for bit those of the last batched call come from it (a
-    converged lane of a vmapped steady-state loop), the others are integrated; a single
-    beat is always integrated. The answers equal fresh integrations."""
+    converged lane of a vmapped steady-state loop), lanes equal to each other are integrated
+    once, the others are integrated; a single beat is always integrated. The answers equal
+    fresh integrations."""
     p = cvsjax.preset("imi")
     y0 = cvsjax.initial_state(p)
     integrated = []
@@ -310,11 +311,15 @@ def test_a_batch_integrates_only_the_lanes_that_changed(monkeypatch):
     lanes = jax.jit(jax.vmap(end))
     first = lanes(jnp.array([2.0, 2.5, 3.0]))
     second = lanes(jnp.array([2.0, 2.6, 3.0]))
-    single = [jax.jit(end)(e) for e in (2.6, 2.6)]
-    assert integrated == [3, 1, 1, 1]
+    single = [jax.jit(end)(e) for e in (2.6, 2.6, 2.7)]
+    third = lanes(jnp.array([2.7, 2.7, 3.0]))
+    assert integrated == [3, 1, 1, 1, 1, 1]
     np.testing.assert_array_equal(second[0], first[0])
     np.testing.assert_array_equal(second[1], single[0])
     np.testing.assert_array_equal(single[0], single[1])
+    np.testing.assert_array_equal(third[0], single[2])
+    np.testing.assert_array_equal(third[1], single[2])
+    np.testing.assert_array_equal(third[2], first[2])
 
 
 def test_the_command_line_simulates_on_the_native_integrator(imi_steady_states, tmp_path):

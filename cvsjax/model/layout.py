@@ -23,6 +23,7 @@ import numpy as np
 
 from .chambers import CHAMBER_GROUP_TYPES, ChamberGroup, Resistance, chambers_of
 from .options import VALVES
+from .valves import VALVE_MODEL_TYPES, law_of
 
 LOOP_STATES = (
     "V_pu", "Q_mt", "V_lv", "Q_av", "V_ao", "V_vc",
@@ -118,8 +119,6 @@ class Layout:
     def names(self) -> tuple[str, ...]:
         """State names in order: the loop's, the mitral law's, the group's volumes, the
         other valves' laws'."""
-        from .valves import VALVE_MODEL_TYPES
-
         laws = {v: VALVE_MODEL_TYPES[m].extra_states(v) for v, m in zip(VALVES, self.models)}
         others = [n for v, states in laws.items() if v != "mt" for n in states]
         volumes = tuple(f"V_{c}" for c in self.group.chambers)
@@ -171,7 +170,6 @@ class Layout:
         volume's rate on its connections' flows (a valve's flow state, a resistance's two
         pressures); a valve's rows as its law says. Checked against the dense Jacobian
         per configuration (tests/test_equations.py)."""
-        from .valves import VALVE_MODEL_TYPES
 
         def of(*chambers):
             return [d for c in chambers for d in self.pressure_depends[c]]
@@ -200,7 +198,7 @@ def _layout(chamber_group: str, models: tuple[str, ...]) -> Layout:
 
 def layout_of(params) -> Layout:
     """The `Layout` of a `Parameters` tree's options (cached: one object per configuration)."""
-    return _layout(chambers_of(params).name, tuple(params.valve_model(v) for v in VALVES))
+    return _layout(chambers_of(params).name, tuple(law_of(params, v).name for v in VALVES))
 
 
 __all__ = [

@@ -1153,10 +1153,11 @@ def _host_beats(cfg, max_steps, *arrays):
     """`jax.pure_callback`'s host side (vmap_method="expand_dims"): the arguments' batch
     dimensions broadcast, the lanes split over threads (the compiled loop releases the GIL).
 
-    In a batch, a lane whose inputs are bit for bit those of a lane of the last batched call
-    is answered from it: in a vmapped loop (the Anderson steady state of a cohort chunk) a
-    converged lane keeps its state while the others go on, and would otherwise be integrated
-    again every iteration. A single beat is always integrated (so timings are honest)."""
+    In a batch, a lane whose inputs are bit for bit those of a lane of the last batched call,
+    or of another lane of this call, is answered from it: in a vmapped loop (the Anderson
+    steady state of a cohort chunk) a converged lane keeps its state while the others go on,
+    and would otherwise be integrated again every iteration; a chunk's padding lanes are one
+    member. A single beat is always integrated (so timings are honest)."""
     global _last
     lead, flat = _as_lanes(arrays, CORE_NDIM)
     lanes, n, m = flat[0].shape[0], flat[0].shape[1], flat[1].shape[1]
@@ -1168,18 +1169,21 @@ def _host_beats(cfg, max_steps, *arrays):
     keys = [b"".join([cfg.tobytes(), np.int64(max_steps).tobytes()]
                      + [x[k].tobytes() for x in flat]) for k in range(lanes)]  # fmt: skip
     last = _last
-    todo = [k for k, key in enumerate(keys) if key not in last]
+    first: dict[bytes, int] = {}  # each new input once: lanes with equal inputs share it
     for k, key in enumerate(keys):
-        if key in last:
-            for o, v in zip(out, last[key]):
-                o[k] = v
-    if todo:
-        index = np.asarray(todo)
+        if key not in last:
+            first.setdefault(key, k)
+    if first:
+        index = np.asarray(list(first.values()))
         new = tuple(o[index] for o in out)
         _run_lanes(cfg, max_steps, [x[index] for x in flat], new)
-        for o, v in zip(out, new):
-            o[index] = v
-    _last = {key: tuple(o[k].copy() for o in out) for k, key in enumerate(keys)}
+        last = dict(last)
+        for j, key in enumerate(first):
+            last[key] = tuple(o[j] for o in new)
+    for k, key in enumerate(keys):
+        for o, v in zip(out, last[key]):
+            o[k] = v
+    _last = {key: last[key] for key in keys}
     return tuple(o.reshape(lead + o.shape[1:]) for o in out)
 
 

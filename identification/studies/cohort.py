@@ -30,6 +30,7 @@ import sys
 import tomllib
 from collections.abc import Mapping
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -307,7 +308,7 @@ def warm_start(y_ref, base, params):
 @functools.partial(jax.jit, static_argnames=("names", "max_beats", "n_points", "mesh"))
 def _solve_chunk(base, theta, y_ref, starts, given, solver, tol, beat_limit, smoothing, names,
                  max_beats, n_points, mesh):  # fmt: skip
-    """The chunk's members, each from `warm_start` or, where `given`, from `starts` (chunk, 12).
+    """The chunk's members, each from `warm_start` or, where `given`, from `starts` (chunk, n).
     `solver` (its tolerances), `tol` and `beat_limit` are traced: a second pass reuses the
     compilation. Each member's `result` is classified as `cvsjax.simulate` classifies it.
 
@@ -461,7 +462,7 @@ def _run_chunk(base, names, values, y_ref, smoothing, solver, tol, max_beats, n_
             if status == "solver_failure":
                 note = "the integrator failed or a state was not finite"
             else:
-                member = with_values(base, **row)
+                member = _member(base_np, names, values[i])
                 metrics.update({k: float(v[i]) for k, v in out["metrics"].items()})
                 metrics.update(_event_metrics(member, out, i, n_points, smoothing))
                 missing = [k for k, v in metrics.items() if not math.isfinite(v)]
@@ -480,6 +481,13 @@ def _run_chunk(base, names, values, y_ref, smoothing, solver, tol, max_beats, n_
                  change=float(out["change"][i]) if valid[i] else math.nan, detail=note)
         )  # fmt: skip
     return rows
+
+
+def _member(base_np, names, values):
+    """A member's `Parameters` for the host's metrics: the base (numpy leaves) with the
+    member's `values` of `names` (validated by `_check_members`, so not again)."""
+    return eqx.tree_at(lambda p: [getattr(p, n) for n in names], base_np,
+                       [np.asarray(v, np.float64) for v in values])  # fmt: skip
 
 
 def _lanes(mask, a):

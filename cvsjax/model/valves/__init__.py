@@ -13,6 +13,7 @@ through `law_of`.
 
 from __future__ import annotations
 
+from ..options import VALVE_OPTIONS
 from ._law import (
     CM2_TO_M2,
     PA_PER_MMHG,
@@ -42,7 +43,8 @@ VALVE_MODEL_TYPES: dict[str, type[ValveLaw]] = {
 
 def law_of(params, valve: str) -> type[ValveLaw]:
     """The `ValveLaw` of `valve` (mt, av, tc, pv) in `params`' configuration."""
-    return VALVE_MODEL_TYPES[params.valve_model(valve)]
+    # the option read directly: an equinox method call builds a bound-method module (~0.2 ms)
+    return VALVE_MODEL_TYPES[getattr(params, VALVE_OPTIONS[valve])]
 
 
 __all__ = [
