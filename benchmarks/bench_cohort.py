@@ -67,6 +67,16 @@ def _timed_sweep(n, integrator):
     return seconds, chunk_seconds, warm - chunk_seconds, table, members, chunk, config
 
 
+def _utilisation(table, chunk):
+    """Beats the members needed over the beats their chunks ran (each chunk as long as its
+    slowest member): what a vmapped loop that integrates every lane to the end uses. The
+    native path integrates a converged lane no more (`cvsjax.solve.native`), so for it this
+    is the share of the loop's iterations in which a lane still works."""
+    beats = table.sort_values("member")["beats"].to_numpy()
+    chunks = [beats[i : i + chunk] for i in range(0, len(beats), chunk)]
+    return sum(c.sum() for c in chunks) / sum(chunk * c.max() for c in chunks)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1024)
@@ -106,17 +116,22 @@ def main():
         verdict = "met" if seconds < 20 else f"missed by {seconds / 20:.2f}x"
         verdicts.append(f"{label[name]} {seconds:.1f} s ({verdict})")
         notes.append(f"{label[name]}: beats per member mean {tab['beats'].mean():.1f}, max "
-                     f"{tab['beats'].max()}; run again at {cohort.RETRY_RTOL:g}: {retried}; "
+                     f"{tab['beats'].max()}; lane utilisation {_utilisation(tab, chunk):.2f}; "
+                     f"run again at {cohort.RETRY_RTOL:g}: {retried}; "
                      f"statuses {statuses}; SciPy / it {scipy_total / seconds:.0f}x.")  # fmt: skip
     rows.append((f"SciPy LSODA brute force, {args.scipy_members} members, extrapolated",
                  f"{scipy_total:.0f}", f"{1 / per_scipy:.2f}"))  # fmt: skip
     lines = "\n".join(f"| {a} | {b} | {c} |" for a, b, c in rows)
     text = f"""## Cohorts: a {len(members)}-member sweep (`identification.studies.cohort.run_sweep`)
 
+Lane utilisation: the beats the members needed over the beats their chunks ran
+(`_utilisation`: each chunk runs as long as its slowest member).
+
 Run {datetime.date.today().isoformat()} by `python benchmarks/bench_cohort.py` on this
 machine ({os.cpu_count()} cores, CPU, one JAX device). Config: IMI, Ks uniform
 [0.035, 0.065], Ees_lvf normal (1.44, 0.15), dc log-uniform [0.05, 0.4]; smooth law, Anderson
-steady state to 1e-6 from the base's steady state (`cohort.warm_start`), the cohort
+steady state to 1e-6 from the base's steady state moved along its slope
+(`cohort.predicted_start`), the cohort
 tolerance rtol = atol = {cohort.COHORT_RTOL:g} (members not steady within
 {cohort.FIRST_PASS_BEATS} beats run again at {cohort.RETRY_RTOL:g}), metrics from 1001 samples;
 {chunk} members per chunk; each integrator (the sweep's `integrator` key) in turn. Load

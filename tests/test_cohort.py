@@ -8,11 +8,13 @@ import subprocess
 import sys
 import time
 
+import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
 
 import cvsjax
+from cvsjax.model.layout import layout_of
 from identification.studies import cohort
 from identification.studies.cohort import ConfigError, Distribution
 
@@ -75,6 +77,31 @@ def test_a_native_cohort_is_the_xla_one(imi_cohort):
         a, b = native[name].to_numpy(), imi_cohort[name].to_numpy()
         tol = 1e-4 if name.startswith("t_") else 1e-5 * np.abs(b)
         assert np.all((np.abs(a - b) <= tol) | (np.isnan(a) & np.isnan(b))), name
+
+
+def test_members_start_from_the_base_moved_along_its_slope():
+    """The base's steady state moved along its slope (a secant over the members' spread)
+    starts each member's volumes, the beat map's slow coordinates, several times nearer
+    their steady state than `warm_start` does (flows at the beat's start settle within a
+    beat either way)."""
+    base = cvsjax.preset("imi")
+    members = pd.DataFrame({"Ks": [0.04, 0.06, 0.05], "Ees_lvf": [1.3, 1.6, 1.5]})
+    names, values = tuple(members.columns), members.to_numpy()
+    solver = cohort.cohort_solver()
+    ref = cohort._reference(base, names, values, cvsjax.Smoothing(), solver, 1e-6, 60, 1001, 4,
+                            cohort._mesh())  # fmt: skip
+    assert bool(ref.predict)
+    volumes = list(layout_of(base).volume_idx)
+    for row in values:
+        p = cvsjax.with_values(base, **dict(zip(names, row)))
+        star = np.asarray(cvsjax.simulate(p, solver=solver, y0=ref.y, tol=1e-8).y_start)
+
+        def off(y):
+            return float(np.max(np.abs(np.asarray(y) - star)[volumes]))  # ml
+
+        predicted = off(cohort.predicted_start(ref, base, p, jnp.asarray(row)))
+        warm = off(cohort.warm_start(ref.y, base, p))
+        assert predicted < 0.3 * warm, (predicted, warm)
 
 
 def test_a_member_not_steady_at_the_cohort_tolerance_runs_again(imi_cohort):

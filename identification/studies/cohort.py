@@ -29,6 +29,7 @@ import os
 import sys
 import tomllib
 from collections.abc import Mapping
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -305,10 +306,32 @@ def warm_start(y_ref, base, params):
     return y
 
 
+class Reference(NamedTuple):
+    """The members' common start: the base's steady state `y` (n,) at the base's values
+    `theta` (d,) of the varied parameters, and the slope of the steady state along them
+    `slope` (n, d) [state units per parameter unit]; `predict` False: no slope (then every
+    member starts from `warm_start`)."""
+
+    y: np.ndarray
+    theta: np.ndarray
+    slope: np.ndarray
+    predict: np.ndarray
+
+
+def predicted_start(ref: Reference, base, params, row):
+    """A member's start: the base's steady state moved along its slope to the member's values
+    `row` (d,), where that keeps every volume positive and every state finite; else
+    `warm_start`."""
+    lay = layout_of(base)
+    y = ref.y + ref.slope @ (row - ref.theta)
+    ok = ref.predict & jnp.all(jnp.isfinite(y)) & jnp.all(y[jnp.array(lay.volume_idx)] > 0)
+    return jnp.where(ok, y, warm_start(ref.y, base, params))
+
+
 @functools.partial(jax.jit, static_argnames=("names", "max_beats", "n_points", "mesh"))
-def _solve_chunk(base, theta, y_ref, starts, given, solver, tol, beat_limit, smoothing, names,
+def _solve_chunk(base, theta, ref, starts, given, solver, tol, beat_limit, smoothing, names,
                  max_beats, n_points, mesh):  # fmt: skip
-    """The chunk's members, each from `warm_start` or, where `given`, from `starts` (chunk, n).
+    """The chunk's members, each from `predicted_start` or, where `given`, from `starts`.
     `solver` (its tolerances), `tol` and `beat_limit` are traced: a second pass reuses the
     compilation. Each member's `result` is classified as `cvsjax.simulate` classifies it.
 
@@ -318,7 +341,7 @@ def _solve_chunk(base, theta, y_ref, starts, given, solver, tol, beat_limit, smo
 
     def member(row, start, use_start):
         p = with_values(base, **{n: row[i] for i, n in enumerate(names)})
-        y0 = jnp.where(use_start, start, warm_start(y_ref, base, p))
+        y0 = jnp.where(use_start, start, predicted_start(ref, base, p, row))
         found = anderson_loop(
             p, y0, smoothing=smoothing, solver=solver, tol=tol, max_beats=max_beats,
             n_points=n_points, beat_limit=beat_limit,
@@ -409,7 +432,7 @@ def _base_steady_state(base, smoothing, solver, tol, max_beats):
 
 
 def _reference_state(base, smoothing, solver, tol, max_beats):
-    """The members' common start: the base's steady state (Smith's start if that fails).
+    """The base's steady state (Smith's start if that fails).
     From it a cohort member needs ~11 beats instead of ~13, and the slowest of a chunk
     (which all its lanes wait for) 12-13 instead of 15-19 (measured, IMI)."""
     found = _base_steady_state(base, smoothing, solver, tol, max_beats)
@@ -418,7 +441,40 @@ def _reference_state(base, smoothing, solver, tol, max_beats):
     return y if ok else np.asarray(initial_state(base))
 
 
-def _run_chunk(base, names, values, y_ref, smoothing, solver, tol, max_beats, n_points,
+def _reference(base, names, values, smoothing, solver, tol, max_beats, n_points, chunk_size,
+               mesh) -> Reference:  # fmt: skip
+    """The `Reference` of a cohort: the base's steady state, and the slope of the steady
+    state along each varied parameter by a secant over the members' spread (its standard
+    deviation; 1e-3 of the value where they do not spread), solved in one chunk (the base
+    and one lane per parameter, from the base's steady state). No slope if a lane fails.
+    From the slope a member needs fewer beats than from `warm_start` (IMI, 128 members:
+    9.4 beats instead of 10.9 on average, 13 at most either way)."""
+    y_ref = _reference_state(base, smoothing, solver, tol, max_beats)
+    theta0 = np.array([float(getattr(base, n)) for n in names])
+    d = len(names)
+    none = Reference(y_ref, theta0, np.zeros((len(y_ref), d)), np.asarray(False))
+    if d + 1 > chunk_size:
+        return none
+    spread = np.nanstd(values, axis=0) if len(values) > 1 else np.zeros(d)
+    step = np.where(np.isfinite(spread) & (spread > 0), spread, 1e-3 * np.abs(theta0))
+    step = np.where(step > 0, step, 1e-3)
+    theta = np.tile(theta0, (chunk_size, 1))
+    theta[np.arange(d), np.arange(d)] += step
+    if not _check_members(base, names, theta[:d])[0].all():
+        return none
+    starts = np.tile(y_ref, (chunk_size, 1))
+    lanes = [_sharded(_share(a), mesh) for a in (theta, starts, np.ones(chunk_size, bool))]
+    base_np, sm_np = (jax.tree.map(np.asarray, x) for x in (base, smoothing))
+    found = _gather(_solve_chunk(base_np, lanes[0], none, lanes[1], lanes[2], solver, tol,
+                                 max_beats, sm_np, names, max_beats, n_points, mesh))  # fmt: skip
+    if not (names_of(found["result"])[: d + 1] == "converged").all():
+        return none
+    y = found["best_y"]
+    slope = (y[:d] - y[d]).T / step
+    return Reference(y[d], theta0, slope, np.asarray(True))
+
+
+def _run_chunk(base, names, values, ref, smoothing, solver, tol, max_beats, n_points,
                chunk_size, mesh):  # fmt: skip
     """Rows of the cohort table for `values` (m <= chunk_size members, padded to fixed shape).
 
@@ -435,13 +491,13 @@ def _run_chunk(base, names, values, y_ref, smoothing, solver, tol, max_beats, n_
 
     def solve(theta, starts, given, solver, beat_limit):
         lanes = [_sharded(_share(a), mesh) for a in (theta, starts, given)]
-        found = _solve_chunk(base_np, lanes[0], y_ref, lanes[1], lanes[2], solver, tol,
+        found = _solve_chunk(base_np, lanes[0], ref, lanes[1], lanes[2], solver, tol,
                              beat_limit, sm_np, names, max_beats, n_points, mesh)  # fmt: skip
         return _gather(found)
 
     first_rtol = float(solver.rtol)
     retrying = first_rtol > RETRY_RTOL
-    no_starts = np.zeros((chunk_size, len(y_ref))), np.zeros(chunk_size, bool)
+    no_starts = np.zeros((chunk_size, len(ref.y))), np.zeros(chunk_size, bool)
     out = solve(theta, *no_starts, solver, FIRST_PASS_BEATS if retrying else max_beats)
     retry = np.zeros(chunk_size, bool)
     retry[:m] = valid & (names_of(out["result"])[:m] == "max_beats")
@@ -526,7 +582,8 @@ def simulate_cohort(
     - `chunk_size`: members per compiled call (default `default_chunk_size`); the last
       chunk is padded, so the whole cohort compiles once.
     - `tol`, `max_beats`: steady-state tolerance and beat limit (Anderson, as `simulate`).
-      Every member starts from the base's steady state (`warm_start`).
+      Every member starts from the base's steady state moved along its slope
+      (`predicted_start`; `warm_start` where that fails).
     - `solver`: the integrator, default `cohort_solver()` (Rodas4 at rtol = atol =
       `COHORT_RTOL`, which says why 1e-5); a member that needs more than its `max_steps`
       steps in a beat is a solver failure.
@@ -545,7 +602,7 @@ def simulate_cohort(
     chunk_size = _whole_devices(chunk_size or default_chunk_size(len(values)))
     solver = cohort_solver() if solver is None else resolve(solver, "smooth")
     mesh = _mesh()
-    y_ref = None
+    ref = None
     n_chunks = math.ceil(len(values) / chunk_size)
     rows: list[dict] = []
     bar = _progress_bar(len(values), progress)
@@ -555,9 +612,10 @@ def simulate_cohort(
         if c in skip:
             bar.update(hi - lo)
             continue
-        if y_ref is None:
-            y_ref = _reference_state(base, smoothing, solver, tol, max_beats)
-        chunk_rows = _run_chunk(base, names, values[lo:hi], y_ref, smoothing, solver, tol,
+        if ref is None:
+            ref = _reference(base, names, values, smoothing, solver, tol, max_beats, n_points,
+                             chunk_size, mesh)  # fmt: skip
+        chunk_rows = _run_chunk(base, names, values[lo:hi], ref, smoothing, solver, tol,
                                 max_beats, n_points, chunk_size, mesh)  # fmt: skip
         for j, r in enumerate(chunk_rows):
             r["member"] = lo + j
@@ -738,6 +796,7 @@ __all__ = [
     "STATUSES", "COHORT_RTOL", "RETRY_RTOL", "FIRST_PASS_BEATS", "COHORT_METRICS",
     "CHUNK_PER_DEVICE", "cohort_metrics", "DESIGNS", "unit_design", "SweepConfig",
     "load_sweep_config", "read_members_csv", "cohort_solver", "warm_start",
+    "Reference", "predicted_start",
     "default_chunk_size", "simulate_cohort", "STATE_FILE", "CHUNK_DIR", "run_sweep",
     "write_cohort", "SUMMARY_METRICS", "plot_cohort",
 ]  # fmt: skip
