@@ -1,10 +1,11 @@
 """Speed benchmark of identification: six-parameter fits of the shipped synthetic patients.
 
-    python benchmarks/bench_fit.py [--repeats N]
+    python benchmarks/bench_fit.py [--repeats N] [--integrators rodas4 native]
 
-For each shipped noisy patient: the first fit in a fresh process (compile + run), then the
-median of N more fits (the compiled functions reused), iterations, and how close the
-estimates came to the truth; and, as the baseline measured in the same run, one SciPy steady
+For each shipped noisy patient and each integrator (`--integrators`: the XLA Rodas4 and
+NativeRodas4): the first fit in the process (compile + run), then the median of N more fits
+(the compiled functions reused), iterations, and how close the estimates came to the truth;
+and, as the baseline measured in the same run, one SciPy steady
 state of the same patient (tests/reference_scipy.py, LSODA, exact law, rtol 1e-6, brute
 force), which is what each of the >= 7 residual evaluations per iteration of a
 finite-difference least-squares fit would cost. Writes the "fit" section of
@@ -30,13 +31,17 @@ from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
 from cvsjax.io.data import load_csv  # noqa: E402
+from cvsjax.solve.solver import named  # noqa: E402
 from identification.fitting.fit import fit  # noqa: E402
 
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 PATIENTS = ("imi_a_noisy", "imi_b_noisy")
 
 
-def run_patient(name, repeats):
+INTEGRATORS = {"rodas4": "Rodas4 (XLA)", "native": "NativeRodas4 (numba)"}
+
+
+def run_patient(name, repeats, integrator):
     data = load_csv(os.path.join(ROOT, "data", f"{name}.csv"))
     with open(os.path.join(ROOT, "data", f"{name}.truth.json")) as f:
         truth = json.load(f)["parameters"]
@@ -45,7 +50,7 @@ def run_patient(name, repeats):
 
     def once():
         t0 = time.perf_counter()
-        res = fit(data, base, SIX, start=start, progress=False)
+        res = fit(data, base, SIX, start=start, progress=False, solver=named(integrator))
         return time.perf_counter() - t0, res
 
     first, res = once()
@@ -61,7 +66,8 @@ def run_patient(name, repeats):
         tol=1e-6, rtol=1e-6, atol=1e-6,
     )  # fmt: skip
     scipy_s = time.perf_counter() - t0
-    return dict(name=name, first=first, median=statistics.median(secs), runs=secs,
+    return dict(name=name, integrator=integrator, first=first, median=statistics.median(secs),
+                runs=secs,
                 iterations=res.iterations, converged=res.converged, worst=worst,
                 inside=inside, scipy=scipy_s)  # fmt: skip
 
@@ -69,12 +75,14 @@ def run_patient(name, repeats):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--integrators", nargs="+", default=list(INTEGRATORS), choices=INTEGRATORS)
     args = ap.parse_args()
     load0 = os.getloadavg()[0]
     rows = []
-    for name in PATIENTS:
-        rows.append(run_patient(name, args.repeats))
-        print(rows[-1], flush=True)
+    for integrator in args.integrators:
+        for name in PATIENTS:
+            rows.append(run_patient(name, args.repeats, integrator))
+            print(rows[-1], flush=True)
     lines = [
         "# Fit benchmark",
         "",
@@ -84,22 +92,30 @@ def main():
         "",
         "Six parameters (Ks, omega, D, Amax, dc, Ees_lvf) plus the time shift fitted with the",
         "default `lm` solver to the shipped noisy patients (2 % noise, P_lv, P_ao, P_pu,",
-        "Q_mt, A_mt, 3 beats at 500 Hz), every start value 30 % off the truth. Target: under",
-        "60 s after compile.",
+        "Q_mt, A_mt, 3 beats at 500 Hz), every start value 30 % off the truth, on each",
+        "integrator in turn in one process (the first fit on each compiles). Targets: under",
+        "60 s after compile; the README's fit (imi_a_noisy) in 5 s warm.",
         "",
-        "| patient | first fit (compile + run) s | fit s (median) | runs s | iterations | "
-        "converged | worst error | truth inside 95 % CI | SciPy steady state s | "
+        "| patient | integrator | first fit (compile + run) s | fit s (median) | runs s | "
+        "iterations | converged | worst error | truth inside 95 % CI | SciPy steady state s | "
         "fit / SciPy steady state |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['name']} | {r['first']:.1f} | {r['median']:.1f} | "
+            f"| {r['name']} | {INTEGRATORS[r['integrator']]} | {r['first']:.1f} | "
+            f"{r['median']:.1f} | "
             f"{', '.join(f'{t:.1f}' for t in r['runs'])} | {r['iterations']} | "
             f"{r['converged']} | {100 * r['worst']:.2f} % | {r['inside']} / 6 | "
             f"{r['scipy']:.1f} | {r['median'] / r['scipy']:.1f} |"
         )
+    readme = [r for r in rows if r["name"] == PATIENTS[0]]
+    verdicts = [f"{INTEGRATORS[r['integrator']]} {r['median']:.1f} s ("
+                + ("met" if r["median"] <= 5 else f"missed by {r['median'] / 5:.2f}x") + ")"
+                for r in readme]  # fmt: skip
     lines += [
+        "",
+        f"The README's fit (imi_a_noisy), warm, against 5 s: {'; '.join(verdicts)}.",
         "",
         "A fit costs about as much as a few SciPy steady states of the same patient: a",
         "finite-difference least-squares fit on the SciPy model would need 7 of them per",
