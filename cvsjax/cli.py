@@ -200,8 +200,8 @@ def _add_solver_args(p, default_law):
         choices=("rodas4", "native"),  # cvsjax.solve.solver.INTEGRATORS (not imported for --help)
         default=None,
         help="rodas4 (XLA) or native (the same Rodas4 compiled by numba: the smooth law only, "
-        "~3x less to compile and ~4x faster; needs numba, pip install -e '.[native]'); "
-        "default: rodas4, or CVSJAX_INTEGRATOR's for the smooth law",
+        "~3x less to compile and ~4x faster); default: for the smooth law CVSJAX_INTEGRATOR's, "
+        "else native on the CPU; rodas4 for the exact law",
     )
     p.add_argument("--tol", type=float, default=1e-6, help="steady-state tolerance (1e-6)")
     p.add_argument("--max-beats", type=int, default=300, help="beat limit (300)")

@@ -2,8 +2,10 @@
 bit-identical files (simulation, noise and file writing; the sweep's kill/resume test in
 test_cohort.py checks the same of cohorts). The first run starts from an empty
 compilation cache and fills it, the second loads from it: results do not depend on
-whether the cache was warm. The second run traces none of the exported functions
-(cvsjax.solve.jitcache) and compiles nothing: every executable comes from the cache. The first
+whether the cache was warm. On the XLA integrator (CVSJAX_INTEGRATOR=rodas4) the second run
+traces none of the exported functions (cvsjax.solve.jitcache) and compiles nothing: every
+executable comes from the cache. On the native one (the CPU's default) a program that holds
+the integrator's callback is compiled again in each process, to the same bytes. The first
 synth keeps every core (the default), the second runs on one (CVSJAX_ONE_CORE=1):
 results do not depend on that either."""
 
@@ -29,6 +31,10 @@ print(json.dumps({"rc": rc, "events": events, "exports": jitcache.stats(),
 """
 
 
+XLA = {"CVSJAX_INTEGRATOR": "rodas4"}
+"""The environment of a run on the XLA integrator."""
+
+
 def _run(args, cache, timeout=600, **variables):
     env = dict(os.environ, CVSJAX_CACHE_DIR=str(cache), **variables)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
@@ -47,11 +53,11 @@ def _synth(out, cache, **variables):
 
 def test_same_seed_same_bytes_from_a_cold_and_a_warm_compilation_cache(tmp_path):
     a, b, cache = tmp_path / "a" / "p.csv", tmp_path / "b" / "p.csv", tmp_path / "cache"
-    cold = _synth(a, cache)
+    cold = _synth(a, cache, **XLA)
     cached = os.listdir(cache)
     assert cached, "the first run wrote nothing to the compilation cache"
     assert sum(c["misses"] for c in cold["exports"].values()) > 0, cold
-    warm = _synth(b, cache, CVSJAX_ONE_CORE="1")
+    warm = _synth(b, cache, CVSJAX_ONE_CORE="1", **XLA)
     assert sum(c["hits"] for c in warm["exports"].values()) > 0, warm  # loaded, not traced
     assert all(c["misses"] == 0 for c in warm["exports"].values()), warm
     assert warm["events"].get("/jax/compilation_cache/cache_misses", 0) == 0, warm["events"]
@@ -78,18 +84,31 @@ def _counted(args, cache, **variables):
 
 
 def test_a_warm_simulate_loads_its_traced_functions_and_compiles_nothing(tmp_path):
-    """The second `cvsjax simulate` neither traces the Anderson loop nor compiles anything:
-    every function comes from jitcache's exports and JAX's cache, and the files are the same."""
+    """On the XLA integrator the second `cvsjax simulate` neither traces the Anderson loop
+    nor compiles anything: every function comes from jitcache's exports and JAX's cache, and
+    the files are the same."""
     cache = tmp_path / "cache"
     args = ["simulate", "--preset", "imi", "--out"]
-    cold, _ = _counted([*args, str(tmp_path / "a")], cache)
+    cold, _ = _counted([*args, str(tmp_path / "a")], cache, **XLA)
     assert cold["exports"]["anderson_loop"] == {"hits": 0, "misses": 1, "unexportable": 0}
     assert cold["events"].get("/jax/compilation_cache/cache_misses", 0) > 0
-    warm, _ = _counted([*args, str(tmp_path / "b")], cache)
+    warm, _ = _counted([*args, str(tmp_path / "b")], cache, **XLA)
     for name in ("anderson_loop", "signals_on_grid"):
         assert warm["exports"][name] == {"hits": 1, "misses": 0, "unexportable": 0}, name
     assert warm["events"].get("/jax/compilation_cache/cache_hits", 0) > 0
     assert warm["events"].get("/jax/compilation_cache/cache_misses", 0) == 0, warm["events"]
+    for name in ("trace.csv", "metrics.json"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+
+
+def test_a_native_simulate_writes_the_same_bytes_in_every_process(tmp_path):
+    """On the default (native) integrator the Anderson loop holds a callback, which JAX's
+    cache does not keep (unexportable, compiled again), and the files are the same."""
+    cache = tmp_path / "cache"
+    args = ["simulate", "--preset", "imi", "--out"]
+    runs = [_counted([*args, str(tmp_path / k)], cache)[0] for k in "ab"]
+    for counts in runs:
+        assert counts["exports"]["anderson_loop"]["unexportable"] == 1, counts
     for name in ("trace.csv", "metrics.json"):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
 

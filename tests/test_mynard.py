@@ -162,16 +162,19 @@ def test_sensitivity_and_cohort_on_mynard():
 
 @pytest.mark.slow
 def test_posterior_on_mynard_exact_law_data(tmp_path):
-    """NUTS (2 chains) on exact-law data of the Mynard preset: the chains agree (R-hat) and
-    each truth is inside its central 99 % interval."""
+    """NUTS (2 chains) on exact-law data of the Mynard preset, the widths a fifth of the
+    defaults as in the fit above (at the defaults K_vo_mt's 99 % interval was 40.05-43.11
+    about the truth 40.00: the widths' bias): the chains agree (R-hat) and each truth is
+    inside its central 99 % interval."""
     from cvsjax.io.data import load_csv
     from identification.bayes.posterior import posterior
 
     path = tmp_path / "mynard.csv"
     truth = _exact_law_record(path)
     names = ("K_vo_mt", "Ees_lvf")
+    narrow = cvsjax.Smoothing().scaled(0.2)
     result = posterior(load_csv(str(path)), truth, names, chains=2, warmup=80, draws=150,
-                       seed=1, progress=False)  # fmt: skip
+                       seed=1, progress=False, smoothing=narrow)  # fmt: skip
     summary = result.summary()
     assert float(summary["r_hat"].max()) < 1.1, summary
     for n in names:

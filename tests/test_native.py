@@ -337,11 +337,19 @@ def test_the_command_line_simulates_on_the_native_integrator(imi_steady_states, 
 
 def test_the_integrator_switch_chooses_the_smooth_laws_default(monkeypatch):
     """CVSJAX_INTEGRATOR picks the smooth law's default integrator for every caller without a
-    solver; the exact law keeps Rodas4 (events); a wrong value is a clear error."""
+    solver (unset: NativeRodas4 on this CPU, numba installed); the exact law keeps Rodas4
+    (events); a wrong value is a clear error."""
+    from cvsjax.solve import solver
     from cvsjax.solve.solver import INTEGRATOR_ENV, default_solver
 
     monkeypatch.delenv(INTEGRATOR_ENV, raising=False)
+    assert type(default_solver("smooth")) is cvsjax.NativeRodas4
+    monkeypatch.setenv(INTEGRATOR_ENV, "rodas4")
     assert type(default_solver("smooth")) is cvsjax.Rodas4
+    monkeypatch.delenv(INTEGRATOR_ENV)
+    monkeypatch.setattr(solver.jax, "default_backend", lambda: "gpu")
+    assert type(default_solver("smooth")) is cvsjax.Rodas4  # an accelerator stays in XLA
+    monkeypatch.undo()
     monkeypatch.setenv(INTEGRATOR_ENV, "native")
     assert type(default_solver("smooth")) is cvsjax.NativeRodas4
     assert type(default_solver("exact")) is cvsjax.Rodas4

@@ -311,21 +311,36 @@ def named(integrator: str, **fields) -> Rodas4 | NativeRodas4:
 
 
 INTEGRATOR_ENV = "CVSJAX_INTEGRATOR"
-"""The one switch of the smooth law's default integrator: "rodas4" (unset) or "native" (a
-key of `INTEGRATORS`), for every command and API that integrates without a `solver`."""
+"""The one switch of the smooth law's default integrator: "native" or "rodas4" (a key of
+`INTEGRATORS`), for every command and API that integrates without a `solver`; unset: as
+`default_integrator` says."""
+
+
+def _native_is_at_hand() -> bool:
+    """numba can be imported and JAX computes on the CPU (a callback on an accelerator
+    would copy every beat to the host and back)."""
+    import importlib.util
+
+    return importlib.util.find_spec("numba") is not None and jax.default_backend() == "cpu"
 
 
 def default_integrator(valve_law: str) -> str:
     """The default integrator's name (a key of `INTEGRATORS`): "rodas4" for the exact law
-    (events); for the smooth law `CVSJAX_INTEGRATOR` (`INTEGRATOR_ENV`), "rodas4" if unset.
-    "native" makes the forward solves several times faster on the CPU (RESULTS "native"),
-    and so a fit's iterations; a Jacobian alone costs about the XLA one's (RESULTS
-    "native_derivatives"). A compiled program that holds its callback is not kept in the
-    persistent compilation cache: each process compiles it again."""
+    (events); for the smooth law `CVSJAX_INTEGRATOR` (`INTEGRATOR_ENV`), or if unset
+    "native" on the CPU where numba is installed (a dependency), else "rodas4".
+
+    On the CPU "native" runs the forward solves several times faster (RESULTS "native"), a
+    recording's fit about twice as fast and a Jacobian alone at about the XLA one's cost
+    (RESULTS "fit", "record", "native_derivatives"). A compiled program that holds its
+    callback is not kept in JAX's persistent compilation cache: each process compiles it
+    again, so a warm command line gains less (RESULTS "fit"). "rodas4" keeps everything
+    in XLA: for accelerators, and wherever a program must be cached or exported whole."""
     check_valve_law(valve_law)
     if valve_law == "exact":
         return "rodas4"
-    choice = os.environ.get(INTEGRATOR_ENV) or "rodas4"
+    choice = os.environ.get(INTEGRATOR_ENV)
+    if not choice:
+        return "native" if _native_is_at_hand() else "rodas4"
     if choice not in INTEGRATORS:
         raise ValueError(f"{INTEGRATOR_ENV} = {choice!r}: expected one of "
                          f"{', '.join(INTEGRATORS)}")  # fmt: skip

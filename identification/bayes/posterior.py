@@ -526,6 +526,7 @@ def posterior(
     beats: str | None = None,
     where: str = "posterior",
     solver=SAMPLER_SOLVER,
+    smoothing: Smoothing | None = None,
 ) -> PosteriorResult:
     """NUTS posterior of `names` given `data` (module docstring): `chains` chains (run
     vmapped), each `warmup` adaptation draws and `draws` kept, from Laplace draws around
@@ -534,14 +535,15 @@ def posterior(
     as `identification.bayes.nuts.sample`; the fit's optimum is kept in the checkpoint's
     folder so that a resumed run does not fit again. `where` starts the errors about the
     priors (e.g. "posterior: priors.toml"); `solver`: the log density's integrator (the fit
-    keeps its own default)."""
+    keeps its own default); `smoothing`: the smooth law's widths, of the fit and the log
+    density (default `Smoothing()`)."""
     t0 = time.perf_counter()
     check_lengths(chains, warmup, draws, block)  # before the fit, not after it
     check_threads()
     model, fit_result, z_opt, y_opt, cov = start(
         data, params, names, priors=priors, noise=noise, fit_result=fit_result,
         checkpoint=checkpoint, resume=resume, progress=progress, beats=beats, where=where,
-        solver=solver,
+        solver=solver, smoothing=smoothing,
     )  # fmt: skip
     likelihood = model.likelihood()
     metric = axis_corrected(likelihood, model.log_prior, z_opt, y_opt, cov)
@@ -592,12 +594,13 @@ def start(
     where: str = "posterior",
     solver=SAMPLER_SOLVER,
     fit_shift: bool = True,
+    smoothing: Smoothing | None = None,
 ):
     """Where a posterior starts (arguments as `posterior`; `fit_shift` as `build`): (the
     `Model`, the fit, its optimum z (d,) with free noise scales at 0, the steady state there,
     the Laplace covariance of z (d, d))."""
     model = build(data, params, names, priors=priors, noise=noise, beats=beats, where=where,
-                  solver=solver, fit_shift=fit_shift)  # fmt: skip
+                  solver=solver, fit_shift=fit_shift, smoothing=smoothing)  # fmt: skip
     problem = model.problem
     if fit_result is None:
         fit_result = _fit_once(data, params, names, model, checkpoint, resume, progress, beats,
@@ -658,7 +661,7 @@ def _fit_once(
                 _EMPTY, names=model.problem.names, estimates=est, u=f["u"], y_start=f["y"]
             )
     result = fit(data, params, names, bounds=model.bounds, progress=progress, beats=beats,
-                 fit_shift=fit_shift)  # fmt: skip
+                 fit_shift=fit_shift, smoothing=model.smoothing)  # fmt: skip
     if saved is not None:
 
         def write(tmp):
