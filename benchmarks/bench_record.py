@@ -1,6 +1,6 @@
 """A recording fitted as the heart beat it: the beat modes side by side on chained records.
 
-    python benchmarks/bench_record.py [--modes chain,each,ensemble]
+    python benchmarks/bench_record.py [--modes chain,each,ensemble] [--compare rodas4]
 
 For each shipped chained record (`data/example_patient_no_ecg`: the exact law at rtol
 1e-8, the echo device without an ECG on a clock stated 37 ms off; `data/example_patient`:
@@ -9,7 +9,9 @@ each mode from the preset's values, with its estimates against the truth, 95 % i
 the echo clock, the residuals' lag-1 autocorrelation (`identification.fitting.uncertainty.
 residual_structure`), the result and the time. The chained fit runs twice in this process:
 the first compiles (or loads the persistent cache), the second is the warm-cache time the
-target (< 60 s on 2 cores) is about. Baseline measured in the same run: one SciPy steady
+target (<= 30 s on 2 cores) is about. Every mode runs on the default integrator (NativeRodas4
+on the CPU); the chained fit runs again, warm, on each integrator of `--compare` (the XLA
+Rodas4). Baseline measured in the same run: one SciPy steady
 state of the same patient (tests/reference_scipy.py, LSODA, exact law, rtol 1e-6, brute
 force). Writes the "record" section of benchmarks/RESULTS.md.
 """
@@ -32,19 +34,21 @@ from _results import update_section  # noqa: E402
 
 import cvsjax  # noqa: E402
 from cvsjax.io.patient import load_patient  # noqa: E402
+from cvsjax.solve.solver import default_integrator, named  # noqa: E402
 from identification.fitting.fit import fit  # noqa: E402
 
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
 RECORDS = ("example_patient_no_ecg", "example_patient")
 
 
-def run(record: str, mode: str) -> dict:
+def run(record: str, mode: str, integrator: str | None = None) -> dict:
     folder = os.path.join(ROOT, "data", record)
     with open(os.path.join(folder, "truth.json")) as f:
         truth = json.load(f)
     patient = load_patient(os.path.join(folder, "patient.toml"))
     t0 = time.perf_counter()
-    res = fit(patient, cvsjax.preset("imi"), SIX, beats=mode, progress=False)
+    solver = None if integrator is None else named(integrator)
+    res = fit(patient, cvsjax.preset("imi"), SIX, beats=mode, progress=False, solver=solver)
     seconds = time.perf_counter() - t0
     true = truth["parameters"]
     clocks = res.recording["clock_offsets"]
@@ -82,11 +86,19 @@ def _row(r: dict, scipy_s: float, label: str) -> str:
             f"{r['seconds']:.1f} | {r['seconds'] / scipy_s:.1f} |")  # fmt: skip
 
 
+def _verdict(seconds, target):
+    return "met" if seconds <= target else f"missed by {seconds / target:.2f}x"
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--modes", default="chain,each,ensemble")
     ap.add_argument("--records", default=",".join(RECORDS))
+    ap.add_argument("--compare", default="rodas4", help="integrators to time the warm chain on")
     args = ap.parse_args()
+    default = default_integrator("smooth")
+    compare = [c for c in args.compare.split(",") if c and c != default]
+    warm = {}
     load0 = os.getloadavg()[0]
     lines_rows = []
     for record in args.records.split(","):
@@ -99,9 +111,17 @@ def main():
             lines_rows.append(_row(r, scipy_s, label))
             if mode == "chain":
                 r = run(record, mode)
-                lines_rows.append(_row(r, scipy_s, "chain (warm)"))
-                print(json.dumps({"warm": r["seconds"]}), flush=True)
+                lines_rows.append(_row(r, scipy_s, f"chain (warm, {default})"))
+                warm[record, default] = r["seconds"]
+                for other in compare:
+                    run(record, mode, other)  # its compilation
+                    r = run(record, mode, other)
+                    lines_rows.append(_row(r, scipy_s, f"chain (warm, {other})"))
+                    warm[record, other] = r["seconds"]
+                print(json.dumps({"warm": {str(k): v for k, v in warm.items()}}), flush=True)
     header = " | ".join(SIX)
+    verdicts = [f"{rec} on {integ} {sec:.1f} s ({_verdict(sec, 30)})"
+                for (rec, integ), sec in warm.items()]  # fmt: skip
     lines = [
         "# A recording fitted as the heart beat it (`python benchmarks/bench_record.py`)",
         "",
@@ -121,6 +141,8 @@ def main():
         "/ SciPy steady state |",
         "|" + "---|" * (len(SIX) + 9),
         *lines_rows,
+        "",
+        "Target: a chained record's fit in <= 30 s warm: " + "; ".join(verdicts) + ".",
     ]
     update_section("record", "\n".join(lines) + "\n")
     print("\n".join(lines))
