@@ -126,7 +126,8 @@ def main():
         "# A recording fitted as the heart beat it (`python benchmarks/bench_record.py`)",
         "",
         f"Generated on {datetime.datetime.now():%Y-%m-%d %H:%M}; load average at start / end "
-        f"{load0:.1f} / {os.getloadavg()[0]:.1f} (2-core machine).",
+        f"{load0:.1f} / {os.getloadavg()[0]:.1f} ({os.cpu_count()}-core machine; this process on "
+        f"cores {sorted(os.sched_getaffinity(0))}).",
         "",
         "Six parameters and each source's time shift fitted from the `imi` preset's values, the",
         "P_lv drift projected off. Each cell: estimate [95 % interval] (**out**: the truth is",

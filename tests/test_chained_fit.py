@@ -112,6 +112,27 @@ def test_the_jacobian_is_the_residuals_central_differences(setup):
         assert err < 2e-2 * scale, (problem.labels[j], err, scale)
 
 
+def test_the_native_jacobian_of_the_chain_is_the_xla_rodas4s(short_record, setup):
+    """The chained record's residual Jacobian on NativeRodas4 (the smooth law's default on
+    the CPU: the setup above) against the XLA Rodas4's at the same point: the same discrete
+    derivative, to the integrators' round-off."""
+    folder, params = short_record
+    assert type(setup.problem.solver) is cvsjax.NativeRodas4
+    patient = dataclasses.replace(load_patient(folder / "patient.toml"), fit_run_in=True)
+    xla = prepare_recording(patient, params, ("Ks", "Ees_lvf"), solver=cvsjax.Rodas4())
+    calls, sm = batched(STARTS), cvsjax.Smoothing()
+    u = jnp.asarray(setup.u0)[None]
+    jacobians = []
+    for s in (setup, xla):
+        r, (y_star, _) = calls.residuals(s.problem, u, jnp.asarray(s.y0)[None], s.observations, sm)
+        jacobians.append(np.asarray(calls.jacobian(s.problem, u, y_star, s.observations, sm)[1][0]))
+    native, reference = jacobians
+    for j, label in enumerate(setup.problem.labels):
+        scale = np.max(np.abs(reference[:, j]))
+        err = np.max(np.abs(native[:, j] - reference[:, j]))
+        assert scale > 0 and err < 1e-4 * scale, (label, err, scale)
+
+
 @pytest.mark.slow  # ~4 min: two six-parameter fits of a 14-beat record
 def test_a_chained_exact_law_record_is_fitted_and_each_is_a_misfit():
     """The exact law at rtol 1e-8, RR variability, an ectopic beat, the echo without an ECG
