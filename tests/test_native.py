@@ -233,11 +233,24 @@ def test_native_beat_derivatives_are_the_xla_rodas4s(name):
         assert err.max() < 2e-5, (which, err)
 
 
-def test_native_beat_derivatives_are_central_differences():
+UNEXPLAINED_FD_GAP = pytest.mark.xfail(
+    strict=True,
+    reason="healthy_dynamic_valves: the tangents (equal to the XLA Rodas4's, test above) differ "
+    "from central differences by a quarter of their scale; not yet explained (a guess, not "
+    "checked: the area floor of regularised_area, a kink, touched by a closed valve with dc 0)",
+)
+
+
+@pytest.mark.parametrize("preset", [
+    pytest.param(p, marks=([] if p == "imi_atria" else [pytest.mark.slow])
+                 + ([UNEXPLAINED_FD_GAP] if p == "healthy_dynamic_valves" else []))
+    for p in cvsjax.PRESETS
+])  # fmt: skip
+def test_native_beat_derivatives_are_central_differences(preset):
     """The native tangents of a beat against central differences of the native beat itself
     at rtol 1e-11 (step 1e-4 relative: the steps' noise ~1e-7 of the derivative), along a
-    parameter and along the start state."""
-    params = cvsjax.preset("imi_atria")
+    parameter and along the start state; every preset under -m slow."""
+    params = cvsjax.preset(preset)
     sol = cvsjax.simulate(params, solver=cvsjax.NativeRodas4(), max_beats=30)
     ts = jnp.linspace(0.0, float(params.period), 6)[1:-1]
     solver = cvsjax.NativeRodas4(rtol=1e-11, atol=1e-11)
