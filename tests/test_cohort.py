@@ -30,7 +30,8 @@ import sys, pandas as pd, cvsjax
 from identification.studies import cohort
 import jax
 members = pd.read_csv(sys.argv[1])
-df = cohort.simulate_cohort(cvsjax.preset("imi"), members, chunk_size=4, progress=False)
+df = cohort.simulate_cohort(cvsjax.preset("imi"), members, chunk_size=4, progress=False,
+                            solver=cohort.cohort_solver(integrator="rodas4"))
 df.to_csv(sys.argv[2], index=False)
 print(jax.device_count())
 """
@@ -38,7 +39,9 @@ print(jax.device_count())
 
 @pytest.fixture(scope="module")
 def imi_cohort():
-    return cohort.simulate_cohort(cvsjax.preset("imi"), MEMBERS, chunk_size=4, progress=False)
+    """The members on the XLA Rodas4 (the tests below compare the native cohort with it)."""
+    return cohort.simulate_cohort(cvsjax.preset("imi"), MEMBERS, chunk_size=4, progress=False,
+                                  solver=cohort.cohort_solver(integrator="rodas4"))  # fmt: skip
 
 
 def test_cohort_equals_a_loop_of_simulate(imi_cohort):

@@ -181,7 +181,7 @@ def _native_beat_jvp(primals, tangents):
     values = [leaves[i] for i in live]
     (d_sc, d_walls, d_valves) = jax.jacfwd(packed)(values) if live else ((), (), ())
     rows = []  # the directions: e_i of y0 (if live), then one per live leaf
-    for k, _ in enumerate(live):
+    for k in range(len(live)):
         rows.append((jnp.zeros((1, n)), *(x[k][None] for x in (d_sc, d_walls, d_valves))))
     sc, walls, valves = native.pack(params, smoothing)
     if y0_live:

@@ -287,9 +287,10 @@ def read_members_csv(path) -> pd.DataFrame:
 
 
 def cohort_solver(rtol: float = COHORT_RTOL, max_steps: int = 20_000,
-                  integrator: str = "rodas4") -> Rodas4 | NativeRodas4:  # fmt: skip
-    """The cohorts' integrator: Rodas4 (or, `integrator="native"`, NativeRodas4) at
-    rtol = atol = `rtol`."""
+                  integrator: str | None = None) -> Rodas4 | NativeRodas4:  # fmt: skip
+    """The cohorts' integrator (`integrator`: "rodas4" or "native", default the smooth law's
+    `default_integrator`) at rtol = atol = `rtol`."""
+    integrator = integrator or default_integrator("smooth")
     return named(integrator, rtol=rtol, atol=rtol, max_steps=max_steps)
 
 
@@ -360,6 +361,15 @@ def _solve_chunk(base, theta, ref, starts, given, solver, tol, beat_limit, smoot
     per_device = jax.shard_map(jax.vmap(member), mesh=mesh, in_specs=lanes, out_specs=lanes,
                                check_vma=False)  # fmt: skip
     return per_device(theta, starts, given)
+
+
+def _solve_lanes(base_np, theta, ref, starts, given, solver, tol, beat_limit, sm_np, names,
+                 max_beats, n_points, mesh):  # fmt: skip
+    """`_solve_chunk` on this process's share of the chunk's lanes (numpy arrays), gathered:
+    the whole chunk's outputs on every process."""
+    lanes = [_sharded(_share(a), mesh) for a in (theta, starts, given)]
+    return _gather(_solve_chunk(base_np, lanes[0], ref, lanes[1], lanes[2], solver, tol,
+                                beat_limit, sm_np, names, max_beats, n_points, mesh))  # fmt: skip
 
 
 def _mesh():
@@ -462,11 +472,10 @@ def _reference(base, names, values, smoothing, solver, tol, max_beats, n_points,
     theta[np.arange(d), np.arange(d)] += step
     if not _check_members(base, names, theta[:d])[0].all():
         return none
-    starts = np.tile(y_ref, (chunk_size, 1))
-    lanes = [_sharded(_share(a), mesh) for a in (theta, starts, np.ones(chunk_size, bool))]
     base_np, sm_np = (jax.tree.map(np.asarray, x) for x in (base, smoothing))
-    found = _gather(_solve_chunk(base_np, lanes[0], none, lanes[1], lanes[2], solver, tol,
-                                 max_beats, sm_np, names, max_beats, n_points, mesh))  # fmt: skip
+    found = _solve_lanes(base_np, theta, none, np.tile(y_ref, (chunk_size, 1)),
+                         np.ones(chunk_size, bool), solver, tol, max_beats, sm_np, names,
+                         max_beats, n_points, mesh)  # fmt: skip
     if not (names_of(found["result"])[: d + 1] == "converged").all():
         return none
     y = found["best_y"]
@@ -490,10 +499,8 @@ def _run_chunk(base, names, values, ref, smoothing, solver, tol, max_beats, n_po
     sm_np = jax.tree.map(np.asarray, smoothing)
 
     def solve(theta, starts, given, solver, beat_limit):
-        lanes = [_sharded(_share(a), mesh) for a in (theta, starts, given)]
-        found = _solve_chunk(base_np, lanes[0], ref, lanes[1], lanes[2], solver, tol,
-                             beat_limit, sm_np, names, max_beats, n_points, mesh)  # fmt: skip
-        return _gather(found)
+        return _solve_lanes(base_np, theta, ref, starts, given, solver, tol, beat_limit, sm_np,
+                            names, max_beats, n_points, mesh)  # fmt: skip
 
     first_rtol = float(solver.rtol)
     retrying = first_rtol > RETRY_RTOL
@@ -584,8 +591,8 @@ def simulate_cohort(
     - `tol`, `max_beats`: steady-state tolerance and beat limit (Anderson, as `simulate`).
       Every member starts from the base's steady state moved along its slope
       (`predicted_start`; `warm_start` where that fails).
-    - `solver`: the integrator, default `cohort_solver()` (Rodas4 at rtol = atol =
-      `COHORT_RTOL`, which says why 1e-5); a member that needs more than its `max_steps`
+    - `solver`: the integrator, default `cohort_solver()` (the default integrator at rtol =
+      atol = `COHORT_RTOL`, which says why 1e-5); a member that needs more than its `max_steps`
       steps in a beat is a solver failure.
     - `n_points`: samples of the beat from which the metrics are located.
     - `on_chunk(index, rows)`: called after each chunk (checkpoints); chunks whose index
