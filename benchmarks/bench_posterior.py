@@ -6,10 +6,10 @@ Runs `cvsjax posterior data/imi_a_noisy.csv --preset imi --fit Ks,omega,D,Amax,d
 (4 chains, the default warmup and draws) in a fresh process and reads its posterior.json
 and posterior.csv; `--from DIR` reads a run already made instead (and says so). Then, in
 this process: the seconds per gradient of the log density (the fit's batched residual
-Jacobian, 4 chains and 1), and, as the baseline measured in the same run, one SciPy steady
-state from the optimum's state (tests/reference_scipy.py, LSODA, exact law, rtol 1e-6,
-brute force): a central-difference gradient on the SciPy model needs 15 of them (7
-unknowns). Writes the "posterior" section of benchmarks/RESULTS.md.
+Jacobian, 4 chains and 1, and 4 chains on the XLA Rodas4), and, as the baseline measured
+in the same run, one SciPy steady state from the optimum's state (tests/reference_scipy.py,
+LSODA, exact law, rtol 1e-6, brute force): a central-difference gradient on the SciPy model
+needs 15 of them (7 unknowns). Writes the "posterior" section of benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ import cvsjax  # noqa: E402
 from cvsjax.io.data import load_csv  # noqa: E402
 
 SIX = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
+TARGET_MINUTES = 15
 COMMAND = ["posterior", "data/imi_a_noisy.csv", "--preset", "imi", "--fit", ",".join(SIX)]
 
 
@@ -54,7 +55,8 @@ def run_command(out, core=None):
 def gradient_costs(summary):
     import jax.numpy as jnp
 
-    from identification.bayes.posterior import build
+    from cvsjax.solve.solver import Rodas4
+    from identification.bayes.posterior import SAMPLER_RTOL, build
     from identification.fitting.problem import STARTS, batched
 
     data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
@@ -79,6 +81,20 @@ def gradient_costs(summary):
                 np.asarray(res[0])
                 times.append(time.perf_counter() - t0)
             out[(name, chains)] = statistics.median(times)
+    xla = build(
+        data, cvsjax.preset("imi"), SIX, solver=Rodas4(rtol=SAMPLER_RTOL, atol=SAMPLER_RTOL)
+    )
+    us = jnp.asarray(u + 1e-3 * rng.standard_normal((4, len(u))))
+    ys = jnp.tile(jnp.asarray(y), (4, 1))
+    args = (xla.problem, us, ys, xla.setup.observations, xla.smoothing)
+    np.asarray(batched(STARTS).jacobian(*args)[0])  # compile
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        np.asarray(batched(STARTS).jacobian(*args)[0])
+        times.append(time.perf_counter() - t0)
+    out["xla gradient"] = statistics.median(times)
+    out["solver"] = type(problem.solver).__name__
     t0 = time.perf_counter()
     reference_scipy.reference_steady_state(params.to_dict(), y, max_beats=300, tol=1e-6,
                                            rtol=1e-6, atol=1e-6)  # fmt: skip
@@ -117,7 +133,7 @@ def main():
     rhat = float(table["r_hat"].max())
     inside = sum(summary["interval95"][n][0] <= truth[n] <= summary["interval95"][n][1]
                  for n in SIX)  # fmt: skip
-    met = ess_min >= 400 and rhat <= 1.01 and seconds < 3600
+    met = ess_min >= 400 and rhat <= 1.01 and seconds < TARGET_MINUTES * 60
     how = (f"`python benchmarks/bench_posterior.py --from {args.source}` (the run read from "
            "that folder)" if args.source else "`python benchmarks/bench_posterior.py"
            + (f" --core {args.core}`" if args.core is not None else "`"))  # fmt: skip
@@ -137,7 +153,8 @@ def main():
         f"`cvsjax {' '.join(COMMAND)} --out DIR`: {summary['chains']} chains x "
         f"{summary['draws']} draws after warmup, NUTS (blackjax) from Laplace draws around the "
         "fit's optimum with its Laplace covariance as mass matrix. Target: every parameter "
-        "with bulk ESS >= 400 and R-hat <= 1.01 in under 60 minutes.",
+        f"with bulk ESS >= 400 and R-hat <= 1.01 in under {TARGET_MINUTES} minutes. The log "
+        f"density's integrator: {costs['solver']} (the default, `sampler_solver()`).",
         "",
         "| | value |",
         "|---|---|",
@@ -159,6 +176,8 @@ def main():
         "| | s |",
         "|---|---|",
         f"| cvsjax gradient, 4 chains at once | {g4:.2f} ({g4 / 4:.2f} per chain) |",
+        f"| the same on the XLA Rodas4 (`CVSJAX_INTEGRATOR=rodas4`) | {costs['xla gradient']:.2f}"
+        " |",
         f"| cvsjax gradient, 1 chain | {g1:.2f} |",
         f"| cvsjax value only (a draw's warm-start update), 4 chains | {costs[('value', 4)]:.2f} |",
         f"| SciPy steady state from the optimum's state (LSODA, exact law) | "

@@ -365,17 +365,17 @@ def test_the_model_log_density_gradient_matches_central_differences():
 
 
 def test_the_sampler_integrator_moves_the_log_likelihood_by_little():
-    """The log likelihood the sampler uses (`SAMPLER_SOLVER`, rtol 1e-5) against a tight
+    """The log likelihood the sampler uses (`sampler_solver()`, rtol 1e-5) against a tight
     integration (rtol 1e-9, steady state 1e-10) at points around the truth of the README's
     patient: far below the changes of order 1 that set the posterior's width."""
     from cvsjax.solve.solver import Rodas4
-    from identification.bayes.posterior import SAMPLER_SOLVER
+    from identification.bayes.posterior import SAMPLER_RTOL, sampler_solver
     from identification.fitting.problem import STARTS, batched
 
     six = ("Ks", "omega", "D", "Amax", "dc", "Ees_lvf")
     data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
     fast = build(data, cvsjax.preset("imi"), six)
-    assert fast.problem.solver is SAMPLER_SOLVER
+    assert fast.problem.solver == sampler_solver() and SAMPLER_RTOL == 1e-5
     tight = build(data, cvsjax.preset("imi"), six, tol=1e-10,
                   solver=Rodas4(rtol=1e-9, atol=1e-9))  # fmt: skip
     truth = json.load(open(os.path.join(ROOT, "data", "imi_a_noisy.truth.json")))["parameters"]

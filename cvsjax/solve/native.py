@@ -665,6 +665,7 @@ def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg, ts, order
     W = np.zeros((n, n))
     piv = np.zeros(n, np.int64)
     ks = np.zeros((6, n))
+    fs = np.zeros((6, n))  # the stages' f, the unperturbed side of `_tangent_step`'s differences
     yi = np.zeros(n)
     y_new = np.zeros(n)
     P, G, flows, fgrad, gdp = _workspace(n)
@@ -698,6 +699,7 @@ def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg, ts, order
                         yi[i] = acc
                     _field(t + C_[s] * h, yi, sc, walls, valves, cfg, fi, J, P, G, flows,
                            fgrad, gdp, False)  # fmt: skip
+                fs[s] = fi
                 for i in range(n):
                     acc = 0.0
                     for j in range(s):
@@ -726,7 +728,7 @@ def _rodas4(y0, t0, t1, rtol, atol, max_steps, sc, walls, valves, cfg, ts, order
             if p > 0:
                 _tangent_shared(t, h, y, ks, J, sc, walls, valves, cfg, work)
             for d in range(p):
-                _tangent_step(t, h, y, ks, W, piv, S[d], dsc[d], dwalls[d], dvalves[d], sc,
+                _tangent_step(t, h, y, ks, fs, W, piv, S[d], dsc[d], dwalls[d], dvalves[d], sc,
                               walls, valves, cfg, dks[d], S_new[d], work)  # fmt: skip
             while nxt < m and ts[order[nxt]] <= t_end:
                 s_at = (ts[order[nxt]] - t) / h
@@ -787,13 +789,19 @@ def _dense_rate_add(out, y0, y1, ks, s, scale):
 
 
 FD_STEP = 1e-6
-"""The relative size of a central difference along a tangent direction (state and packed
-parameters together): the largest component moves by 1e-6 of its magnitude (+ 1e-3)."""
+"""The relative size of the one-sided differences of df/dy along a stage (`_tangent_shared`):
+the largest component moves by 1e-6 of its magnitude (+ 1e-3)."""
+PARAMETER_STEP = 1e-8
+"""The same for the one-sided differences along a parameter direction (`_tangent_step`): about
+the square root of float64's epsilon, where truncation and round-off balance (against the XLA
+Rodas4's exact tangents, 1e-6 left errors of 5e-5 of a column's scale, 1e-8 those of the
+central differences of 1e-6 to three digits)."""
 
 
 @_jit
-def _fd_eps(y, dy, sc, dsc, walls, dwalls, valves, dvalves):
-    """The step along (dy, dsc, dwalls, dvalves) of `FD_STEP`; 0 for a zero direction."""
+def _fd_eps(y, dy, sc, dsc, walls, dwalls, valves, dvalves, step):
+    """The difference step along (dy, dsc, dwalls, dvalves) whose largest component moves by
+    `step` of its magnitude (+ 1e-3); 0 for a zero direction."""
     r = 0.0
     for i in range(y.shape[0]):
         r = max(r, abs(dy[i]) / (abs(y[i]) + 1e-3))
@@ -805,7 +813,7 @@ def _fd_eps(y, dy, sc, dsc, walls, dwalls, valves, dvalves):
     for i in range(valves.shape[0]):
         for j in range(valves.shape[1]):
             r = max(r, abs(dvalves[i, j]) / (abs(valves[i, j]) + 1e-3))
-    return FD_STEP / r if r > 0.0 else 0.0
+    return step / r if r > 0.0 else 0.0
 
 
 @_jit
@@ -865,7 +873,7 @@ def _tangent_shared(t, h, y, ks, J, sc, walls, valves, cfg, work):
         _field(t + C_[s] * h, yi, sc, walls, valves, cfg, f, Js[s], work[9], work[10],
                work[11], work[12], work[13], True)  # fmt: skip
     for s in range(6):
-        eps = _fd_eps(y, ks[s], sc, zero[0], walls, zero[1], valves, zero[2])
+        eps = _fd_eps(y, ks[s], sc, zero[0], walls, zero[1], valves, zero[2], FD_STEP)
         if eps == 0.0:
             Ks[s] = 0.0
             continue
@@ -883,33 +891,29 @@ def _tangent_shared(t, h, y, ks, J, sc, walls, valves, cfg, work):
 
 
 @_jit
-def _tangent_step(t, h, y, ks, W, piv, dy, dsc, dwalls, dvalves, sc, walls, valves, cfg, dks,
+def _tangent_step(t, h, y, ks, fs, W, piv, dy, dsc, dwalls, dvalves, sc, walls, valves, cfg, dks,
                   dy_new, work):  # fmt: skip
-    """The tangent of one accepted Rodas4 step (y, ks: its stages, W: the LU of I / (gamma h)
-    - df/dy; `_tangent_shared` done) along (dy, dsc, dwalls, dvalves), h held:
+    """The tangent of one accepted Rodas4 step (y, ks: its stages, fs: their f, W: the LU of
+    I / (gamma h) - df/dy; `_tangent_shared` done) along (dy, dsc, dwalls, dvalves), h held:
     W dk_s = df_s + h d_s d(f_t) + sum_j c_sj dk_j / h + d(df/dy) k_s, with df_s = J_s dy_s +
-    df/dtheta dtheta. The state part is exact (Js, Ks, Kt); the parameters' by central
-    differences (`_fd_eps`), skipped for a direction without one. dy_new: dy(t + h); dks
-    (6, n): the stages' tangents."""
+    df/dtheta dtheta. The state part is exact (Js, Ks, Kt); the parameters' by one-sided
+    differences from the step's own f and J (`PARAMETER_STEP`), skipped for a direction
+    without one. dy_new: dy(t + h); dks (6, n): the stages' tangents."""
     n = y.shape[0]
-    fp, fm, Jp, Jm, yi, dyi = work[0], work[1], work[2], work[3], work[4], work[5]
+    fp, Jp, yi, dyi = work[0], work[2], work[4], work[5]
     Js, Ks, Kt, dJ = work[14], work[15], work[16], work[17]
     zero_y = work[18]
-    eps = _fd_eps(y, zero_y, sc, dsc, walls, dwalls, valves, dvalves)
+    eps = _fd_eps(y, zero_y, sc, dsc, walls, dwalls, valves, dvalves, PARAMETER_STEP)
     theta = eps > 0.0
     if theta:  # d[f_t, df/dy] / dtheta and df/dtheta at the step's start
         _field_along(t, y, zero_y, eps, sc, dsc, walls, dwalls, valves, dvalves, cfg, fp, Jp,
                      work, True)  # fmt: skip
-        _field_along(t, y, zero_y, -eps, sc, dsc, walls, dwalls, valves, dvalves, cfg, fm, Jm,
-                     work, True)  # fmt: skip
         for i in range(n):
             for j in range(n + 1):
-                dJ[i, j] = (Jp[i, j] - Jm[i, j]) / (2.0 * eps)
-    else:
-        dJ[:, :] = 0.0
+                dJ[i, j] = (Jp[i, j] - Js[0, i, j]) / eps
     dft = work[22]  # d(f_t) = Kt dy + d(f_t)/dtheta
     for i in range(n):
-        acc = dJ[i, 0]
+        acc = dJ[i, 0] if theta else 0.0
         for j in range(n):
             acc += Kt[i, j] * dy[j]
         dft[i] = acc
@@ -920,26 +924,23 @@ def _tangent_step(t, h, y, ks, W, piv, dy, dsc, dwalls, dvalves, sc, walls, valv
                 acc += A_[s, j] * dks[j, i]
             dyi[i] = acc
         if theta:  # df/dtheta at the stage state
-            if s == 0:
-                for i in range(n):
-                    fp[i] = (fp[i] - fm[i]) / (2.0 * eps)
-            else:
+            if s > 0:
                 _stage_state(y, ks, s, yi)
                 _field_along(t + C_[s] * h, yi, zero_y, eps, sc, dsc, walls, dwalls, valves,
                              dvalves, cfg, fp, Jp, work, False)  # fmt: skip
-                _field_along(t + C_[s] * h, yi, zero_y, -eps, sc, dsc, walls, dwalls, valves,
-                             dvalves, cfg, fm, Jp, work, False)  # fmt: skip
-                for i in range(n):
-                    fp[i] = (fp[i] - fm[i]) / (2.0 * eps)
+            for i in range(n):
+                fp[i] = (fp[i] - fs[s, i]) / eps
         for i in range(n):
             acc = 0.0
             for j in range(s):
                 acc += CC_[s, j] * dks[j, i]
             r = h * D_[s] * dft[i] + acc / h
+            for j in range(n):
+                r += Js[s, i, 1 + j] * dyi[j] + Ks[s, i, j] * dy[j]
             if theta:
                 r += fp[i]
-            for j in range(n):
-                r += Js[s, i, 1 + j] * dyi[j] + (Ks[s, i, j] * dy[j] + dJ[i, 1 + j] * ks[s, j])
+                for j in range(n):
+                    r += dJ[i, 1 + j] * ks[s, j]
             dks[s, i] = r
         _lu_solve(W, piv, dks[s])
     for i in range(n):

@@ -37,7 +37,7 @@ from cvsjax.io.data import Dataset
 from cvsjax.io.patient import Patient
 from cvsjax.model.parameters import Parameters, suggest
 from cvsjax.model.smoothing import Smoothing
-from cvsjax.solve.solver import Rodas4
+from cvsjax.solve.solver import default_integrator, named
 
 from ..distributions import ConfigError, Distribution
 from ..fitting.fit import FitResult, fit
@@ -69,11 +69,19 @@ NOISE_PRIOR_SIGMA = 1.0
 default) sigma, this sigma of log."""
 CHECKPOINT = "posterior_checkpoint.npz"
 """The sampler's state in the output folder, after every block of draws (`--resume`)."""
-SAMPLER_SOLVER = Rodas4(rtol=1e-5, atol=1e-5)
-"""The integrator of the sampler's log density: Rodas4 at 1e-5 (the fit's default is 1e-6).
-1.7x faster per gradient; the log likelihood moves by at most ~0.01 against 1e-8 at draws of
-imi_a_noisy's posterior (docs/posterior.md), against differences of order 1 between draws
-(`tests/test_posterior.py` checks it)."""
+SAMPLER_RTOL = 1e-5
+"""The rtol = atol of the sampler's log density's integrator (the fit's default is 1e-6;
+the steady state keeps its tol 1e-6): 1.7x faster per gradient; the log likelihood moves
+by at most ~0.01 against 1e-8 at draws of imi_a_noisy's posterior (docs/posterior.md),
+against differences of order 1 between draws (`tests/test_posterior.py` checks it)."""
+
+
+def sampler_solver():
+    """The integrator of the sampler's log density: the smooth law's default integrator
+    (`cvsjax.solve.solver.default_integrator`) at `SAMPLER_RTOL`."""
+    return named(default_integrator("smooth"), rtol=SAMPLER_RTOL, atol=SAMPLER_RTOL)
+
+
 R_HAT_MAX = 1.01
 """Chains whose R-hat exceeds this disagree: their draws are not yet the posterior."""
 HDI_PROB = 0.94
@@ -291,13 +299,13 @@ def build(
     beats: str | None = None,
     where: str = "posterior",
     tol: float = 1e-6,
-    solver=SAMPLER_SOLVER,
+    solver=None,
     fit_shift: bool = True,
 ) -> Model:
     """The `Model` of the posterior of `names` given `data` (as `fit` takes them). `priors`:
     name -> Distribution replacing `default_priors` (a fitted shift "shift"); `noise`: the
     signals whose noise std is unknown, a sequence (default priors) or signal -> prior.
-    `tol`, `solver`: the steady state's tolerance and integrator (default `SAMPLER_SOLVER`;
+    `tol`, `solver`: the steady state's tolerance and integrator (default `sampler_solver()`;
     both traced, so other values reuse the compiled model); `fit_shift`: sample the time
     shift (else 0)."""
     names = tuple(names)
@@ -309,6 +317,7 @@ def build(
             )
     all_priors = {**default_priors(params, names), SHIFT: SHIFT_PRIOR, **given}
     bounds = _bounds_of(all_priors, names, where)
+    solver = sampler_solver() if solver is None else solver
     options = dict(bounds=bounds, tol=tol, solver=solver, fit_shift=fit_shift)
     if isinstance(data, Patient):
         setup = prepare_recording(data, params, names, beats=beats, **options)
@@ -525,7 +534,7 @@ def posterior(
     progress: bool = True,
     beats: str | None = None,
     where: str = "posterior",
-    solver=SAMPLER_SOLVER,
+    solver=None,
     smoothing: Smoothing | None = None,
 ) -> PosteriorResult:
     """NUTS posterior of `names` given `data` (module docstring): `chains` chains (run
@@ -592,7 +601,7 @@ def start(
     progress: bool = True,
     beats: str | None = None,
     where: str = "posterior",
-    solver=SAMPLER_SOLVER,
+    solver=None,
     fit_shift: bool = True,
     smoothing: Smoothing | None = None,
 ):
