@@ -9,7 +9,7 @@ fit's Jacobian on the native tangents), bench_family, profile_step,
 bench_fit, bench_lm_rule (LM's noise-floor stop on the shipped fits), bench_record (a
 chained recording's modes), bench_gradients (the two derivative rules) and bench_cohort, in
 that order;
-with `--with-posterior` also bench_posterior (~1 h). Each writes its own section; this
+with `--with-posterior` also bench_posterior (~20 min). Each writes its own section; this
 script adds the "run" section (date, commit, machine, load, each script's wall time and
 exit status), so every section it lists comes from the same run. A script that fails is
 recorded as failed and the rest go on. The run starts from an empty compilation cache (a
@@ -40,7 +40,7 @@ SCRIPTS = ("bench_steady_state.py", "bench_native.py", "bench_native_derivatives
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--with-posterior", action="store_true", help="also bench_posterior (~1 h)")
+    ap.add_argument("--with-posterior", action="store_true", help="also bench_posterior (~20 min)")
     args = ap.parse_args()
     scripts = SCRIPTS + (("bench_posterior.py",) if args.with_posterior else ())
     version, started = code_version(), datetime.datetime.now()
