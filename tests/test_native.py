@@ -205,10 +205,9 @@ def _beat_outputs(params, names, solver, y0, ts):
 
 
 def _own_names(params):
-    """Each configuration's component parameters: the mitral law's (the aperture's dc, whose
-    smoothed law bends sharply, among them), an atrial elastance with atria, an aortic law
-    parameter when it has one."""
-    names = list(law_of(params, "mt").parameter_rows("mt"))
+    """Each configuration's component parameters: the mitral's first law parameter, an
+    atrial elastance with atria, an aortic law parameter when it has one."""
+    names = list(law_of(params, "mt").parameter_rows("mt"))[:1]
     names += ["E_act_la"] if layout_of(params).group.chambers else []
     names += list(law_of(params, "av").parameter_rows("av"))[:1]
     return [n for n in names if float(getattr(params, n)) != 0.0]

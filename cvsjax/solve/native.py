@@ -791,13 +791,11 @@ def _dense_rate_add(out, y0, y1, ks, s, scale):
 FD_STEP = 1e-6
 """The relative size of the one-sided differences of df/dy along a stage (`_tangent_shared`):
 the largest component moves by 1e-6 of its magnitude (+ 1e-3)."""
-PARAMETER_STEP = 1e-9
-"""The same for the one-sided differences along a parameter direction (`_tangent_step`). Against
-the XLA Rodas4's exact tangents at rtol 1e-8 (imi, the six fitted parameters), the worst
-column (dc, whose smoothed aperture law bends sharply) is off by 4e-5 of its scale at 1e-8
-(truncation), 4e-6 at 1e-9 and 5e-7 at 1e-10, where round-off lifts the other columns from
-~4e-7 to ~1e-6; at 1e-9 the other configurations' columns equal those of central
-differences of 1e-6 to two digits."""
+PARAMETER_STEP = 1e-8
+"""The same for the one-sided differences along a parameter direction (`_tangent_step`): about
+the square root of float64's epsilon, where truncation and round-off balance (against the XLA
+Rodas4's exact tangents, 1e-6 left errors of 5e-5 of a column's scale, 1e-8 those of the
+central differences of 1e-6 to three digits)."""
 
 
 @_jit
