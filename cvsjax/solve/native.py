@@ -793,9 +793,10 @@ FD_STEP = 1e-6
 the largest component moves by 1e-6 of its magnitude (+ 1e-3)."""
 PARAMETER_STEP = 1e-8
 """The same for the one-sided differences along a parameter direction (`_tangent_step`): about
-the square root of float64's epsilon, where truncation and round-off balance (against the XLA
-Rodas4's exact tangents, 1e-6 left errors of 5e-5 of a column's scale, 1e-8 those of the
-central differences of 1e-6 to three digits)."""
+the square root of float64's epsilon, where truncation and round-off balance. Against the XLA
+Rodas4's exact tangents (RESULTS "native_derivatives", rtol 1e-6): 4.0e-5 of a column's
+scale at worst on imi (dc, whose smoothed aperture law bends sharply: truncation; 4e-6 at
+1e-9) and 3.3e-5 on healthy_atria (2.9e-4 at 1e-9: round-off on a weak parameter)."""
 
 
 @_jit
