@@ -55,45 +55,40 @@ def run_command(out, core=None):
 def gradient_costs(summary):
     import jax.numpy as jnp
 
-    from cvsjax.solve.solver import Rodas4
+    from cvsjax.solve.solver import named
     from identification.bayes.posterior import SAMPLER_RTOL, build
     from identification.fitting.problem import STARTS, batched
 
     data = load_csv(os.path.join(ROOT, "data", "imi_a_noisy.csv"))
     model = build(data, cvsjax.preset("imi"), SIX)
-    problem, obs, sm = model.problem, model.setup.observations, model.smoothing
+    problem = model.problem
     est = summary["fit_estimates"]
     u = np.concatenate([problem.transform.to_u([est[n] for n in SIX]), [est["shift"]]])
     params = problem.params_at(u)
     y = np.asarray(cvsjax.simulate(params, valve_law="smooth").y_start)
-    out = {}
     rng = np.random.default_rng(0)
-    for chains in (4, 1):
+
+    def seconds(fn, m, chains):
+        """Median of 3 calls of `fn` on `m` for `chains` chains, after a first (compile)."""
         us = jnp.asarray(u + 1e-3 * rng.standard_normal((chains, len(u))))
-        ys = jnp.tile(jnp.asarray(y), (chains, 1))
+        args = (m.problem, us, jnp.tile(jnp.asarray(y), (chains, 1)), m.setup.observations,
+                m.smoothing)  # fmt: skip
+        np.asarray(fn(*args)[0])  # compile (or load the cached export)
+        times = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            np.asarray(fn(*args)[0])
+            times.append(time.perf_counter() - t0)
+        return statistics.median(times)
+
+    out = {}
+    for chains in (4, 1):
         for name, fn in (("gradient", batched(STARTS).jacobian),
                          ("value", batched(STARTS).residuals)):  # fmt: skip
-            fn(problem, us, ys, obs, sm)  # compile (or load the cached export)
-            times = []
-            for _ in range(3):
-                t0 = time.perf_counter()
-                res = fn(problem, us, ys, obs, sm)
-                np.asarray(res[0])
-                times.append(time.perf_counter() - t0)
-            out[(name, chains)] = statistics.median(times)
-    xla = build(
-        data, cvsjax.preset("imi"), SIX, solver=Rodas4(rtol=SAMPLER_RTOL, atol=SAMPLER_RTOL)
-    )
-    us = jnp.asarray(u + 1e-3 * rng.standard_normal((4, len(u))))
-    ys = jnp.tile(jnp.asarray(y), (4, 1))
-    args = (xla.problem, us, ys, xla.setup.observations, xla.smoothing)
-    np.asarray(batched(STARTS).jacobian(*args)[0])  # compile
-    times = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        np.asarray(batched(STARTS).jacobian(*args)[0])
-        times.append(time.perf_counter() - t0)
-    out["xla gradient"] = statistics.median(times)
+            out[(name, chains)] = seconds(fn, model, chains)
+    xla = build(data, cvsjax.preset("imi"), SIX, solver=named("rodas4", rtol=SAMPLER_RTOL,
+                                                              atol=SAMPLER_RTOL))  # fmt: skip
+    out["xla gradient"] = seconds(batched(STARTS).jacobian, xla, 4)
     out["solver"] = type(problem.solver).__name__
     t0 = time.perf_counter()
     reference_scipy.reference_steady_state(params.to_dict(), y, max_beats=300, tol=1e-6,
