@@ -2,9 +2,11 @@
 
     python benchmarks/bench_cohort.py [--n 1024] [--scipy-members 3] [--integrators ...]
 
-Runs `identification.studies.cohort.run_sweep` on the TOML config below (IMI; Ks uniform, Ees_lvf
-normal, dc log-uniform) into a temporary folder, after one warm-up chunk that compiles the
-chunk function, once per integrator (`--integrators rodas4 native`); and, as the baseline
+Runs `identification.studies.cohort.run_sweep` on the TOML config below (IMI; Ks uniform,
+Ees_lvf normal, dc log-uniform) into a temporary folder, after one warm-up chunk that compiles the
+chunk function, once per integrator (`--integrators rodas4 native`), with lane refill (the
+default chunks, `cohort.LANES_PER_DEVICE` lanes each) and without (chunks of as many members
+as lanes, each running to its slowest member); and, as the baseline
 measured in the same run, SciPy steady states of the first few members
 (tests/reference_scipy.py, LSODA, exact law, rtol 1e-6, brute force), extrapolated to the
 cohort. Writes the "cohort" section of benchmarks/RESULTS.md.
@@ -20,6 +22,7 @@ import sys
 import tempfile
 import time
 
+import jax
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -40,15 +43,17 @@ dc = {{ dist = "loguniform", low = 0.05, high = 0.4 }}
 """
 
 
-def _timed_sweep(n, integrator):
-    """(sweep seconds, chunk seconds, compile seconds, table, members, chunk) on `integrator`."""
+def _timed_sweep(n, integrator, chunk_size=None):
+    """(sweep seconds, chunk seconds, compile seconds, table, members, chunk, config) on
+    `integrator`, in chunks of `chunk_size` members (default `cohort.default_chunk_size`)."""
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "sweep.toml")
         with open(path, "w") as f:
-            f.write(f'integrator = "{integrator}"\n' + CONFIG.format(n=n))
+            size = f"chunk_size = {chunk_size}\n" if chunk_size else ""
+            f.write(f'integrator = "{integrator}"\n' + size + CONFIG.format(n=n))
         config = cohort.load_sweep_config(path)
         members = config.members()
-        chunk = cohort.default_chunk_size(len(members))
+        chunk = config.chunk_size or cohort.default_chunk_size(len(members))
         solver = cohort.cohort_solver(config.rtol, integrator=integrator)
 
         def one_chunk():
@@ -68,10 +73,11 @@ def _timed_sweep(n, integrator):
 
 
 def _utilisation(table, chunk):
-    """Beats the members needed over the beats their chunks ran (each chunk as long as its
-    slowest member): what a vmapped loop that integrates every lane to the end uses. The
-    native path integrates a converged lane no more (`cvsjax.solve.native`), so for it this
-    is the share of the loop's iterations in which a lane still works."""
+    """Beats the members needed over the beats their chunks ran, each chunk of `chunk` lanes
+    as long as its slowest member: what a loop without refill uses (`simulate_cohort` without
+    refill measures the same, `attrs["lane_utilisation"]`). The native path integrates a
+    stopped lane no more (`cvsjax.solve.native`), so for it this is the share of the loop's
+    iterations in which a lane still works."""
     beats = table.sort_values("member")["beats"].to_numpy()
     chunks = [beats[i : i + chunk] for i in range(0, len(beats), chunk)]
     return sum(c.sum() for c in chunks) / sum(chunk * c.max() for c in chunks)
@@ -85,9 +91,12 @@ def main():
                     choices=cohort.INTEGRATORS)  # fmt: skip
     args = ap.parse_args()
     load0 = os.getloadavg()[0]
-    runs = {name: _timed_sweep(args.n, name) for name in args.integrators}
+    lanes = cohort.LANES_PER_DEVICE * jax.device_count()
+    ways = {"refill": None, "no refill": lanes}  # chunk sizes: the default, one fill of lanes
+    runs = {(name, way): _timed_sweep(args.n, name, size)
+            for name in args.integrators for way, size in ways.items()}  # fmt: skip
     load1 = os.getloadavg()[0]
-    *_, table, members, chunk, config = runs[args.integrators[0]]
+    *_, table, members, chunk, config = runs[(args.integrators[0], "refill")]
     scipy_times, scipy_beats = [], []
     base = config.base()
     for i in range(args.scipy_members):
@@ -103,29 +112,34 @@ def main():
     scipy_total = per_scipy * len(members)
     label = {"rodas4": "Rodas4 (XLA)", "native": "NativeRodas4 (numba)"}
     rows, verdicts, notes = [], [], []
-    for name, (seconds, chunk_seconds, compile_s, tab, *_rest) in runs.items():
+    for (name, way), (seconds, chunk_seconds, compile_s, tab, _, size, _) in runs.items():
         statuses = {s: int((tab["status"] == s).sum()) for s in cohort.STATUSES}
         retried = int(tab["detail"].str.contains("run again").sum())
+        what = f"{label[name]}, {way} ({size} members a chunk, {min(size, lanes)} lanes)"
         rows += [
-            (f"{label[name]}: sweep, after compile (incl. checkpoints, CSV, figure)",
+            (f"{what}: sweep, after compile (incl. checkpoints, CSV, figure)",
              f"{seconds:.1f}", f"{len(members) / seconds:.1f}"),
-            (f"{label[name]}: one chunk of {chunk} again", f"{chunk_seconds:.2f}",
-             f"{chunk / chunk_seconds:.1f}"),
-            (f"{label[name]}: compile of the chunk function", f"{compile_s:.1f}", ""),
+            (f"{what}: one chunk again", f"{chunk_seconds:.2f}", f"{size / chunk_seconds:.1f}"),
+            (f"{what}: compile of the chunk function", f"{compile_s:.1f}", ""),
         ]  # fmt: skip
-        verdict = "met" if seconds < 20 else f"missed by {seconds / 20:.2f}x"
-        verdicts.append(f"{label[name]} {seconds:.1f} s ({verdict})")
-        notes.append(f"{label[name]}: beats per member mean {tab['beats'].mean():.1f}, max "
-                     f"{tab['beats'].max()}; lane utilisation {_utilisation(tab, chunk):.2f}; "
-                     f"run again at {cohort.RETRY_RTOL:g}: {retried}; "
-                     f"statuses {statuses}; SciPy / it {scipy_total / seconds:.0f}x.")  # fmt: skip
+        if way == "refill":
+            verdict = "met" if seconds < 20 else f"missed by {seconds / 20:.2f}x"
+            verdicts.append(f"{label[name]} {seconds:.1f} s ({verdict})")
+        notes.append(f"{what}: beats per member mean {tab['beats'].mean():.1f}, max "
+                     f"{tab['beats'].max()}; lane utilisation measured "
+                     f"{tab.attrs['lane_utilisation']:.2f} (chunks of {lanes} to their "
+                     f"slowest: {_utilisation(tab, lanes):.2f}); run again at "
+                     f"{cohort.RETRY_RTOL:g}: {retried}; statuses {statuses}; SciPy / it "
+                     f"{scipy_total / seconds:.0f}x.")  # fmt: skip
     rows.append((f"SciPy LSODA brute force, {args.scipy_members} members, extrapolated",
                  f"{scipy_total:.0f}", f"{1 / per_scipy:.2f}"))  # fmt: skip
     lines = "\n".join(f"| {a} | {b} | {c} |" for a, b, c in rows)
     text = f"""## Cohorts: a {len(members)}-member sweep (`identification.studies.cohort.run_sweep`)
 
-Lane utilisation: the beats the members needed over the beats their chunks ran
-(`_utilisation`: each chunk runs as long as its slowest member).
+Lane utilisation: the beats the members needed over the lane-beats the chunks' loops ran
+(`simulate_cohort`'s `attrs["lane_utilisation"]`); with refill a lane whose member stops
+takes the chunk's next waiting member, without it each chunk runs as long as its slowest
+member.
 
 Run {datetime.date.today().isoformat()} by `python benchmarks/bench_cohort.py` on this
 machine ({os.cpu_count()} cores, CPU, one JAX device). Config: IMI, Ks uniform
@@ -134,7 +148,8 @@ steady state to 1e-6 from the base's steady state moved along its slope
 (`cohort.predicted_start`), the cohort
 tolerance rtol = atol = {cohort.COHORT_RTOL:g} (members not steady within
 {cohort.FIRST_PASS_BEATS} beats run again at {cohort.RETRY_RTOL:g}), metrics from 1001 samples;
-{chunk} members per chunk; each integrator (the sweep's `integrator` key) in turn. Load
+each integrator (the sweep's `integrator` key) in turn, with refill ({chunk} members a chunk,
+{lanes} lanes) and without ({lanes} members a chunk). Load
 average (1 min) at start / end: {load0:.1f} / {load1:.1f}.
 
 | what | seconds | members per second |

@@ -92,7 +92,7 @@ def test_members_start_from_the_base_moved_along_its_slope():
     names, values = tuple(members.columns), members.to_numpy()
     solver = cohort.cohort_solver()
     ref = cohort._reference(base, names, values, cvsjax.Smoothing(), solver, 1e-6, 60, 1001, 4,
-                            cohort._mesh())  # fmt: skip
+                            4, cohort._mesh())  # fmt: skip
     assert bool(ref.predict)
     volumes = list(layout_of(base).volume_idx)
     for row in values:
@@ -105,6 +105,34 @@ def test_members_start_from_the_base_moved_along_its_slope():
         predicted = off(cohort.predicted_start(ref, base, p, jnp.asarray(row)))
         warm = off(cohort.warm_start(ref.y, base, p))
         assert predicted < 0.3 * warm, (predicted, warm)
+
+
+REFILL_MEMBERS = pd.DataFrame(
+    {"Ks": [0.04, 0.06, 0.05, 0.045, 0.055, 0.035, 0.065], "Ees_lvf": [1.3, 1.6, 1.44, 1.2, 1.5,
+     1.35, 1.55], "dc": [0.1, 0.3, 0.2, 0.05, 0.15, 0.25, 0.12]}
+)  # fmt: skip
+
+
+def test_a_stopped_members_lane_takes_the_next_waiting_member():
+    """Lane refill: 7 members through 2 lanes of one loop are each what they are with a lane
+    of their own (a chunk of 7 lanes, no refill): a member's beats do not depend on its lane
+    (native lanes are integrated one by one, so bit for bit). The measured utilisation is the
+    beats over the lane-beats of the loops: without refill each chunk runs as long as its
+    slowest member; with 2 lanes the loop runs at least sum(beats) / 2 iterations, and no
+    more than that plus the slowest member's beats."""
+    pytest.importorskip("numba")
+    base, solver = cvsjax.preset("imi"), cohort.cohort_solver(integrator="native")
+    own = cohort.simulate_cohort(base, REFILL_MEMBERS, chunk_size=7, lanes=7, progress=False,
+                                 solver=solver)  # fmt: skip
+    shared = cohort.simulate_cohort(base, REFILL_MEMBERS, chunk_size=7, lanes=2, progress=False,
+                                    solver=solver)  # fmt: skip
+    assert (own["status"] == "converged").all()
+    pd.testing.assert_frame_equal(shared, own)
+    beats = own["beats"].to_numpy()
+    assert own.attrs["lane_utilisation"] == beats.sum() / (7 * beats.max())
+    iterations = beats.sum() / (2 * shared.attrs["lane_utilisation"])
+    assert beats.sum() / 2 <= iterations <= beats.sum() / 2 + beats.max(), iterations
+    assert shared.attrs["lane_utilisation"] > own.attrs["lane_utilisation"]
 
 
 def test_a_member_not_steady_at_the_cohort_tolerance_runs_again(imi_cohort):

@@ -14,6 +14,7 @@ event times carry no sensitivities there, so only the smooth law is differentiat
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import diffrax
 import equinox as eqx
@@ -241,6 +242,74 @@ def steady_state(
     return out
 
 
+class _Iterate(NamedTuple):
+    """The Anderson iteration's carry for one start: `k` beats so far, the next start `y`,
+    the scaled iterates `xs` and their images `gs` (`count` of them), the last `change`,
+    `stop`, the best start so far `best_y` (its change `best_c`), the `history` of changes,
+    the `last` beat integrated, and the `scale` of the reduced coordinates."""
+
+    k: Array
+    y: Array
+    xs: Array
+    gs: Array
+    count: Array
+    change: Array
+    stop: Array
+    best_y: Array
+    best_c: Array
+    history: Array
+    last: Beat
+    scale: Array
+
+
+def _first_iterate(run, params, y0, max_beats) -> _Iterate:
+    """The carry before the first beat from `y0` (`run(y)`: one beat of `params`)."""
+    scale = state_scale(y0, layout_of(params))
+    hist = jnp.zeros((ANDERSON_MEMORY + 1, scale.shape[-1]))
+    inf = jnp.asarray(jnp.inf)
+    last0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(run, y0))
+    return _Iterate(jnp.asarray(0), y0, hist, hist, jnp.asarray(0), inf, jnp.asarray(False), y0,
+                    inf, jnp.full((max_beats,), jnp.inf), last0, scale)  # fmt: skip
+
+
+def _next_iterate(run, params, it: _Iterate, tol) -> _Iterate:
+    """One beat from `it.y` and the Anderson update (plain beats for the first
+    `ANDERSON_WARMUP`): the next start, or the same start once its change is below `tol`."""
+    lay = layout_of(params)
+    scaled = lambda y: lay.reduce(y) / it.scale  # noqa: E731
+    out = run(it.y)
+    change = out.change
+    ok = out.ok & jnp.isfinite(change) & jnp.all(jnp.isfinite(out.y_end))
+    done = ok & (change < tol)
+    better = ok & (change < it.best_c)
+    best_y = jnp.where(better, it.y, it.best_y)
+    best_c = jnp.where(better, change, it.best_c)
+    xs, gs = _push(it.xs, scaled(it.y)), _push(it.gs, scaled(out.y_end))
+    count = jnp.minimum(it.count + 1, ANDERSON_MEMORY + 1)
+    g_next = jnp.where(it.k + 1 > ANDERSON_WARMUP, anderson_step(xs, gs, count), gs[-1])
+    y_next = lay.full(g_next * it.scale, params.V_total)
+    y_next = jnp.where(ok, y_next, best_y)
+    count = jnp.where(ok, count, 0)
+    y_next = jnp.where(done, it.y, y_next)
+    history = it.history.at[it.k].set(jnp.where(ok, change, jnp.nan))
+    stop = done | (~ok & jnp.isinf(best_c))  # the start state itself fails
+    return _Iterate(it.k + 1, y_next, xs, gs, count, change, stop, best_y, best_c, history, out,
+                    it.scale)  # fmt: skip
+
+
+def _found(it: _Iterate, tol) -> SteadyState:
+    result = classify(it.change < tol, jnp.any(jnp.isfinite(it.history)))
+    return SteadyState(it.y, it.change, it.k, result, it.history, it.best_y, it.last)
+
+
+def _beat_of(params, valve_law, smoothing, solver, n_points):
+    """(`run(y)`: one beat of `params` from `y`, the law's smoothing and integrator)."""
+    smoothing = Smoothing.or_default(smoothing) if valve_law == "smooth" else smoothing
+    solver = resolve(solver, valve_law)
+    return functools.partial(beat, params, valve_law=valve_law, smoothing=smoothing,
+                             solver=solver, n_points=n_points)  # fmt: skip
+
+
 def anderson_loop(
     params, y0, *, valve_law="smooth", smoothing=None, solver=None, tol=1e-6, max_beats=60,
     n_points=STEADY_N_POINTS, beat_limit=None,
@@ -250,48 +319,79 @@ def anderson_loop(
 
     `beat_limit` (traceable, <= `max_beats`) stops earlier without a new compilation.
     """
-    smoothing = Smoothing.or_default(smoothing) if valve_law == "smooth" else smoothing
-    solver = resolve(solver, valve_law)
-    run = functools.partial(beat, params, valve_law=valve_law, smoothing=smoothing,
-                            solver=solver, n_points=n_points)  # fmt: skip
-    lay = layout_of(params)
-    scale = state_scale(y0, lay)
-    hist = jnp.zeros((ANDERSON_MEMORY + 1, scale.shape[-1]))
-    inf = jnp.asarray(jnp.inf)
-    scaled = lambda y: lay.reduce(y) / scale  # noqa: E731
-    last0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(run, y0))
-    history0 = jnp.full((max_beats,), jnp.inf)
+    run = _beat_of(params, valve_law, smoothing, solver, n_points)
+    limit = max_beats if beat_limit is None else jnp.minimum(beat_limit, max_beats)
+    it = jax.lax.while_loop(lambda it: (~it.stop) & (it.k < limit),
+                            lambda it: _next_iterate(run, params, it, tol),
+                            _first_iterate(run, params, y0, max_beats))  # fmt: skip
+    return _found(it, tol)
 
-    def body(carry):
-        k, y, xs, gs, count, _, _, best_y, best_c, history, _ = carry
-        out = run(y)
-        change = out.change
-        ok = out.ok & jnp.isfinite(change) & jnp.all(jnp.isfinite(out.y_end))
-        done = ok & (change < tol)
-        better = ok & (change < best_c)
-        best_y = jnp.where(better, y, best_y)
-        best_c = jnp.where(better, change, best_c)
-        xs, gs = _push(xs, scaled(y)), _push(gs, scaled(out.y_end))
-        count = jnp.minimum(count + 1, ANDERSON_MEMORY + 1)
-        g_next = jnp.where(k + 1 > ANDERSON_WARMUP, anderson_step(xs, gs, count), gs[-1])
-        y_next = lay.full(g_next * scale, params.V_total)
-        y_next = jnp.where(ok, y_next, best_y)
-        count = jnp.where(ok, count, 0)
-        y_next = jnp.where(done, y, y_next)
-        history = history.at[k].set(jnp.where(ok, change, jnp.nan))
-        stop = done | (~ok & jnp.isinf(best_c))  # the start state itself fails
-        return k + 1, y_next, xs, gs, count, change, stop, best_y, best_c, history, out
 
+def _lanes_where(mask, a, b):
+    """Per lane (leading axis of every leaf), `a` where `mask` (lanes,), else `b`."""
+    return jax.tree.map(
+        lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), a, b
+    )
+
+
+def anderson_lanes(
+    params_of, start_of, order, count, lanes, *, valve_law="smooth", smoothing=None,
+    solver=None, tol=1e-6, max_beats=60, n_points=STEADY_N_POINTS, beat_limit=None,
+):  # fmt: skip
+    """`anderson_loop` for the members `order[:count]` of a batch, `lanes` at a time in one
+    loop with lane refill: each iteration integrates one beat on every lane (vmapped), and
+    a lane whose member stops (steady, failed, or at `beat_limit`) takes the next waiting
+    member at once, so no lane waits for the slowest of a fixed batch.
+
+    **Arguments:**
+    - `params_of(i)`, `start_of(i)`: member i's `Parameters` and start state (traceable i).
+    - `order`: (N,) member indices (int), of which the first `count` (traceable) are run;
+      `lanes` (static) <= N.
+
+    **Returns:** `(found, iterations)`: each member's `SteadyState` (with `last`), stacked
+    (N, ...) by member index (zeros for members not run), and the loop's iterations (beats
+    per lane: the lanes' utilisation is the members' beats over `lanes * iterations`). A lane
+    left without a member keeps its inputs, which the native integrator answers from memory.
+    """
+    n = order.shape[0]
     limit = max_beats if beat_limit is None else jnp.minimum(beat_limit, max_beats)
 
-    def cond(carry):
-        k, *_, stop, _, _, _, _ = carry
-        return (~stop) & (k < limit)
+    def start(i):
+        p = params_of(i)
+        return _first_iterate(_beat_of(p, valve_law, smoothing, solver, n_points), p,
+                              start_of(i), max_beats)  # fmt: skip
 
-    carry = (0, y0, hist, hist, 0, inf, False, y0, inf, history0, last0)
-    k, y, *_, change, _, best_y, _, history, last = jax.lax.while_loop(cond, body, carry)
-    result = classify(change < tol, jnp.any(jnp.isfinite(history)))
-    return SteadyState(y, change, k, result, history, best_y, last)
+    def advance(i, it):
+        p = params_of(i)
+        return _next_iterate(_beat_of(p, valve_law, smoothing, solver, n_points), p, it, tol)
+
+    slot = jnp.arange(lanes)
+    live = slot < count
+    member = jnp.where(live, order[slot], order[0])  # idle lanes repeat lane 0's inputs
+    state = jax.vmap(start)(member)
+    found = jax.tree.map(lambda x: jnp.zeros((n, *x.shape[1:]), x.dtype),
+                         jax.vmap(lambda it: _found(it, tol))(state))  # fmt: skip
+
+    def body(carry):
+        k, member, live, state, taken, ended, found = carry
+        stepped = _lanes_where(live, jax.vmap(advance)(member, state), state)
+        ends = live & (stepped.stop | (stepped.k >= limit))
+        at = jnp.where(ends, member, n)  # n: dropped
+        found = jax.tree.map(lambda o, v: o.at[at].set(v, mode="drop"), found,
+                             jax.vmap(lambda it: _found(it, tol))(stepped))  # fmt: skip
+        position = taken + jnp.cumsum(ends) - 1
+        refill = ends & (position < count)
+        member = jnp.where(refill, order[jnp.minimum(position, n - 1)], member)
+        fresh = jax.lax.cond(jnp.any(refill), jax.vmap(start), lambda m: state, member)
+        # a stopped lane without a new member keeps the inputs of the beat it just ran
+        state = _lanes_where(refill, fresh, _lanes_where(ends, state, stepped))
+        return (k + 1, member, live & (~ends | refill), state, taken + jnp.sum(refill),
+                ended + jnp.sum(ends), found)  # fmt: skip
+
+    carry = (jnp.asarray(0), member, live, state, jnp.minimum(lanes, count), jnp.asarray(0),
+             found)  # fmt: skip
+    k, *_, found = jax.lax.while_loop(lambda c: c[5] < count, body, carry)
+    return found, k
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(5, 6))
@@ -467,5 +567,5 @@ _steady_beat.defjvp(_steady_beat_jvp, symbolic_zeros=True)
 __all__ = [
     "ANDERSON_MEMORY", "ANDERSON_WARMUP", "STEADY_N_POINTS", "SteadyState", "anderson_step",
     "periodic_state", "steady_metric_gradient", "steady_metrics", "steady_state",
-    "anderson_loop", "steady_beat",
+    "anderson_loop", "anderson_lanes", "steady_beat",
 ]  # fmt: skip

@@ -1,8 +1,9 @@
 """Cohorts: steady states and metrics of many parameter sets in one compiled, vmapped run.
 
 `simulate_cohort` runs the members in fixed-size chunks (one compilation for the whole
-cohort), each chunk one `jax.jit(jax.vmap(...))` of the Anderson steady state of
-`cvsjax.solve.steady.anderson_loop` (smooth law), with the batch axis sharded over every JAX
+cohort), each chunk one compiled loop of the Anderson steady state over `lanes` vmapped lanes
+per device that a member leaves when it stops and the next waiting member takes
+(`cvsjax.solve.steady.anderson_lanes`, smooth law), the members sharded over every JAX
 device. After `jax.distributed.initialize()` each process solves its share of every chunk
 on its own devices and the results are gathered on all. Each member gets a status:
 
@@ -74,7 +75,7 @@ from cvsjax.solve.solver import (
     resolve,
     with_tolerance,
 )
-from cvsjax.solve.steady import anderson_loop, steady_state
+from cvsjax.solve.steady import anderson_lanes, steady_state
 
 from ..distributions import ConfigError, Distribution
 
@@ -93,8 +94,11 @@ FIRST_PASS_BEATS = 20
 COHORT_METRICS = tuple(m for m in METRIC_NAMES if m != "pv_corners")
 """Metric columns of a cohort table of the paper's configurations: docs/model.md section 10
 except the PV corners (any configuration's: `cohort_metrics`)."""
-CHUNK_PER_DEVICE = 64
-"""Default members per device in a chunk: past ~64 lanes a CPU gains little throughput."""
+CHUNK_PER_DEVICE = 256
+"""Default members per device in a chunk (one compiled call, one checkpoint)."""
+LANES_PER_DEVICE = 64
+"""Default members in flight per device (the chunk's loop refills a lane as its member
+stops): past ~64 lanes a CPU gains little throughput."""
 
 
 def cohort_metrics(base) -> tuple[str, ...]:
@@ -329,47 +333,61 @@ def predicted_start(ref: Reference, base, params, row):
     return jnp.where(ok, y, warm_start(ref.y, base, params))
 
 
-@functools.partial(jax.jit, static_argnames=("names", "max_beats", "n_points", "mesh"))
-def _solve_chunk(base, theta, ref, starts, given, solver, tol, beat_limit, smoothing, names,
-                 max_beats, n_points, mesh):  # fmt: skip
-    """The chunk's members, each from `predicted_start` or, where `given`, from `starts`.
-    `solver` (its tolerances), `tol` and `beat_limit` are traced: a second pass reuses the
-    compilation. Each member's `result` is classified as `cvsjax.simulate` classifies it.
+@functools.partial(jax.jit, static_argnames=("names", "max_beats", "n_points", "lanes", "mesh"))
+def _solve_chunk(base, theta, ref, starts, given, active, solver, tol, beat_limit, smoothing,
+                 names, max_beats, n_points, lanes, mesh):  # fmt: skip
+    """The chunk's `active` members, each from `predicted_start` or, where `given`, from
+    `starts`, `lanes` at a time per device with lane refill (`anderson_lanes`). `solver` (its
+    tolerances), `tol` and `beat_limit` are traced: a second pass reuses the compilation.
+    Each member's `result` is classified as `cvsjax.simulate` classifies it; `iterations`
+    are each device's loop iterations.
 
-    Each device of `mesh` runs its own lanes in its own loops (`jax.shard_map`): sharding
+    Each device of `mesh` runs its own members in its own loop (`jax.shard_map`): sharding
     one vmapped loop over the devices instead makes every step's loop predicate a
     collective between them (measured: 2 devices 8-12x slower than 1 that way)."""
 
-    def member(row, start, use_start):
-        p = with_values(base, **{n: row[i] for i, n in enumerate(names)})
-        y0 = jnp.where(use_start, start, predicted_start(ref, base, p, row))
-        found = anderson_loop(
-            p, y0, smoothing=smoothing, solver=solver, tol=tol, max_beats=max_beats,
+    def device(theta, starts, given, active):
+        def params_of(i):
+            return with_values(base, **{n: theta[i, j] for j, n in enumerate(names)})
+
+        def start_of(i):
+            predicted = predicted_start(ref, base, params_of(i), theta[i])
+            return jnp.where(given[i], starts[i], predicted)
+
+        def finish(i, found):
+            p = params_of(i)
+            last = found.last
+            sig = signals_on_grid(p, last.ts, last.trace)
+            ranges = extremes(last.ts, sig, p, xp=jnp)
+            return dict(
+                change=found.change, beats=found.beats, best_y=found.best_y,
+                result=with_physical_check(found.result, physical(ranges, p)),
+                metrics=beat_metrics(p, last.ts, last.trace),
+                signals={k: sig[k] for k in event_signals(base)}, ranges=ranges,
+            )  # fmt: skip
+
+        order = jnp.argsort(~active, stable=True)  # the active members first, in order
+        found, iterations = anderson_lanes(
+            params_of, start_of, order, jnp.sum(active), min(lanes, len(active)),
+            smoothing=smoothing, solver=solver, tol=tol, max_beats=max_beats,
             n_points=n_points, beat_limit=beat_limit,
         )  # fmt: skip
-        last = found.last
-        sig = signals_on_grid(p, last.ts, last.trace)
-        ranges = extremes(last.ts, sig, p, xp=jnp)
-        return dict(
-            change=found.change, beats=found.beats, best_y=found.best_y,
-            result=with_physical_check(found.result, physical(ranges, p)),
-            metrics=beat_metrics(p, last.ts, last.trace),
-            signals={k: sig[k] for k in event_signals(base)}, ranges=ranges,
-        )  # fmt: skip
+        out = jax.vmap(finish)(jnp.arange(len(active)), found)
+        return dict(out, iterations=iterations[None])
 
-    lanes = PartitionSpec("members")
-    per_device = jax.shard_map(jax.vmap(member), mesh=mesh, in_specs=lanes, out_specs=lanes,
+    spec = PartitionSpec("members")
+    per_device = jax.shard_map(device, mesh=mesh, in_specs=spec, out_specs=spec,
                                check_vma=False)  # fmt: skip
-    return per_device(theta, starts, given)
+    return per_device(theta, starts, given, active)
 
 
-def _solve_lanes(base_np, theta, ref, starts, given, solver, tol, beat_limit, sm_np, names,
-                 max_beats, n_points, mesh):  # fmt: skip
-    """`_solve_chunk` on this process's share of the chunk's lanes (numpy arrays), gathered:
-    the whole chunk's outputs on every process."""
-    lanes = [_sharded(_share(a), mesh) for a in (theta, starts, given)]
-    return _gather(_solve_chunk(base_np, lanes[0], ref, lanes[1], lanes[2], solver, tol,
-                                beat_limit, sm_np, names, max_beats, n_points, mesh))  # fmt: skip
+def _solve_lanes(base_np, theta, ref, starts, given, active, solver, tol, beat_limit, sm_np,
+                 names, max_beats, n_points, lanes, mesh):  # fmt: skip
+    """`_solve_chunk` on this process's share of the chunk's members (numpy arrays),
+    gathered: the whole chunk's outputs on every process. `lanes` per device."""
+    shares = [_sharded(_share(a), mesh) for a in (theta, starts, given, active)]
+    return _gather(_solve_chunk(base_np, shares[0], ref, *shares[1:], solver, tol, beat_limit,
+                                sm_np, names, max_beats, n_points, lanes, mesh))  # fmt: skip
 
 
 def _mesh():
@@ -452,7 +470,7 @@ def _reference_state(base, smoothing, solver, tol, max_beats):
 
 
 def _reference(base, names, values, smoothing, solver, tol, max_beats, n_points, chunk_size,
-               mesh) -> Reference:  # fmt: skip
+               lanes, mesh) -> Reference:  # fmt: skip
     """The `Reference` of a cohort: the base's steady state, and the slope of the steady
     state along each varied parameter by a secant over the members' spread (its standard
     deviation; 1e-3 of the value where they do not spread), solved in one chunk (the base
@@ -473,9 +491,10 @@ def _reference(base, names, values, smoothing, solver, tol, max_beats, n_points,
     if not _check_members(base, names, theta[:d])[0].all():
         return none
     base_np, sm_np = (jax.tree.map(np.asarray, x) for x in (base, smoothing))
-    found = _solve_lanes(base_np, theta, none, np.tile(y_ref, (chunk_size, 1)),
-                         np.ones(chunk_size, bool), solver, tol, max_beats, sm_np, names,
-                         max_beats, n_points, mesh)  # fmt: skip
+    active = np.arange(chunk_size) <= d
+    found = _solve_lanes(base_np, theta, none, np.tile(y_ref, (chunk_size, 1)), active,
+                         active, solver, tol, max_beats, sm_np, names, max_beats, n_points,
+                         lanes, mesh)  # fmt: skip
     if not (names_of(found["result"])[: d + 1] == "converged").all():
         return none
     y = found["best_y"]
@@ -484,8 +503,10 @@ def _reference(base, names, values, smoothing, solver, tol, max_beats, n_points,
 
 
 def _run_chunk(base, names, values, ref, smoothing, solver, tol, max_beats, n_points,
-               chunk_size, mesh):  # fmt: skip
-    """Rows of the cohort table for `values` (m <= chunk_size members, padded to fixed shape).
+               chunk_size, lanes, mesh):  # fmt: skip
+    """(rows of the cohort table for `values` (m <= chunk_size members, padded to fixed
+    shape; the padding is not run), the lane-beats its loops ran: `lanes` per device times
+    their iterations).
 
     Above `RETRY_RTOL` the chunk runs at most `FIRST_PASS_BEATS` beats; its unconverged
     members run again, from their best state, at `RETRY_RTOL` with all `max_beats` (their `beats`
@@ -498,19 +519,26 @@ def _run_chunk(base, names, values, ref, smoothing, solver, tol, max_beats, n_po
     base_np = jax.tree.map(np.asarray, base)
     sm_np = jax.tree.map(np.asarray, smoothing)
 
-    def solve(theta, starts, given, solver, beat_limit):
-        return _solve_lanes(base_np, theta, ref, starts, given, solver, tol, beat_limit, sm_np,
-                            names, max_beats, n_points, mesh)  # fmt: skip
+    per_device = min(lanes, chunk_size // jax.device_count())
+    slots = 0
+
+    def solve(theta, starts, given, active, solver, beat_limit):
+        nonlocal slots
+        out = _solve_lanes(base_np, theta, ref, starts, given, active, solver, tol, beat_limit,
+                           sm_np, names, max_beats, n_points, lanes, mesh)  # fmt: skip
+        slots += per_device * int(out.pop("iterations").sum())
+        return out
 
     first_rtol = float(solver.rtol)
     retrying = first_rtol > RETRY_RTOL
+    active = np.zeros(chunk_size, bool)
+    active[:m] = valid
     no_starts = np.zeros((chunk_size, len(ref.y))), np.zeros(chunk_size, bool)
-    out = solve(theta, *no_starts, solver, FIRST_PASS_BEATS if retrying else max_beats)
-    retry = np.zeros(chunk_size, bool)
-    retry[:m] = valid & (names_of(out["result"])[:m] == "max_beats")
+    out = solve(theta, *no_starts, active, solver, FIRST_PASS_BEATS if retrying else max_beats)
+    retry = active & (names_of(out["result"]) == "max_beats")
     if retrying and retry.any():  # from the best state of the first pass
-        again = solve(np.where(retry[:, None], theta, base_row), out["best_y"], retry,
-                      with_tolerance(solver, RETRY_RTOL), max_beats)  # fmt: skip
+        again = solve(theta, out["best_y"], retry, retry, with_tolerance(solver, RETRY_RTOL),
+                      max_beats)  # fmt: skip
         first_beats = out["beats"]
         out = jax.tree.map(lambda a, b: np.where(_lanes(retry, a), b, a), out, again)
         out["beats"] = np.where(retry, first_beats + out["beats"], out["beats"])
@@ -543,7 +571,7 @@ def _run_chunk(base, names, values, ref, smoothing, solver, tol, max_beats, n_po
             dict(row, **metrics, status=status, beats=int(out["beats"][i]) if valid[i] else 0,
                  change=float(out["change"][i]) if valid[i] else math.nan, detail=note)
         )  # fmt: skip
-    return rows
+    return rows, slots
 
 
 def _member(base_np, names, values):
@@ -571,6 +599,7 @@ def simulate_cohort(
     members,
     *,
     chunk_size: int | None = None,
+    lanes: int = LANES_PER_DEVICE,
     tol: float = 1e-6,
     max_beats: int = 60,
     solver: Solver | None = None,
@@ -586,8 +615,11 @@ def simulate_cohort(
     - `base`: `Parameters` for everything not varied (e.g. `cvsjax.preset("imi")`).
     - `members`: a DataFrame (or mapping name -> array) of parameter values, one row per
       member, columns flat parameter names.
-    - `chunk_size`: members per compiled call (default `default_chunk_size`); the last
-      chunk is padded, so the whole cohort compiles once.
+    - `chunk_size`: members per compiled call and checkpoint (default
+      `default_chunk_size`); the last chunk is padded (the padding is not run), so the whole
+      cohort compiles once.
+    - `lanes`: members in flight per device; a lane whose member stops takes the chunk's
+      next waiting member in the same loop (`cvsjax.solve.steady.anderson_lanes`).
     - `tol`, `max_beats`: steady-state tolerance and beat limit (Anderson, as `simulate`).
       Every member starts from the base's steady state moved along its slope
       (`predicted_start`; `warm_start` where that fails).
@@ -599,7 +631,9 @@ def simulate_cohort(
       is in `skip_chunks` are not run (already done).
 
     **Returns:** a DataFrame: `member`, the parameters, every metric of `cohort_metrics(base)`
-    (units `cvsjax.METRIC_UNITS`), `status` (`STATUSES`), `beats`, `change`, `detail`.
+    (units `cvsjax.METRIC_UNITS`), `status` (`STATUSES`), `beats`, `change`, `detail`;
+    `attrs["lane_utilisation"]`: the members' beats over the lane-beats the loops ran (the
+    chunks run by this call; NaN if none).
     """
     table = pd.DataFrame(members)
     names = tuple(table.columns)
@@ -612,6 +646,7 @@ def simulate_cohort(
     ref = None
     n_chunks = math.ceil(len(values) / chunk_size)
     rows: list[dict] = []
+    slots = 0
     bar = _progress_bar(len(values), progress)
     skip = set(skip_chunks)
     for c in range(n_chunks):
@@ -621,9 +656,11 @@ def simulate_cohort(
             continue
         if ref is None:
             ref = _reference(base, names, values, smoothing, solver, tol, max_beats, n_points,
-                             chunk_size, mesh)  # fmt: skip
-        chunk_rows = _run_chunk(base, names, values[lo:hi], ref, smoothing, solver, tol,
-                                max_beats, n_points, chunk_size, mesh)  # fmt: skip
+                             chunk_size, lanes, mesh)  # fmt: skip
+        chunk_rows, chunk_slots = _run_chunk(base, names, values[lo:hi], ref, smoothing,
+                                             solver, tol, max_beats, n_points, chunk_size,
+                                             lanes, mesh)  # fmt: skip
+        slots += chunk_slots
         for j, r in enumerate(chunk_rows):
             r["member"] = lo + j
         rows.extend(chunk_rows)
@@ -632,7 +669,9 @@ def simulate_cohort(
         bar.update(hi - lo)
         bar.set_postfix(failed=sum(r["status"] != "converged" for r in rows))
     bar.close()
-    return _ordered(pd.DataFrame(rows), names, base)
+    table = _ordered(pd.DataFrame(rows), names, base)
+    table.attrs["lane_utilisation"] = table["beats"].sum() / slots if slots else math.nan
+    return table
 
 
 def _ordered(df: pd.DataFrame, names, base) -> pd.DataFrame:
@@ -728,6 +767,7 @@ def run_sweep(config_path, out, *, resume: bool = False, progress: bool = True) 
     if list(cohort["member"]) != list(range(len(members))):
         raise RuntimeError(f"sweep: {chunk_dir} does not hold every member exactly once")
     cohort["detail"] = cohort["detail"].astype(object).fillna("")  # all empty: read as NaN
+    cohort.attrs.update(ours.attrs)  # the lane utilisation of the chunks run now
     write_cohort(cohort, out)
     return cohort
 
@@ -801,8 +841,8 @@ def plot_cohort(cohort: pd.DataFrame, path) -> None:
 
 __all__ = [
     "STATUSES", "COHORT_RTOL", "RETRY_RTOL", "FIRST_PASS_BEATS", "COHORT_METRICS",
-    "CHUNK_PER_DEVICE", "cohort_metrics", "DESIGNS", "unit_design", "SweepConfig",
-    "load_sweep_config", "read_members_csv", "cohort_solver", "warm_start",
+    "CHUNK_PER_DEVICE", "LANES_PER_DEVICE", "cohort_metrics", "DESIGNS", "unit_design",
+    "SweepConfig", "load_sweep_config", "read_members_csv", "cohort_solver", "warm_start",
     "Reference", "predicted_start",
     "default_chunk_size", "simulate_cohort", "STATE_FILE", "CHUNK_DIR", "run_sweep",
     "write_cohort", "SUMMARY_METRICS", "plot_cohort",
