@@ -346,14 +346,15 @@ def anderson_lanes(
     **Arguments:**
     - `params_of(i)`, `start_of(i)`: member i's `Parameters` and start state (traceable i).
     - `order`: (N,) member indices (int), of which the first `count` (traceable) are run;
-      `lanes` (static) <= N.
+      `lanes` (static): members in flight, at most N.
 
-    **Returns:** `(found, iterations)`: each member's `SteadyState` (with `last`), stacked
-    (N, ...) by member index (zeros for members not run), and the loop's iterations (beats
-    per lane: the lanes' utilisation is the members' beats over `lanes * iterations`). A lane
-    left without a member keeps its inputs, which the native integrator answers from memory.
+    **Returns:** `(found, lane_beats)`: each member's `SteadyState` (with `last`), stacked
+    (N, ...) by member index (zeros for members not run), and the lane-beats the loop ran
+    (lanes x iterations: the lanes' utilisation is the members' beats over it). A lane left
+    without a member keeps its inputs, which the native integrator answers from memory.
     """
     n = order.shape[0]
+    lanes = min(lanes, n)
     limit = max_beats if beat_limit is None else jnp.minimum(beat_limit, max_beats)
 
     def start(i):
@@ -373,7 +374,7 @@ def anderson_lanes(
                          jax.vmap(lambda it: _found(it, tol))(state))  # fmt: skip
 
     def body(carry):
-        k, member, live, state, taken, ended, found = carry
+        k, member, live, state, taken, found = carry
         stepped = _lanes_where(live, jax.vmap(advance)(member, state), state)
         ends = live & (stepped.stop | (stepped.k >= limit))
         at = jnp.where(ends, member, n)  # n: dropped
@@ -385,13 +386,11 @@ def anderson_lanes(
         fresh = jax.lax.cond(jnp.any(refill), jax.vmap(start), lambda m: state, member)
         # a stopped lane without a new member keeps the inputs of the beat it just ran
         state = _lanes_where(refill, fresh, _lanes_where(ends, state, stepped))
-        return (k + 1, member, live & (~ends | refill), state, taken + jnp.sum(refill),
-                ended + jnp.sum(ends), found)  # fmt: skip
+        return k + 1, member, live & (~ends | refill), state, taken + jnp.sum(refill), found
 
-    carry = (jnp.asarray(0), member, live, state, jnp.minimum(lanes, count), jnp.asarray(0),
-             found)  # fmt: skip
-    k, *_, found = jax.lax.while_loop(lambda c: c[5] < count, body, carry)
-    return found, k
+    carry = (jnp.asarray(0), member, live, state, jnp.minimum(lanes, count), found)
+    k, *_, found = jax.lax.while_loop(lambda c: jnp.any(c[2]), body, carry)
+    return found, lanes * k
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(5, 6))

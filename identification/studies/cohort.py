@@ -339,8 +339,8 @@ def _solve_chunk(base, theta, ref, starts, given, active, solver, tol, beat_limi
     """The chunk's `active` members, each from `predicted_start` or, where `given`, from
     `starts`, `lanes` at a time per device with lane refill (`anderson_lanes`). `solver` (its
     tolerances), `tol` and `beat_limit` are traced: a second pass reuses the compilation.
-    Each member's `result` is classified as `cvsjax.simulate` classifies it; `iterations`
-    are each device's loop iterations.
+    Each member's `result` is classified as `cvsjax.simulate` classifies it; `lane_beats`
+    are each device's loop's (its lanes x its iterations).
 
     Each device of `mesh` runs its own members in its own loop (`jax.shard_map`): sharding
     one vmapped loop over the devices instead makes every step's loop predicate a
@@ -367,13 +367,13 @@ def _solve_chunk(base, theta, ref, starts, given, active, solver, tol, beat_limi
             )  # fmt: skip
 
         order = jnp.argsort(~active, stable=True)  # the active members first, in order
-        found, iterations = anderson_lanes(
-            params_of, start_of, order, jnp.sum(active), min(lanes, len(active)),
+        found, lane_beats = anderson_lanes(
+            params_of, start_of, order, jnp.sum(active), lanes,
             smoothing=smoothing, solver=solver, tol=tol, max_beats=max_beats,
             n_points=n_points, beat_limit=beat_limit,
         )  # fmt: skip
         out = jax.vmap(finish)(jnp.arange(len(active)), found)
-        return dict(out, iterations=iterations[None])
+        return dict(out, lane_beats=lane_beats[None])
 
     spec = PartitionSpec("members")
     per_device = jax.shard_map(device, mesh=mesh, in_specs=spec, out_specs=spec,
@@ -505,8 +505,7 @@ def _reference(base, names, values, smoothing, solver, tol, max_beats, n_points,
 def _run_chunk(base, names, values, ref, smoothing, solver, tol, max_beats, n_points,
                chunk_size, lanes, mesh):  # fmt: skip
     """(rows of the cohort table for `values` (m <= chunk_size members, padded to fixed
-    shape; the padding is not run), the lane-beats its loops ran: `lanes` per device times
-    their iterations).
+    shape; the padding is not run), the lane-beats its loops ran (`anderson_lanes`)).
 
     Above `RETRY_RTOL` the chunk runs at most `FIRST_PASS_BEATS` beats; its unconverged
     members run again, from their best state, at `RETRY_RTOL` with all `max_beats` (their `beats`
@@ -518,15 +517,13 @@ def _run_chunk(base, names, values, ref, smoothing, solver, tol, max_beats, n_po
     theta[:m][valid] = values[valid]
     base_np = jax.tree.map(np.asarray, base)
     sm_np = jax.tree.map(np.asarray, smoothing)
-
-    per_device = min(lanes, chunk_size // jax.device_count())
-    slots = 0
+    lane_beats = 0
 
     def solve(theta, starts, given, active, solver, beat_limit):
-        nonlocal slots
+        nonlocal lane_beats
         out = _solve_lanes(base_np, theta, ref, starts, given, active, solver, tol, beat_limit,
                            sm_np, names, max_beats, n_points, lanes, mesh)  # fmt: skip
-        slots += per_device * int(out.pop("iterations").sum())
+        lane_beats += int(out.pop("lane_beats").sum())
         return out
 
     first_rtol = float(solver.rtol)
@@ -571,7 +568,7 @@ def _run_chunk(base, names, values, ref, smoothing, solver, tol, max_beats, n_po
             dict(row, **metrics, status=status, beats=int(out["beats"][i]) if valid[i] else 0,
                  change=float(out["change"][i]) if valid[i] else math.nan, detail=note)
         )  # fmt: skip
-    return rows, slots
+    return rows, lane_beats
 
 
 def _member(base_np, names, values):
@@ -646,7 +643,7 @@ def simulate_cohort(
     ref = None
     n_chunks = math.ceil(len(values) / chunk_size)
     rows: list[dict] = []
-    slots = 0
+    lane_beats = 0
     bar = _progress_bar(len(values), progress)
     skip = set(skip_chunks)
     for c in range(n_chunks):
@@ -657,10 +654,11 @@ def simulate_cohort(
         if ref is None:
             ref = _reference(base, names, values, smoothing, solver, tol, max_beats, n_points,
                              chunk_size, lanes, mesh)  # fmt: skip
-        chunk_rows, chunk_slots = _run_chunk(base, names, values[lo:hi], ref, smoothing,
-                                             solver, tol, max_beats, n_points, chunk_size,
-                                             lanes, mesh)  # fmt: skip
-        slots += chunk_slots
+        chunk_rows, chunk_lane_beats = _run_chunk(
+            base, names, values[lo:hi], ref, smoothing, solver, tol, max_beats, n_points,
+            chunk_size, lanes, mesh,
+        )  # fmt: skip
+        lane_beats += chunk_lane_beats
         for j, r in enumerate(chunk_rows):
             r["member"] = lo + j
         rows.extend(chunk_rows)
@@ -670,7 +668,8 @@ def simulate_cohort(
         bar.set_postfix(failed=sum(r["status"] != "converged" for r in rows))
     bar.close()
     table = _ordered(pd.DataFrame(rows), names, base)
-    table.attrs["lane_utilisation"] = table["beats"].sum() / slots if slots else math.nan
+    used = table["beats"].sum() / lane_beats if lane_beats else math.nan
+    table.attrs["lane_utilisation"] = used
     return table
 
 
